@@ -1,0 +1,102 @@
+"""The environment protocol: pure functions of (state, action, key, params).
+
+An environment is a bundle of pure functions, with its physical and noise
+parameters passed as a pytree argument (as in gymnax's ``EnvParams``), never
+captured in a closure, so that a sweep over them is a ``vmap``:
+
+    state, obs = env.reset(key, params)
+    state, obs, reward, done = env.step(state, action, key, params)
+
+``reward`` has shape ``(env.num_rewards,)``: one channel per parameter block
+of the policy (the helicopter has four; most environments have one). Rewards
+must be non-negative for the EM update. ``done`` is a boolean scalar; a done
+rollout is masked from the following step on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class ParamError(ValueError):
+    """An environment parameter is unknown or out of range."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Env:
+    """A stateless environment: everything it computes depends on its arguments.
+
+    Attributes:
+      name: registry name.
+      reset: ``(key, params) -> (state, obs)``.
+      step: ``(state, action, key, params) -> (state, obs, reward, done)``.
+      params_type: the NamedTuple class of the parameters (its defaults are
+        the environment's defaults).
+      obs_size, action_size, num_rewards: static sizes.
+      check_params: ``params -> None``; raises :class:`ParamError` naming the
+        field for a value out of range (called on the host, before tracing).
+    """
+
+    name: str
+    reset: Callable[..., Any]
+    step: Callable[..., Any]
+    params_type: type
+    obs_size: int
+    action_size: int
+    num_rewards: int = 1
+    check_params: Callable[[Any], None] = lambda params: None
+
+    def default_params(self):
+        return self.params_type()
+
+    def make_params(self, **values):
+        """Build a params pytree from keyword values, with clear errors."""
+        fields = self.params_type._fields
+        unknown = sorted(set(values) - set(fields))
+        if unknown:
+            raise ParamError(
+                f"unknown parameter(s) {unknown} for environment '{self.name}'; "
+                f"known: {list(fields)}")
+        defaults = self.params_type()
+        converted = {}
+        for name, value in values.items():
+            default = getattr(defaults, name)
+            if isinstance(default, bool):
+                if not isinstance(value, bool):
+                    raise ParamError(f"env.{name} must be true or false, got {value!r}")
+                converted[name] = value
+            elif isinstance(default, (int, float)):
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise ParamError(f"env.{name} must be a number, got {value!r}")
+                converted[name] = float(value) if isinstance(default, float) else value
+            else:
+                converted[name] = value
+        params = defaults._replace(**converted)
+        self.check_params(params)
+        return params
+
+
+class StepOut(NamedTuple):
+    state: Any
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+
+
+def scale_rewards(env: Env, factor: float) -> Env:
+    """The same environment with every reward multiplied by ``factor``."""
+
+    def step(state, action, key, params):
+        state, obs, reward, done = env.step(state, action, key, params)
+        return state, obs, reward * factor, done
+
+    return dataclasses.replace(env, name=f"{env.name}*{factor}", step=step)
+
+
+def as_reward_vector(reward, num_rewards: int) -> jax.Array:
+    """Rewards as a ``(num_rewards,)`` vector (a scalar is one channel)."""
+    return jnp.reshape(jnp.asarray(reward), (num_rewards,))

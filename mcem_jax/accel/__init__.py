@@ -1,0 +1,1 @@
+"""Accelerations of the EM update: best-rollout selection (``elite``)."""

@@ -1,0 +1,41 @@
+"""Acceleration 1: run the M-step on the best rollouts only (SPEC §2.3).
+
+Each rollout is scored per reward channel and only the best ``k`` per
+channel enter the M-step (as in the cross-entropy method):
+
+* PoWER (``rule="return"``):   ``R_i = sum_t r_it``;
+* MCEM (``rule="per_step"``): ``R_i = (sum_{t=0}^{T_i} r_it) / (T_i + 1)``, the
+  average reward per step of its drawn horizon, since lengths differ. The
+  thesis divides by ``T_i``; dividing by the number of steps ``T_i + 1``
+  is the same ranking for long rollouts and is defined for ``T_i = 0``.
+
+Rollouts with a non-finite value never count as elite.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+RULES = ("return", "per_step")
+
+
+def scores(ret, horizons, finite, rule: str):
+    """Scores ``(m, K)`` from returns ``(m, K)`` and drawn horizons ``(m,)``."""
+    if rule == "return":
+        s = ret
+    elif rule == "per_step":
+        s = ret / (horizons + 1).astype(ret.dtype)[:, None]
+    else:
+        raise ValueError(f"elite rule must be one of {RULES}, got {rule!r}")
+    return jnp.where(finite[:, None], s, -jnp.inf)
+
+
+def elite_mask(s, k: int):
+    """``(m, K)`` 0/1 mask of the ``k`` best rollouts of each channel (all when ``k >= m``)."""
+    m, K = s.shape
+    if k <= 0 or k >= m:
+        return jnp.ones_like(s)
+    _, idx = jax.lax.top_k(s.T, k)                      # (K, k)
+    mask = jnp.zeros((K, m), s.dtype).at[jnp.arange(K)[:, None], idx].set(1.0)
+    return mask.T

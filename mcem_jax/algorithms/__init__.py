@@ -1,0 +1,1 @@
+"""Policy-search algorithms in the ``init`` / ``update(state, key, hparams)`` shape."""

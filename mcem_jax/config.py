@@ -1,0 +1,277 @@
+"""Experiment configs: TOML -> validated, resolved settings; static versus traced split.
+
+A config has four tables, every key optional (defaults below), plus
+optional variants that are run side by side and drawn on one plot::
+
+    title = "..."
+    [env]      name = "synthetic", then that environment's parameters (traced)
+    [policy]   theta0 = [0.0, 0.0]             (a number is broadcast)
+    [algo]     name = "mcem" | "power", rollouts, T_max, H, gamma, delta, sigma,
+               elite | elite_frac, exploration, truncation
+    [train]    iterations, seeds, seed, eval_rollouts, eval_steps,
+               on_nonfinite = "error" | "drop"   (a NaN/inf from the environment)
+    [variants.NAME]                            a partial config merged over the base;
+               label = "..."                  its ``label`` names the curve
+
+Errors are :class:`ConfigError` naming the field (``algo.gamma``), raised
+before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import difflib
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mcem_jax.algorithms.em import ALGORITHMS, EXPLORATIONS, EMConfig, EMHParams
+from mcem_jax.envs.base import Env, ParamError
+from mcem_jax.horizons import TRUNCATIONS
+from mcem_jax.policies import Policy
+from mcem_jax.registry import get_env, get_policy
+from mcem_jax.envs import ENVIRONMENTS
+
+
+class ConfigError(ValueError):
+    """A config is malformed: unknown key, wrong type, value out of range."""
+
+
+# field -> (kind, default). Kinds: int, float, str, floats (number or list of numbers).
+SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
+    "policy": {"theta0": ("floats", 0.0)},
+    "algo": {
+        "name": ("str", "mcem"),
+        "rollouts": ("int", 50),
+        "T_max": ("int", 100),
+        "H": ("int", 100),
+        "gamma": ("float", 0.95),
+        "delta": ("float", 0.99),
+        "sigma": ("floats", 1.0),
+        "elite": ("int", 0),
+        "elite_frac": ("float", 0.0),
+        "exploration": ("str", "step"),
+        "truncation": ("str", "renormalise"),
+    },
+    "train": {
+        "iterations": ("int", 100),
+        "seeds": ("int", 10),
+        "seed": ("int", 0),
+        "eval_rollouts": ("int", 10),
+        "eval_steps": ("int", 100),
+        "on_nonfinite": ("str", "error"),
+    },
+}
+TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants"}
+CHOICES = {"algo.name": ALGORITHMS, "algo.exploration": EXPLORATIONS,
+           "algo.truncation": TRUNCATIONS, "train.on_nonfinite": ("error", "drop")}
+
+
+def _unknown(key: str, known, where: str) -> ConfigError:
+    hint = difflib.get_close_matches(key, list(known), n=1)
+    more = f" (did you mean '{hint[0]}'?)" if hint else ""
+    return ConfigError(f"unknown key '{where}{key}'{more}; known: {sorted(known)}")
+
+
+def _check_type(path: str, kind: str, value):
+    def is_num(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    ok = {
+        "int": isinstance(value, int) and not isinstance(value, bool),
+        "float": is_num(value),
+        "str": isinstance(value, str),
+        "floats": is_num(value) or (isinstance(value, list) and value and all(map(is_num, value))),
+    }[kind]
+    if not ok:
+        want = {"int": "an integer", "float": "a number", "str": "a string",
+                "floats": "a number or a non-empty list of numbers"}[kind]
+        raise ConfigError(f"{path} must be {want}, got {value!r} ({type(value).__name__})")
+    if kind == "float":
+        return float(value)
+    if kind == "floats":
+        return [float(v) for v in value] if isinstance(value, list) else float(value)
+    return value
+
+
+def parse_value(text: str):
+    """A ``--set`` value: TOML syntax (``0.85``, ``[1, 2]``, ``true``), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    """Apply ``section.key=value`` strings to a raw config dict."""
+    raw = copy.deepcopy(raw)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set expects section.key=value, got {item!r}")
+        path, text = item.split("=", 1)
+        parts = path.strip().split(".")
+        if len(parts) < 2 or not all(parts):
+            raise ConfigError(f"--set expects section.key=value, got {item!r}")
+        node = raw
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {path}: '{p}' is not a table")
+        node[parts[-1]] = parse_value(text.strip())
+    return raw
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One resolved run: everything the training loop needs, validated."""
+
+    name: str
+    label: str
+    env: Env
+    policy: Policy
+    em: EMConfig
+    hparams: EMHParams
+    theta0: np.ndarray
+    iterations: int
+    seeds: int
+    seed: int
+    eval_rollouts: int
+    eval_steps: int
+    on_nonfinite: str
+    resolved: dict    # the fully-populated config table of this run
+
+
+def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
+    """Validate a raw (variant-free) config table and build a :class:`Run`."""
+    for key in raw:
+        if key not in TOP_LEVEL - {"variants"} | {"label"}:
+            raise _unknown(key, TOP_LEVEL - {"variants"}, "")
+    out: dict[str, Any] = {}
+    for section, fields in SCHEMA.items():
+        table = raw.get(section, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"[{section}] must be a table, got {table!r}")
+        for key in table:
+            if key not in fields:
+                raise _unknown(key, fields, f"{section}.")
+        out[section] = {k: _check_type(f"{section}.{k}", kind, table.get(k, default))
+                        for k, (kind, default) in fields.items()}
+    for path, choices in CHOICES.items():
+        sec, key = path.split(".")
+        if out[sec][key] not in choices:
+            raise ConfigError(f"{path} must be one of {list(choices)}, got {out[sec][key]!r}")
+
+    # Environment: its name, then that environment's own parameters.
+    env_table = dict(raw.get("env", {}))
+    if not isinstance(raw.get("env", {}), dict):
+        raise ConfigError("[env] must be a table")
+    env_name = env_table.pop("name", "synthetic")
+    if env_name not in ENVIRONMENTS:
+        raise ConfigError(f"env.name must be one of {sorted(ENVIRONMENTS)}, got {env_name!r}")
+    env = get_env(env_name)
+    for key in env_table:
+        if key not in env.params_type._fields:
+            raise _unknown(key, env.params_type._fields, "env.")
+    try:
+        env_params = env.make_params(**env_table)
+    except ParamError as e:
+        raise ConfigError(str(e)) from None
+    out["env"] = {"name": env_name, **env_params._asdict()}
+
+    policy = get_policy(env)
+    a, t = out["algo"], out["train"]
+    d = policy.n_params
+
+    def vector(path, value):
+        v = np.atleast_1d(np.asarray(value, np.float64))
+        if v.shape not in ((1,), (d,)):
+            raise ConfigError(f"{path} must be a number or a list of {d} numbers, got {value!r}")
+        return np.broadcast_to(v, (d,)).copy()
+
+    theta0 = vector("policy.theta0", out["policy"]["theta0"])
+    sigma = vector("algo.sigma", a["sigma"])
+    if not np.all(sigma > 0):
+        raise ConfigError(f"algo.sigma must be > 0, got {a['sigma']!r}")
+    if not 0 < a["gamma"] < 1:
+        raise ConfigError(f"algo.gamma must be in (0, 1), got {a['gamma']}")
+    if not 0 < a["delta"] <= 1:
+        raise ConfigError(f"algo.delta must be in (0, 1], got {a['delta']}")
+    if a["gamma"] >= a["delta"]:
+        raise ConfigError(f"algo.gamma = {a['gamma']} must be < algo.delta = {a['delta']} "
+                          "(b(t) = (1 - gamma/delta)(gamma/delta)^t needs gamma/delta < 1)")
+    for key in ("rollouts", "T_max", "H"):
+        if a[key] < 1:
+            raise ConfigError(f"algo.{key} must be >= 1, got {a[key]}")
+    if not 0 <= a["elite_frac"] <= 1:
+        raise ConfigError(f"algo.elite_frac must be in [0, 1], got {a['elite_frac']}")
+    if a["elite"] and a["elite_frac"]:
+        raise ConfigError("give algo.elite (a count) or algo.elite_frac (a fraction), not both")
+    elite = a["elite"] or math.ceil(a["elite_frac"] * a["rollouts"])
+    if not 0 <= elite <= a["rollouts"]:
+        raise ConfigError(f"algo.elite = {elite} must be between 0 and algo.rollouts = {a['rollouts']}")
+    for key in ("iterations", "seed"):
+        if t[key] < 0:
+            raise ConfigError(f"train.{key} must be >= 0, got {t[key]}")
+    for key in ("seeds", "eval_rollouts", "eval_steps"):
+        if t[key] < 1:
+            raise ConfigError(f"train.{key} must be >= 1, got {t[key]}")
+
+    steps = a["T_max"] if a["name"] == "mcem" else a["H"]
+    em = EMConfig(algo=a["name"], rollouts=a["rollouts"], T_max=steps, elite=elite,
+                  exploration=a["exploration"], truncation=a["truncation"])
+    hparams = EMHParams(gamma=a["gamma"], delta=a["delta"], sigma=sigma, env=env_params)
+    resolved = {"title": raw.get("title", ""), **out}
+    return Run(name=name, label=label or name, env=env, policy=policy, em=em, hparams=hparams,
+               theta0=theta0, iterations=t["iterations"], seeds=t["seeds"], seed=t["seed"],
+               eval_rollouts=t["eval_rollouts"], eval_steps=t["eval_steps"],
+               on_nonfinite=t["on_nonfinite"], resolved=resolved)
+
+
+def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]:
+    """Read a config (path or dict) and return one :class:`Run` per variant (or one)."""
+    if isinstance(source, dict):
+        raw = copy.deepcopy(source)
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        try:
+            raw = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    for key in raw:
+        if key not in TOP_LEVEL:
+            raise _unknown(key, TOP_LEVEL, "")
+    variants = raw.pop("variants", None)
+    if variants is None:
+        raw = apply_overrides(raw, list(overrides))
+        return [resolve(raw)]
+    if not isinstance(variants, dict) or not variants:
+        raise ConfigError("[variants] must hold at least one [variants.NAME] table")
+    runs = []
+    for name, table in variants.items():
+        if not isinstance(table, dict):
+            raise ConfigError(f"variants.{name} must be a table")
+        table = dict(table)
+        label = table.pop("label", name)
+        if not isinstance(label, str):
+            raise ConfigError(f"variants.{name}.label must be a string")
+        try:
+            merged = apply_overrides(_deep_merge(raw, table), list(overrides))
+            runs.append(resolve(merged, name=name, label=label))
+        except ConfigError as e:
+            raise ConfigError(f"variant '{name}': {e}") from None
+    return runs

@@ -1,0 +1,85 @@
+"""Rollouts: ``m`` episodes as a ``vmap`` over a ``lax.scan`` of ``T_max`` steps.
+
+Variable horizons are masks: step ``t`` of rollout ``i`` counts while
+``t <= T_i`` and the episode has not ended (a step that reports ``done``
+counts, the ones after it do not). Random numbers are keyed by
+``fold_in(key, t)``, so the first steps of a rollout do not depend on
+``T_max``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mcem_jax.envs.base import Env, as_reward_vector
+from .policies import Policy
+from .statistics import RolloutStats, accumulate, init_stats
+
+
+class Trajectory(NamedTuple):
+    """Per-step record of a rollout (only built when asked for; O(T_max) memory)."""
+
+    obs: jax.Array      # (T_max, obs_size)  observation the action was taken from
+    action: jax.Array   # (T_max, action_size)
+    eps: jax.Array      # (T_max, d)
+    reward: jax.Array   # (T_max, K)
+    mask: jax.Array     # (T_max,)
+
+
+def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, *,
+            T_max: int, per_episode: bool = False, explore: bool = True,
+            trajectory: bool = False):
+    """One rollout of horizon ``horizon`` (``horizon + 1`` steps) under ``theta + eps_t``.
+
+    Returns ``(RolloutStats, Trajectory | None)``. ``b(t) = b0 * rho^t``.
+    """
+    d, K = policy.n_params, env.num_rewards
+    k_reset, k_eps, k_steps = jax.random.split(key, 3)
+    state, obs = env.reset(k_reset, env_params)
+    dtype = jnp.result_type(theta)
+    eps_episode = sigma * jax.random.normal(k_eps, (d,), dtype)
+
+    def body(carry, t):
+        state, obs, alive, cum_eps, stats = carry
+        k_t = jax.random.fold_in(k_steps, t)
+        k_explore, k_env = jax.random.split(k_t)
+        if not explore:
+            eps = jnp.zeros((d,), dtype)
+        elif per_episode:
+            eps = eps_episode
+        else:
+            eps = sigma * jax.random.normal(k_explore, (d,), dtype)
+        action = policy.apply(theta + eps, obs)
+        state, next_obs, reward, done = env.step(state, action, k_env, env_params)
+        reward = as_reward_vector(reward, K)
+        mask = alive & (t <= horizon)
+        cum_eps = cum_eps + eps
+        b_t = b0 * rho ** t.astype(dtype)
+        stats = accumulate(stats, t, reward, cum_eps, b_t, mask, policy.channel_of_param,
+                           jnp.all(jnp.isfinite(next_obs)))
+        alive = alive & ~(mask & done)
+        out = Trajectory(obs, action, eps, reward, mask) if trajectory else None
+        return (state, next_obs, alive, cum_eps, stats), out
+
+    carry = (state, obs, jnp.ones((), bool), jnp.zeros((d,), dtype), init_stats(d, K, dtype))
+    (_, _, _, _, stats), traj = jax.lax.scan(body, carry, jnp.arange(T_max))
+    return stats, traj
+
+
+def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, **static):
+    """``rollout`` vmapped over ``(horizons, keys)``: one batch of ``m`` episodes."""
+    fn = lambda h, k: rollout(env, policy, theta, sigma, h, k, env_params, b0, rho, **static)
+    return jax.vmap(fn)(horizons, keys)
+
+
+def evaluate(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int):
+    """Mean undiscounted return (all channels summed) of ``n`` rollouts of ``T`` steps without exploration."""
+    keys = jax.random.split(key, n)
+    horizons = jnp.full((n,), T - 1, jnp.int32)
+    one = jnp.ones((), jnp.result_type(theta))
+    stats, _ = rollouts(env, policy, theta, jnp.zeros_like(theta), horizons, keys, env_params,
+                        one, one, T_max=T, explore=False)
+    return jnp.mean(jnp.sum(stats.ret, axis=-1)), stats

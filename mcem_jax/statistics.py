@@ -1,0 +1,53 @@
+"""Streaming per-rollout sufficient statistics of the E-step (SPEC §2.7).
+
+With ``Q_t = sum_{tau=t}^{T} b(tau) r_tau`` (weighted reward-to-go) the M-step
+needs, per rollout, only
+
+    sum_t Q_t eps_t = sum_tau b(tau) r_tau E_tau,   E_tau = sum_{t<=tau} eps_t,
+    sum_t Q_t       = sum_tau b(tau) r_tau (tau + 1),
+
+which a forward pass accumulates in O(parameters) memory, independent of the
+horizon. With several reward channels, parameter ``j`` uses the channel
+``k(j)`` that drives it: ``num_j = sum_tau b(tau) r_{tau,k(j)} E_{tau,j}``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class RolloutStats(NamedTuple):
+    """What one rollout contributes to the M-step, whatever its length."""
+
+    num: jax.Array        # (d,)  sum_t Q_t eps_t, per parameter (its own channel)
+    den: jax.Array        # (K,)  sum_t Q_t, per channel
+    ret: jax.Array        # (K,)  undiscounted return sum_t r_t, per channel
+    steps: jax.Array      # ()    steps taken (masked steps excluded)
+    min_reward: jax.Array  # ()   smallest reward seen (+inf if none)
+    finite: jax.Array     # ()    every reward and observation was finite
+
+
+def init_stats(d: int, K: int, dtype=jnp.float32) -> RolloutStats:
+    return RolloutStats(
+        num=jnp.zeros((d,), dtype), den=jnp.zeros((K,), dtype), ret=jnp.zeros((K,), dtype),
+        steps=jnp.zeros((), jnp.int32), min_reward=jnp.full((), jnp.inf, dtype),
+        finite=jnp.ones((), bool))
+
+
+def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_param, obs_finite=True):
+    """Add step ``t`` (reward vector ``(K,)``, cumulative exploration ``E_t``) if ``mask``."""
+    finite = jnp.all(jnp.isfinite(reward)) & obs_finite
+    r = jnp.where(mask, reward, 0.0)
+    w = b_t * r
+    channel = jnp.asarray(channel_of_param)
+    return RolloutStats(
+        num=stats.num + w[channel] * cum_eps,
+        den=stats.den + w * (t + 1).astype(w.dtype),
+        ret=stats.ret + r,
+        steps=stats.steps + mask.astype(jnp.int32),
+        min_reward=jnp.minimum(stats.min_reward, jnp.where(mask, jnp.min(reward), jnp.inf)),
+        finite=stats.finite & jnp.where(mask, finite, True),
+    )

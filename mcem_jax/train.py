@@ -1,0 +1,120 @@
+"""Training: many iterations of the compiled update, over several seeds at once.
+
+Seeds are a ``vmap`` axis of one compiled program (seed ``s`` uses
+``jax.random.key(train.seed + s)``, so its numbers do not depend on how
+many seeds run beside it). Each iteration first evaluates the current
+deterministic policy (``eval_rollouts`` rollouts of ``eval_steps`` steps,
+no exploration; mean undiscounted return), then updates it.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from mcem_jax.algorithms.em import make_em
+from mcem_jax.config import Run
+from mcem_jax.rollout import evaluate
+
+
+class TrainingError(RuntimeError):
+    """The environment produced data the EM update cannot use."""
+
+
+def make_step(run: Run):
+    """``step(state, key, hparams) -> (state, metrics)``: evaluate ``theta_k``, then update it."""
+    alg = make_em(run.env, run.policy, run.em)
+
+    def step(state, key, hp):
+        k_eval, k_update = jax.random.split(key)
+        eval_return, _ = evaluate(run.env, run.policy, state.theta, k_eval, hp.env,
+                                  n=run.eval_rollouts, T=run.eval_steps)
+        new_state, metrics = alg.update(state, k_update, hp)
+        return new_state, dict(metrics, eval_return=eval_return, theta=state.theta)
+
+    def final_eval(state, key, hp):
+        k_eval, _ = jax.random.split(key)
+        return evaluate(run.env, run.policy, state.theta, k_eval, hp.env,
+                        n=run.eval_rollouts, T=run.eval_steps)[0]
+
+    return alg, step, final_eval
+
+
+def seed_keys(run: Run):
+    return jnp.stack([jax.random.key(run.seed + s) for s in range(run.seeds)])
+
+
+def _check(run: Run, it: int, metrics: dict):
+    neg = np.asarray(metrics["negative_reward"])
+    if neg.any():
+        raise TrainingError(
+            f"[{run.name}] environment '{run.env.name}' returned a negative reward at iteration "
+            f"{it} (seed {run.seed + int(np.argmax(neg))}): the EM update reads rewards as "
+            "probabilities and needs them >= 0; theta was left unchanged. Shift or transform "
+            "the reward (e.g. exp(-cost)).")
+    bad = np.asarray(metrics["nonfinite_rollouts"])
+    if bad.any() and run.on_nonfinite == "error":
+        raise TrainingError(
+            f"[{run.name}] environment '{run.env.name}' produced a NaN or inf in {int(bad.max())} "
+            f"rollout(s) at iteration {it} (seed {run.seed + int(np.argmax(bad))}); those rollouts "
+            "were dropped and theta stayed finite. Set train.on_nonfinite = \"drop\" to go on "
+            "dropping them.")
+
+
+def train(run: Run, progress: bool = True) -> dict[str, Any]:
+    """Run ``run.iterations`` iterations for ``run.seeds`` seeds; per-iteration metrics as NumPy.
+
+    Arrays are ``(seeds, iterations + 1, ...)``: entry ``k`` describes ``theta_k``
+    and the rollouts and environment steps used to reach it (evaluation
+    rollouts are measurement, not learning, and are not counted).
+    """
+    alg, step, final_eval = make_step(run)
+    hp = jax.tree.map(jnp.asarray, run.hparams)
+    keys = seed_keys(run)
+    state = jax.vmap(lambda _: alg.init(run.theta0))(keys)
+    step_fn = jax.jit(jax.vmap(step, in_axes=(0, 0, None)))
+    eval_fn = jax.jit(jax.vmap(final_eval, in_axes=(0, 0, None)))
+
+    rows: list[dict] = []
+    t0 = time.perf_counter()
+    compile_s = 0.0
+    bar = tqdm(range(run.iterations), desc=run.label, disable=None if progress else True, leave=False)
+    for it in bar:
+        it_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, it)
+        t_it = time.perf_counter()
+        state, metrics = step_fn(state, it_keys, hp)
+        metrics = jax.device_get(metrics)
+        if it == 0:
+            compile_s = time.perf_counter() - t_it
+        _check(run, it, metrics)
+        rows.append(metrics)
+        bar.set_postfix(eval_return=f"{np.mean(metrics['eval_return']):.3g}")
+    it_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, run.iterations)
+    last_return = np.asarray(eval_fn(state, it_keys, hp))
+    last_theta = np.asarray(state.theta)
+    wall_s = time.perf_counter() - t0
+
+    S, N = run.seeds, run.iterations
+    def stack(name, last):
+        if not rows:
+            return last[:, None]
+        return np.concatenate([np.stack([r[name] for r in rows], 1), last[:, None]], 1)
+    zeros = np.zeros((S,), np.int64)
+    used = lambda name: np.concatenate(
+        [zeros[:, None], np.cumsum(np.stack([r[name] for r in rows], 1).astype(np.int64), 1)], 1
+    ) if rows else zeros[:, None]
+    return dict(
+        iteration=np.arange(N + 1),
+        eval_return=stack("eval_return", last_return),
+        explore_return=stack("explore_return", np.full((S,), np.nan)),
+        theta=stack("theta", last_theta),
+        rollouts=used("rollouts"),
+        env_steps=used("env_steps"),
+        wall_s=wall_s,
+        first_iteration_s=compile_s,
+    )
