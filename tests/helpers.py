@@ -1,0 +1,60 @@
+"""Shared pieces for the tests: a direct (double-sum) E-step and small envs."""
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcem_jax.envs.base import Env
+
+
+def direct_update(theta, eps, rewards, horizons, b, elite_mask=None):
+    """The M-step written as the thesis writes it, with the double sum over t and tau.
+
+    eps (m, T, d), rewards (m, T), horizons (m,), b (T,) weights b(tau).
+    theta + [sum_i 1/(T_i+1) sum_t Q_it eps_it] / [sum_i 1/(T_i+1) sum_t Q_it],
+    Q_it = sum_{tau=t}^{T_i} b(tau) r_{i,tau}.
+    """
+    eps, rewards, b = map(np.asarray, (eps, rewards, b))
+    m, T, d = eps.shape
+    num, den = np.zeros(d), 0.0
+    for i in range(m):
+        if elite_mask is not None and not elite_mask[i]:
+            continue
+        Ti = int(horizons[i])
+        w = 1.0 / (Ti + 1)
+        for t in range(Ti + 1):
+            Q = sum(b[tau] * rewards[i, tau] for tau in range(t, Ti + 1))
+            num += w * Q * eps[i, t]
+            den += w * Q
+    return np.asarray(theta) + num / den
+
+
+def power_update(theta, eps, rewards):
+    """PoWER (Kober & Peters): theta + sum_i sum_t Q_it eps_it / sum_i sum_t Q_it, Q_it = sum_{tau>=t} r."""
+    eps, rewards = np.asarray(eps), np.asarray(rewards)
+    Q = np.cumsum(rewards[:, ::-1], axis=1)[:, ::-1]            # reward-to-go, (m, H)
+    return np.asarray(theta) + np.einsum("mt,mtd->d", Q, eps) / Q.sum()
+
+
+class CountParams(NamedTuple):
+    bad_after: int = 1000     # from this step on the reward is `bad_value`
+    bad_value: float = 0.0
+    offset: float = 0.0       # added to every reward (negative makes rewards negative)
+
+
+def _count_reset(key, params):
+    return jnp.zeros(()), jnp.array([1.0, 0.5])
+
+
+def _count_step(t, action, key, params):
+    r = 1.0 + jnp.sin(t) ** 2 + 0.1 * jnp.reshape(action, ()) + params.offset
+    r = jnp.where(t >= params.bad_after, params.bad_value, r)
+    return t + 1, jnp.array([1.0, 0.5]), r[None], jnp.zeros((), bool)
+
+
+# A deterministic toy environment whose reward depends on the step index and the action.
+COUNT_ENV = Env(name="count", reset=_count_reset, step=_count_step, params_type=CountParams,
+                obs_size=2, action_size=1)

@@ -1,0 +1,78 @@
+"""Bad configs are clear errors naming the field, raised before anything compiles."""
+
+from pathlib import Path
+
+import pytest
+
+from mcem_jax.config import ConfigError, load_runs
+
+CONFIGS = sorted(Path(__file__).resolve().parents[1].joinpath("configs").glob("*.toml"))
+
+
+def base(**sections):
+    cfg = {"env": {"name": "synthetic"}, "algo": {"name": "mcem"}, "train": {"iterations": 2}}
+    for sec, table in sections.items():
+        cfg.setdefault(sec, {}).update(table)
+    return cfg
+
+
+@pytest.mark.parametrize("cfg, field", [
+    (base(algo={"gamam": 0.9}), "algo.gamam"),                  # unknown key
+    (base(env={"nosie": 0.01}), "env.nosie"),                    # unknown env parameter
+    ({"agent": {}}, "agent"),                                    # unknown table
+    (base(algo={"rollouts": "fifty"}), "algo.rollouts"),         # wrong type
+    (base(algo={"rollouts": 50.5}), "algo.rollouts"),            # float for an int
+    (base(algo={"gamma": True}), "algo.gamma"),                  # bool for a number
+    (base(env={"noise": "high"}), "env.noise"),                  # wrong type in env
+    (base(algo={"gamma": 0.99, "delta": 0.99}), "algo.gamma"),   # gamma >= delta
+    (base(algo={"gamma": 0.995, "delta": 0.99}), "algo.gamma"),
+    (base(algo={"delta": 1.01}), "algo.delta"),                  # delta > 1
+    (base(algo={"sigma": 0.0}), "algo.sigma"),                   # non-positive sigma
+    (base(algo={"sigma": [1.0, -1.0]}), "algo.sigma"),
+    (base(algo={"sigma": [1.0, 1.0, 1.0]}), "algo.sigma"),       # wrong length
+    (base(algo={"elite": 51, "rollouts": 50}), "algo.elite"),    # elite > rollouts
+    (base(algo={"name": "ppo"}), "algo.name"),
+    (base(env={"noise": -0.1}), "env.noise"),
+    (base(env={"name": "moon"}), "env.name"),
+    (base(train={"seeds": 0}), "train.seeds"),
+    (base(policy={"theta0": [1.0]}), None),                      # broadcast: valid
+])
+def test_bad_config_names_the_field(cfg, field):
+    if field is None:
+        assert load_runs(cfg)[0].theta0.tolist() == [1.0, 1.0]
+        return
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        load_runs(cfg)
+
+
+def test_unknown_key_suggests_the_right_one():
+    with pytest.raises(ConfigError, match="did you mean 'gamma'"):
+        load_runs(base(algo={"gamam": 0.9}))
+
+
+def test_overrides_and_variants():
+    cfg = base()
+    cfg["variants"] = {"a": {"label": "A", "algo": {"gamma": 0.85}}, "b": {"algo": {"name": "power"}}}
+    runs = load_runs(cfg, ["env.noise=0.03", "algo.rollouts=20"])
+    assert [r.label for r in runs] == ["A", "b"]
+    assert runs[0].hparams.gamma == 0.85 and runs[1].em.algo == "power"
+    assert all(r.hparams.env.noise == 0.03 and r.em.rollouts == 20 for r in runs)
+    with pytest.raises(ConfigError, match="variant 'a'.*algo.gamma"):
+        load_runs(cfg, ["algo.gamma=0.999"])
+    with pytest.raises(ConfigError, match="section.key=value"):
+        load_runs(base(), ["gamma"])
+
+
+def test_malformed_toml_is_a_clear_error(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[algo\nname = 'mcem'")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_runs(p)
+    with pytest.raises(ConfigError, match="not found"):
+        load_runs(tmp_path / "missing.toml")
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_shipped_configs_are_valid(path):
+    runs = load_runs(path)
+    assert runs and all(r.iterations > 0 for r in runs)
