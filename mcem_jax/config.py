@@ -7,7 +7,9 @@ optional variants that are run side by side and drawn on one plot::
     [env]      name = "synthetic", then that environment's parameters (traced)
     [policy]   theta0 = [0.0, 0.0]             (a number is broadcast)
     [algo]     name = "mcem" | "power", rollouts, T_max, H, gamma, delta, sigma,
-               elite | elite_frac, exploration, truncation
+               elite | elite_frac, exploration, truncation,
+               horizon = "auto" | "geometric" | "fixed"   (auto: the algorithm's own)
+               weights = "auto" | "geometric" | "uniform"
     [train]    iterations, seeds, seed, eval_rollouts, eval_steps,
                on_nonfinite = "error" | "drop"   (a NaN/inf from the environment)
     [variants.NAME]                            a partial config merged over the base;
@@ -56,6 +58,8 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "elite_frac": ("float", 0.0),
         "exploration": ("str", "step"),
         "truncation": ("str", "renormalise"),
+        "horizon": ("str", "auto"),
+        "weights": ("str", "auto"),
     },
     "train": {
         "iterations": ("int", 100),
@@ -68,7 +72,9 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
 }
 TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants"}
 CHOICES = {"algo.name": ALGORITHMS, "algo.exploration": EXPLORATIONS,
-           "algo.truncation": TRUNCATIONS, "train.on_nonfinite": ("error", "drop")}
+           "algo.truncation": TRUNCATIONS, "train.on_nonfinite": ("error", "drop"),
+           "algo.horizon": ("auto", "geometric", "fixed"),
+           "algo.weights": ("auto", "geometric", "uniform")}
 
 
 def _unknown(key: str, known, where: str) -> ConfigError:
@@ -231,7 +237,9 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
 
     steps = a["T_max"] if a["name"] == "mcem" else a["H"]
     em = EMConfig(algo=a["name"], rollouts=a["rollouts"], T_max=steps, elite=elite,
-                  exploration=a["exploration"], truncation=a["truncation"])
+                  exploration=a["exploration"], truncation=a["truncation"],
+                  horizon=None if a["horizon"] == "auto" else a["horizon"],
+                  weights=None if a["weights"] == "auto" else a["weights"])
     hparams = EMHParams(gamma=a["gamma"], delta=a["delta"], sigma=sigma, env=env_params)
     resolved = {"title": raw.get("title", ""), **out}
     return Run(name=name, label=label or name, env=env, policy=policy, em=em, hparams=hparams,

@@ -59,6 +59,10 @@ def test_overrides_and_variants():
     assert all(r.hparams.env.noise == 0.03 and r.em.rollouts == 20 for r in runs)
     with pytest.raises(ConfigError, match="variant 'a'.*algo.gamma"):
         load_runs(cfg, ["algo.gamma=0.999"])
+    fixed = load_runs(base(algo={"horizon": "fixed", "weights": "uniform"}))[0].em.resolved()
+    assert (fixed.algo, fixed.horizon, fixed.weights) == ("mcem", "fixed", "uniform")
+    with pytest.raises(ConfigError, match="algo.horizon"):
+        load_runs(base(algo={"horizon": "random"}))
     with pytest.raises(ConfigError, match="section.key=value"):
         load_runs(base(), ["gamma"])
 
