@@ -1,0 +1,124 @@
+"""The helicopter reproduces the original simulator's recorded trajectories (shared/golden)."""
+
+import gzip
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcem_jax.envs.helicopter import (CRASH_COST, HELICOPTER, HeliState, HelicopterParams,
+                                      step_with_gusts)
+
+GOLDEN = Path(__file__).resolve().parents[1].parent / "shared" / "golden" / "helicopter"
+FILES = ["calm", "windy", "crash_open_loop", "crash_kick"]
+
+if not GOLDEN.is_dir():
+    if os.environ.get("CI"):
+        raise RuntimeError(f"golden trajectories not found at {GOLDEN}")
+    pytest.skip(f"golden trajectories not found at {GOLDEN}", allow_module_level=True)
+
+
+def load(name):
+    with gzip.open(GOLDEN / f"{name}.json.gz") as f:
+        d = json.load(f)
+    steps = d["steps"]
+    arr = lambda key: np.array([s[key] for s in steps], np.float64)
+    return dict(wind=d["wind"], t=np.array([s["t"] for s in steps]), state=arr("state"),
+                next_state=arr("next_state"), obs=arr("obs"), next_obs=arr("next_obs"),
+                action=arr("action"), gusts=arr("gust_normals"), reward=arr("reward"),
+                terminal=np.array([s["terminal"] for s in steps]))
+
+
+def one_step_all(g, dtype):
+    """Every recorded step fed its recorded state, action and gusts, as one vmapped call."""
+    def f(state, t, action, gusts):
+        s = HeliState.from_vector(state.astype(dtype), steps=t)
+        ns, obs, r, done = step_with_gusts(s, action.astype(dtype), gusts.astype(dtype),
+                                           HelicopterParams(*g["wind"]))
+        return ns.vector(), obs, r[0], done
+    return jax.jit(jax.vmap(f))(jnp.asarray(g["state"]), jnp.asarray(g["t"]),
+                                jnp.asarray(g["action"]), jnp.asarray(g["gusts"]))
+
+
+def assert_close(got, want, rtol, atol, what):
+    got, want = np.asarray(got, np.float64), np.asarray(want)
+    bad = np.abs(got - want) > np.maximum(atol, rtol * np.abs(want))
+    assert not bad.any(), (f"{what}: {bad.sum()} values off, first at {np.argwhere(bad)[0]}: "
+                           f"{got[bad][0]!r} vs {want[bad][0]!r}")
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_every_golden_step_in_float64(name):
+    g = load(name)
+    with jax.enable_x64(True):
+        state, obs, reward, done = one_step_all(g, jnp.float64)
+        assert state.dtype == jnp.float64
+    assert_close(state, g["next_state"], 1e-9, 1e-12, "next state")
+    assert_close(obs, g["next_obs"], 1e-9, 1e-12, "next observation")
+    assert_close(reward, g["reward"], 1e-9, 1e-12, "reward")
+    np.testing.assert_array_equal(np.asarray(done), g["terminal"])
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_every_golden_step_in_float32(name):
+    g = load(name)
+    state, obs, reward, done = one_step_all(g, jnp.float32)
+    assert state.dtype == jnp.float32
+    # relative 1e-4, with an absolute floor for values that are ~0 in float32
+    assert_close(state, g["next_state"], 1e-4, 1e-6, "next state")
+    assert_close(obs, g["next_obs"], 1e-4, 1e-6, "next observation")
+    assert_close(reward, g["reward"], 1e-4, 1e-6, "reward")
+    np.testing.assert_array_equal(np.asarray(done), g["terminal"])
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_whole_trajectory_replayed_from_the_first_state(name):
+    g = load(name)
+    with jax.enable_x64(True):
+        params = HelicopterParams(*g["wind"])
+
+        def body(state, inputs):
+            action, gusts = inputs
+            state, obs, r, done = step_with_gusts(state, action, gusts, params)
+            return state, (state.vector(), r[0], done)
+
+        first = HeliState.from_vector(jnp.asarray(g["state"][0]), steps=0)
+        _, (states, rewards, done) = jax.jit(lambda s: jax.lax.scan(
+            body, s, (jnp.asarray(g["action"]), jnp.asarray(g["gusts"]))))(first)
+    n = len(g["t"])
+    assert n >= 300 or g["terminal"][-1]           # the calm files are 500 steps long
+    assert_close(states, g["next_state"], 1e-6, 1e-6, "replayed state")
+    np.testing.assert_array_equal(np.asarray(done), g["terminal"])
+    assert_close(rewards, g["reward"], 1e-6, 1e-6, "replayed reward")
+
+
+def test_crash_penalty_counts_the_remaining_steps():
+    g = load("crash_kick")
+    steps_taken = g["t"][-1] + 1
+    assert g["terminal"][-1] and not g["terminal"][:-1].any()
+    np.testing.assert_allclose(g["reward"][-1], -CRASH_COST * (6000 - steps_taken), rtol=1e-12)
+
+
+def test_the_6000th_step_ends_the_episode_with_zero_reward():
+    state, _ = HELICOPTER.reset(jax.random.key(0), HelicopterParams())
+    state = state._replace(steps=jnp.asarray(5999, jnp.int32))
+    hover = jnp.array([0.0, 0.0, 0.0, 0.23])
+    _, _, r, done = HELICOPTER.step(state, hover, jax.random.key(1), HelicopterParams())
+    assert bool(done) and float(r[0]) == 0.0
+    _, _, r, done = HELICOPTER.step(state._replace(steps=jnp.asarray(10, jnp.int32)), hover,
+                                    jax.random.key(1), HelicopterParams())
+    assert not bool(done) and -1.0 < float(r[0]) < 0.0
+
+
+def test_wind_is_a_traced_parameter_and_checked():
+    state, _ = HELICOPTER.reset(jax.random.key(0), HelicopterParams())
+    f = jax.jit(jax.vmap(HELICOPTER.step, in_axes=(None, None, None, 0)))
+    winds = HelicopterParams(jnp.array([0.0, 3.0]), jnp.array([0.0, -2.0]))
+    ns, _, _, _ = f(state, jnp.zeros(4), jax.random.key(1), winds)
+    assert not np.allclose(np.asarray(ns.vel[0]), np.asarray(ns.vel[1]))
+    with pytest.raises(ValueError, match="wind_north"):
+        HELICOPTER.make_params(wind_north=6.0)
