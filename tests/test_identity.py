@@ -97,3 +97,34 @@ def test_mcem_with_fixed_horizon_and_constant_b_is_power_real_rollouts(explorati
         new_p, _ = jax.jit(power.update)(power.init(theta), key, hp)
         np.testing.assert_allclose(np.asarray(new_p.theta), want, rtol=1e-10)
         assert not np.allclose(np.asarray(new_p.theta), np.asarray(theta))
+
+
+def test_reward_channels_update_their_own_parameter_blocks():
+    """K channels from the same rollouts = K independent updates, elite chosen per channel."""
+    rng = np.random.default_rng(1)
+    m, T, channel_of_param = 9, 10, (0, 0, 1, 1, 1)
+    d = len(channel_of_param)
+    eps, rewards = rng.normal(size=(m, T, d)), rng.uniform(0, 2, size=(m, T, 2))
+    horizons, theta = rng.integers(0, T, size=m), rng.normal(size=d)
+    with jax.enable_x64(True):
+        b0, rho = geometric_weights(0.9, 0.99)
+
+        def one(e, r, h):
+            def body(carry, t):
+                stats, cum = carry
+                cum = cum + e[t]
+                return (accumulate(stats, t, r[t], cum, b0 * rho ** t, t <= h, channel_of_param), cum), None
+            (stats, _), _ = jax.lax.scan(body, (init_stats(d, 2, e.dtype), jnp.zeros(d, e.dtype)),
+                                         jnp.arange(T))
+            return stats
+
+        stats = jax.vmap(one)(jnp.asarray(eps), jnp.asarray(rewards), jnp.asarray(horizons))
+        got, _ = m_step(jnp.asarray(theta), stats, jnp.asarray(horizons), elite=4,
+                        elite_rule="per_step", channel_of_param=channel_of_param)
+    b = np.asarray(b0 * rho ** np.arange(T))
+    for k, block in ((0, slice(0, 2)), (1, slice(2, 5))):
+        score = np.array([rewards[i, :h + 1, k].sum() / (h + 1) for i, h in enumerate(horizons)])
+        keep = np.zeros(m, bool)
+        keep[np.argsort(-score)[:4]] = True
+        want = direct_update(theta[block], eps[..., block], rewards[..., k], horizons, b, keep)
+        np.testing.assert_allclose(np.asarray(got)[block], want, rtol=1e-12)
