@@ -51,27 +51,22 @@ def assert_close(got, want, rtol, atol, what):
                            f"{got[bad][0]!r} vs {want[bad][0]!r}")
 
 
-@pytest.mark.parametrize("name", FILES)
-def test_every_golden_step_in_float64(name):
-    g = load(name)
-    with jax.enable_x64(True):
-        state, obs, reward, done = one_step_all(g, jnp.float64)
-        assert state.dtype == jnp.float64
-    assert_close(state, g["next_state"], 1e-9, 1e-12, "next state")
-    assert_close(obs, g["next_obs"], 1e-9, 1e-12, "next observation")
-    assert_close(reward, g["reward"], 1e-9, 1e-12, "reward")
-    np.testing.assert_array_equal(np.asarray(done), g["terminal"])
+# float64: 1e-9 relative or 1e-12 absolute; float32: 1e-4 relative, with an absolute floor
+# for values that are ~0 in float32.
+PRECISIONS = {"float64": (jnp.float64, True, 1e-9, 1e-12), "float32": (jnp.float32, False, 1e-4, 1e-6)}
 
 
+@pytest.mark.parametrize("precision", PRECISIONS)
 @pytest.mark.parametrize("name", FILES)
-def test_every_golden_step_in_float32(name):
+def test_every_golden_step(name, precision):
+    dtype, x64, rtol, atol = PRECISIONS[precision]
     g = load(name)
-    state, obs, reward, done = one_step_all(g, jnp.float32)
-    assert state.dtype == jnp.float32
-    # relative 1e-4, with an absolute floor for values that are ~0 in float32
-    assert_close(state, g["next_state"], 1e-4, 1e-6, "next state")
-    assert_close(obs, g["next_obs"], 1e-4, 1e-6, "next observation")
-    assert_close(reward, g["reward"], 1e-4, 1e-6, "reward")
+    with jax.enable_x64(x64):
+        state, obs, reward, done = one_step_all(g, dtype)
+        assert state.dtype == dtype
+    assert_close(state, g["next_state"], rtol, atol, "next state")
+    assert_close(obs, g["next_obs"], rtol, atol, "next observation")
+    assert_close(reward, g["reward"], rtol, atol, "reward")
     np.testing.assert_array_equal(np.asarray(done), g["terminal"])
 
 
