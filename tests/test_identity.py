@@ -14,17 +14,25 @@ from mcem_jax.statistics import accumulate, init_stats
 from helpers import direct_update, power_update
 
 
-def streaming_stats(eps, rewards, horizons, b0, rho):
-    """Run the package's accumulator over stored arrays (what the rollout scan does)."""
+def streaming_stats(eps, rewards, horizons, b0, rho, channel_of_param=None):
+    """Run the package's accumulator over stored arrays (what the rollout scan does).
+
+    rewards (m, T) for one channel, or (m, T, K) with ``channel_of_param`` naming each
+    parameter's channel.
+    """
     m, T, d = eps.shape
+    if rewards.ndim == 2:
+        rewards = rewards[..., None]
+    K = rewards.shape[-1]
+    channel_of_param = channel_of_param or (0,) * d
 
     def one(e, r, h):
         def body(carry, t):
             stats, cum = carry
             cum = cum + e[t]
-            stats = accumulate(stats, t, r[t][None], cum, b0 * rho ** t, t <= h, (0,) * d)
+            stats = accumulate(stats, t, r[t], cum, b0 * rho ** t, t <= h, channel_of_param)
             return (stats, cum), None
-        (stats, _), _ = jax.lax.scan(body, (init_stats(d, 1, e.dtype), jnp.zeros(d, e.dtype)),
+        (stats, _), _ = jax.lax.scan(body, (init_stats(d, K, e.dtype), jnp.zeros(d, e.dtype)),
                                      jnp.arange(T))
         return stats
 
@@ -108,17 +116,8 @@ def test_reward_channels_update_their_own_parameter_blocks():
     horizons, theta = rng.integers(0, T, size=m), rng.normal(size=d)
     with jax.enable_x64(True):
         b0, rho = geometric_weights(0.9, 0.99)
-
-        def one(e, r, h):
-            def body(carry, t):
-                stats, cum = carry
-                cum = cum + e[t]
-                return (accumulate(stats, t, r[t], cum, b0 * rho ** t, t <= h, channel_of_param), cum), None
-            (stats, _), _ = jax.lax.scan(body, (init_stats(d, 2, e.dtype), jnp.zeros(d, e.dtype)),
-                                         jnp.arange(T))
-            return stats
-
-        stats = jax.vmap(one)(jnp.asarray(eps), jnp.asarray(rewards), jnp.asarray(horizons))
+        stats = streaming_stats(jnp.asarray(eps), jnp.asarray(rewards), jnp.asarray(horizons),
+                                b0, rho, channel_of_param)
         got, _ = m_step(jnp.asarray(theta), stats, jnp.asarray(horizons), elite=4,
                         elite_rule="per_step", channel_of_param=channel_of_param)
     b = np.asarray(b0 * rho ** np.arange(T))
