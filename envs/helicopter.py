@@ -99,16 +99,15 @@ def quat_conj(q):
     return jnp.stack([-q[0], -q[1], -q[2], q[3]])
 
 
-def express_in(v, q):
-    """``v`` (world) expressed in the frame ``q``: ``conj(q) v q``."""
-    v4 = jnp.concatenate([v, jnp.zeros_like(v[:1])])
-    return quat_mul(quat_mul(quat_conj(q), v4), q)[:3]
-
-
 def rotate(v, q):
     """``v`` (body) rotated by ``q`` into the world: ``q v conj(q)``."""
     v4 = jnp.concatenate([v, jnp.zeros_like(v[:1])])
     return quat_mul(quat_mul(q, v4), quat_conj(q))[:3]
+
+
+def express_in(v, q):
+    """``v`` (world) expressed in the frame ``q``: ``conj(q) v q``, i.e. rotated by ``conj(q)``."""
+    return rotate(v, quat_conj(q))
 
 
 def rotation_quaternion(v):
@@ -140,6 +139,7 @@ def _substep(state: HeliState, a, wind):
         -10.12 * rate[1] - 33.32 * a[1] + noise[4],
         -8.16 * rate[2] + 70.54 * a[2] + noise[5],
     ])
+    # pos[1] twice and pos[2] never: the original's test, kept on purpose (module docstring)
     crash = ((jnp.abs(pos[0]) > MAX_POS) | (jnp.abs(pos[1]) > MAX_POS) | (jnp.abs(pos[1]) > MAX_POS)
              | jnp.any(jnp.abs(vel) > MAX_VEL) | jnp.any(jnp.abs(rate) > MAX_RATE)
              | (jnp.abs(quat[3]) < MIN_QW))
