@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from mcem_jax.algorithms.em import ALGORITHMS, EXPLORATIONS, EMConfig, EMHParams
+from mcem_jax.algorithms.em import ALGORITHMS, EXPLORATIONS, EMConfig, EMHParams, check_config
 from mcem_jax.envs.base import Env, ParamError
 from mcem_jax.horizons import TRUNCATIONS
 from mcem_jax.policies import Policy
@@ -226,8 +226,6 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     if a["elite"] and a["elite_frac"]:
         raise ConfigError("give algo.elite (a count) or algo.elite_frac (a fraction), not both")
     elite = a["elite"] or math.ceil(a["elite_frac"] * a["rollouts"])
-    if not 0 <= elite <= a["rollouts"]:
-        raise ConfigError(f"algo.elite = {elite} must be between 0 and algo.rollouts = {a['rollouts']}")
     for key in ("iterations", "seed"):
         if t[key] < 0:
             raise ConfigError(f"train.{key} must be >= 0, got {t[key]}")
@@ -240,6 +238,10 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
                   exploration=a["exploration"], truncation=a["truncation"],
                   horizon=None if a["horizon"] == "auto" else a["horizon"],
                   weights=None if a["weights"] == "auto" else a["weights"])
+    try:
+        check_config(em)      # the engine's own checks (elite range, ...), named by field
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     hparams = EMHParams(gamma=a["gamma"], delta=a["delta"], sigma=sigma, env=env_params)
     resolved = {"title": raw.get("title", ""), **out}
     return Run(name=name, label=label or name, env=env, policy=policy, em=em, hparams=hparams,
