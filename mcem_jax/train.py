@@ -27,18 +27,19 @@ class TrainingError(RuntimeError):
 
 
 def make_step(run: Run):
-    """``step(state, key, hparams) -> (state, metrics)``: evaluate ``theta_k``, then update it."""
+    """``step(state, seed_key, iteration, hparams) -> (state, metrics)``: evaluate ``theta_k``,
+    then update it; the iteration's key is ``fold_in(seed_key, iteration)``."""
     alg = make_em(run.env, run.policy, run.em)
 
-    def step(state, key, hp):
-        k_eval, k_update = jax.random.split(key)
+    def step(state, seed_key, iteration, hp):
+        k_eval, k_update = jax.random.split(jax.random.fold_in(seed_key, iteration))
         eval_return, _ = evaluate(run.env, run.policy, state.theta, k_eval, hp.env,
                                   n=run.eval_rollouts, T=run.eval_steps)
         new_state, metrics = alg.update(state, k_update, hp)
         return new_state, dict(metrics, eval_return=eval_return, theta=state.theta)
 
-    def final_eval(state, key, hp):
-        k_eval, _ = jax.random.split(key)
+    def final_eval(state, seed_key, iteration, hp):
+        k_eval, _ = jax.random.split(jax.random.fold_in(seed_key, iteration))
         return evaluate(run.env, run.policy, state.theta, k_eval, hp.env,
                         n=run.eval_rollouts, T=run.eval_steps)[0]
 
@@ -77,25 +78,23 @@ def train(run: Run, progress: bool = True) -> dict[str, Any]:
     hp = jax.tree.map(jnp.asarray, run.hparams)
     keys = seed_keys(run)
     state = jax.vmap(lambda _: alg.init(run.theta0))(keys)
-    step_fn = jax.jit(jax.vmap(step, in_axes=(0, 0, None)))
-    eval_fn = jax.jit(jax.vmap(final_eval, in_axes=(0, 0, None)))
+    step_fn = jax.jit(jax.vmap(step, in_axes=(0, 0, None, None)))
+    eval_fn = jax.jit(jax.vmap(final_eval, in_axes=(0, 0, None, None)))
 
     rows: list[dict] = []
     t0 = time.perf_counter()
     compile_s = 0.0
     bar = tqdm(range(run.iterations), desc=run.label, disable=None if progress else True, leave=False)
     for it in bar:
-        it_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, it)
         t_it = time.perf_counter()
-        state, metrics = step_fn(state, it_keys, hp)
+        state, metrics = step_fn(state, keys, it, hp)
         metrics = jax.device_get(metrics)
         if it == 0:
             compile_s = time.perf_counter() - t_it
         _check(run, it, metrics)
         rows.append(metrics)
         bar.set_postfix(eval_return=f"{np.mean(metrics['eval_return']):.3g}")
-    it_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, run.iterations)
-    last_return = np.asarray(eval_fn(state, it_keys, hp))
+    last_return = np.asarray(eval_fn(state, keys, run.iterations, hp))
     last_theta = np.asarray(state.theta)
     wall_s = time.perf_counter() - t0
 
