@@ -10,6 +10,9 @@ optional variants that are run side by side and drawn on one plot::
                elite | elite_frac, exploration, truncation,
                horizon = "auto" | "geometric" | "fixed"   (auto: the algorithm's own)
                weights = "auto" | "geometric" | "uniform"
+               line_search = "off" | "sequential" | "batch", ls_rollouts, ls_max,
+               ls_steps (0: T_max / H), reuse (best past rollouts kept),
+               variance = "constant" | "schedule" | "adapt", sigma_decay, sigma_band
     [train]    iterations, seeds, seed, eval_rollouts, eval_steps,
                on_nonfinite = "error" | "drop"   (a NaN/inf from the environment)
     [variants.NAME]                            a partial config merged over the base;
@@ -31,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from mcem_jax.accel.line_search import MODES as LINE_SEARCH_MODES
+from mcem_jax.accel.variance import MODES as VARIANCE_MODES
 from mcem_jax.algorithms.em import ALGORITHMS, EXPLORATIONS, EMConfig, EMHParams, check_config
 from mcem_jax.envs.base import Env, ParamError
 from mcem_jax.horizons import TRUNCATIONS
@@ -60,6 +65,14 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "truncation": ("str", "renormalise"),
         "horizon": ("str", "auto"),
         "weights": ("str", "auto"),
+        "line_search": ("str", "off"),
+        "ls_rollouts": ("int", 10),
+        "ls_max": ("int", 10),
+        "ls_steps": ("int", 0),
+        "reuse": ("int", 0),
+        "variance": ("str", "constant"),
+        "sigma_decay": ("float", 1.0),
+        "sigma_band": ("floats", [0.1, 10.0]),
     },
     "train": {
         "iterations": ("int", 100),
@@ -74,7 +87,8 @@ TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants
 CHOICES = {"algo.name": ALGORITHMS, "algo.exploration": EXPLORATIONS,
            "algo.truncation": TRUNCATIONS, "train.on_nonfinite": ("error", "drop"),
            "algo.horizon": ("auto", "geometric", "fixed"),
-           "algo.weights": ("auto", "geometric", "uniform")}
+           "algo.weights": ("auto", "geometric", "uniform"),
+           "algo.line_search": LINE_SEARCH_MODES, "algo.variance": VARIANCE_MODES}
 
 
 def _unknown(key: str, known, where: str) -> ConfigError:
@@ -226,6 +240,12 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     if a["elite"] and a["elite_frac"]:
         raise ConfigError("give algo.elite (a count) or algo.elite_frac (a fraction), not both")
     elite = a["elite"] or math.ceil(a["elite_frac"] * a["rollouts"])
+    band = np.atleast_1d(np.asarray(a["sigma_band"], np.float64))
+    if band.shape != (2,) or not 0 < band[0] <= 1 <= band[1]:
+        raise ConfigError(f"algo.sigma_band must be [lo, hi] with 0 < lo <= 1 <= hi (factors on "
+                          f"algo.sigma), got {a['sigma_band']!r}")
+    if not a["sigma_decay"] > 0:
+        raise ConfigError(f"algo.sigma_decay must be > 0, got {a['sigma_decay']}")
     for key in ("iterations", "seed"):
         if t[key] < 0:
             raise ConfigError(f"train.{key} must be >= 0, got {t[key]}")
@@ -237,12 +257,15 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     em = EMConfig(algo=a["name"], rollouts=a["rollouts"], T_max=steps, elite=elite,
                   exploration=a["exploration"], truncation=a["truncation"],
                   horizon=None if a["horizon"] == "auto" else a["horizon"],
-                  weights=None if a["weights"] == "auto" else a["weights"])
+                  weights=None if a["weights"] == "auto" else a["weights"],
+                  line_search=a["line_search"], ls_rollouts=a["ls_rollouts"], ls_max=a["ls_max"],
+                  ls_steps=a["ls_steps"], reuse=a["reuse"], variance=a["variance"])
     try:
         check_config(em)      # the engine's own checks (elite range, ...), named by field
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    hparams = EMHParams(gamma=a["gamma"], delta=a["delta"], sigma=sigma, env=env_params)
+    hparams = EMHParams(gamma=a["gamma"], delta=a["delta"], sigma=sigma, env=env_params,
+                        sigma_decay=a["sigma_decay"], sigma_band=band)
     resolved = {"title": raw.get("title", ""), **out}
     return Run(name=name, label=label or name, env=env, policy=policy, em=em, hparams=hparams,
                theta0=theta0, iterations=t["iterations"], seeds=t["seeds"], seed=t["seed"],

@@ -31,10 +31,11 @@ class Trajectory(NamedTuple):
 
 def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, *,
             T_max: int, per_episode: bool = False, explore: bool = True,
-            trajectory: bool = False):
+            trajectory: bool = False, second_moment: bool = False):
     """One rollout of horizon ``horizon`` (``horizon + 1`` steps) under ``theta + eps_t``.
 
     Returns ``(RolloutStats, Trajectory | None)``. ``b(t) = b0 * rho^t``.
+    ``second_moment`` also accumulates ``num2 = sum_t Q_t eps_t^2``.
     """
     d, K = policy.n_params, env.num_rewards
     k_reset, k_eps, k_steps = jax.random.split(key, 3)
@@ -43,7 +44,7 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
     eps_episode = sigma * jax.random.normal(k_eps, (d,), dtype)
 
     def body(carry, t):
-        state, obs, alive, cum_eps, stats = carry
+        state, obs, alive, cum_eps, cum_eps2, stats = carry
         k_t = jax.random.fold_in(k_steps, t)
         k_explore, k_env = jax.random.split(k_t)
         if not explore:
@@ -57,15 +58,18 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
         reward = as_reward_vector(reward, K)
         mask = alive & (t <= horizon)
         cum_eps = cum_eps + eps
+        cum_eps2 = cum_eps2 + eps * eps if second_moment else None
         b_t = b0 * rho ** t.astype(dtype)
         stats = accumulate(stats, t, reward, cum_eps, b_t, mask, policy.channel_of_param,
-                           jnp.all(jnp.isfinite(next_obs)))
+                           jnp.all(jnp.isfinite(next_obs)), cum_eps2)
         alive = alive & ~(mask & done)
         out = Trajectory(obs, action, eps, reward, mask) if trajectory else None
-        return (state, next_obs, alive, cum_eps, stats), out
+        return (state, next_obs, alive, cum_eps, cum_eps2, stats), out
 
-    carry = (state, obs, jnp.ones((), bool), jnp.zeros((d,), dtype), init_stats(d, K, dtype))
-    (_, _, _, _, stats), traj = jax.lax.scan(body, carry, jnp.arange(T_max))
+    zeros = jnp.zeros((d,), dtype)
+    carry = (state, obs, jnp.ones((), bool), zeros, zeros if second_moment else None,
+             init_stats(d, K, dtype))
+    (*_, stats), traj = jax.lax.scan(body, carry, jnp.arange(T_max))
     return stats, traj
 
 

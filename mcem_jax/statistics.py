@@ -9,6 +9,8 @@ needs, per rollout, only
 which a forward pass accumulates in O(parameters) memory, independent of the
 horizon. With several reward channels, parameter ``j`` uses the channel
 ``k(j)`` that drives it: ``num_j = sum_tau b(tau) r_{tau,k(j)} E_{tau,j}``.
+PoWER-style variance adaptation (SPEC §2.6) also needs
+``num2 = sum_t Q_t eps_t^2 = sum_tau b(tau) r_tau sum_{t<=tau} eps_t^2``.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ class RolloutStats(NamedTuple):
     """What one rollout contributes to the M-step, whatever its length."""
 
     num: jax.Array        # (d,)  sum_t Q_t eps_t, per parameter (its own channel)
+    num2: jax.Array       # (d,)  sum_t Q_t eps_t^2 (zeros unless asked for)
     den: jax.Array        # (K,)  sum_t Q_t, per channel
     ret: jax.Array        # (K,)  undiscounted return sum_t r_t, per channel
     steps: jax.Array      # ()    steps taken (masked steps excluded)
@@ -32,19 +35,25 @@ class RolloutStats(NamedTuple):
 
 def init_stats(d: int, K: int, dtype=jnp.float32) -> RolloutStats:
     return RolloutStats(
-        num=jnp.zeros((d,), dtype), den=jnp.zeros((K,), dtype), ret=jnp.zeros((K,), dtype),
+        num=jnp.zeros((d,), dtype), num2=jnp.zeros((d,), dtype), den=jnp.zeros((K,), dtype),
+        ret=jnp.zeros((K,), dtype),
         steps=jnp.zeros((), jnp.int32), min_reward=jnp.full((), jnp.inf, dtype),
         finite=jnp.ones((), bool))
 
 
-def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_param, obs_finite=True):
-    """Add step ``t`` (reward vector ``(K,)``, cumulative exploration ``E_t``) if ``mask``."""
+def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_param, obs_finite=True,
+               cum_eps2=None):
+    """Add step ``t`` (reward vector ``(K,)``, cumulative exploration ``E_t``) if ``mask``.
+
+    ``cum_eps2`` (``sum_{t'<=t} eps_t'^2``), when given, feeds ``num2``.
+    """
     finite = jnp.all(jnp.isfinite(reward)) & obs_finite
     r = jnp.where(mask, reward, 0.0)
     w = b_t * r
     channel = jnp.asarray(channel_of_param)
     return RolloutStats(
         num=stats.num + w[channel] * cum_eps,
+        num2=stats.num2 if cum_eps2 is None else stats.num2 + w[channel] * cum_eps2,
         den=stats.den + w * (t + 1).astype(w.dtype),
         ret=stats.ret + r,
         steps=stats.steps + mask.astype(jnp.int32),

@@ -23,6 +23,12 @@ non-negative rewards) leaves ``theta`` unchanged and sets
 ``metrics['negative_reward']``; so does a channel with no reward at all
 (``metrics['no_reward']``, a 0/0 update). :func:`mcem_jax.train.train` turns
 the first two into errors.
+
+The accelerations all happen inside the same update: best-rollout selection
+(:mod:`~mcem_jax.accel.elite`), rollout reuse (:mod:`~mcem_jax.accel.reuse`:
+the M-step runs on this iteration's rollouts plus the best ``N`` of the
+past), exploration variance (:mod:`~mcem_jax.accel.variance`) and, last,
+the line search along the EM step (:mod:`~mcem_jax.accel.line_search`).
 """
 
 from __future__ import annotations
@@ -33,10 +39,12 @@ import jax
 import jax.numpy as jnp
 
 from mcem_jax.envs.base import Env
+from mcem_jax.accel import line_search as ls
+from mcem_jax.accel import reuse, variance
 from mcem_jax.accel.elite import elite_mask, scores
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import rollouts
+from mcem_jax.rollout import evaluate, rollouts
 from mcem_jax.statistics import RolloutStats
 
 ALGORITHMS = ("mcem", "power")
@@ -55,13 +63,20 @@ class EMConfig(NamedTuple):
     horizon: str | None = None      # override: "geometric" (MCEM) | "fixed" (PoWER)
     weights: str | None = None      # override: "geometric" (MCEM) | "uniform" (PoWER)
     elite_rule: str | None = None   # override: "per_step" (MCEM) | "return" (PoWER)
+    line_search: str = "off"        # "off" | "sequential" (thesis) | "batch" (all multiples at once)
+    ls_rollouts: int = 10           # n: rollouts per line-search evaluation (no exploration)
+    ls_max: int = 10                # J: largest multiple of the EM step tried
+    ls_steps: int = 0               # H: steps per evaluation rollout (0: T_max)
+    reuse: int = 0                  # N: best past rollouts kept and reused (0: none)
+    variance: str = "constant"      # "constant" | "schedule" | "adapt" (see accel/variance.py)
 
     def resolved(self) -> "EMConfig":
         mcem = self.algo == "mcem"
         return self._replace(
             horizon=self.horizon or ("geometric" if mcem else "fixed"),
             weights=self.weights or ("geometric" if mcem else "uniform"),
-            elite_rule=self.elite_rule or ("per_step" if mcem else "return"))
+            elite_rule=self.elite_rule or ("per_step" if mcem else "return"),
+            ls_steps=self.ls_steps or self.T_max)
 
 
 class EMHParams(NamedTuple):
@@ -69,13 +84,17 @@ class EMHParams(NamedTuple):
 
     gamma: Any       # reward-weight discount, 0 < gamma < delta
     delta: Any       # horizon-prior parameter, delta <= 1
-    sigma: Any       # (d,) exploration standard deviations
+    sigma: Any       # (d,) exploration standard deviations (at the start, if adapted)
     env: Any         # the environment's params pytree
+    sigma_decay: Any = None  # "schedule": s_k = decay^k (None: 1.0)
+    sigma_band: Any = None   # (lo, hi) clip of the scale s_k (None: (0.1, 10.0))
 
 
 class EMState(NamedTuple):
     theta: jax.Array
     iteration: jax.Array
+    sigma_scale: jax.Array   # (d,) exploration std is hparams.sigma * sigma_scale
+    buffer: reuse.Buffer     # best past rollouts (size EMConfig.reuse; may be 0)
 
 
 class Algorithm(NamedTuple):
@@ -93,8 +112,20 @@ def check_config(cfg: EMConfig) -> None:
         bad(f"algo.rollouts must be >= 1, got {cfg.rollouts}")
     if cfg.T_max < 1:
         bad(f"algo.T_max must be >= 1, got {cfg.T_max}")
-    if not 0 <= cfg.elite <= cfg.rollouts:
-        bad(f"algo.elite = {cfg.elite} must be between 0 and algo.rollouts = {cfg.rollouts}")
+    if not 0 <= cfg.elite <= cfg.rollouts + max(cfg.reuse, 0):
+        bad(f"algo.elite = {cfg.elite} must be between 0 and algo.rollouts = {cfg.rollouts}"
+            + (f" + algo.reuse = {cfg.reuse}" if cfg.reuse else ""))
+    if cfg.line_search not in ls.MODES:
+        bad(f"algo.line_search must be one of {ls.MODES}, got {cfg.line_search!r}")
+    for name in ("ls_rollouts", "ls_max"):
+        if getattr(cfg, name) < 1:
+            bad(f"algo.{name} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.ls_steps < 0:
+        bad(f"algo.ls_steps must be >= 0 (0: T_max), got {cfg.ls_steps}")
+    if cfg.reuse < 0:
+        bad(f"algo.reuse must be >= 0, got {cfg.reuse}")
+    if cfg.variance not in variance.MODES:
+        bad(f"algo.variance must be one of {variance.MODES}, got {cfg.variance!r}")
     if cfg.exploration not in EXPLORATIONS:
         bad(f"algo.exploration must be one of {EXPLORATIONS}, got {cfg.exploration!r}")
     if cfg.truncation not in TRUNCATIONS:
@@ -108,30 +139,42 @@ def check_config(cfg: EMConfig) -> None:
         bad(f"algo.elite_rule must be 'per_step' or 'return', got {r.elite_rule!r}")
 
 
+def mstep_weights(stats: RolloutStats, horizons, *, elite: int, elite_rule: str, valid=None):
+    """Per-rollout, per-channel weights ``w_i = 1{i elite} / (T_i + 1)`` ``(n, K)`` and usability.
+
+    A rollout is usable when ``valid`` (a filled slot) and all its statistics are finite.
+    """
+    finite = (stats.finite & jnp.all(jnp.isfinite(stats.num), -1)
+              & jnp.all(jnp.isfinite(stats.num2), -1) & jnp.all(jnp.isfinite(stats.den), -1))
+    usable = finite if valid is None else finite & valid
+    s = scores(stats.ret, horizons, usable, elite_rule)
+    mask = elite_mask(s, elite) * usable[:, None]
+    w = mask / (horizons + 1).astype(stats.den.dtype)[:, None]
+    return w, usable
+
+
 def m_step(theta, stats: RolloutStats, horizons, *, elite: int, elite_rule: str,
-           channel_of_param):
+           channel_of_param, valid=None):
     """The M-step on per-rollout statistics: ``theta + sum_i w_i num_i / sum_i w_i den_i``.
 
-    ``w_i = 1/(T_i + 1)`` times the elite mask. Returns ``(theta_new, info)``.
+    ``w_i = 1/(T_i + 1)`` times the elite mask; rows with ``valid`` false
+    (empty reuse slots) are ignored. Returns ``(theta_new, info)``.
     """
     ch = jnp.asarray(channel_of_param)
-    finite = (stats.finite & jnp.all(jnp.isfinite(stats.num), -1)
-              & jnp.all(jnp.isfinite(stats.den), -1))
-    s = scores(stats.ret, horizons, finite, elite_rule)
-    mask = elite_mask(s, elite) * finite[:, None]
-    w = mask / (horizons + 1).astype(theta.dtype)[:, None]            # (m, K)
-    num = jnp.where(finite[:, None], stats.num, 0.0)                  # (m, d)
-    den = jnp.where(finite[:, None], stats.den, 0.0)                  # (m, K)
+    w, usable = mstep_weights(stats, horizons, elite=elite, elite_rule=elite_rule, valid=valid)
+    num = jnp.where(usable[:, None], stats.num, 0.0)                  # (n, d)
+    den = jnp.where(usable[:, None], stats.den, 0.0)                  # (n, K)
     num_total = jnp.sum(w[:, ch] * num, axis=0)                       # (d,)
     den_total = jnp.sum(w * den, axis=0)                              # (K,)
     den_j = den_total[ch]
-    negative = jnp.any(finite & (stats.min_reward < 0))
+    negative = jnp.any(usable & (stats.min_reward < 0))
     ok = (den_j > 0) & ~negative
     step = jnp.where(ok, num_total / jnp.where(ok, den_j, 1.0), 0.0)
+    counted = ~usable if valid is None else valid & ~usable
     info = dict(
         negative_reward=negative,
         no_reward=jnp.any(den_total <= 0),
-        nonfinite_rollouts=jnp.sum(~finite),
+        nonfinite_rollouts=jnp.sum(counted),
         step_norm=jnp.linalg.norm(step),
     )
     return theta + step, info
@@ -148,13 +191,15 @@ def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig()) -> Algorith
         raise ValueError(f"policy '{policy.name}' has {policy.num_channels} reward channel(s), "
                          f"environment '{env.name}' gives {env.num_rewards}")
     cfg = config.resolved()
-    m, T_max = cfg.rollouts, cfg.T_max
+    m, T_max, N = cfg.rollouts, cfg.T_max, cfg.reuse
+    d, K, ch = policy.n_params, env.num_rewards, policy.channel_of_param
 
     def init(theta0) -> EMState:
         theta = jnp.asarray(theta0, jnp.result_type(float))
-        if theta.shape != (policy.n_params,):
-            raise ValueError(f"theta0 must have shape ({policy.n_params},), got {theta.shape}")
-        return EMState(theta, jnp.zeros((), jnp.int32))
+        if theta.shape != (d,):
+            raise ValueError(f"theta0 must have shape ({d},), got {theta.shape}")
+        return EMState(theta, jnp.zeros((), jnp.int32), jnp.ones((d,), theta.dtype),
+                       reuse.empty(N, d, K, theta.dtype))
 
     def update(state: EMState, key, hp: EMHParams):
         k_h, k_r = jax.random.split(key)
@@ -166,18 +211,62 @@ def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig()) -> Algorith
             b0, rho = uniform_weights(T_max)
         else:
             b0, rho = geometric_weights(hp.gamma, hp.delta)
-        dtype = state.theta.dtype
-        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, dtype), state.theta.shape)
-        stats, _ = rollouts(env, policy, state.theta, sigma, horizons, jax.random.split(k_r, m),
+        theta = state.theta
+        dtype = theta.dtype
+        sigma0 = jnp.broadcast_to(jnp.asarray(hp.sigma, dtype), theta.shape)
+        sigma = sigma0 * state.sigma_scale
+        stats, _ = rollouts(env, policy, theta, sigma, horizons, jax.random.split(k_r, m),
                             hp.env, jnp.asarray(b0, dtype), jnp.asarray(rho, dtype),
-                            T_max=T_max, per_episode=cfg.exploration == "episode")
-        theta, info = m_step(state.theta, stats, horizons, elite=cfg.elite,
-                             elite_rule=cfg.elite_rule, channel_of_param=policy.channel_of_param)
+                            T_max=T_max, per_episode=cfg.exploration == "episode",
+                            second_moment=cfg.variance == "adapt")
+
+        # The M-step's pool: this iteration's rollouts, plus the re-centred buffer.
+        if N:
+            pool_stats, pooled = reuse.pool(stats, horizons, theta, state.buffer, ch)
+            pool_h, valid = pooled.horizon, pooled.valid
+        else:
+            pool_stats, pool_h, valid = stats, horizons, None
+        sel = dict(elite=cfg.elite, elite_rule=cfg.elite_rule)
+        theta_em, info = m_step(theta, pool_stats, pool_h, channel_of_param=ch, valid=valid, **sel)
+        w, usable = mstep_weights(pool_stats, pool_h, valid=valid, **sel)
+
+        if N:
+            score = jnp.sum(scores(pool_stats.ret, pool_h, usable, cfg.elite_rule), -1)
+            buffer = reuse.refill(pooled, score, N)
+        else:
+            buffer = state.buffer
+        band = variance.DEFAULT_BAND if hp.sigma_band is None else hp.sigma_band
+        decay = variance.DEFAULT_DECAY if hp.sigma_decay is None else hp.sigma_decay
+        zero = lambda x: jnp.where(usable[:, None], x, 0.0)
+        scale = variance.next_scale(cfg.variance, state.sigma_scale, state.iteration + 1, sigma0,
+                                    w, zero(pool_stats.num2), zero(pool_stats.den), ch, decay,
+                                    (band[0], band[1]))
+
+        used_rollouts = jnp.asarray(m, jnp.int32)
+        env_steps = jnp.sum(stats.steps)
+        extra = {}
+        if cfg.line_search != "off":
+            def value(th, k):
+                v, st = evaluate(env, policy, th, k, hp.env, n=cfg.ls_rollouts, T=cfg.ls_steps)
+                return v, jnp.sum(st.steps)
+            res = ls.line_search(value, theta, theta_em - theta, jax.random.fold_in(key, 1),
+                                 max_multiple=cfg.ls_max, mode=cfg.line_search)
+            theta_new = res.theta
+            used_rollouts = used_rollouts + res.evaluations * cfg.ls_rollouts
+            env_steps = env_steps + res.steps
+            extra = dict(ls_multiple=res.multiple, ls_rollouts=res.evaluations * cfg.ls_rollouts,
+                         ls_gain=res.value - res.start_value)
+        else:
+            theta_new = theta_em
+
         good = stats.finite
         explore_return = (jnp.sum(jnp.where(good, jnp.sum(stats.ret, -1), 0.0))
                           / jnp.maximum(jnp.sum(good), 1))
-        metrics = dict(info, explore_return=explore_return, rollouts=jnp.asarray(m, jnp.int32),
-                       env_steps=jnp.sum(stats.steps), mean_horizon=jnp.mean(horizons + 1.0))
-        return EMState(theta, state.iteration + 1), metrics
+        metrics = dict(info, **extra, explore_return=explore_return, rollouts=used_rollouts,
+                       env_steps=env_steps, mean_horizon=jnp.mean(horizons + 1.0),
+                       sigma=jnp.mean(sigma))
+        if N:
+            metrics["buffer_fill"] = jnp.sum(buffer.valid)
+        return EMState(theta_new, state.iteration + 1, scale, buffer), metrics
 
     return Algorithm(init, update, config)

@@ -1,0 +1,80 @@
+"""Acceleration 2: line search along the EM step (SPEC §2.4, thesis table 2.5).
+
+With ``D = theta_EM - theta_k``, evaluate ``R(j) = J_n(theta_k + j D)`` for
+``j = 0, 1, 2, ...``, each the mean undiscounted return of ``n`` rollouts
+without exploration, and stop at the first ``j`` with ``R(j) <= R(j-1)``;
+the result is the best point seen, ``theta_k + (j-1) D`` (``theta_k`` itself
+when the EM step does not improve), or ``theta_k + J D`` at the cap ``J``.
+
+Two forms pick the same multiple ``j*`` (evaluation ``j`` always uses the
+key ``fold_in(key, j)``, so both see the same ``R(j)``):
+
+* ``"sequential"`` (the thesis's): a ``lax.while_loop`` that evaluates one
+  multiple at a time and stops early; it uses ``n * (j* + 2)`` rollouts, or
+  ``n * (J + 1)`` when it reaches the cap;
+* ``"batch"``: all of ``j = 0..J`` as one vmapped batch, then the first
+  local maximum: ``n * (J + 1)`` rollouts, one dispatch, no loop.
+
+By its own evaluation the result is never worse than the start:
+``R(j*) >= R(0)``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+MODES = ("off", "sequential", "batch")
+
+
+class LineSearchResult(NamedTuple):
+    theta: jax.Array        # theta_k + j* D
+    multiple: jax.Array     # j*
+    value: jax.Array        # R(j*), its own evaluation
+    start_value: jax.Array  # R(0)
+    evaluations: jax.Array  # number of multiples evaluated
+    steps: jax.Array        # environment steps used
+
+
+def line_search(evaluate: Callable, theta, direction, key, *, max_multiple: int,
+                mode: str = "sequential") -> LineSearchResult:
+    """Search ``theta + j * direction``, ``j = 0..max_multiple``.
+
+    ``evaluate(theta, key) -> (mean_return, env_steps)`` is one evaluation of
+    ``n`` rollouts without exploration.
+    """
+    if mode not in MODES[1:]:
+        raise ValueError(f"line search mode must be 'sequential' or 'batch', got {mode!r}")
+    if max_multiple < 1:
+        raise ValueError(f"line search max_multiple must be >= 1, got {max_multiple}")
+    J = max_multiple
+    key_of = lambda j: jax.random.fold_in(key, j)
+    point = lambda j: theta + jnp.asarray(j, theta.dtype) * direction
+
+    if mode == "batch":
+        js = jnp.arange(J + 1)
+        values, steps = jax.vmap(lambda j: evaluate(point(j), key_of(j)))(js)
+        improved = values[1:] > values[:-1]                        # R(j) > R(j-1), j = 1..J
+        best = jnp.sum(jnp.cumprod(improved.astype(jnp.int32)))     # leading run of improvements
+        return LineSearchResult(point(best), best, values[best], values[0],
+                                jnp.asarray(J + 1, jnp.int32), jnp.sum(steps))
+
+    v0, s0 = evaluate(theta, key_of(0))
+
+    def cond(c):
+        return ~c[3]
+
+    def body(c):
+        j, best, value, _, evals, steps = c
+        j = j + 1
+        v, s = evaluate(point(j), key_of(j))
+        improved = v > value
+        return (j, jnp.where(improved, j, best), jnp.where(improved, v, value),
+                ~improved | (j >= J), evals + 1, steps + s)
+
+    zero = jnp.zeros((), jnp.int32)
+    init = (zero, zero, v0, jnp.zeros((), bool), jnp.ones((), jnp.int32), s0)
+    _, best, value, _, evals, steps = jax.lax.while_loop(cond, body, init)
+    return LineSearchResult(point(best), best, value, v0, evals, steps)
