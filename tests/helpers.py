@@ -58,3 +58,31 @@ def _count_step(t, action, key, params):
 # A deterministic toy environment whose reward depends on the step index and the action.
 COUNT_ENV = Env(name="count", reset=_count_reset, step=_count_step, params_type=CountParams,
                 obs_size=2, action_size=1)
+
+
+class QuadParams(NamedTuple):
+    peak: float = 3.3     # the action with the highest reward
+
+
+def _quad_reset(key, params):
+    return jnp.zeros(()), jnp.ones((1,))
+
+
+def _quad_step(t, action, key, params):
+    a = jnp.reshape(action, ())
+    return t + 1, jnp.ones((1,)), (1.0 / (1.0 + (a - params.peak) ** 2))[None], jnp.zeros((), bool)
+
+
+# Deterministic: observation 1, action theta (+ eps), reward 1 / (1 + (a - peak)^2), so the
+# return of theta without exploration over H steps is H / (1 + (theta - peak)^2).
+QUAD_ENV = Env(name="quad", reset=_quad_reset, step=_quad_step, params_type=QuadParams,
+               obs_size=1, action_size=1)
+
+
+def reward_to_go(rewards, horizons, b):
+    """Q_it = sum_{tau=t}^{T_i} b(tau) r_{i,tau} (zero after T_i); rewards (m, T)."""
+    rewards, b = np.asarray(rewards), np.asarray(b)
+    m, T = rewards.shape
+    live = np.arange(T)[None] <= np.asarray(horizons)[:, None]
+    w = np.where(live, b[None] * rewards, 0.0)
+    return np.cumsum(w[:, ::-1], axis=1)[:, ::-1]

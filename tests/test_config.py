@@ -35,6 +35,15 @@ def base(**sections):
     (base(env={"noise": -0.1}), "env.noise"),
     (base(env={"name": "moon"}), "env.name"),
     (base(train={"seeds": 0}), "train.seeds"),
+    (base(algo={"line_search": "golden"}), "algo.line_search"),
+    (base(algo={"ls_max": 0, "line_search": "batch"}), "algo.ls_max"),
+    (base(algo={"ls_rollouts": 0}), "algo.ls_rollouts"),
+    (base(algo={"reuse": -1}), "algo.reuse"),
+    (base(algo={"elite": 56, "rollouts": 50, "reuse": 5}), "algo.elite"),  # > rollouts + reuse
+    (base(algo={"variance": "adaptive"}), "algo.variance"),
+    (base(algo={"sigma_band": [1.5, 2.0]}), "algo.sigma_band"),  # start outside the band
+    (base(algo={"sigma_band": [0.5]}), "algo.sigma_band"),
+    (base(algo={"sigma_decay": 0.0}), "algo.sigma_decay"),
     (base(policy={"theta0": [1.0]}), None),                      # broadcast: valid
 ])
 def test_bad_config_names_the_field(cfg, field):
@@ -43,6 +52,16 @@ def test_bad_config_names_the_field(cfg, field):
         return
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         load_runs(cfg)
+
+
+def test_accelerations_reach_the_engine():
+    run = load_runs(base(algo={"line_search": "batch", "ls_rollouts": 4, "ls_max": 3, "reuse": 7,
+                               "elite": 55, "rollouts": 50, "variance": "adapt",
+                               "sigma_band": [0.5, 2.0], "sigma_decay": 0.9}))[0]
+    assert (run.em.line_search, run.em.ls_rollouts, run.em.ls_max, run.em.reuse, run.em.elite,
+            run.em.variance) == ("batch", 4, 3, 7, 55, "adapt")
+    assert run.em.resolved().ls_steps == 100           # 0: the algorithm's own T_max
+    assert list(run.hparams.sigma_band) == [0.5, 2.0] and run.hparams.sigma_decay == 0.9
 
 
 def test_unknown_key_suggests_the_right_one():
