@@ -1,10 +1,15 @@
 """The ``mcem-jax`` command line.
 
     mcem-jax run CONFIG [--set section.key=value ...] [--seeds N] [--out DIR] [--quiet]
+    mcem-jax landscape CONFIG [--set ...] [--seeds N] [--out DIR] [--quiet] [--no-paths]
 
-writes ``config.toml`` (the resolved config of every variant), ``metrics.csv``
-(one row per variant, seed and iteration) and ``learning_curve.png`` into
-``--out`` (default ``runs/<config name>-<time>``), and prints a summary.
+``run`` writes ``config.toml`` (the resolved config of every variant),
+``metrics.csv`` (one row per variant, seed and iteration) and
+``learning_curve.png`` into ``--out`` (default ``runs/<config name>-<time>``),
+and prints a summary. ``landscape`` evaluates ``J(theta)`` on the config's
+``[landscape]`` grid and trains every variant from each of its starts: it writes
+``landscape.png`` (contours and paths, a panel per variant), ``landscape.npz``
+(the grids), ``curves_by_start.png``, ``metrics.csv`` and ``config.toml``.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
-from mcem_jax.config import ConfigError, load_runs
+from mcem_jax.config import ConfigError, load_landscape, load_runs
 from mcem_jax.train import TrainingError, train
 
 
@@ -48,17 +53,33 @@ def summary_line(run, res) -> str:
             f"{res['wall_s']:.1f} s, first iteration (compile) {res['first_iteration_s']:.1f} s")
 
 
-def cmd_run(args) -> int:
-    from mcem_jax.plots import learning_curves
-
+def _overrides(args) -> list[str]:
     overrides = list(args.set or [])
     if args.seeds is not None:
         overrides.append(f"train.seeds={args.seeds}")
-    runs = load_runs(args.config, overrides)
-    out = Path(args.out) if args.out else Path("runs") / f"{Path(args.config).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return overrides
+
+
+def _out_dir(args, kind: str = "") -> Path:
+    stem = Path(args.config).stem + kind
+    out = Path(args.out) if args.out else Path("runs") / f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(tomli_w.dumps(
-        {"variants": {r.name: {"label": r.label, **_plain(r.resolved)} for r in runs}}))
+    return out
+
+
+def _write_config(out: Path, runs, extra: dict | None = None) -> None:
+    table = {"variants": {r.name: {"label": r.label, **_plain(r.resolved)} for r in runs}}
+    if extra:
+        table.update(_plain(extra))
+    (out / "config.toml").write_text(tomli_w.dumps(table))
+
+
+def cmd_run(args) -> int:
+    from mcem_jax.plots import learning_curves
+
+    runs = load_runs(args.config, _overrides(args))
+    out = _out_dir(args)
+    _write_config(out, runs)
     results = []
     for run in runs:
         res = train(run, progress=not args.quiet)
@@ -68,6 +89,48 @@ def cmd_run(args) -> int:
     title = runs[0].resolved.get("title") or Path(args.config).stem
     learning_curves([(r.label, res) for r, res in results], out / "learning_curve.png", title=title)
     print(f"wrote {out}/config.toml, metrics.csv, learning_curve.png")
+    return 0
+
+
+def cmd_landscape(args) -> int:
+    import dataclasses as dc
+
+    import jax
+
+    from mcem_jax.landscape import paths, value_grid
+    from mcem_jax.plots import curves_by_start, landscape
+
+    runs, spec = load_landscape(args.config, _overrides(args))
+    out = _out_dir(args, "-landscape")
+    _write_config(out, runs, {"landscape": dc.asdict(spec)})
+    panels, by_start, results, grids = [], [], [], {}
+    for run in runs:
+        t0 = time.perf_counter()
+        xs, ys, V = value_grid(run, spec, jax.random.key(run.seed))
+        grids[run.name] = V
+        n_pts = V.size
+        print(f"{run.label:<28s} J(theta) on {V.shape[0]}x{V.shape[1]} grid ({n_pts * spec.rollouts} "
+              f"rollouts): max {V.max():.3g} at theta[{spec.params[0]}]="
+              f"{xs[np.unravel_index(V.argmax(), V.shape)[0]]:.3g}, theta[{spec.params[1]}]="
+              f"{ys[np.unravel_index(V.argmax(), V.shape)[1]]:.3g}; {time.perf_counter() - t0:.1f} s",
+              flush=True)
+        trained = [] if args.no_paths else paths(run, spec, progress=not args.quiet)
+        for r, res in trained:
+            print(summary_line(r, res), flush=True)
+        results += trained
+        starts = [tuple(r.theta0.tolist()) for r, _ in trained]
+        panels.append((run.label, xs, ys, V, [(s, res) for s, (_, res) in zip(starts, trained)]))
+        by_start.append((run.label, [(s, res) for s, (_, res) in zip(starts, trained)]))
+    np.savez(out / "landscape.npz", x=xs, y=ys, params=np.array(spec.params),
+             **{f"J_{name}": V for name, V in grids.items()})
+    title = runs[0].resolved.get("title") or Path(args.config).stem
+    landscape(panels, out / "landscape.png", title=title, params=spec.params)
+    written = ["config.toml", "landscape.npz", "landscape.png"]
+    if results:
+        write_metrics(out / "metrics.csv", results)
+        curves_by_start(by_start, out / "curves_by_start.png", title=title)
+        written += ["metrics.csv", "curves_by_start.png"]
+    print(f"wrote {out}/" + ", ".join(written))
     return 0
 
 
@@ -92,6 +155,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", help="output folder (default runs/<config>-<time>)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
+    ls = sub.add_parser("landscape", help="J(theta) on a grid over two parameters, with learning "
+                        "paths from several starts (needs a [landscape] table)")
+    ls.add_argument("config", help="a TOML config with a [landscape] table, e.g. configs/fig3_10.toml")
+    ls.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config value, e.g. --set landscape.grid=[21,21] (repeatable)")
+    ls.add_argument("--seeds", type=int, help="seeds per start (overrides train.seeds)")
+    ls.add_argument("--out", help="output folder (default runs/<config>-landscape-<time>)")
+    ls.add_argument("--quiet", action="store_true", help="no progress bar")
+    ls.add_argument("--no-paths", action="store_true", help="only the grid, no training")
+    ls.set_defaults(func=cmd_landscape)
     return p
 
 

@@ -83,7 +83,18 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "on_nonfinite": ("str", "error"),
     },
 }
-TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants"}
+TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants", "landscape"}
+# [landscape] (read by `mcem-jax landscape`): J(theta) on a grid over two parameters, and the
+# learning paths of runs from several starts. field -> (kind, default); None: must be given.
+LANDSCAPE = {
+    "params": ("ints", [0, 1]),       # which two entries of theta span the plane
+    "x": ("floats", None),            # [lo, hi] of the first
+    "y": ("floats", None),            # [lo, hi] of the second
+    "grid": ("ints", [41, 41]),       # points along x and y
+    "rollouts": ("int", 10),          # evaluation rollouts per grid point
+    "steps": ("int", 0),              # steps per rollout (0: train.eval_steps)
+    "starts": ("points", []),         # theta0 of each learning path ([] : policy.theta0 only)
+}
 CHOICES = {"algo.name": ALGORITHMS, "algo.exploration": EXPLORATIONS,
            "algo.truncation": TRUNCATIONS, "train.on_nonfinite": ("error", "drop"),
            "algo.horizon": ("auto", "geometric", "fixed"),
@@ -105,15 +116,23 @@ def _check_type(path: str, kind: str, value):
         "float": is_num(value),
         "str": isinstance(value, str),
         "floats": is_num(value) or (isinstance(value, list) and value and all(map(is_num, value))),
+        "ints": isinstance(value, list) and value and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in value),
+        "points": isinstance(value, list) and all(
+            isinstance(p, list) and p and all(map(is_num, p)) for p in value),
     }[kind]
     if not ok:
         want = {"int": "an integer", "float": "a number", "str": "a string",
-                "floats": "a number or a non-empty list of numbers"}[kind]
+                "floats": "a number or a non-empty list of numbers",
+                "ints": "a non-empty list of integers",
+                "points": "a list of lists of numbers"}[kind]
         raise ConfigError(f"{path} must be {want}, got {value!r} ({type(value).__name__})")
     if kind == "float":
         return float(value)
     if kind == "floats":
         return [float(v) for v in value] if isinstance(value, list) else float(value)
+    if kind == "points":
+        return [[float(v) for v in p] for p in value]
     return value
 
 
@@ -172,6 +191,53 @@ class Run:
     eval_steps: int
     on_nonfinite: str
     resolved: dict    # the fully-populated config table of this run
+
+
+@dataclasses.dataclass(frozen=True)
+class Landscape:
+    """The ``[landscape]`` table, validated against the policy's parameter count."""
+
+    params: tuple[int, int]
+    x: tuple[float, float]
+    y: tuple[float, float]
+    grid: tuple[int, int]
+    rollouts: int
+    steps: int
+    starts: tuple[tuple[float, ...], ...]
+
+
+def resolve_landscape(raw: dict, run: "Run") -> Landscape:
+    """Validate ``raw['landscape']`` for ``run`` (its policy size and eval steps)."""
+    table = raw.get("landscape")
+    if not isinstance(table, dict):
+        raise ConfigError("this command needs a [landscape] table with at least x = [lo, hi] and "
+                          "y = [lo, hi] (the ranges of the two parameters)")
+    for key in table:
+        if key not in LANDSCAPE:
+            raise _unknown(key, LANDSCAPE, "landscape.")
+    v = {}
+    for key, (kind, default) in LANDSCAPE.items():
+        if key not in table and default is None:
+            raise ConfigError(f"landscape.{key} is required ([lo, hi])")
+        v[key] = _check_type(f"landscape.{key}", kind, table.get(key, default))
+    d = run.policy.n_params
+    if len(v["params"]) != 2 or len(set(v["params"])) != 2 or not all(0 <= i < d for i in v["params"]):
+        raise ConfigError(f"landscape.params must be two different indices in 0..{d - 1}, "
+                          f"got {v['params']!r}")
+    for key in ("x", "y"):
+        r = v[key]
+        if not isinstance(r, list) or len(r) != 2 or not r[0] < r[1]:
+            raise ConfigError(f"landscape.{key} must be [lo, hi] with lo < hi, got {r!r}")
+    if len(v["grid"]) != 2 or min(v["grid"]) < 2:
+        raise ConfigError(f"landscape.grid must be [nx, ny], each >= 2, got {v['grid']!r}")
+    if v["rollouts"] < 1 or v["steps"] < 0:
+        raise ConfigError("landscape.rollouts must be >= 1 and landscape.steps >= 0")
+    for p in v["starts"]:
+        if len(p) != d:
+            raise ConfigError(f"landscape.starts: each start is a theta0 of {d} numbers, got {p!r}")
+    return Landscape(tuple(v["params"]), tuple(v["x"]), tuple(v["y"]), tuple(v["grid"]),
+                     v["rollouts"], v["steps"] or run.eval_steps,
+                     tuple(tuple(p) for p in v["starts"]) or (tuple(run.theta0.tolist()),))
 
 
 def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
@@ -275,6 +341,17 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
 
 def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]:
     """Read a config (path or dict) and return one :class:`Run` per variant (or one)."""
+    return load_config(source, overrides)[0]
+
+
+def load_landscape(source: str | Path | dict, overrides: list[str] = ()):
+    """``(runs, Landscape)`` of a config with a ``[landscape]`` table."""
+    runs, raw = load_config(source, overrides)
+    return runs, resolve_landscape(raw, runs[0])
+
+
+def load_config(source: str | Path | dict, overrides: list[str] = ()):
+    """``(runs, raw)``: one :class:`Run` per variant and the raw table (overrides applied)."""
     if isinstance(source, dict):
         raw = copy.deepcopy(source)
     else:
@@ -289,9 +366,13 @@ def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]
         if key not in TOP_LEVEL:
             raise _unknown(key, TOP_LEVEL, "")
     variants = raw.pop("variants", None)
+    raw = apply_overrides(raw, list(overrides))
+    runs_raw = {k: v for k, v in raw.items() if k != "landscape"}
     if variants is None:
-        raw = apply_overrides(raw, list(overrides))
-        return [resolve(raw)]
+        runs = [resolve(runs_raw)]
+        if "landscape" in raw:
+            resolve_landscape(raw, runs[0])          # a typo there fails `run` too
+        return runs, raw
     if not isinstance(variants, dict) or not variants:
         raise ConfigError("[variants] must hold at least one [variants.NAME] table")
     runs = []
@@ -302,9 +383,14 @@ def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]
         label = table.pop("label", name)
         if not isinstance(label, str):
             raise ConfigError(f"variants.{name}.label must be a string")
+        if "landscape" in table:
+            raise ConfigError(f"variants.{name}: [landscape] belongs to the whole config, "
+                              "not to a variant")
         try:
-            merged = apply_overrides(_deep_merge(raw, table), list(overrides))
+            merged = apply_overrides(_deep_merge(runs_raw, table), list(overrides))
             runs.append(resolve(merged, name=name, label=label))
         except ConfigError as e:
             raise ConfigError(f"variant '{name}': {e}") from None
-    return runs
+    if "landscape" in raw:
+        resolve_landscape(raw, runs[0])
+    return runs, raw

@@ -38,3 +38,66 @@ def learning_curves(curves, path: str | Path, title: str = "", ylabel: str = "re
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def landscape(panels, path: str | Path, title: str = "", params=(0, 1)):
+    """Contour of ``J(theta)`` with learning paths, one panel per variant (thesis figs 3.9-3.10).
+
+    ``panels``: ``[(panel_title, xs, ys, V, [(start, result)])]``; every seed's
+    path is drawn, the first seed's boldest, from a circle (start) to a cross (end).
+    """
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(5.2 * n + 0.8, 4.4), squeeze=False)
+    vmax = max(float(np.nanmax(p[3])) for p in panels) or 1.0
+    levels = np.linspace(0.0, vmax, 15)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, (ptitle, xs, ys, V, runs) in zip(axes[0], panels):
+        cs = ax.contourf(xs, ys, np.asarray(V).T, levels=levels, cmap="viridis")
+        i, j = params
+        for c, (start, res) in zip(colors * 10, runs):
+            th = np.asarray(res["theta"])                     # (S, N+1, d)
+            for s in range(th.shape[0])[::-1]:
+                ax.plot(th[s, :, i], th[s, :, j], color=c, lw=1.6 if s == 0 else 0.6,
+                        alpha=1.0 if s == 0 else 0.35)
+                ax.plot(th[s, -1, i], th[s, -1, j], "x", color=c, ms=5 if s == 0 else 3)
+            ax.plot(th[0, 0, i], th[0, 0, j], "o", color=c, mec="white", ms=7,
+                    label=f"from ({start[i]:g}, {start[j]:g})")
+        ax.set_xlim(xs[0], xs[-1])
+        ax.set_ylim(ys[0], ys[-1])
+        ax.set_xlabel(f"theta[{i}]")
+        ax.set_ylabel(f"theta[{j}]")
+        ax.set_title(ptitle, fontsize=10)
+        if runs:
+            ax.legend(fontsize=7, loc="upper right")
+    fig.colorbar(cs, ax=axes[0].tolist(), label="J(theta): return of the deterministic policy")
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def curves_by_start(panels, path: str | Path, title: str = ""):
+    """Learning curves from several starts, one panel per variant: ``[(panel_title, [(start, result)])]``."""
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4), sharey=True, squeeze=False)
+    for ax, (ptitle, runs) in zip(axes[0], panels):
+        for start, res in runs:
+            y = np.asarray(res["eval_return"], float)
+            mean, std = y.mean(0), y.std(0)
+            (line,) = ax.plot(res["iteration"], mean, label=f"from {list(start)} (n={y.shape[0]})")
+            ax.fill_between(res["iteration"], mean - std, mean + std, color=line.get_color(),
+                            alpha=0.15, lw=0)
+        ax.set_title(ptitle, fontsize=10)
+        ax.set_xlabel("iteration")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("return of the deterministic policy")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -2,13 +2,15 @@
 
     python scripts/reproduce_synthetic.py [--seeds 10] [--out docs]
 
-For each config (figs 3.1, 3.3, 3.4, 3.6, 3.7) it trains every variant over
-``--seeds`` seeds, saves the learning curves to ``OUT/img/<config>.png`` and
-writes ``OUT/synthetic_results.md``: mean +- standard deviation over seeds
-of the deterministic policy's return (10 rollouts of 100 steps, no
-exploration) at fixed iterations, and the number of iterations until a
-seed first reaches a threshold. The verdicts in docs/REPRODUCTION.md are
-read off these numbers.
+For each config (figs 3.1-3.8) it trains every variant over ``--seeds``
+seeds, saves the learning curves to ``OUT/img/<config>.png`` and writes
+``OUT/synthetic_results.md``: mean +- standard deviation over seeds of the
+deterministic policy's return (10 rollouts of 100 steps, no exploration) at
+fixed iterations, and the number of iterations, and of rollouts (line-search
+rollouts included), until a seed first reaches a threshold. For the sparse
+problem (figs 3.9-3.10) it computes the landscape and trains from every start
+of ``configs/fig3_10.toml``. The verdicts in docs/REPRODUCTION.md are read
+off these numbers.
 """
 
 from __future__ import annotations
@@ -28,15 +30,76 @@ from mcem_jax.plots import learning_curves
 from mcem_jax.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = ["fig3_1", "fig3_3", "fig3_4", "fig3_6", "fig3_7"]
+CONFIGS = ["fig3_1", "fig3_2", "fig3_3", "fig3_4", "fig3_5", "fig3_6", "fig3_7", "fig3_8",
+           "fig3_10"]
 AT = [5, 10, 25, 50, 100]
-THRESHOLDS = {"fig3_1": 60.0, "fig3_3": 60.0, "fig3_4": 40.0, "fig3_6": 40.0, "fig3_7": 10.0}
+THRESHOLDS = {"fig3_1": 60.0, "fig3_2": 60.0, "fig3_3": 60.0, "fig3_4": 40.0, "fig3_5": 40.0,
+              "fig3_6": 40.0, "fig3_7": 10.0, "fig3_8": 10.0, "fig3_10": 30.0}
+SPARSE_AT = [50, 100, 300]
 
 
 def iterations_to(y, level):
     """Per seed, the first iteration whose return reaches ``level`` (inf if never)."""
     hit = y >= level
     return np.where(hit.any(1), hit.argmax(1), np.inf)
+
+
+def rollouts_to(res, level):
+    """Per seed, the rollouts used (line search included) until the return reaches ``level``."""
+    its = iterations_to(res["eval_return"], level)
+    used = res["rollouts"]
+    return np.array([used[s, int(k)] if np.isfinite(k) else np.inf for s, k in enumerate(its)])
+
+
+def median_or_never(x):
+    reached = np.isfinite(x)
+    med = f"{np.median(x):.0f}" if reached.sum() * 2 > len(x) else "never (median)"
+    return med, f"{reached.sum()}/{len(x)}"
+
+
+def sparse_section(stem, seeds, out, record):
+    """Claim 7: the landscape, and MCEM with and without the 2 best from every start."""
+    from mcem_jax.config import load_landscape
+    from mcem_jax.landscape import paths, value_grid
+    from mcem_jax.plots import curves_by_start, landscape
+
+    runs, spec = load_landscape(ROOT / "configs" / f"{stem}.toml", [f"train.seeds={seeds}"])
+    level = THRESHOLDS[stem]
+    panels, by_start, table = [], [], {}
+    for run in runs:
+        xs, ys, V = value_grid(run, spec, jax.random.key(run.seed))
+        trained = paths(run, spec)
+        panels.append((run.label, xs, ys, V, [(tuple(r.theta0.tolist()), res) for r, res in trained]))
+        by_start.append((run.label, [(tuple(r.theta0.tolist()), res) for r, res in trained]))
+        for r, res in trained:
+            y = res["eval_return"]
+            its = iterations_to(y, level)
+            table.setdefault(tuple(r.theta0.tolist()), {})[run.label] = (y, its)
+            record[f"{stem}/{r.name}"] = dict(mean=y.mean(0).tolist(), sd=y.std(0).tolist(),
+                                              iterations_to_threshold=its.tolist())
+            print(f"{stem} {r.label:40s} start {y[:, 0].mean():5.1f} -> {y[:, -1].mean():5.1f} "
+                  f"+- {y[:, -1].std():.1f}  it->{level}: {' '.join(median_or_never(its))}", flush=True)
+        record[f"{stem}/{run.name}/grid_max"] = float(V.max())
+    title = runs[0].resolved["title"]
+    landscape(panels, out / "img" / f"{stem}_landscape.png", title=title, params=spec.params)
+    curves_by_start(by_start, out / "img" / f"{stem}_curves.png", title=title)
+    labels = [r.label for r in runs]
+    lines = [f"## {title}", "",
+             f"`configs/{stem}.toml`; `mcem-jax landscape configs/{stem}.toml`. Plots "
+             f"`img/{stem}_landscape.png` (J(theta) on a {spec.grid[0]}x{spec.grid[1]} grid, "
+             f"{spec.rollouts} rollouts per point; every seed's path) and `img/{stem}_curves.png`. "
+             f"Grid maximum {max(float(p[3].max()) for p in panels):.1f}.", "",
+             "| start | J(start) | " + " | ".join(f"{lab}: it {k}" for lab in labels for k in SPARSE_AT)
+             + " | " + " | ".join(f"{lab}: iterations to {level:g}" for lab in labels) + " |",
+             "|---|---|" + "---|" * (len(labels) * (len(SPARSE_AT) + 1))]
+    for start, by_label in table.items():
+        y0 = next(iter(by_label.values()))[0]
+        cells = [f"{by_label[lab][0][:, k].mean():.1f} +- {by_label[lab][0][:, k].std():.1f}"
+                 for lab in labels for k in SPARSE_AT]
+        its = ["{} ({} seeds)".format(*median_or_never(by_label[lab][1])) for lab in labels]
+        lines.append(f"| {list(start)} | {y0[:, 0].mean():.1f} | " + " | ".join(cells) + " | "
+                     + " | ".join(its) + " |")
+    return lines + [""]
 
 
 def main():
@@ -60,6 +123,9 @@ def main():
              ""]
     record = {}
     for stem in args.only:
+        if stem == "fig3_10":
+            lines += sparse_section(stem, args.seeds, out, record)
+            continue
         runs = load_runs(ROOT / "configs" / f"{stem}.toml", [f"train.seeds={args.seeds}"])
         curves, rows = [], []
         for run in runs:
@@ -68,21 +134,27 @@ def main():
             curves.append((run.label, res))
             y = res["eval_return"]
             its = iterations_to(y, THRESHOLDS[stem])
+            ros = rollouts_to(res, THRESHOLDS[stem])
             cells = [f"{y[:, k].mean():.1f} +- {y[:, k].std():.1f}" for k in AT if k < y.shape[1]]
-            reached = np.isfinite(its)
-            med = f"{np.median(its):.0f}" if reached.sum() * 2 > len(its) else "never (median)"
+            med, frac = median_or_never(its)
+            rmed, _ = median_or_never(ros)
+            per_it = np.diff(res["rollouts"], axis=1).mean()
             rows.append(f"| {run.label} | " + " | ".join(cells)
-                        + f" | {med} ({reached.sum()}/{len(its)} seeds) |")
+                        + f" | {med} ({frac} seeds) | {rmed} | {per_it:.0f} |")
             record[f"{stem}/{run.name}"] = dict(mean=y.mean(0).tolist(), sd=y.std(0).tolist(),
-                                                iterations_to_threshold=its.tolist())
+                                                iterations_to_threshold=its.tolist(),
+                                                rollouts_to_threshold=ros.tolist(),
+                                                rollouts_per_iteration=float(per_it))
             print(f"{stem:8s} {run.label:22s} " + "  ".join(cells)
-                  + f"  it->{THRESHOLDS[stem]}: {med}  ({time.perf_counter() - t0:.1f} s)", flush=True)
+                  + f"  it->{THRESHOLDS[stem]}: {med}  rollouts: {rmed} ({per_it:.0f}/it)  "
+                  f"({time.perf_counter() - t0:.1f} s)", flush=True)
         title = runs[0].resolved["title"]
         learning_curves(curves, out / "img" / f"{stem}.png", title=title)
         lines += [f"## {title}", "", f"`configs/{stem}.toml`, plot `img/{stem}.png`", "",
                   "| variant | " + " | ".join(f"it {k}" for k in AT)
-                  + f" | iterations to return >= {THRESHOLDS[stem]:g} (median) |",
-                  "|---|" + "---|" * (len(AT) + 1), *rows, ""]
+                  + f" | iterations to return >= {THRESHOLDS[stem]:g} (median) | rollouts to it "
+                  "(median) | rollouts per iteration |",
+                  "|---|" + "---|" * (len(AT) + 3), *rows, ""]
     (out / "synthetic_results.md").write_text("\n".join(lines))
     (out / "synthetic_results.json").write_text(json.dumps(record))
     print(f"wrote {out / 'synthetic_results.md'}")
