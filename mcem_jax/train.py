@@ -72,7 +72,9 @@ def train(run: Run, progress: bool = True) -> dict[str, Any]:
 
     Arrays are ``(seeds, iterations + 1, ...)``: entry ``k`` describes ``theta_k``
     and the rollouts and environment steps used to reach it (evaluation
-    rollouts are measurement, not learning, and are not counted).
+    rollouts are measurement, not learning, and are not counted). Per-update
+    values are ``(seeds, iterations)``: ``sigma`` (mean exploration std) and,
+    with line search, ``ls_multiple`` (the multiple of the EM step taken).
     """
     alg, step, final_eval = make_step(run)
     hp = jax.tree.map(jnp.asarray, run.hparams)
@@ -107,7 +109,10 @@ def train(run: Run, progress: bool = True) -> dict[str, Any]:
     used = lambda name: np.concatenate(
         [zeros[:, None], np.cumsum(np.stack([r[name] for r in rows], 1).astype(np.int64), 1)], 1
     ) if rows else zeros[:, None]
+    per_iteration = {name: np.stack([r[name] for r in rows], 1)
+                     for name in ("ls_multiple", "sigma") if rows and name in rows[0]}
     return dict(
+        per_iteration,
         iteration=np.arange(N + 1),
         eval_return=stack("eval_return", last_return),
         explore_return=stack("explore_return", np.full((S,), np.nan)),

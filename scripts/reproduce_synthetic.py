@@ -139,12 +139,19 @@ def main():
             med, frac = median_or_never(its)
             rmed, _ = median_or_never(ros)
             per_it = np.diff(res["rollouts"], axis=1).mean()
+            ls_cell = "-"
+            if "ls_multiple" in res:
+                j = res["ls_multiple"]
+                ls_cell = (f"mean {j.mean():.2f}; 0 in {100 * (j == 0).mean():.0f}%, "
+                           f">1 in {100 * (j > 1).mean():.0f}%")
+                record_ls = dict(ls_mean=float(j.mean()), ls_zero=float((j == 0).mean()))
             rows.append(f"| {run.label} | " + " | ".join(cells)
-                        + f" | {med} ({frac} seeds) | {rmed} | {per_it:.0f} |")
+                        + f" | {med} ({frac} seeds) | {rmed} | {per_it:.0f} | {ls_cell} |")
             record[f"{stem}/{run.name}"] = dict(mean=y.mean(0).tolist(), sd=y.std(0).tolist(),
                                                 iterations_to_threshold=its.tolist(),
                                                 rollouts_to_threshold=ros.tolist(),
-                                                rollouts_per_iteration=float(per_it))
+                                                rollouts_per_iteration=float(per_it),
+                                                **(record_ls if "ls_multiple" in res else {}))
             print(f"{stem:8s} {run.label:22s} " + "  ".join(cells)
                   + f"  it->{THRESHOLDS[stem]}: {med}  rollouts: {rmed} ({per_it:.0f}/it)  "
                   f"({time.perf_counter() - t0:.1f} s)", flush=True)
@@ -153,8 +160,8 @@ def main():
         lines += [f"## {title}", "", f"`configs/{stem}.toml`, plot `img/{stem}.png`", "",
                   "| variant | " + " | ".join(f"it {k}" for k in AT)
                   + f" | iterations to return >= {THRESHOLDS[stem]:g} (median) | rollouts to it "
-                  "(median) | rollouts per iteration |",
-                  "|---|" + "---|" * (len(AT) + 3), *rows, ""]
+                  "(median) | rollouts per iteration | line-search multiple j* |",
+                  "|---|" + "---|" * (len(AT) + 4), *rows, ""]
     (out / "synthetic_results.md").write_text("\n".join(lines))
     (out / "synthetic_results.json").write_text(json.dumps(record))
     print(f"wrote {out / 'synthetic_results.md'}")

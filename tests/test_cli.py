@@ -52,3 +52,73 @@ def test_bad_config_is_a_one_line_error(tmp_path, capsys):
     assert main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("mcem-jax: error:") and "algo.gamma" in err and "Traceback" not in err
+
+
+LANDSCAPE = """
+[landscape]
+x = [-6.0, 1.0]
+y = [-1.0, 6.0]
+grid = [5, 4]
+rollouts = 2
+starts = [[0.0, 0.0], [-2.0, 2.0]]
+"""
+
+
+def test_landscape_writes_the_grid_paths_and_plots(tmp_path, capsys):
+    import numpy as np
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY + LANDSCAPE)
+    out = tmp_path / "out"
+    assert main(["landscape", str(cfg), "--out", str(out), "--quiet"]) == 0
+    grid = np.load(out / "landscape.npz")
+    assert grid["J_mcem"].shape == grid["J_power"].shape == (5, 4)
+    np.testing.assert_allclose(grid["x"], np.linspace(-6, 1, 5))
+    assert grid["J_mcem"].max() > 0 and np.all(grid["J_mcem"] >= 0)
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    assert len(rows) == 2 * 2 * 2 * 4                  # variants x starts x seeds x (iterations+1)
+    first = [r for r in rows if r["variant"] == "mcem/start1" and r["iteration"] == "0"]
+    assert [float(first[0]["theta_0"]), float(first[0]["theta_1"])] == [-2.0, 2.0]
+    for name in ("landscape.png", "curves_by_start.png"):
+        assert (out / name).stat().st_size > 10_000
+    resolved = tomllib.loads((out / "config.toml").read_text())
+    assert resolved["landscape"]["grid"] == [5, 4]
+    assert "from [-2.0, 2.0]" in capsys.readouterr().out
+    # --no-paths: the grid alone
+    assert main(["landscape", str(cfg), "--out", str(tmp_path / "g"), "--quiet", "--no-paths"]) == 0
+    assert not (tmp_path / "g" / "metrics.csv").exists()
+
+
+def test_landscape_grid_agrees_with_a_direct_evaluation(tmp_path):
+    import jax
+    import numpy as np
+
+    from mcem_jax.config import load_landscape
+    from mcem_jax.landscape import value_grid
+    from mcem_jax.rollout import evaluate
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY + LANDSCAPE)
+    runs, spec = load_landscape(cfg)
+    xs, ys, V = value_grid(runs[0], spec, jax.random.key(0), batch_size=3)
+    keys = jax.random.split(jax.random.key(0), V.size)
+    a, b = 3, 2
+    want, _ = evaluate(runs[0].env, runs[0].policy, jax.numpy.array([xs[a], ys[b]]),
+                       keys[a * V.shape[1] + b], runs[0].hparams.env, n=2, T=30)
+    np.testing.assert_allclose(V[a, b], float(want), rtol=1e-5)
+
+
+def test_landscape_errors_name_the_problem(tmp_path, capsys):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    assert main(["landscape", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    assert "[landscape] table" in capsys.readouterr().err
+    for bad, field in [("grid = [1, 4]", "landscape.grid"), ("x = [1.0, -1.0]", "landscape.x"),
+                       ("starts = [[1.0]]", "landscape.starts"), ("gird = [3, 3]", "did you mean 'grid'")]:
+        key = bad.split(" ")[0]
+        text = "\n".join(l for l in LANDSCAPE.splitlines() if not l.startswith(key + " "))
+        cfg.write_text(TINY + text + "\n" + bad + "\n")
+        # `run` validates the table too, so a typo there is caught before any training
+        assert main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("mcem-jax: error:") and field in err and "Traceback" not in err
