@@ -16,7 +16,9 @@ key ``fold_in(key, j)``, so both see the same ``R(j)``):
   local maximum: ``n * (J + 1)`` rollouts, one dispatch, no loop.
 
 By its own evaluation the result is never worse than the start:
-``R(j*) >= R(0)``.
+``R(j*) >= R(0)``. Under ``vmap`` (seeds, sweeps) the sequential loop runs
+until its last member stops, so the compute is the batch's maximum; the
+rollouts each member reports are its own.
 """
 
 from __future__ import annotations
