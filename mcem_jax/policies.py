@@ -51,3 +51,39 @@ def linear(n_features: int, n_actions: int = 1, clip: float | None = None) -> Po
         return u if clip is None else jnp.clip(u, -clip, clip)
 
     return Policy("linear", n_features * n_actions, apply, (0,) * (n_features * n_actions))
+
+
+# The helicopter controller (thesis eqs 3.5-3.8, SPEC §3.2): four linear sub-controllers, 12
+# weights in the order below. The competition's weak baseline has this form and these weights.
+HELICOPTER_WEIGHTS = ("y", "roll", "v", "x", "pitch", "u", "yaw", "z", "w",
+                      "trim_a", "trim_e", "trim_c")
+HELICOPTER_BASELINE = (0.0196, 0.7475, 0.0367, 0.0185, 0.7904, 0.0322, 0.1969, 0.0513, 0.1348,
+                       0.02, 0.0, 0.23)
+# Reward channels of the thesis, and the channel of each weight above.
+HELICOPTER_CHANNELS = ("longitudinal", "lateral", "main", "tail")
+_HELI_CHANNEL_OF = (1, 1, 1, 0, 0, 0, 3, 2, 2, 1, 0, 2)
+
+
+def helicopter_blocks() -> Policy:
+    """The four sub-controllers, from the 12 observations (body velocity ``u, v, w``,
+    body position error ``x, y, z``, rates, quaternion ``qx, qy, qz``):
+
+    * lateral (aileron):        ``a0 = -w_y y - w_v v - w_roll qx + trim_a``
+    * longitudinal (elevator):  ``a1 = -w_x x - w_u u + w_pitch qy + trim_e``
+    * tail rotor (rudder):      ``a2 = -w_yaw qz``
+    * main rotor (collective):  ``a3 = w_z z + w_w w + trim_c``
+
+    Each block's weights are driven by its own reward channel
+    (``HELICOPTER_CHANNELS``); the simulator clips the actions to ``[-1, 1]``.
+    """
+
+    def apply(theta, obs):
+        wy, wroll, wv, wx, wpitch, wu, wyaw, wz, ww, ta, te, tc = (theta[i] for i in range(12))
+        u, v, w, x, y, z = (obs[i] for i in range(6))
+        qx, qy, qz = obs[9], obs[10], obs[11]
+        return jnp.stack([-wy * y - wv * v - wroll * qx + ta,
+                          -wx * x - wu * u + wpitch * qy + te,
+                          -wyaw * qz,
+                          wz * z + ww * w + tc])
+
+    return Policy("helicopter_blocks", 12, apply, _HELI_CHANNEL_OF)

@@ -27,7 +27,7 @@ def load(name):
         d = json.load(f)
     steps = d["steps"]
     arr = lambda key: np.array([s[key] for s in steps], np.float64)
-    return dict(wind=d["wind"], t=np.array([s["t"] for s in steps]), state=arr("state"),
+    return dict(wind=d["wind"], gain=d["gain"], kick=d["kick"], t=np.array([s["t"] for s in steps]), state=arr("state"),
                 next_state=arr("next_state"), obs=arr("obs"), next_obs=arr("next_obs"),
                 action=arr("action"), gusts=arr("gust_normals"), reward=arr("reward"),
                 terminal=np.array([s["terminal"] for s in steps]))
@@ -117,3 +117,34 @@ def test_wind_is_a_traced_parameter_and_checked():
     assert not np.allclose(np.asarray(ns.vel[0]), np.asarray(ns.vel[1]))
     with pytest.raises(ValueError, match="wind_north"):
         HELICOPTER.make_params(wind_north=6.0)
+
+
+def test_block_policy_is_the_controller_that_flew_the_golden_episodes():
+    """The golden actions are the weak baseline (feedback weights x gain, trims unscaled) plus
+    N(0, kick^2): the residuals have the kick's spread, and regressing each action on its
+    block's features recovers the weights with the right signs."""
+    from mcem_jax.policies import HELICOPTER_BASELINE, helicopter_blocks
+
+    pol = helicopter_blocks()
+    W = np.asarray(HELICOPTER_BASELINE)
+    obs, act = [], []
+    for name in ("calm", "windy", "crash_open_loop"):
+        g = load(name)
+        theta = np.concatenate([W[:9] * g["gain"], W[9:]])
+        o, a = g["obs"], g["action"]
+        with jax.enable_x64(True):
+            res = a - np.asarray(jax.vmap(lambda x: pol.apply(jnp.asarray(theta), x))(jnp.asarray(o)))
+        np.testing.assert_allclose(res.std(0), g["kick"], rtol=0.15, atol=1e-12)
+        assert np.all(np.abs(res.mean(0)) < 3 * g["kick"] / np.sqrt(len(o)) + 1e-12)
+        if g["gain"] == 1.0:
+            obs.append(o), act.append(a)
+    o, a = np.concatenate(obs), np.concatenate(act)
+    u, v, w, x, y, z = o[:, :6].T
+    qx, qy, qz = o[:, 9:12].T
+    fits = {0: ([-y, -v, -qx], [0, 2, 1], 9), 1: ([-x, -u, qy], [3, 5, 4], 10),
+            2: ([-qz], [6], None), 3: ([z, w], [7, 8], 11)}
+    for k, (cols, idx, trim) in fits.items():
+        X = np.stack(cols + ([np.ones_like(u)] if trim is not None else []), 1)
+        c, *_ = np.linalg.lstsq(X, a[:, k], rcond=None)
+        np.testing.assert_allclose(c[:len(idx)], W[idx], rtol=0.5)      # signs and sizes
+    assert pol.num_channels == 4
