@@ -1,12 +1,11 @@
 """Environments for mcem-jax, installed as ``mcem_jax.envs``."""
 
 from .base import Env, ParamError, scale_rewards
-from .helicopter import HELICOPTER, HelicopterParams
+from .helicopter import HELICOPTER, HELICOPTER_CHANNELS, HELICOPTER_EXPCOST, HelicopterParams
 from .synthetic import SYNTHETIC, SyntheticParams
 
-# Environments a config can name (each has a default policy in mcem_jax.registry). The
-# helicopter simulator is complete but waits for its block policy and reward channels (issue 7).
-ENVIRONMENTS = {SYNTHETIC.name: SYNTHETIC}
+# Environments a config can name (each has a default policy in mcem_jax.registry).
+ENVIRONMENTS = {e.name: e for e in (SYNTHETIC, HELICOPTER, HELICOPTER_CHANNELS, HELICOPTER_EXPCOST)}
 
 __all__ = ["Env", "ParamError", "scale_rewards", "SYNTHETIC", "SyntheticParams", "HELICOPTER",
-           "HelicopterParams", "ENVIRONMENTS"]
+           "HELICOPTER_CHANNELS", "HELICOPTER_EXPCOST", "HelicopterParams", "ENVIRONMENTS"]

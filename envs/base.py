@@ -11,6 +11,12 @@ captured in a closure, so that a sweep over them is a ``vmap``:
 of the policy (the helicopter has four; most environments have one). Rewards
 must be non-negative for the EM update. ``done`` is a boolean scalar; a done
 rollout is masked from the following step on.
+
+An environment may also define ``score(state)``: the per-step measure of
+performance of the state a step reached, reported by evaluation when it
+differs from the learning reward (the helicopter learns from non-negative
+reward channels and is scored by the competition's cost). Without it the
+score of a step is the sum of its reward channels.
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ class Env:
       obs_size, action_size, num_rewards: static sizes.
       check_params: ``params -> None``; raises :class:`ParamError` naming the
         field for a value out of range (called on the host, before tracing).
+      score: ``(state, params) -> scalar``, the evaluation measure of the state
+        a step reached (``None``: the sum of the step's rewards).
     """
 
     name: str
@@ -49,6 +57,11 @@ class Env:
     action_size: int
     num_rewards: int = 1
     check_params: Callable[[Any], None] = lambda params: None
+    score: Callable[[Any, Any], Any] | None = None
+
+    def step_score(self, state, reward, params):
+        """The score of a step that reached ``state`` with ``reward``."""
+        return jnp.sum(reward) if self.score is None else self.score(state, params)
 
     def default_params(self):
         return self.params_type()

@@ -81,6 +81,7 @@ class HeliState(NamedTuple):
 class HelicopterParams(NamedTuple):
     wind_north: float = 0.0   # m/s; the competition's wind parameter in [-1, 1] times 5
     wind_east: float = 0.0
+    cost_scale: float = 1.0   # "helicopter_expcost": reward exp(-cost / cost_scale)
 
 
 def quat_mul(a, b):
@@ -169,12 +170,39 @@ def step_with_gusts(state: HeliState, action, gust_normals, params: HelicopterPa
                       jnp.zeros((), dtype)])
     state = state._replace(noise=noise.astype(dtype))
     state = jax.lax.fori_loop(0, SUBSTEPS, lambda _, s: _substep(s, a, wind), state)
-    steps = state.steps + 1
-    done = state.crashed | (steps >= EPISODE_STEPS)
-    penalty = -CRASH_COST * (EPISODE_STEPS - steps).astype(dtype)
-    reward = jnp.where(done, penalty, -cost(state))
-    state = state._replace(steps=steps)
-    return state, observe(state), reward[None], done
+    state = state._replace(steps=state.steps + 1)
+    return state, observe(state), competition_reward(state)[None], is_done(state)
+
+
+def is_done(state: HeliState):
+    """A crash, or the 6000th step."""
+    return state.crashed | (state.steps >= EPISODE_STEPS)
+
+
+def competition_reward(state: HeliState):
+    """The competition's reward of the step that reached ``state`` (crash penalty included)."""
+    penalty = -CRASH_COST * (EPISODE_STEPS - state.steps).astype(state.vel.dtype)
+    return jnp.where(is_done(state), penalty, -cost(state))
+
+
+def channel_rewards(state: HeliState):
+    """The thesis's four non-negative reward channels (eqs 3.9-3.12), 0 on a crash step.
+
+    From the observation of ``state`` (body frame): longitudinal
+    ``e^{-x^2} + e^{-u^2} + e^{-q_y^2}``, lateral ``e^{-y^2} + e^{-v^2} + e^{-q_x^2}``, main rotor
+    ``e^{-z^2} + e^{-w^2}``, tail rotor ``e^{-q_z^2}``; the attitude errors are the quaternion's
+    ``x, y, z`` (about half the roll, pitch and yaw angles), as the controller sees them.
+    """
+    o = observe(state)
+    g = jnp.exp(-o ** 2)
+    r = jnp.stack([g[3] + g[0] + g[10], g[4] + g[1] + g[9], g[5] + g[2], g[11]])
+    return jnp.where(state.crashed, 0.0, r)
+
+
+def expcost_reward(state: HeliState, params: "HelicopterParams"):
+    """``exp(-cost / cost_scale)`` of the competition's per-step cost, 0 on a crash step."""
+    r = jnp.exp(-cost(state) / jnp.asarray(params.cost_scale, state.vel.dtype))
+    return jnp.where(state.crashed, 0.0, r)[None]
 
 
 def reset(key, params: HelicopterParams):
@@ -196,15 +224,26 @@ def check_params(params: HelicopterParams):
         if abs(getattr(params, name)) > 5.0:
             raise ParamError(f"env.{name} must be within [-5, 5] m/s (the competition's [-1, 1] "
                              f"times 5), got {getattr(params, name)}")
+    if not params.cost_scale > 0:
+        raise ParamError(f"env.cost_scale must be > 0, got {params.cost_scale}")
 
 
-HELICOPTER = Env(
-    name="helicopter",
-    reset=reset,
-    step=step,
-    params_type=HelicopterParams,
-    obs_size=12,
-    action_size=4,
-    num_rewards=1,
-    check_params=check_params,
-)
+def _with_reward(reward_fn):
+    def step_(state, action, key, params):
+        state, obs, _, done = step(state, action, key, params)
+        return state, obs, reward_fn(state, params), done
+    return step_
+
+
+def _env(name, step_fn, num_rewards):
+    return Env(name=name, reset=reset, step=step_fn, params_type=HelicopterParams, obs_size=12,
+               action_size=4, num_rewards=num_rewards, check_params=check_params,
+               score=lambda state, params: competition_reward(state))
+
+
+# The simulator with the competition's reward (negative: for scoring, and for methods that do
+# not need non-negative rewards); the thesis's four channels; a one-channel exp(-cost).
+HELICOPTER = _env("helicopter", step, 1)
+HELICOPTER_CHANNELS = _env("helicopter_channels",
+                           _with_reward(lambda state, params: channel_rewards(state)), 4)
+HELICOPTER_EXPCOST = _env("helicopter_expcost", _with_reward(expcost_reward), 1)

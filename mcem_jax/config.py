@@ -50,7 +50,7 @@ class ConfigError(ValueError):
 
 # field -> (kind, default). Kinds: int, float, str, floats (number or list of numbers).
 SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
-    "policy": {"theta0": ("floats", 0.0)},
+    "policy": {"theta0": ("floats", None)},   # None: the policy's default start (else 0)
     "algo": {
         "name": ("str", "mcem"),
         "rollouts": ("int", 50),
@@ -253,7 +253,7 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
         for key in table:
             if key not in fields:
                 raise _unknown(key, fields, f"{section}.")
-        out[section] = {k: _check_type(f"{section}.{k}", kind, table.get(k, default))
+        out[section] = {k: _check_type(f"{section}.{k}", kind, table[k]) if k in table else default
                         for k, (kind, default) in fields.items()}
     for path, choices in CHOICES.items():
         sec, key = path.split(".")
@@ -287,6 +287,8 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
             raise ConfigError(f"{path} must be a number or a list of {d} numbers, got {value!r}")
         return np.broadcast_to(v, (d,)).copy()
 
+    if out["policy"]["theta0"] is None:
+        out["policy"]["theta0"] = list(policy.default_theta or [0.0] * d)
     theta0 = vector("policy.theta0", out["policy"]["theta0"])
     sigma = vector("algo.sigma", a["sigma"])
     if not np.all(sigma > 0):

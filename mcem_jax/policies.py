@@ -28,6 +28,7 @@ class Policy:
     n_params: int
     apply: Callable[[jax.Array, jax.Array], jax.Array]
     channel_of_param: tuple[int, ...]
+    default_theta: tuple[float, ...] | None = None   # the start a config gets by default (None: 0)
 
     @property
     def num_channels(self) -> int:
@@ -64,7 +65,7 @@ HELICOPTER_CHANNELS = ("longitudinal", "lateral", "main", "tail")
 _HELI_CHANNEL_OF = (1, 1, 1, 0, 0, 0, 3, 2, 2, 1, 0, 2)
 
 
-def helicopter_blocks() -> Policy:
+def helicopter_blocks(channels: bool = True) -> Policy:
     """The four sub-controllers, from the 12 observations (body velocity ``u, v, w``,
     body position error ``x, y, z``, rates, quaternion ``qx, qy, qz``):
 
@@ -73,8 +74,9 @@ def helicopter_blocks() -> Policy:
     * tail rotor (rudder):      ``a2 = -w_yaw qz``
     * main rotor (collective):  ``a3 = w_z z + w_w w + trim_c``
 
-    Each block's weights are driven by its own reward channel
-    (``HELICOPTER_CHANNELS``); the simulator clips the actions to ``[-1, 1]``.
+    With ``channels`` each block's weights are driven by its own reward channel
+    (``HELICOPTER_CHANNELS``), else all by one. The simulator clips the actions
+    to ``[-1, 1]``. The default start is the weak baseline.
     """
 
     def apply(theta, obs):
@@ -86,4 +88,5 @@ def helicopter_blocks() -> Policy:
                           -wyaw * qz,
                           wz * z + ww * w + tc])
 
-    return Policy("helicopter_blocks", 12, apply, _HELI_CHANNEL_OF)
+    return Policy("helicopter_blocks", 12, apply, _HELI_CHANNEL_OF if channels else (0,) * 12,
+                  HELICOPTER_BASELINE)

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from mcem_jax.envs import ENVIRONMENTS, Env
-from mcem_jax.policies import Policy, sigmoid_linear
+from mcem_jax.policies import Policy, helicopter_blocks, sigmoid_linear
 
 # The policy each environment is learned with (thesis's controllers).
 DEFAULT_POLICIES = {
     "synthetic": lambda env: sigmoid_linear(env.obs_size),
+    "helicopter": lambda env: helicopter_blocks(channels=False),
+    "helicopter_channels": lambda env: helicopter_blocks(channels=True),
+    "helicopter_expcost": lambda env: helicopter_blocks(channels=False),
 }
 
 

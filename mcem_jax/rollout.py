@@ -61,7 +61,8 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
         cum_eps2 = cum_eps2 + eps * eps if second_moment else None
         b_t = b0 * rho ** t.astype(dtype)
         stats = accumulate(stats, t, reward, cum_eps, b_t, mask, policy.channel_of_param,
-                           jnp.all(jnp.isfinite(next_obs)), cum_eps2)
+                           jnp.all(jnp.isfinite(next_obs)), cum_eps2,
+                           env.step_score(state, reward, env_params))
         alive = alive & ~(mask & done)
         out = Trajectory(obs, action, eps, reward, mask) if trajectory else None
         return (state, next_obs, alive, cum_eps, cum_eps2, stats), out
@@ -80,10 +81,13 @@ def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, **s
 
 
 def evaluate(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int):
-    """Mean undiscounted return (all channels summed) of ``n`` rollouts of ``T`` steps without exploration."""
+    """Mean undiscounted score of ``n`` rollouts of ``T`` steps without exploration.
+
+    The score is the environment's ``score`` (the reward channels summed when it has none).
+    """
     keys = jax.random.split(key, n)
     horizons = jnp.full((n,), T - 1, jnp.int32)
     one = jnp.ones((), jnp.result_type(theta))
     stats, _ = rollouts(env, policy, theta, jnp.zeros_like(theta), horizons, keys, env_params,
                         one, one, T_max=T, explore=False)
-    return jnp.mean(jnp.sum(stats.ret, axis=-1)), stats
+    return jnp.mean(stats.score), stats

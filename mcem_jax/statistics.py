@@ -28,6 +28,7 @@ class RolloutStats(NamedTuple):
     num2: jax.Array       # (d,)  sum_t Q_t eps_t^2 (zeros unless asked for)
     den: jax.Array        # (K,)  sum_t Q_t, per channel
     ret: jax.Array        # (K,)  undiscounted return sum_t r_t, per channel
+    score: jax.Array      # ()    undiscounted sum of the environment's score (env.step_score)
     steps: jax.Array      # ()    steps taken (masked steps excluded)
     min_reward: jax.Array  # ()   smallest reward seen (+inf if none)
     finite: jax.Array     # ()    every reward and observation was finite
@@ -36,16 +37,17 @@ class RolloutStats(NamedTuple):
 def init_stats(d: int, K: int, dtype=jnp.float32) -> RolloutStats:
     return RolloutStats(
         num=jnp.zeros((d,), dtype), num2=jnp.zeros((d,), dtype), den=jnp.zeros((K,), dtype),
-        ret=jnp.zeros((K,), dtype),
+        ret=jnp.zeros((K,), dtype), score=jnp.zeros((), dtype),
         steps=jnp.zeros((), jnp.int32), min_reward=jnp.full((), jnp.inf, dtype),
         finite=jnp.ones((), bool))
 
 
 def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_param, obs_finite=True,
-               cum_eps2=None):
+               cum_eps2=None, score=None):
     """Add step ``t`` (reward vector ``(K,)``, cumulative exploration ``E_t``) if ``mask``.
 
-    ``cum_eps2`` (``sum_{t'<=t} eps_t'^2``), when given, feeds ``num2``.
+    ``cum_eps2`` (``sum_{t'<=t} eps_t'^2``), when given, feeds ``num2``; ``score``
+    (default: the sum of the rewards) feeds ``score``.
     """
     finite = jnp.all(jnp.isfinite(reward)) & obs_finite
     r = jnp.where(mask, reward, 0.0)
@@ -56,6 +58,7 @@ def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_pa
         num2=stats.num2 if cum_eps2 is None else stats.num2 + w[channel] * cum_eps2,
         den=stats.den + w * (t + 1).astype(w.dtype),
         ret=stats.ret + r,
+        score=stats.score + jnp.where(mask, jnp.sum(reward) if score is None else score, 0.0),
         steps=stats.steps + mask.astype(jnp.int32),
         min_reward=jnp.minimum(stats.min_reward, jnp.where(mask, jnp.min(reward), jnp.inf)),
         finite=stats.finite & jnp.where(mask, finite, True),

@@ -112,7 +112,7 @@ def test_the_6000th_step_ends_the_episode_with_zero_reward():
 def test_wind_is_a_traced_parameter_and_checked():
     state, _ = HELICOPTER.reset(jax.random.key(0), HelicopterParams())
     f = jax.jit(jax.vmap(HELICOPTER.step, in_axes=(None, None, None, 0)))
-    winds = HelicopterParams(jnp.array([0.0, 3.0]), jnp.array([0.0, -2.0]))
+    winds = HelicopterParams(jnp.array([0.0, 3.0]), jnp.array([0.0, -2.0]), jnp.ones(2))
     ns, _, _, _ = f(state, jnp.zeros(4), jax.random.key(1), winds)
     assert not np.allclose(np.asarray(ns.vel[0]), np.asarray(ns.vel[1]))
     with pytest.raises(ValueError, match="wind_north"):
@@ -148,3 +148,69 @@ def test_block_policy_is_the_controller_that_flew_the_golden_episodes():
         c, *_ = np.linalg.lstsq(X, a[:, k], rcond=None)
         np.testing.assert_allclose(c[:len(idx)], W[idx], rtol=0.5)      # signs and sizes
     assert pol.num_channels == 4
+
+
+def test_reward_channels_score_and_crash_masking():
+    """Channels are the thesis's non-negative rewards, 0 on the crash step; evaluation scores
+    with the competition reward; nothing after the crash is counted."""
+    from mcem_jax.envs.helicopter import (HELICOPTER_CHANNELS, HELICOPTER_EXPCOST, channel_rewards,
+                                          competition_reward, observe)
+    from mcem_jax.evaluation import flights
+    from mcem_jax.policies import helicopter_blocks
+    from mcem_jax.rollout import rollout
+
+    with jax.enable_x64(True):
+        s = HeliState.from_vector(np.r_[0.3, -0.2, 0.1, 1.0, -2.0, 0.5, 0.1, 0.2, -0.3,
+                                        0.05, -0.04, 0.03, np.sqrt(1 - 0.05**2 - 0.04**2 - 0.03**2),
+                                        np.zeros(6)], steps=10)
+        o = np.asarray(observe(s))
+        e = lambda i: np.exp(-o[i] ** 2)
+        want = [e(3) + e(0) + e(10), e(4) + e(1) + e(9), e(5) + e(2), e(11)]
+        np.testing.assert_allclose(np.asarray(channel_rewards(s)), want, rtol=1e-12)
+        assert np.all(np.asarray(channel_rewards(s._replace(crashed=jnp.array(True)))) == 0)
+
+        # theta = 0: no collective trim, so it falls: |velocity| > 5 m/s after a few steps
+        pol = helicopter_blocks()
+        params = HELICOPTER_CHANNELS.make_params()
+        T = 300
+        one = jnp.ones(())
+        stats, traj = rollout(HELICOPTER, helicopter_blocks(False), jnp.zeros(12), jnp.zeros(12),
+                              jnp.int32(T - 1), jax.random.key(0), params, one, one, T_max=T,
+                              explore=False, trajectory=True)
+        crash = int(stats.steps)
+        assert 2 < crash < T and np.all(np.asarray(traj.mask)[:crash]) and not np.any(np.asarray(traj.mask)[crash:])
+        comp = np.asarray(traj.reward)[:crash, 0]
+        assert comp[-1] == pytest.approx(-CRASH_COST * (6000 - crash), rel=1e-12)
+        np.testing.assert_allclose(float(stats.score), comp.sum(), rtol=1e-12)
+        # the channel env: same flight, rewards >= 0, 0 on the crash step, same score
+        stats_c, traj_c = rollout(HELICOPTER_CHANNELS, pol, jnp.zeros(12), jnp.zeros(12),
+                                  jnp.int32(T - 1), jax.random.key(0), params, one, one, T_max=T,
+                                  explore=False, trajectory=True)
+        r = np.asarray(traj_c.reward)
+        assert int(stats_c.steps) == crash and np.all(r[:crash] >= 0) and np.all(r[crash - 1] == 0)
+        np.testing.assert_allclose(np.asarray(stats_c.ret), r[:crash].sum(0), rtol=1e-12)
+        np.testing.assert_allclose(float(stats_c.score), float(stats.score), rtol=1e-12)
+        f = flights(HELICOPTER_CHANNELS, pol, jnp.zeros(12), jax.random.key(0), params, n=3, T=T)
+        assert np.all(np.asarray(f.crashed)) and f.summary()["crashes"] == 3
+        # exp(-cost): one non-negative channel
+        _, _, rew, _ = HELICOPTER_EXPCOST.step(*HELICOPTER_EXPCOST.reset(jax.random.key(0), params)[:1],
+                                               jnp.zeros(4), jax.random.key(1), params)
+        assert rew.shape == (1,) and 0 < float(rew[0]) <= 1
+
+
+def test_helicopter_configs_start_at_the_baseline_and_refuse_negative_rewards():
+    from mcem_jax.config import load_runs
+    from mcem_jax.policies import HELICOPTER_BASELINE
+    from mcem_jax.train import TrainingError, train
+
+    cfg = {"env": {"name": "helicopter_channels"},
+           "algo": {"rollouts": 4, "T_max": 20, "sigma": 0.01},
+           "train": {"iterations": 1, "seeds": 1, "eval_rollouts": 2, "eval_steps": 20}}
+    run = load_runs(cfg)[0]
+    np.testing.assert_allclose(run.theta0, HELICOPTER_BASELINE)
+    assert run.policy.num_channels == 4 and run.env.num_rewards == 4
+    res = train(run, progress=False)
+    assert np.all(np.isfinite(res["theta"])) and res["eval_return"][0, 0] < 0   # competition score
+    cfg["env"]["name"] = "helicopter"            # the raw competition reward is negative
+    with pytest.raises(TrainingError, match="negative reward"):
+        train(load_runs(cfg)[0], progress=False)
