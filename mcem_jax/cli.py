@@ -2,6 +2,7 @@
 
     mcem-jax run CONFIG [--set section.key=value ...] [--seeds N] [--out DIR] [--quiet]
     mcem-jax landscape CONFIG [--set ...] [--seeds N] [--out DIR] [--quiet] [--no-paths]
+    mcem-jax flights CONFIG [--run DIR] [--flights F] [--steps T] [--set ...] [--out DIR]
 
 ``run`` writes ``config.toml`` (the resolved config of every variant),
 ``metrics.csv`` (one row per variant, seed and iteration) and
@@ -10,6 +11,10 @@ and prints a summary. ``landscape`` evaluates ``J(theta)`` on the config's
 ``[landscape]`` grid and trains every variant from each of its starts: it writes
 ``landscape.png`` (contours and paths, a panel per variant), ``landscape.npz``
 (the grids), ``curves_by_start.png``, ``metrics.csv`` and ``config.toml``.
+``flights`` flies ``F`` deterministic episodes of ``T`` steps from the config's
+start and, with ``--run``, from every seed's final parameters in that run's
+``metrics.csv``; it prints the score (mean, sd, worst), crashes and time to
+crash, and writes ``flights.json`` and ``flight.png`` (one flight of each).
 """
 
 from __future__ import annotations
@@ -134,6 +139,65 @@ def cmd_landscape(args) -> int:
     return 0
 
 
+def final_thetas(metrics_csv: Path, variant: str) -> np.ndarray:
+    """Each seed's parameters at the last iteration of ``variant`` in a run's metrics.csv."""
+    rows = [r for r in csv.DictReader(metrics_csv.open()) if r["variant"] == variant]
+    if not rows:
+        raise ConfigError(f"{metrics_csv} has no rows for variant '{variant}'")
+    last = max(int(r["iteration"]) for r in rows)
+    rows = sorted((r for r in rows if int(r["iteration"]) == last), key=lambda r: int(r["seed"]))
+    keys = sorted((k for k in rows[0] if k.startswith("theta_")), key=lambda k: int(k[6:]))
+    return np.array([[float(r[k]) for k in keys] for r in rows])
+
+
+def cmd_flights(args) -> int:
+    import json
+
+    import jax
+    import jax.numpy as jnp
+
+    from mcem_jax.evaluation import flights
+    from mcem_jax.plots import flight
+    from mcem_jax.rollout import rollout
+
+    runs = load_runs(args.config, list(args.set or []))
+    out = _out_dir(args, "-flights")
+    metrics = Path(args.run) / "metrics.csv" if args.run else None
+    if metrics is not None and not metrics.is_file():
+        raise ConfigError(f"--run {args.run}: no metrics.csv there")
+    report, shown = [], []
+    for run in runs:
+        thetas = [("start", run.theta0)]
+        if metrics is not None:
+            thetas += [(f"learned, seed {run.seed + s}", th)
+                       for s, th in enumerate(final_thetas(metrics, run.name))]
+        env_params = jax.tree.map(jnp.asarray, run.hparams.env)
+        fly = jax.jit(lambda th, k: flights(run.env, run.policy, th, k, env_params, n=args.flights,
+                                            T=args.steps))
+        for which, theta in thetas:
+            summary = fly(jnp.asarray(theta), jax.random.key(args.seed)).summary()
+            report.append(dict(variant=run.name, label=run.label, which=which,
+                               theta=np.asarray(theta).tolist(), **summary))
+            crash = (f", mean {summary['mean_steps_to_crash']:.0f} steps to crash"
+                     if summary["crashes"] else "")
+            print(f"{run.label:<20s} {which:<18s} score {summary['mean']:12.2f} +- "
+                  f"{summary['sd']:.2f} (worst {summary['worst']:.2f}) over {args.flights} "
+                  f"flights of {args.steps} steps; {summary['crashes']} crashed{crash}", flush=True)
+        # one flight each: the start (once), and the first seed's learned parameters
+        picks = [t for t in thetas[:2] if not (t[0] == "start" and shown)]
+        for which, theta in picks:
+            one = jnp.ones((), jnp.result_type(float))
+            _, traj = jax.jit(lambda th: rollout(
+                run.env, run.policy, th, jnp.zeros_like(th), jnp.int32(args.steps - 1),
+                jax.random.key(args.seed), env_params, one, one, T_max=args.steps, explore=False,
+                trajectory=True))(jnp.asarray(theta, jnp.result_type(float)))
+            shown.append(("start" if which == "start" else f"{run.label}: {which}", traj))
+    (out / "flights.json").write_text(json.dumps(report, indent=1))
+    flight(shown, out / "flight.png", title=runs[0].resolved.get("title") or "")
+    print(f"wrote {out}/flights.json, flight.png")
+    return 0
+
+
 def _plain(obj):
     if isinstance(obj, dict):
         return {k: _plain(v) for k, v in obj.items()}
@@ -165,6 +229,17 @@ def build_parser() -> argparse.ArgumentParser:
     ls.add_argument("--quiet", action="store_true", help="no progress bar")
     ls.add_argument("--no-paths", action="store_true", help="only the grid, no training")
     ls.set_defaults(func=cmd_landscape)
+    fl = sub.add_parser("flights", help="fly F deterministic episodes from the start and from a "
+                        "run's learned parameters; score, crashes, a plot of one flight")
+    fl.add_argument("config", help="a TOML config, e.g. configs/fig3_11.toml")
+    fl.add_argument("--run", help="a `mcem-jax run` output folder: also fly its learned parameters")
+    fl.add_argument("--flights", type=int, default=100, help="flights per parameter set (100)")
+    fl.add_argument("--steps", type=int, default=6000, help="steps per flight (6000)")
+    fl.add_argument("--seed", type=int, default=0, help="key of the flights' noise (0)")
+    fl.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config value, e.g. --set env.wind_north=3 (repeatable)")
+    fl.add_argument("--out", help="output folder (default runs/<config>-flights-<time>)")
+    fl.set_defaults(func=cmd_flights)
     return p
 
 

@@ -101,3 +101,35 @@ def curves_by_start(panels, path: str | Path, title: str = ""):
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def flight(flights, path: str | Path, title: str = "", dt: float = 0.1):
+    """Position error and attitude over one flight each: ``[(label, Trajectory)]``.
+
+    Uses the helicopter's observation layout (body-frame position error at
+    3..5, quaternion ``x, y, z`` at 9..11); masked (post-crash) steps are not drawn.
+    """
+    fig, axes = plt.subplots(2, len(flights), figsize=(5.5 * len(flights), 5.5), sharex=True,
+                             squeeze=False)
+    for col, (label, traj) in enumerate(flights):
+        obs, mask = np.asarray(traj.obs, float), np.asarray(traj.mask, bool)
+        n = int(mask.sum())
+        t = np.arange(n) * dt
+        for ax, sl, names, unit in ((axes[0][col], slice(3, 6), "xyz", "position error (m)"),
+                                    (axes[1][col], slice(9, 12), ("q_x", "q_y", "q_z"),
+                                     "attitude (quaternion x, y, z)")):
+            for k, name in zip(range(sl.start, sl.stop), names):
+                ax.plot(t, obs[:n, k], lw=0.8, label=name)
+            ax.set_ylabel(unit)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="upper right")
+        ended = "" if n == len(mask) else f", crashed at {n * dt:.1f} s"
+        axes[0][col].set_title(f"{label}{ended}", fontsize=10)
+        axes[1][col].set_xlabel("time (s)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -122,3 +122,26 @@ def test_landscape_errors_name_the_problem(tmp_path, capsys):
         assert main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err
         assert err.startswith("mcem-jax: error:") and field in err and "Traceback" not in err
+
+
+def test_flights_from_the_start_and_from_a_run(tmp_path, capsys):
+    import json
+
+    cfg = tmp_path / "heli.toml"
+    cfg.write_text('[env]\nname = "helicopter_channels"\n[algo]\nrollouts = 4\nT_max = 20\n'
+                   'sigma = 0.01\n[train]\niterations = 1\nseeds = 2\neval_rollouts = 2\n'
+                   'eval_steps = 20\n')
+    run_dir = tmp_path / "run"
+    assert main(["run", str(cfg), "--out", str(run_dir), "--quiet"]) == 0
+    out = tmp_path / "fl"
+    assert main(["flights", str(cfg), "--run", str(run_dir), "--flights", "3", "--steps", "50",
+                 "--out", str(out)]) == 0
+    report = json.loads((out / "flights.json").read_text())
+    assert [r["which"] for r in report] == ["start", "learned, seed 0", "learned, seed 1"]
+    assert all(r["flights"] == 3 and r["crashes"] == 0 and r["mean"] < 0 for r in report)
+    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))
+    last = [r for r in rows if r["iteration"] == "1" and r["seed"] == "1"][0]
+    assert report[2]["theta"][0] == float(last["theta_0"])
+    assert (out / "flight.png").stat().st_size > 10_000
+    assert "learned, seed 1" in capsys.readouterr().out
+    assert main(["flights", str(cfg), "--run", str(tmp_path / "nowhere"), "--out", str(out)]) == 2
