@@ -82,6 +82,7 @@ class HelicopterParams(NamedTuple):
     wind_north: float = 0.0   # m/s; the competition's wind parameter in [-1, 1] times 5
     wind_east: float = 0.0
     cost_scale: float = 1.0   # "helicopter_expcost": reward exp(-cost / cost_scale)
+    channel_scale: float = 1.0  # "helicopter_channels": exp(-(e / channel_scale)^2); thesis 1
 
 
 def quat_mul(a, b):
@@ -185,15 +186,16 @@ def competition_reward(state: HeliState):
     return jnp.where(is_done(state), penalty, -cost(state))
 
 
-def channel_rewards(state: HeliState):
+def channel_rewards(state: HeliState, scale=1.0):
     """The thesis's four non-negative reward channels (eqs 3.9-3.12), 0 on a crash step.
 
     From the observation of ``state`` (body frame): longitudinal
     ``e^{-x^2} + e^{-u^2} + e^{-q_y^2}``, lateral ``e^{-y^2} + e^{-v^2} + e^{-q_x^2}``, main rotor
     ``e^{-z^2} + e^{-w^2}``, tail rotor ``e^{-q_z^2}``; the attitude errors are the quaternion's
     ``x, y, z`` (about half the roll, pitch and yaw angles), as the controller sees them.
+    Each error ``e`` enters as ``e / scale`` (the thesis: ``scale = 1``).
     """
-    o = observe(state)
+    o = observe(state) / jnp.asarray(scale, state.vel.dtype)
     g = jnp.exp(-o ** 2)
     r = jnp.stack([g[3] + g[0] + g[10], g[4] + g[1] + g[9], g[5] + g[2], g[11]])
     return jnp.where(state.crashed, 0.0, r)
@@ -224,8 +226,9 @@ def check_params(params: HelicopterParams):
         if abs(getattr(params, name)) > 5.0:
             raise ParamError(f"env.{name} must be within [-5, 5] m/s (the competition's [-1, 1] "
                              f"times 5), got {getattr(params, name)}")
-    if not params.cost_scale > 0:
-        raise ParamError(f"env.cost_scale must be > 0, got {params.cost_scale}")
+    for name in ("cost_scale", "channel_scale"):
+        if not getattr(params, name) > 0:
+            raise ParamError(f"env.{name} must be > 0, got {getattr(params, name)}")
 
 
 def _with_reward(reward_fn):
@@ -245,5 +248,6 @@ def _env(name, step_fn, num_rewards):
 # not need non-negative rewards); the thesis's four channels; a one-channel exp(-cost).
 HELICOPTER = _env("helicopter", step, 1)
 HELICOPTER_CHANNELS = _env("helicopter_channels",
-                           _with_reward(lambda state, params: channel_rewards(state)), 4)
+                           _with_reward(lambda state, params: channel_rewards(
+                               state, params.channel_scale)), 4)
 HELICOPTER_EXPCOST = _env("helicopter_expcost", _with_reward(expcost_reward), 1)

@@ -15,20 +15,23 @@ def learning_curves(curves, path: str | Path, title: str = "", ylabel: str = "re
     """``curves``: ``[(label, result)]`` with ``result`` from :func:`mcem_jax.train.train`.
 
     Draws the mean over seeds with a band of one standard deviation, against
-    iterations (left) and against rollouts used (right). Returns the path.
+    iterations, against rollouts used and against environment steps used
+    (line-search rollouts included in both). Returns the path.
     """
-    fig, (ax_it, ax_ro) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    fig, (ax_it, ax_ro, ax_st) = plt.subplots(1, 3, figsize=(15, 4), sharey=True)
     for label, res in curves:
         y = np.asarray(res["eval_return"], float)
         mean, std = y.mean(0), y.std(0)
         n = y.shape[0]
-        for ax, x in ((ax_it, res["iteration"]), (ax_ro, np.mean(res["rollouts"], 0))):
+        for ax, x in ((ax_it, res["iteration"]), (ax_ro, np.mean(res["rollouts"], 0)),
+                      (ax_st, np.mean(res["env_steps"], 0))):
             (line,) = ax.plot(x, mean, label=f"{label} (n={n})")
             ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2, lw=0)
     ax_it.set_xlabel("iteration")
     ax_ro.set_xlabel("rollouts used")
+    ax_st.set_xlabel("environment steps used")
     ax_it.set_ylabel(ylabel)
-    for ax in (ax_it, ax_ro):
+    for ax in (ax_it, ax_ro, ax_st):
         ax.grid(alpha=0.3)
     ax_it.legend(fontsize=8)
     if title:

@@ -112,7 +112,7 @@ def test_the_6000th_step_ends_the_episode_with_zero_reward():
 def test_wind_is_a_traced_parameter_and_checked():
     state, _ = HELICOPTER.reset(jax.random.key(0), HelicopterParams())
     f = jax.jit(jax.vmap(HELICOPTER.step, in_axes=(None, None, None, 0)))
-    winds = HelicopterParams(jnp.array([0.0, 3.0]), jnp.array([0.0, -2.0]), jnp.ones(2))
+    winds = HelicopterParams(jnp.array([0.0, 3.0]), jnp.array([0.0, -2.0]), jnp.ones(2), jnp.ones(2))
     ns, _, _, _ = f(state, jnp.zeros(4), jax.random.key(1), winds)
     assert not np.allclose(np.asarray(ns.vel[0]), np.asarray(ns.vel[1]))
     with pytest.raises(ValueError, match="wind_north"):
