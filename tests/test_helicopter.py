@@ -214,3 +214,23 @@ def test_helicopter_configs_start_at_the_baseline_and_refuse_negative_rewards():
     cfg["env"]["name"] = "helicopter"            # the raw competition reward is negative
     with pytest.raises(TrainingError, match="negative reward"):
         train(load_runs(cfg)[0], progress=False)
+
+
+def test_crash_heavy_learning_keeps_theta_finite_and_counts_nothing_after_crashes():
+    """Exploration so large that most rollouts crash within a few steps: the update stays finite,
+    no rollout is non-finite, and the steps counted stop at each crash."""
+    from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
+    from mcem_jax.envs.helicopter import HELICOPTER_CHANNELS
+    from mcem_jax.policies import HELICOPTER_BASELINE, helicopter_blocks
+
+    alg = make_em(HELICOPTER_CHANNELS, helicopter_blocks(),
+                  EMConfig(rollouts=16, T_max=60, elite=4))
+    hp = EMHParams(0.95, 0.99, jnp.full((12,), 0.5), HELICOPTER_CHANNELS.make_params())
+    state = alg.init(jnp.asarray(HELICOPTER_BASELINE))
+    update = jax.jit(alg.update)
+    for i in range(3):
+        state, m = update(state, jax.random.key(i), hp)
+        assert np.all(np.isfinite(np.asarray(state.theta)))
+        assert int(m["nonfinite_rollouts"]) == 0 and not bool(m["negative_reward"])
+    # with this much exploration most rollouts end early (crash), well before their horizon
+    assert int(m["env_steps"]) < 0.5 * float(m["mean_horizon"]) * 16
