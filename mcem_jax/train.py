@@ -67,6 +67,10 @@ def _check(run: Run, it: int, metrics: dict):
             "dropping them.")
 
 
+STATIC_FIELDS = ("em", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
+                 "on_nonfinite")
+
+
 def train(run: Run, progress: bool = True) -> dict[str, Any]:
     """Run ``run.iterations`` iterations for ``run.seeds`` seeds; per-iteration metrics as NumPy.
 
@@ -76,30 +80,75 @@ def train(run: Run, progress: bool = True) -> dict[str, Any]:
     values are ``(seeds, iterations)``: ``sigma`` (mean exploration std) and,
     with line search, ``ls_multiple`` (the multiple of the EM step taken).
     """
+    return _train([run], progress, batched=False)[0]
+
+
+def train_batch(runs: list[Run], progress: bool = True) -> list[dict[str, Any]]:
+    """Train several runs that differ only in traced values (hyperparameters, environment
+    parameters, ``theta0``) as one compiled program: a ``vmap`` over the runs of the ``vmap``
+    over seeds. Returns one result per run, as :func:`train` would (equal to float rounding).
+
+    Raises ``ValueError`` when the runs differ in anything static (environment, policy,
+    ``EMConfig``, iterations, seeds, evaluation sizes).
+    """
+    if not runs:
+        raise ValueError("train_batch needs at least one run")
+    first = runs[0]
+    for r in runs[1:]:
+        diff = [f for f in STATIC_FIELDS if getattr(r, f) != getattr(first, f)]
+        if r.env.name != first.env.name:
+            diff.insert(0, "env.name")
+        if r.policy.name != first.policy.name or r.policy.n_params != first.policy.n_params:
+            diff.insert(0, "policy")
+        if diff:
+            raise ValueError(f"runs '{first.name}' and '{r.name}' differ in static settings "
+                             f"{diff}: they cannot share one compiled program")
+    return _train(runs, progress, batched=True)
+
+
+def _train(runs: list[Run], progress: bool, batched: bool):
+    run = runs[0]
     alg, step, final_eval = make_step(run)
-    hp = jax.tree.map(jnp.asarray, run.hparams)
     keys = seed_keys(run)
-    state = jax.vmap(lambda _: alg.init(run.theta0))(keys)
-    step_fn = jax.jit(jax.vmap(step, in_axes=(0, 0, None, None)))
-    eval_fn = jax.jit(jax.vmap(final_eval, in_axes=(0, 0, None, None)))
+    over_seeds = lambda f: jax.vmap(f, in_axes=(0, 0, None, None))
+    init = lambda theta0: jax.vmap(lambda _: alg.init(theta0))(keys)
+    if batched:
+        hp = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]),
+                          *[r.hparams for r in runs])
+        state = jax.vmap(init)(jnp.stack([jnp.asarray(r.theta0) for r in runs]))
+        step_fn = jax.jit(jax.vmap(over_seeds(step), in_axes=(0, None, None, 0)))
+        eval_fn = jax.jit(jax.vmap(over_seeds(final_eval), in_axes=(0, None, None, 0)))
+    else:
+        hp = jax.tree.map(jnp.asarray, run.hparams)
+        state = init(run.theta0)
+        step_fn = jax.jit(over_seeds(step))
+        eval_fn = jax.jit(over_seeds(final_eval))
 
     rows: list[dict] = []
     t0 = time.perf_counter()
     compile_s = 0.0
-    bar = tqdm(range(run.iterations), desc=run.label, disable=None if progress else True, leave=False)
+    label = run.label if not batched else f"{len(runs)} points"
+    bar = tqdm(range(run.iterations), desc=label, disable=None if progress else True, leave=False)
     for it in bar:
         t_it = time.perf_counter()
         state, metrics = step_fn(state, keys, it, hp)
         metrics = jax.device_get(metrics)
         if it == 0:
             compile_s = time.perf_counter() - t_it
-        _check(run, it, metrics)
+        for p, r in enumerate(runs):
+            _check(r, it, jax.tree.map(lambda x: x[p], metrics) if batched else metrics)
         rows.append(metrics)
         bar.set_postfix(eval_return=f"{np.mean(metrics['eval_return']):.3g}")
     last_return = np.asarray(eval_fn(state, keys, run.iterations, hp))
     last_theta = np.asarray(state.theta)
     wall_s = time.perf_counter() - t0
+    if not batched:
+        return [_result(run, rows, last_return, last_theta, wall_s, compile_s)]
+    return [_result(r, [jax.tree.map(lambda x: x[p], row) for row in rows], last_return[p],
+                    last_theta[p], wall_s, compile_s) for p, r in enumerate(runs)]
 
+
+def _result(run: Run, rows, last_return, last_theta, wall_s, compile_s):
     S, N = run.seeds, run.iterations
     def stack(name, last):
         if not rows:

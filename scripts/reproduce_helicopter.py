@@ -4,7 +4,8 @@
                                            [--only fig3_11 fig3_12 helicopter helicopter_wind]
 
 For each config, every variant is trained over ``--seeds`` seeds from the weak
-baseline; the learning curves (competition return of 10 flights of 6000
+baseline (variants that differ only in traced values, such as the winds, as one
+compiled program: :func:`mcem_jax.train.train_batch`); the learning curves (competition return of 10 flights of 6000
 steps, each iteration) go to ``OUT/img/<config>.png``. Then the baseline and
 every seed's final controller fly ``--flights`` deterministic 6000-step
 flights in the variant's own wind, and ``OUT/helicopter_results.md`` gets the
@@ -30,7 +31,7 @@ from mcem_jax.config import load_runs
 from mcem_jax.evaluation import flights
 from mcem_jax.plots import flight, learning_curves
 from mcem_jax.rollout import rollout
-from mcem_jax.train import train
+from mcem_jax.train import train, train_batch
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ["fig3_11", "fig3_12", "helicopter", "helicopter_wind"]
@@ -75,9 +76,14 @@ def main():
     for stem in args.only:
         runs = load_runs(ROOT / "configs" / f"{stem}.toml", [f"train.seeds={args.seeds}"])
         curves, rows = [], []
+        try:      # variants that differ only in traced values (the winds): one compiled program
+            batch = dict(zip([r.name for r in runs], train_batch(runs, progress=False)))
+            print(f"{stem}: {len(runs)} variants as one compiled program", flush=True)
+        except ValueError:
+            batch = {}
         for run in runs:
             t0 = time.perf_counter()
-            res = train(run, progress=False)
+            res = batch[run.name] if batch else train(run, progress=False)
             curves.append((run.label, res))
             base = fly(run, run.theta0, args.flights)
             b = base.summary()

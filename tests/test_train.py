@@ -69,3 +69,29 @@ def test_nan_from_the_environment_is_an_error_or_dropped():
         train(make_count_run(nan_env), progress=False)
     res = train(make_count_run(nan_env, on_nonfinite="drop"), progress=False)
     assert np.all(np.isfinite(res["theta"]))
+
+
+def test_train_batch_equals_each_run_alone_and_refuses_static_differences():
+    """Runs that differ only in traced values share one compiled program (a vmap over runs)."""
+    import pytest
+
+    from mcem_jax.config import load_runs
+    from mcem_jax.train import train_batch
+
+    base = {"env": {"name": "synthetic"}, "algo": {"rollouts": 8, "T_max": 30, "elite": 3,
+                                                  "line_search": "sequential", "ls_rollouts": 2,
+                                                  "ls_max": 3},
+            "train": {"iterations": 3, "seeds": 2, "eval_steps": 30}}
+    runs = [load_runs(base, [f"algo.gamma={g}", f"env.noise={n}", f"policy.theta0={t}"])[0]
+            for g, n, t in [(0.95, 0.003, "[0.0, 0.0]"), (0.85, 0.03, "[-2.0, 1.0]"),
+                            (0.9, 0.01, "[-1.0, 2.0]")]]
+    together = train_batch(runs, progress=False)
+    for run, res in zip(runs, together):
+        alone = train(run, progress=False)
+        for key in ("eval_return", "theta", "explore_return"):
+            np.testing.assert_allclose(res[key], alone[key], rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(res["rollouts"], alone["rollouts"])
+    assert not np.allclose(together[0]["theta"], together[1]["theta"])
+    other = load_runs(base, ["algo.rollouts=9"])[0]
+    with pytest.raises(ValueError, match="static settings.*em"):
+        train_batch([runs[0], other], progress=False)
