@@ -106,6 +106,26 @@ def train_batch(runs: list[Run], progress: bool = True) -> list[dict[str, Any]]:
     return _train(runs, progress, batched=True)
 
 
+def static_key(run: Run):
+    """What must agree for runs to share one compiled program (see :func:`train_batch`)."""
+    return (run.env.name, run.policy.name, run.policy.n_params,
+            *(getattr(run, f) for f in STATIC_FIELDS))
+
+
+def train_grouped(runs: list[Run], progress: bool = True) -> tuple[list[dict[str, Any]], int]:
+    """Train ``runs`` as the fewest compiled programs: one :func:`train_batch` per group of
+    runs with the same static settings. Returns the results in ``runs``' order and the
+    number of programs."""
+    groups: dict[Any, list[int]] = {}
+    for i, r in enumerate(runs):
+        groups.setdefault(static_key(r), []).append(i)
+    results: list[Any] = [None] * len(runs)
+    for idx in groups.values():
+        for i, res in zip(idx, train_batch([runs[i] for i in idx], progress)):
+            results[i] = res
+    return results, len(groups)
+
+
 def _train(runs: list[Run], progress: bool, batched: bool):
     run = runs[0]
     alg, step, final_eval = make_step(run)

@@ -5,7 +5,7 @@
 
 For each config, every variant is trained over ``--seeds`` seeds from the weak
 baseline (variants that differ only in traced values, such as the winds, as one
-compiled program: :func:`mcem_jax.train.train_batch`); the learning curves (competition return of 10 flights of 6000
+compiled program: :func:`mcem_jax.train.train_grouped`); the learning curves (competition return of 10 flights of 6000
 steps, each iteration) go to ``OUT/img/<config>.png``. Then the baseline and
 every seed's final controller fly ``--flights`` deterministic 6000-step
 flights in the variant's own wind, and ``OUT/helicopter_results.md`` gets the
@@ -33,7 +33,7 @@ from mcem_jax.config import load_runs
 from mcem_jax.evaluation import flights
 from mcem_jax.plots import flight, learning_curves
 from mcem_jax.rollout import rollout
-from mcem_jax.train import train, train_batch
+from mcem_jax.train import train_grouped
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ["fig3_11", "fig3_12", "helicopter", "helicopter_wind"]
@@ -53,10 +53,6 @@ def trajectory(run, theta, seed=12345):
     return jax.jit(lambda th: rollout(run.env, run.policy, th, jnp.zeros_like(th), jnp.int32(5999),
                                       jax.random.key(seed), env_params, one, one, T_max=6000,
                                       explore=False, trajectory=True)[1])(th)
-
-
-def stem_note(batch, n):
-    return f"its {n} variants trained as one compiled program; " if batch and n > 1 else ""
 
 
 def main():
@@ -85,14 +81,13 @@ def main():
     for stem in args.only:
         runs = load_runs(ROOT / "configs" / f"{stem}.toml", [f"train.seeds={args.seeds}"])
         curves, rows = [], []
-        try:      # variants that differ only in traced values (the winds): one compiled program
-            batch = dict(zip([r.name for r in runs], train_batch(runs, progress=False)))
-            print(f"{stem}: {len(runs)} variants as one compiled program", flush=True)
-        except ValueError:
-            batch = {}
-        for run in runs:
+        t0 = time.perf_counter()
+        # variants that differ only in traced values (the winds) share one compiled program
+        results, programs = train_grouped(runs, progress=False)
+        print(f"{stem}: {len(runs)} variants as {programs} compiled program(s), "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
+        for run, res in zip(runs, results):
             t0 = time.perf_counter()
-            res = batch[run.name] if batch else train(run, progress=False)
             curves.append((run.label, res))
             base = fly(run, run.theta0, args.flights)
             b = base.summary()
@@ -111,7 +106,7 @@ def main():
                 rollouts=res["rollouts"][:, -1].tolist(), env_steps=res["env_steps"][:, -1].tolist())
             print(f"{stem:16s} {run.label:22s} baseline {b['mean']:9.0f}  learned "
                   f"{means.mean():9.0f} +- {means.std():5.0f}  crashes {crashes}  cost "
-                  f"{change:+.0f}%  ({time.perf_counter() - t0:.0f} s)", flush=True)
+                  f"{change:+.0f}%  (flights {time.perf_counter() - t0:.0f} s)", flush=True)
             if stem == "helicopter" and run.em.algo == "mcem" and not shown:
                 best = int(np.argmax(means))
                 shown = [("weak baseline", trajectory(run, run.theta0)),
@@ -121,7 +116,8 @@ def main():
         learning_curves(curves, out / "img" / f"{stem}.png", title=title,
                         ylabel="competition return of a 6000-step flight")
         sections[stem] = [f"## {title}", "", f"`configs/{stem}.toml`, plot `img/{stem}.png`; "
-                          f"{stem_note(batch, len(runs))}made by {stamp}.", "",
+                          f"{len(runs)} variants trained as {programs} compiled program(s); "
+                          f"made by {stamp}.", "",
                   "| variant | baseline | learned (mean +- sd over seeds) | best seed | worst "
                   "flight | crashed flights | cost vs baseline |",
                   "|---|---|---|---|---|---|---|", *rows, ""]

@@ -95,3 +95,17 @@ def test_train_batch_equals_each_run_alone_and_refuses_static_differences():
     other = load_runs(base, ["algo.rollouts=9"])[0]
     with pytest.raises(ValueError, match="static settings.*em"):
         train_batch([runs[0], other], progress=False)
+
+
+def test_train_grouped_makes_the_fewest_programs():
+    from mcem_jax.config import load_runs
+    from mcem_jax.train import train_grouped
+
+    base = {"env": {"name": "synthetic"}, "algo": {"rollouts": 6, "T_max": 20, "H": 20},
+            "train": {"iterations": 2, "seeds": 1, "eval_steps": 20}}
+    runs = [load_runs(base, [f"algo.name=\"{a}\"", f"env.noise={n}"])[0]
+            for a in ("mcem", "power") for n in (0.003, 0.03)]
+    results, programs = train_grouped(runs, progress=False)
+    assert programs == 2
+    for run, res in zip(runs, results):
+        np.testing.assert_allclose(res["theta"], train(run, progress=False)["theta"], rtol=1e-5)
