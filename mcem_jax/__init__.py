@@ -7,14 +7,16 @@ The public surface::
     state = alg.init(theta0)
     state, metrics = jax.jit(alg.update)(state, key, EMHParams(gamma, delta, sigma, env_params))
 
-and, for whole experiments, ``load_runs`` (configs) and ``train``.
+and, for whole experiments, ``load_runs`` (configs), ``train`` and ``train_batch`` (runs that
+differ only in traced values, as one compiled program).
 """
 
 from mcem_jax.algorithms.em import EMConfig, EMHParams, EMState, make_em
 from mcem_jax.config import ConfigError, load_runs
 from mcem_jax.registry import get_env, get_policy
-from mcem_jax.train import TrainingError, train
+from mcem_jax.train import TrainingError, train, train_batch
 
 __all__ = ["EMConfig", "EMHParams", "EMState", "make_em", "ConfigError", "load_runs",
-           "get_env", "get_policy", "TrainingError", "train"]
+           "get_env", "get_policy", "TrainingError", "train",
+           "train_batch"]
 __version__ = "0.1.0"

@@ -113,12 +113,10 @@ def cmd_landscape(args) -> int:
         t0 = time.perf_counter()
         xs, ys, V = value_grid(run, spec, jax.random.key(run.seed))
         grids[run.name] = V
-        n_pts = V.size
-        print(f"{run.label:<28s} J(theta) on {V.shape[0]}x{V.shape[1]} grid ({n_pts * spec.rollouts} "
-              f"rollouts): max {V.max():.3g} at theta[{spec.params[0]}]="
-              f"{xs[np.unravel_index(V.argmax(), V.shape)[0]]:.3g}, theta[{spec.params[1]}]="
-              f"{ys[np.unravel_index(V.argmax(), V.shape)[1]]:.3g}; {time.perf_counter() - t0:.1f} s",
-              flush=True)
+        a, b = np.unravel_index(V.argmax(), V.shape)
+        print(f"{run.label:<28s} J(theta) on {V.shape[0]}x{V.shape[1]} grid ({V.size * spec.rollouts} "
+              f"rollouts): max {V.max():.3g} at theta[{spec.params[0]}]={xs[a]:.3g}, "
+              f"theta[{spec.params[1]}]={ys[b]:.3g}; {time.perf_counter() - t0:.1f} s", flush=True)
         trained = [] if args.no_paths else paths(run, spec, progress=not args.quiet)
         for r, res in trained:
             print(summary_line(r, res), flush=True)

@@ -154,14 +154,16 @@ def mstep_weights(stats: RolloutStats, horizons, *, elite: int, elite_rule: str,
 
 
 def m_step(theta, stats: RolloutStats, horizons, *, elite: int, elite_rule: str,
-           channel_of_param, valid=None):
+           channel_of_param, valid=None, weights=None):
     """The M-step on per-rollout statistics: ``theta + sum_i w_i num_i / sum_i w_i den_i``.
 
     ``w_i = 1/(T_i + 1)`` times the elite mask; rows with ``valid`` false
-    (empty reuse slots) are ignored. Returns ``(theta_new, info)``.
+    (empty reuse slots) are ignored. ``weights``: ``mstep_weights``' result, if the
+    caller has it already. Returns ``(theta_new, info)``.
     """
     ch = jnp.asarray(channel_of_param)
-    w, usable = mstep_weights(stats, horizons, elite=elite, elite_rule=elite_rule, valid=valid)
+    w, usable = weights or mstep_weights(stats, horizons, elite=elite, elite_rule=elite_rule,
+                                         valid=valid)
     num = jnp.where(usable[:, None], stats.num, 0.0)                  # (n, d)
     den = jnp.where(usable[:, None], stats.den, 0.0)                  # (n, K)
     num_total = jnp.sum(w[:, ch] * num, axis=0)                       # (d,)
@@ -227,8 +229,9 @@ def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig()) -> Algorith
         else:
             pool_stats, pool_h, valid = stats, horizons, None
         sel = dict(elite=cfg.elite, elite_rule=cfg.elite_rule)
-        theta_em, info = m_step(theta, pool_stats, pool_h, channel_of_param=ch, valid=valid, **sel)
         w, usable = mstep_weights(pool_stats, pool_h, valid=valid, **sel)
+        theta_em, info = m_step(theta, pool_stats, pool_h, channel_of_param=ch, valid=valid,
+                                weights=(w, usable), **sel)
 
         if N:
             score = jnp.sum(scores(pool_stats.ret, pool_h, usable, cfg.elite_rule), -1)
