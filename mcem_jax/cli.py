@@ -3,6 +3,7 @@
     mcem-jax run CONFIG [--set section.key=value ...] [--seeds N] [--out DIR] [--quiet]
     mcem-jax landscape CONFIG [--set ...] [--seeds N] [--out DIR] [--quiet] [--no-paths]
     mcem-jax flights CONFIG [--run DIR] [--flights F] [--steps T] [--set ...] [--out DIR]
+    mcem-jax sweep CONFIG --grid section.key=v1,v2 [--grid ...] [--seeds N] [--set ...] [--out DIR]
 
 ``run`` writes ``config.toml`` (the resolved config of every variant),
 ``metrics.csv`` (one row per variant, seed and iteration) and
@@ -15,12 +16,17 @@ and prints a summary. ``landscape`` evaluates ``J(theta)`` on the config's
 start and, with ``--run``, from every seed's final parameters in that run's
 ``metrics.csv``; it prints the score (mean, sd, worst), crashes and time to
 crash, and writes ``flights.json`` and ``flight.png`` (one flight of each).
+``sweep`` trains every variant at every grid point as the fewest compiled
+programs, storing each finished point in ``OUT/sweep.sqlite`` (default
+``runs/sweep-<config>``: rerunning the same command resumes), and exports
+``points.csv`` (one row per point) and ``metrics.csv`` (every iteration).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 import time
 from pathlib import Path
@@ -149,8 +155,6 @@ def final_thetas(metrics_csv: Path, variant: str) -> np.ndarray:
 
 
 def cmd_flights(args) -> int:
-    import json
-
     import jax
     import jax.numpy as jnp
 
@@ -196,6 +200,71 @@ def cmd_flights(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from mcem_jax import __version__
+    from mcem_jax.store import Store, fingerprint
+    from mcem_jax.sweep import count_programs, expand, parse_grid
+    from mcem_jax.train import static_key, train_batch
+
+    grid = parse_grid(args.grid or [])
+    pairs = expand(args.config, grid, _overrides(args))
+    stem = Path(args.config).stem
+    out = Path(args.out) if args.out else Path("runs") / f"sweep-{stem}"
+    keyed = [(fingerprint({"name": run.name, **_plain(run.resolved)}, __version__), point, run)
+             for point, run in pairs]
+    with Store(out / "sweep.sqlite") as store:
+        todo = [k for k in keyed if not store.has(k[0])]
+        n_grid = max(1, len({json_key(p) for _, p, _ in keyed}))
+        print(f"sweep {stem}: {len(keyed)} points ({n_grid} grid point(s) x "
+              f"{len(keyed) // n_grid} variant(s)), {keyed[0][2].seeds} seeds each, in "
+              f"{count_programs([r for _, _, r in keyed])} compiled program(s); "
+              f"{len(keyed) - len(todo)} already in {out / 'sweep.sqlite'}, {len(todo)} to run",
+              flush=True)
+        groups: dict = {}
+        for item in todo:
+            groups.setdefault(static_key(item[2]), []).append(item)
+        t0 = time.perf_counter()
+        for n, group in enumerate(groups.values(), 1):
+            t_group = time.perf_counter()
+            results = train_batch([run for _, _, run in group], progress=not args.quiet)
+            store.put_many([(key, stem, run.name, point, _plain(run.resolved), res)
+                            for (key, point, run), res in zip(group, results)])
+            print(f"program {n}/{len(groups)}: {len(group)} point(s) in "
+                  f"{time.perf_counter() - t_group:.1f} s (first iteration, compile included: "
+                  f"{results[0]['first_iteration_s']:.1f} s); stored", flush=True)
+        if todo:
+            print(f"trained {len(todo)} point(s) in {time.perf_counter() - t0:.1f} s")
+        rows = {r["key"]: r for r in store.rows(stem)}
+    done = [(rows[k], p, run) for k, p, run in keyed if k in rows]
+    axes = list(grid)
+    with (out / "points.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["variant", *axes, "seeds", "final_return_mean", "final_return_sd",
+                    "rollouts", "key"])
+        for row, point, run in done:
+            y = row["result"]["eval_return"][:, -1]
+            w.writerow([run.name, *[point[a] for a in axes], len(y), f"{y.mean():.6g}",
+                        f"{y.std():.6g}", int(row["result"]["rollouts"][:, -1].mean()), row["key"]])
+            print(f"{run.label:<44s} return {y.mean():9.3f} +- {y.std():.3f}")
+    with (out / "metrics.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["variant", *axes, "seed", "iteration", "rollouts", "env_steps",
+                    "eval_return"])
+        for row, point, run in done:
+            res = row["result"]
+            for s in range(res["eval_return"].shape[0]):
+                for k in range(res["eval_return"].shape[1]):
+                    w.writerow([run.name, *[point[a] for a in axes], run.seed + s, k,
+                                int(res["rollouts"][s, k]), int(res["env_steps"][s, k]),
+                                f"{res['eval_return'][s, k]:.6g}"])
+    print(f"wrote {out}/sweep.sqlite, points.csv, metrics.csv")
+    return 0
+
+
+def json_key(point: dict) -> str:
+    return json.dumps(point, sort_keys=True)
+
+
 def _plain(obj):
     if isinstance(obj, dict):
         return {k: _plain(v) for k, v in obj.items()}
@@ -238,6 +307,17 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a config value, e.g. --set env.wind_north=3 (repeatable)")
     fl.add_argument("--out", help="output folder (default runs/<config>-flights-<time>)")
     fl.set_defaults(func=cmd_flights)
+    sw = sub.add_parser("sweep", help="every variant at every grid point, as the fewest compiled "
+                        "programs; resumable (SQLite store)")
+    sw.add_argument("config", help="a TOML config, e.g. configs/synthetic.toml")
+    sw.add_argument("--grid", action="append", metavar="KEY=V1,V2",
+                    help="an axis, e.g. --grid algo.gamma=0.85,0.95 (repeatable; lists in [..])")
+    sw.add_argument("--seeds", type=int, help="seeds per point (overrides train.seeds)")
+    sw.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config value for every point (repeatable)")
+    sw.add_argument("--out", help="output folder (default runs/sweep-<config>; reruns resume)")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.set_defaults(func=cmd_sweep)
     return p
 
 

@@ -1,0 +1,79 @@
+"""The sweep store: finished points in SQLite, so an interrupted sweep resumes.
+
+One file, ``sweep.sqlite``. A point is keyed by a fingerprint of everything
+that determines its numbers (its fully resolved config, seeds and the
+package version); a point is written in one transaction once its whole
+training has finished, so a kill at any moment loses at most the points
+being computed, and a rerun skips every point already there. A changed
+config gives new fingerprints: its points are stored beside the old ones,
+never mixed with them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS points (
+    key TEXT PRIMARY KEY,      -- fingerprint of the point's resolved config
+    sweep TEXT NOT NULL,       -- the sweep's name (config stem)
+    variant TEXT NOT NULL,
+    point TEXT NOT NULL,       -- JSON {axis: value}
+    config TEXT NOT NULL,      -- JSON of the resolved config
+    result TEXT NOT NULL,      -- JSON of the training result (arrays as lists)
+    created REAL NOT NULL DEFAULT (julianday('now'))
+)
+"""
+RESULT_KEYS = ("iteration", "eval_return", "explore_return", "theta", "rollouts", "env_steps")
+
+
+def fingerprint(resolved: dict, version: str) -> str:
+    text = json.dumps({"config": resolved, "version": version}, sort_keys=True, default=float)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+class Store:
+    """``with Store(path) as s: s.has(key); s.put(...); s.rows()``."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.db = sqlite3.connect(self.path)
+        self.db.execute("PRAGMA journal_mode=WAL")
+        self.db.execute(SCHEMA)
+        self.db.commit()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.db.close()
+
+    def has(self, key: str) -> bool:
+        return self.db.execute("SELECT 1 FROM points WHERE key = ?", (key,)).fetchone() is not None
+
+    def put_many(self, rows) -> None:
+        """``rows``: ``(key, sweep, variant, point, config, result)``; one transaction."""
+        with self.db:
+            self.db.executemany(
+                "INSERT OR IGNORE INTO points (key, sweep, variant, point, config, result) "
+                "VALUES (?, ?, ?, ?, ?, ?)",
+                [(k, sw, v, json.dumps(p, sort_keys=True), json.dumps(c, default=float),
+                  json.dumps({n: np.asarray(r[n]).tolist() for n in RESULT_KEYS}))
+                 for k, sw, v, p, c, r in rows])
+
+    def rows(self, sweep: str | None = None) -> list[dict]:
+        q = "SELECT key, sweep, variant, point, result FROM points"
+        args = ()
+        if sweep is not None:
+            q, args = q + " WHERE sweep = ?", (sweep,)
+        out = []
+        for key, sw, variant, point, result in self.db.execute(q + " ORDER BY rowid", args):
+            res = {k: np.asarray(v) for k, v in json.loads(result).items()}
+            out.append(dict(key=key, sweep=sw, variant=variant, point=json.loads(point), result=res))
+        return out

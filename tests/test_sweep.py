@@ -1,0 +1,113 @@
+"""Sweeps: grid points as the fewest programs, equal to single runs, resumable after SIGKILL."""
+
+import csv
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mcem_jax.cli import main
+from mcem_jax.config import ConfigError, load_runs
+from mcem_jax.store import Store
+from mcem_jax.sweep import expand, parse_grid, points
+from mcem_jax.train import train
+
+TINY = """
+[env]
+name = "synthetic"
+[algo]
+rollouts = 8
+T_max = 20
+H = 20
+[train]
+iterations = 3
+seeds = 2
+eval_steps = 20
+"""
+
+
+def test_grid_parsing_and_errors_before_any_compilation():
+    grid = parse_grid(["algo.gamma=0.85, 0.95", "algo.name=mcem,power", "algo.sigma=[1.0,0.5],2.0"])
+    assert grid == {"algo.gamma": [0.85, 0.95], "algo.name": ["mcem", "power"],
+                    "algo.sigma": [[1.0, 0.5], 2.0]}
+    assert len(points(grid)) == 8 and points(grid)[1] == {"algo.gamma": 0.85, "algo.name": "mcem",
+                                                          "algo.sigma": 2.0}
+    for bad, msg in [(["algo.gamma="], "no values"), (["gamma=0.9"], "section.key"),
+                     (["algo.gamma"], "section.key"), (["algo.gamma=1", "algo.gamma=2"], "twice")]:
+        with pytest.raises(ConfigError, match=msg):
+            parse_grid(bad)
+    cfg = {"env": {"name": "synthetic"}}
+    with pytest.raises(ConfigError, match="algo.gamam.*did you mean 'gamma'"):
+        expand(cfg, parse_grid(["algo.gamam=0.9"]))
+    with pytest.raises(ConfigError, match="algo.rollouts must be an integer.*rollouts=ten"):
+        expand(cfg, parse_grid(["algo.rollouts=ten"]))
+    with pytest.raises(ConfigError, match="algo.gamma.*delta"):
+        expand(cfg, parse_grid(["algo.gamma=0.995"]))
+
+
+def test_sweep_points_equal_single_runs_and_a_rerun_resumes(tmp_path, capsys):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    out = tmp_path / "sw"
+    argv = ["sweep", str(cfg), "--grid", "algo.gamma=0.85,0.95", "--grid", "env.noise=0.003,0.03",
+            "--grid", "algo.name=mcem,power", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "8 points" in text and "in 2 compiled program(s)" in text and "8 to run" in text
+    rows = list(csv.DictReader((out / "points.csv").open()))
+    assert len(rows) == 8 and len({r["key"] for r in rows}) == 8
+    # a swept point equals the same config run alone
+    with Store(out / "sweep.sqlite") as store:
+        stored = {(r["point"]["algo.gamma"], r["point"]["env.noise"], r["point"]["algo.name"]): r
+                  for r in store.rows()}
+    run = load_runs(cfg, ["algo.gamma=0.85", "env.noise=0.03", 'algo.name="power"'])[0]
+    alone = train(run, progress=False)
+    got = stored[(0.85, 0.03, "power")]["result"]
+    np.testing.assert_allclose(got["eval_return"], alone["eval_return"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got["theta"], alone["theta"], rtol=1e-5, atol=1e-5)
+    # the same command again: nothing to run, same table
+    assert main(argv) == 0
+    assert "8 already in" in capsys.readouterr().out
+    assert list(csv.DictReader((out / "points.csv").open())) == rows
+    # a changed config is stored beside, not mixed: new keys
+    assert main(argv + ["--set", "algo.rollouts=9"]) == 0
+    with Store(out / "sweep.sqlite") as store:
+        assert len(store.rows()) == 16
+
+
+def test_sweep_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY.replace("iterations = 3", "iterations = 40"))
+    grid = ["--grid", "algo.gamma=0.85,0.95", "--grid", "algo.name=mcem,power"]
+    cmd = [sys.executable, "-m", "mcem_jax.cli", "sweep", str(cfg), *grid, "--quiet"]
+    killed, clean = tmp_path / "killed", tmp_path / "clean"
+    proc = subprocess.Popen(cmd + ["--out", str(killed)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    db = killed / "sweep.sqlite"
+    deadline = time.time() + 240
+    stored = 0
+    while time.time() < deadline and proc.poll() is None:
+        if db.exists():
+            try:
+                stored = sqlite3.connect(db).execute("SELECT COUNT(*) FROM points").fetchone()[0]
+            except sqlite3.OperationalError:
+                stored = 0
+            if stored:
+                break
+        time.sleep(0.05)
+    assert proc.poll() is None and stored == 2, "the first program should be stored, the second not"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert subprocess.run(cmd + ["--out", str(killed)], capture_output=True).returncode == 0
+    assert subprocess.run(cmd + ["--out", str(clean)], capture_output=True).returncode == 0
+    with Store(killed / "sweep.sqlite") as a, Store(clean / "sweep.sqlite") as b:
+        ra, rb = {r["key"]: r for r in a.rows()}, {r["key"]: r for r in b.rows()}
+    assert len(a_keys := list(ra)) == 4 and set(a_keys) == set(rb)
+    for k in ra:
+        np.testing.assert_array_equal(ra[k]["result"]["eval_return"], rb[k]["result"]["eval_return"])
+        np.testing.assert_array_equal(ra[k]["result"]["theta"], rb[k]["result"]["theta"])
