@@ -111,3 +111,29 @@ def test_sweep_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path)
     for k in ra:
         np.testing.assert_array_equal(ra[k]["result"]["eval_return"], rb[k]["result"]["eval_return"])
         np.testing.assert_array_equal(ra[k]["result"]["theta"], rb[k]["result"]["theta"])
+
+
+def test_one_trace_per_compiled_program_however_many_points(monkeypatch):
+    import importlib
+    train_mod = importlib.import_module("mcem_jax.train")
+    from mcem_jax.train import train_grouped
+
+    traces = []
+    real = train_mod.make_step
+
+    def counting(run):
+        alg, step, final_eval = real(run)
+
+        def traced(*a):
+            traces.append(run.em.algo)
+            return step(*a)
+        return alg, traced, final_eval
+
+    monkeypatch.setattr(train_mod, "make_step", counting)
+    cfg = {"env": {"name": "synthetic"}, "algo": {"rollouts": 6, "T_max": 20, "H": 20},
+           "train": {"iterations": 4, "seeds": 2, "eval_steps": 20}}
+    runs = [r for _, r in expand(cfg, parse_grid(["algo.gamma=0.8,0.9,0.95", "env.noise=0.003,0.03",
+                                                  "algo.name=mcem,power"]))]
+    _, programs = train_grouped(runs, progress=False)
+    assert programs == 2 and len(runs) == 12
+    assert sorted(traces) == ["mcem", "power"]
