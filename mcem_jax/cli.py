@@ -127,9 +127,9 @@ def cmd_landscape(args) -> int:
         for r, res in trained:
             print(summary_line(r, res), flush=True)
         results += trained
-        starts = [tuple(r.theta0.tolist()) for r, _ in trained]
-        panels.append((run.label, xs, ys, V, [(s, res) for s, (_, res) in zip(starts, trained)]))
-        by_start.append((run.label, [(s, res) for s, (_, res) in zip(starts, trained)]))
+        from_starts = [(tuple(r.theta0.tolist()), res) for r, res in trained]
+        panels.append((run.label, xs, ys, V, from_starts))
+        by_start.append((run.label, from_starts))
     np.savez(out / "landscape.npz", x=xs, y=ys, params=np.array(spec.params),
              **{f"J_{name}": V for name, V in grids.items()})
     title = runs[0].resolved.get("title") or Path(args.config).stem

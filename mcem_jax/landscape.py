@@ -18,7 +18,7 @@ import numpy as np
 
 from mcem_jax.config import Landscape, Run
 from mcem_jax.rollout import evaluate
-from mcem_jax.train import train
+from mcem_jax.train import train_batch
 
 
 def value_grid(run: Run, spec: Landscape, key, *, batch_size: int = 2048):
@@ -51,5 +51,7 @@ def start_runs(run: Run, spec: Landscape) -> list[Run]:
 
 
 def paths(run: Run, spec: Landscape, progress: bool = False):
-    """Train ``run`` from each start: ``[(start_run, result)]`` (``result`` as :func:`train`)."""
-    return [(r, train(r, progress=progress)) for r in start_runs(run, spec)]
+    """Train ``run`` from each start, all starts as one compiled program (``theta0`` is traced):
+    ``[(start_run, result)]``, ``result`` as :func:`mcem_jax.train.train`."""
+    runs = start_runs(run, spec)
+    return list(zip(runs, train_batch(runs, progress=progress)))

@@ -69,8 +69,9 @@ def sparse_section(stem, seeds, out, record):
     for run in runs:
         xs, ys, V = value_grid(run, spec, jax.random.key(run.seed))
         trained = paths(run, spec)
-        panels.append((run.label, xs, ys, V, [(tuple(r.theta0.tolist()), res) for r, res in trained]))
-        by_start.append((run.label, [(tuple(r.theta0.tolist()), res) for r, res in trained]))
+        from_starts = [(tuple(r.theta0.tolist()), res) for r, res in trained]
+        panels.append((run.label, xs, ys, V, from_starts))
+        by_start.append((run.label, from_starts))
         for r, res in trained:
             y = res["eval_return"]
             its = iterations_to(y, level)
