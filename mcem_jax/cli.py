@@ -257,7 +257,26 @@ def cmd_sweep(args) -> int:
                     w.writerow([run.name, *[point[a] for a in axes], run.seed + s, k,
                                 int(res["rollouts"][s, k]), int(res["env_steps"][s, k]),
                                 f"{res['eval_return'][s, k]:.6g}"])
-    print(f"wrote {out}/sweep.sqlite, points.csv, metrics.csv")
+    written = ["sweep.sqlite", "points.csv", "metrics.csv"]
+    if done:
+        from mcem_jax.plots import heatmap, learning_curves
+
+        # the two axes with the most values span the map; the other axes (and variants) panel it
+        multi = sorted((a for a in axes if len(grid[a]) > 1), key=lambda a: -len(grid[a]))
+        x_axis = multi[0] if multi else None
+        y_axis = multi[1] if len(multi) > 1 else None
+        panel_axes = ["variant"] * (len({run.name for _, _, run in done}) > 1) + [
+            a for a in axes if a not in (x_axis, y_axis) and len(grid[a]) > 1]
+        if x_axis:
+            cells = [({**point, "variant": run.name}, row["result"]["eval_return"][:, -1])
+                     for row, point, run in done]
+            heatmap(cells, x_axis, y_axis, out / "heatmap.png", title=f"sweep {stem}",
+                    panel_axes=panel_axes)
+            written.append("heatmap.png")
+        learning_curves([(run.label, row["result"]) for row, _, run in done], out / "curves.png",
+                        title=f"sweep {stem}")
+        written.append("curves.png")
+    print(f"wrote {out}/" + ", ".join(written))
     return 0
 
 

@@ -136,3 +136,54 @@ def flight(flights, path: str | Path, title: str = "", dt: float = 0.1):
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def heatmap(cells, x_axis: str, y_axis: str, path: str | Path, title: str = "",
+            panel_axes=()):
+    """Final return over two sweep axes, mean with its sd written in each cell.
+
+    ``cells``: ``[(point, values)]``, ``point`` a dict of axis values and
+    ``values`` the final returns over seeds. One panel per combination of the
+    other axes (``panel_axes``).
+    """
+    def keyed(values):
+        seen = []
+        for v in values:
+            if v not in seen:
+                seen.append(v)
+        return seen
+
+    xs = keyed([p[x_axis] for p, _ in cells])
+    ys = keyed([p[y_axis] for p, _ in cells]) if y_axis else [None]
+    panels = keyed([tuple(p[a] for a in panel_axes) for p, _ in cells])
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 1, 3.2 + 0.3 * len(ys)),
+                             squeeze=False)
+    means = [float(np.mean(v)) for _, v in cells]
+    vmin, vmax = min(means), max(means)
+    for n, (ax, panel) in enumerate(zip(axes[0], panels)):
+        M = np.full((len(ys), len(xs)), np.nan)
+        S = np.full_like(M, np.nan)
+        for p, v in cells:
+            if tuple(p[a] for a in panel_axes) != panel:
+                continue
+            i = ys.index(p[y_axis]) if y_axis else 0
+            j = xs.index(p[x_axis])
+            M[i, j], S[i, j] = np.mean(v), np.std(v)
+        im = ax.imshow(M, cmap="viridis", vmin=vmin, vmax=vmax, aspect="auto", origin="lower")
+        for i in range(len(ys)):
+            for j in range(len(xs)):
+                if np.isfinite(M[i, j]):
+                    ax.text(j, i, f"{M[i, j]:.3g}\n±{S[i, j]:.2g}", ha="center", va="center",
+                            fontsize=7, color="white" if M[i, j] < (vmin + vmax) / 2 else "black")
+        ax.set_xticks(range(len(xs)), [str(x) for x in xs])
+        ax.set_yticks(range(len(ys)), [str(y) for y in ys])
+        ax.set_xlabel(x_axis)
+        ax.set_ylabel(y_axis or "" if n == 0 else "")
+        ax.set_title(", ".join(f"{a}={v}" for a, v in zip(panel_axes, panel)), fontsize=9)
+    fig.colorbar(im, ax=axes[0].tolist(), label="final return (mean over seeds)")
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

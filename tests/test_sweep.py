@@ -61,6 +61,8 @@ def test_sweep_points_equal_single_runs_and_a_rerun_resumes(tmp_path, capsys):
     assert "8 points" in text and "in 2 compiled program(s)" in text and "8 to run" in text
     rows = list(csv.DictReader((out / "points.csv").open()))
     assert len(rows) == 8 and len({r["key"] for r in rows}) == 8
+    for name in ("heatmap.png", "curves.png"):
+        assert (out / name).stat().st_size > 10_000
     # a swept point equals the same config run alone
     with Store(out / "sweep.sqlite") as store:
         stored = {(r["point"]["algo.gamma"], r["point"]["env.noise"], r["point"]["algo.name"]): r
