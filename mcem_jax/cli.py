@@ -294,25 +294,26 @@ def _plain(obj):
     return obj
 
 
+def _common(p, set_example: str, seeds_help: str, out_default: str) -> None:
+    """The options ``run``, ``landscape`` and ``sweep`` share."""
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help=f"override a config value, e.g. --set {set_example} (repeatable)")
+    p.add_argument("--seeds", type=int, help=f"{seeds_help} (overrides train.seeds)")
+    p.add_argument("--out", help=f"output folder (default {out_default})")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mcem-jax", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="train on a config, write metrics and a learning-curve plot")
     r.add_argument("config", help="a TOML config, e.g. configs/synthetic.toml")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set algo.gamma=0.85 (repeatable)")
-    r.add_argument("--seeds", type=int, help="number of seeds (overrides train.seeds)")
-    r.add_argument("--out", help="output folder (default runs/<config>-<time>)")
-    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    _common(r, "algo.gamma=0.85", "number of seeds", "runs/<config>-<time>")
     r.set_defaults(func=cmd_run)
     ls = sub.add_parser("landscape", help="J(theta) on a grid over two parameters, with learning "
                         "paths from several starts (needs a [landscape] table)")
     ls.add_argument("config", help="a TOML config with a [landscape] table, e.g. configs/fig3_10.toml")
-    ls.add_argument("--set", action="append", metavar="KEY=VALUE",
-                    help="override a config value, e.g. --set landscape.grid=[21,21] (repeatable)")
-    ls.add_argument("--seeds", type=int, help="seeds per start (overrides train.seeds)")
-    ls.add_argument("--out", help="output folder (default runs/<config>-landscape-<time>)")
-    ls.add_argument("--quiet", action="store_true", help="no progress bar")
+    _common(ls, "landscape.grid=[21,21]", "seeds per start", "runs/<config>-landscape-<time>")
     ls.add_argument("--no-paths", action="store_true", help="only the grid, no training")
     ls.set_defaults(func=cmd_landscape)
     fl = sub.add_parser("flights", help="fly F deterministic episodes from the start and from a "
@@ -331,11 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("config", help="a TOML config, e.g. configs/synthetic.toml")
     sw.add_argument("--grid", action="append", metavar="KEY=V1,V2",
                     help="an axis, e.g. --grid algo.gamma=0.85,0.95 (repeatable; lists in [..])")
-    sw.add_argument("--seeds", type=int, help="seeds per point (overrides train.seeds)")
-    sw.add_argument("--set", action="append", metavar="KEY=VALUE",
-                    help="override a config value for every point (repeatable)")
-    sw.add_argument("--out", help="output folder (default runs/sweep-<config>; reruns resume)")
-    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    _common(sw, "algo.sigma=0.5", "seeds per point", "runs/sweep-<config>; reruns resume")
     sw.set_defaults(func=cmd_sweep)
     return p
 

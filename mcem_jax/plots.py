@@ -11,6 +11,20 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def _save(fig, path, title: str = "", tight: bool = True) -> Path:
+    """Title, save (``tight``: tight_layout, else a tight bounding box for colorbars), close."""
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    if tight:
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+    else:
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 def learning_curves(curves, path: str | Path, title: str = "", ylabel: str = "return of the deterministic policy"):
     """``curves``: ``[(label, result)]`` with ``result`` from :func:`mcem_jax.train.train`.
 
@@ -34,13 +48,7 @@ def learning_curves(curves, path: str | Path, title: str = "", ylabel: str = "re
     for ax in (ax_it, ax_ro, ax_st):
         ax.grid(alpha=0.3)
     ax_it.legend(fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title)
 
 
 def landscape(panels, path: str | Path, title: str = "", params=(0, 1)):
@@ -73,12 +81,7 @@ def landscape(panels, path: str | Path, title: str = "", params=(0, 1)):
         if runs:
             ax.legend(fontsize=7, loc="upper right")
     fig.colorbar(cs, ax=axes[0].tolist(), label="J(theta): return of the deterministic policy")
-    if title:
-        fig.suptitle(title)
-    path = Path(path)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(fig, path, title, tight=False)
 
 
 def curves_by_start(panels, path: str | Path, title: str = ""):
@@ -97,13 +100,7 @@ def curves_by_start(panels, path: str | Path, title: str = ""):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     axes[0][0].set_ylabel("return of the deterministic policy")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title)
 
 
 def flight(flights, path: str | Path, title: str = "", dt: float = 0.1):
@@ -129,13 +126,7 @@ def flight(flights, path: str | Path, title: str = "", dt: float = 0.1):
         ended = "" if n == len(mask) else f", crashed at {n * dt:.1f} s"
         axes[0][col].set_title(f"{label}{ended}", fontsize=10)
         axes[1][col].set_xlabel("time (s)")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title)
 
 
 def heatmap(cells, x_axis: str, y_axis: str, path: str | Path, title: str = "",
@@ -181,9 +172,4 @@ def heatmap(cells, x_axis: str, y_axis: str, path: str | Path, title: str = "",
         ax.set_ylabel(y_axis or "" if n == 0 else "")
         ax.set_title(", ".join(f"{a}={v}" for a, v in zip(panel_axes, panel)), fontsize=9)
     fig.colorbar(im, ax=axes[0].tolist(), label="final return (mean over seeds)")
-    if title:
-        fig.suptitle(title)
-    path = Path(path)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(fig, path, title, tight=False)

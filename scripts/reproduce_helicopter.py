@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
-import subprocess
 import time
 from pathlib import Path
 
@@ -34,6 +32,7 @@ from mcem_jax.evaluation import flights
 from mcem_jax.plots import flight, learning_curves
 from mcem_jax.rollout import rollout
 from mcem_jax.train import train_grouped
+from provenance import git_commit, machine
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ["fig3_11", "fig3_12", "helicopter", "helicopter_wind"]
@@ -64,11 +63,10 @@ def main():
     args = ap.parse_args()
     out = Path(args.out)
     (out / "img").mkdir(parents=True, exist_ok=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                            text=True).stdout.strip()
+    commit = git_commit()
     stamp = (f"`python scripts/reproduce_helicopter.py --seeds {args.seeds} --flights "
              f"{args.flights}` at commit `{commit}` on {time.strftime('%Y-%m-%d')} "
-             f"({platform.machine()}, jax {jax.__version__}, {jax.default_backend()})")
+             f"({machine()})")
     head = ["# Helicopter hovering: measured results", "",
             "Score = the competition return of one 6000-step flight (minus its summed cost, crash "
             "penalty included), averaged over the flights of each controller (deterministic, "
