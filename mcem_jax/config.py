@@ -348,12 +348,15 @@ def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]
 
 def load_landscape(source: str | Path | dict, overrides: list[str] = ()):
     """``(runs, Landscape)`` of a config with a ``[landscape]`` table."""
-    runs, raw = load_config(source, overrides)
-    return runs, resolve_landscape(raw, runs[0])
+    runs, landscape = load_config(source, overrides)
+    if landscape is None:
+        resolve_landscape({}, runs[0])               # raises: the table is missing
+    return runs, landscape
 
 
 def load_config(source: str | Path | dict, overrides: list[str] = ()):
-    """``(runs, raw)``: one :class:`Run` per variant and the raw table (overrides applied)."""
+    """``(runs, landscape)``: one :class:`Run` per variant, and the validated
+    ``[landscape]`` table (``None`` without one; a typo there fails every command)."""
     if isinstance(source, dict):
         raw = copy.deepcopy(source)
     else:
@@ -370,15 +373,10 @@ def load_config(source: str | Path | dict, overrides: list[str] = ()):
     variants = raw.pop("variants", None)
     raw = apply_overrides(raw, list(overrides))
     runs_raw = {k: v for k, v in raw.items() if k != "landscape"}
-    if variants is None:
-        runs = [resolve(runs_raw)]
-        if "landscape" in raw:
-            resolve_landscape(raw, runs[0])          # a typo there fails `run` too
-        return runs, raw
-    if not isinstance(variants, dict) or not variants:
+    if variants is not None and (not isinstance(variants, dict) or not variants):
         raise ConfigError("[variants] must hold at least one [variants.NAME] table")
-    runs = []
-    for name, table in variants.items():
+    runs = [] if variants is not None else [resolve(runs_raw)]
+    for name, table in (variants or {}).items():
         if not isinstance(table, dict):
             raise ConfigError(f"variants.{name} must be a table")
         table = dict(table)
@@ -393,6 +391,4 @@ def load_config(source: str | Path | dict, overrides: list[str] = ()):
             runs.append(resolve(merged, name=name, label=label))
         except ConfigError as e:
             raise ConfigError(f"variant '{name}': {e}") from None
-    if "landscape" in raw:
-        resolve_landscape(raw, runs[0])
-    return runs, raw
+    return runs, resolve_landscape(raw, runs[0]) if "landscape" in raw else None
