@@ -93,23 +93,25 @@ def train_batch(runs: list[Run], progress: bool = True) -> list[dict[str, Any]]:
     """
     if not runs:
         raise ValueError("train_batch needs at least one run")
-    first = runs[0]
+    first = static_settings(runs[0])
     for r in runs[1:]:
-        diff = [f for f in STATIC_FIELDS if getattr(r, f) != getattr(first, f)]
-        if r.env.name != first.env.name:
-            diff.insert(0, "env.name")
-        if r.policy.name != first.policy.name or r.policy.n_params != first.policy.n_params:
-            diff.insert(0, "policy")
+        mine = static_settings(r)
+        diff = [f for f in first if mine[f] != first[f]]
         if diff:
-            raise ValueError(f"runs '{first.name}' and '{r.name}' differ in static settings "
+            raise ValueError(f"runs '{runs[0].name}' and '{r.name}' differ in static settings "
                              f"{diff}: they cannot share one compiled program")
     return _train(runs, progress, batched=True)
 
 
-def static_key(run: Run):
+def static_settings(run: Run) -> dict[str, Any]:
     """What must agree for runs to share one compiled program (see :func:`train_batch`)."""
-    return (run.env.name, run.policy.name, run.policy.n_params,
-            *(getattr(run, f) for f in STATIC_FIELDS))
+    return {"env.name": run.env.name, "policy": (run.policy.name, run.policy.n_params),
+            **{f: getattr(run, f) for f in STATIC_FIELDS}}
+
+
+def static_key(run: Run):
+    """:func:`static_settings` as a hashable key (runs with equal keys batch together)."""
+    return tuple(static_settings(run).items())
 
 
 def train_grouped(runs: list[Run], progress: bool = True) -> tuple[list[dict[str, Any]], int]:
