@@ -204,7 +204,7 @@ def cmd_sweep(args) -> int:
     from mcem_jax import __version__
     from mcem_jax.store import Store, fingerprint
     from mcem_jax.sweep import count_programs, expand, parse_grid
-    from mcem_jax.train import static_key, train_batch
+    from mcem_jax.train import group_runs, train_batch
 
     grid = parse_grid(args.grid or [])
     pairs = expand(args.config, grid, _overrides(args))
@@ -220,11 +220,9 @@ def cmd_sweep(args) -> int:
               f"{count_programs([r for _, _, r in keyed])} compiled program(s); "
               f"{len(keyed) - len(todo)} already in {out / 'sweep.sqlite'}, {len(todo)} to run",
               flush=True)
-        groups: dict = {}
-        for item in todo:
-            groups.setdefault(static_key(item[2]), []).append(item)
+        groups = [[todo[i] for i in idx] for idx in group_runs([run for _, _, run in todo])]
         t0 = time.perf_counter()
-        for n, group in enumerate(groups.values(), 1):
+        for n, group in enumerate(groups, 1):
             t_group = time.perf_counter()
             results = train_batch([run for _, _, run in group], progress=not args.quiet)
             store.put_many([(key, stem, run.name, point, _plain(run.resolved), res)

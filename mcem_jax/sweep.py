@@ -17,7 +17,7 @@ import dataclasses
 import itertools
 
 from mcem_jax.config import ConfigError, Run, load_runs, parse_value
-from mcem_jax.train import static_key
+from mcem_jax.train import group_runs
 
 
 def split_values(text: str) -> list[str]:
@@ -90,4 +90,4 @@ def expand(config, grid: dict[str, list], overrides: list[str] = ()) -> list[tup
 
 
 def count_programs(runs: list[Run]) -> int:
-    return len({static_key(r) for r in runs})
+    return len(group_runs(runs))

@@ -114,15 +114,20 @@ def static_key(run: Run):
     return tuple(static_settings(run).items())
 
 
-def train_grouped(runs: list[Run], progress: bool = True) -> tuple[list[dict[str, Any]], int]:
-    """Train ``runs`` as the fewest compiled programs: one :func:`train_batch` per group of
-    runs with the same static settings. Returns the results in ``runs``' order and the
-    number of programs."""
+def group_runs(runs: list[Run]) -> list[list[int]]:
+    """Indices of ``runs`` grouped by static settings: one group per compiled program."""
     groups: dict[Any, list[int]] = {}
     for i, r in enumerate(runs):
         groups.setdefault(static_key(r), []).append(i)
+    return list(groups.values())
+
+
+def train_grouped(runs: list[Run], progress: bool = True) -> tuple[list[dict[str, Any]], int]:
+    """Train ``runs`` as the fewest compiled programs: one :func:`train_batch` per group of
+    :func:`group_runs`. Returns the results in ``runs``' order and the number of programs."""
+    groups = group_runs(runs)
     results: list[Any] = [None] * len(runs)
-    for idx in groups.values():
+    for idx in groups:
         for i, res in zip(idx, train_batch([runs[i] for i in idx], progress)):
             results[i] = res
     return results, len(groups)
