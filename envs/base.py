@@ -12,7 +12,7 @@ of the policy (the helicopter has four; most environments have one). Rewards
 must be non-negative for the EM update. ``done`` is a boolean scalar; a done
 rollout is masked from the following step on.
 
-An environment may also define ``score(state)``: the per-step measure of
+An environment may also define ``score(state, params)``: the per-step measure of
 performance of the state a step reached, reported by evaluation when it
 differs from the learning reward (the helicopter learns from non-negative
 reward channels and is scored by the competition's cost). Without it the

@@ -158,9 +158,8 @@ def cmd_flights(args) -> int:
     import jax
     import jax.numpy as jnp
 
-    from mcem_jax.evaluation import flights
+    from mcem_jax.evaluation import flight_record, flights
     from mcem_jax.plots import flight
-    from mcem_jax.rollout import rollout
 
     runs = load_runs(args.config, list(args.set or []))
     out = _out_dir(args, "-flights")
@@ -188,11 +187,8 @@ def cmd_flights(args) -> int:
         # one flight each: the start (once), and the first seed's learned parameters
         picks = [t for t in thetas[:2] if not (t[0] == "start" and shown)]
         for which, theta in picks:
-            one = jnp.ones((), jnp.result_type(float))
-            _, traj = jax.jit(lambda th: rollout(
-                run.env, run.policy, th, jnp.zeros_like(th), jnp.int32(args.steps - 1),
-                jax.random.key(args.seed), env_params, one, one, T_max=args.steps, explore=False,
-                trajectory=True))(jnp.asarray(theta, jnp.result_type(float)))
+            traj = flight_record(run.env, run.policy, theta, jax.random.key(args.seed), env_params,
+                                 T=args.steps)
             shown.append(("start" if which == "start" else f"{run.label}: {which}", traj))
     (out / "flights.json").write_text(json.dumps(report, indent=1))
     flight(shown, out / "flight.png", title=runs[0].resolved.get("title") or "")

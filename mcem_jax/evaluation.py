@@ -3,7 +3,8 @@
 ``flights`` runs ``n`` rollouts of ``T`` steps without exploration (the
 helicopter: ``T = 6000``, ten minutes of flight) as one vmapped scan and
 reports each one's score (the competition return for the helicopter), its
-length and whether it ended early (a crash).
+length and whether it ended early (a crash); ``flight_record`` keeps one
+flight's every step, for plots.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import evaluate
+from mcem_jax.rollout import Trajectory, evaluate, rollout
 
 
 class Flights(NamedTuple):
@@ -36,3 +37,13 @@ def flights(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int)
     """``n`` deterministic flights of ``T`` steps from ``theta`` (jit it; ``n``, ``T`` static)."""
     _, stats = evaluate(env, policy, jnp.asarray(theta), key, env_params, n=n, T=T)
     return Flights(stats.score, stats.steps, stats.steps < T)
+
+
+def flight_record(env: Env, policy: Policy, theta, key, env_params, *, T: int) -> Trajectory:
+    """One deterministic flight of ``T`` steps with every step recorded (``mask``: before the end)."""
+    theta = jnp.asarray(theta, jnp.result_type(float))
+    one = jnp.ones((), theta.dtype)
+    _, traj = jax.jit(lambda th, k: rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(T - 1),
+                                            k, env_params, one, one, T_max=T, explore=False,
+                                            trajectory=True))(theta, key)
+    return traj

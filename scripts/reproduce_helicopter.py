@@ -28,9 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax.config import load_runs
-from mcem_jax.evaluation import flights
+from mcem_jax.evaluation import flight_record, flights
 from mcem_jax.plots import flight, learning_curves
-from mcem_jax.rollout import rollout
 from mcem_jax.train import train_grouped
 from provenance import git_commit, machine
 
@@ -46,12 +45,8 @@ def fly(run, theta, n, seed=12345):
 
 
 def trajectory(run, theta, seed=12345):
-    env_params = jax.tree.map(jnp.asarray, run.hparams.env)
-    one = jnp.ones((), jnp.result_type(float))
-    th = jnp.asarray(theta, jnp.result_type(float))
-    return jax.jit(lambda th: rollout(run.env, run.policy, th, jnp.zeros_like(th), jnp.int32(5999),
-                                      jax.random.key(seed), env_params, one, one, T_max=6000,
-                                      explore=False, trajectory=True)[1])(th)
+    return flight_record(run.env, run.policy, theta, jax.random.key(seed),
+                         jax.tree.map(jnp.asarray, run.hparams.env), T=6000)
 
 
 def main():
