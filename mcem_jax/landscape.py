@@ -50,8 +50,8 @@ def start_runs(run: Run, spec: Landscape) -> list[Run]:
             for k, start in enumerate(spec.starts)]
 
 
-def paths(run: Run, spec: Landscape, progress: bool = False):
+def paths(run: Run, spec: Landscape, progress: bool = False, devices=None):
     """Train ``run`` from each start, all starts as one compiled program (``theta0`` is traced):
     ``[(start_run, result)]``, ``result`` as :func:`mcem_jax.train.train`."""
     runs = start_runs(run, spec)
-    return list(zip(runs, train_batch(runs, progress=progress)))
+    return list(zip(runs, train_batch(runs, progress=progress, devices=devices)))

@@ -15,6 +15,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from mcem_jax.algorithms.em import make_em
@@ -71,7 +72,7 @@ STATIC_FIELDS = ("em", "iterations", "seeds", "seed", "eval_rollouts", "eval_ste
                  "on_nonfinite")
 
 
-def train(run: Run, progress: bool = True) -> dict[str, Any]:
+def train(run: Run, progress: bool = True, devices=None) -> dict[str, Any]:
     """Run ``run.iterations`` iterations for ``run.seeds`` seeds; per-iteration metrics as NumPy.
 
     Arrays are ``(seeds, iterations + 1, ...)``: entry ``k`` describes ``theta_k``
@@ -80,13 +81,18 @@ def train(run: Run, progress: bool = True) -> dict[str, Any]:
     values are ``(seeds, iterations)``: ``sigma`` (mean exploration std) and,
     with line search, ``ls_multiple`` (the multiple of the EM step taken).
     """
-    return _train([run], progress, batched=False)[0]
+    return _train([run], progress, batched=False, devices=devices)[0]
 
 
-def train_batch(runs: list[Run], progress: bool = True) -> list[dict[str, Any]]:
+def train_batch(runs: list[Run], progress: bool = True, devices=None,
+                pad_to: int | None = None) -> list[dict[str, Any]]:
     """Train several runs that differ only in traced values (hyperparameters, environment
     parameters, ``theta0``) as one compiled program: a ``vmap`` over the runs of the ``vmap``
     over seeds. Returns one result per run, as :func:`train` would (equal to float rounding).
+
+    ``devices`` (default ``jax.devices()``) are the devices the (run, seed) pairs are sharded
+    over. ``pad_to`` pads the batch with copies of the last run (trained, then dropped) so that
+    pieces of a sweep of one size reuse one compiled program.
 
     Raises ``ValueError`` when the runs differ in anything static (environment, policy,
     ``EMConfig``, iterations, seeds, evaluation sizes).
@@ -100,7 +106,9 @@ def train_batch(runs: list[Run], progress: bool = True) -> list[dict[str, Any]]:
         if diff:
             raise ValueError(f"runs '{runs[0].name}' and '{r.name}' differ in static settings "
                              f"{diff}: they cannot share one compiled program")
-    return _train(runs, progress, batched=True)
+    n = len(runs)
+    padded = runs + [runs[-1]] * max(0, (pad_to or 0) - n)
+    return _train(padded, progress, batched=True, devices=devices)[:n]
 
 
 def static_settings(run: Run) -> dict[str, Any]:
@@ -122,57 +130,82 @@ def group_runs(runs: list[Run]) -> list[list[int]]:
     return list(groups.values())
 
 
-def train_grouped(runs: list[Run], progress: bool = True) -> tuple[list[dict[str, Any]], int]:
+def train_grouped(runs: list[Run], progress: bool = True,
+                  devices=None) -> tuple[list[dict[str, Any]], int]:
     """Train ``runs`` as the fewest compiled programs: one :func:`train_batch` per group of
     :func:`group_runs`. Returns the results in ``runs``' order and the number of programs."""
     groups = group_runs(runs)
     results: list[Any] = [None] * len(runs)
     for idx in groups:
-        for i, res in zip(idx, train_batch([runs[i] for i in idx], progress)):
+        for i, res in zip(idx, train_batch([runs[i] for i in idx], progress, devices)):
             results[i] = res
     return results, len(groups)
 
 
-def _train(runs: list[Run], progress: bool, batched: bool):
+def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
+    """Every (run, seed) pair is one *member* of a flat batch axis, sharded over ``devices``.
+
+    Member ``p * S + s`` is run ``p``'s seed ``s``; each member carries its own key, hparams
+    and ``theta0``, so one ``vmap`` over members covers both the run and the seed axes. The
+    axis is padded (with copies of member 0, dropped afterwards) to a multiple of the device
+    count and laid out with a ``NamedSharding`` over a 1-D mesh: members are independent, so
+    the program has no communication until the host reads the metrics.
+    """
     run = runs[0]
     alg, step, final_eval = make_step(run)
-    keys = seed_keys(run)
-    over_seeds = lambda f: jax.vmap(f, in_axes=(0, 0, None, None))
-    init = lambda theta0: jax.vmap(lambda _: alg.init(theta0))(keys)
-    if batched:
-        hp = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]),
-                          *[r.hparams for r in runs])
-        state = jax.vmap(init)(jnp.stack([jnp.asarray(r.theta0) for r in runs]))
-        step_fn = jax.jit(jax.vmap(over_seeds(step), in_axes=(0, None, None, 0)))
-        eval_fn = jax.jit(jax.vmap(over_seeds(final_eval), in_axes=(0, None, None, 0)))
-    else:
-        hp = jax.tree.map(jnp.asarray, run.hparams)
-        state = init(run.theta0)
-        step_fn = jax.jit(over_seeds(step))
-        eval_fn = jax.jit(over_seeds(final_eval))
+    P, S = len(runs), run.seeds
+    devices = list(jax.devices() if devices is None else devices)
+    M = P * S
+    M_pad = -(-M // len(devices)) * len(devices)
+    take = np.concatenate([np.arange(M), np.zeros(M_pad - M, np.int64)])
+    key_data = np.asarray(jax.random.key_data(seed_keys(run)))          # (S, ...) uint32
+    per_run = lambda xs: np.stack([np.asarray(x) for x in xs])
+    host = dict(
+        key=np.tile(key_data, (P,) + (1,) * (key_data.ndim - 1))[take],
+        hp=jax.tree.map(lambda *x: np.repeat(per_run(x), S, axis=0)[take],
+                        *[r.hparams for r in runs]),
+        theta0=np.repeat(per_run([r.theta0 for r in runs]), S, axis=0)[take])
+    sharding = NamedSharding(Mesh(np.asarray(devices), ("members",)), PartitionSpec("members"))
+    placed = jax.tree.map(lambda x: jax.make_array_from_callback(x.shape, sharding,
+                                                                 lambda i, x=x: x[i]), host)
+    hp = placed["hp"]
+    keys = jax.jit(jax.vmap(jax.random.wrap_key_data))(placed["key"])
+    state = jax.jit(jax.vmap(alg.init))(placed["theta0"])
+    step_fn = jax.jit(jax.vmap(step, in_axes=(0, 0, None, 0)))
+    eval_fn = jax.jit(jax.vmap(final_eval, in_axes=(0, 0, None, 0)))
+    # (M_pad, ...) on the devices -> per run (S, ...) on the host
+    split = lambda tree: [jax.tree.map(lambda x: x[p * S:(p + 1) * S], tree)
+                          for p in range(P)]
 
-    rows: list[dict] = []
+    rows: list[list[dict]] = []
     t0 = time.perf_counter()
     compile_s = 0.0
-    label = run.label if not batched else f"{len(runs)} points"
+    label = run.label if not batched else f"{P} points"
     bar = tqdm(range(run.iterations), desc=label, disable=None if progress else True, leave=False)
     for it in bar:
         t_it = time.perf_counter()
         state, metrics = step_fn(state, keys, it, hp)
-        metrics = jax.device_get(metrics)
+        per = split(fetch(metrics))
         if it == 0:
             compile_s = time.perf_counter() - t_it
-        for p, r in enumerate(runs):
-            _check(r, it, jax.tree.map(lambda x: x[p], metrics) if batched else metrics)
-        rows.append(metrics)
-        bar.set_postfix(eval_return=f"{np.mean(metrics['eval_return']):.3g}")
-    last_return = np.asarray(eval_fn(state, keys, run.iterations, hp))
-    last_theta = np.asarray(state.theta)
+        for r, m in zip(runs, per):
+            _check(r, it, m)
+        rows.append(per)
+        bar.set_postfix(eval_return=f"{np.mean(per[0]['eval_return']):.3g}")
+    last_return = split(fetch(eval_fn(state, keys, run.iterations, hp)))
+    last_theta = split(fetch(state.theta))
     wall_s = time.perf_counter() - t0
-    if not batched:
-        return [_result(run, rows, last_return, last_theta, wall_s, compile_s)]
-    return [_result(r, [jax.tree.map(lambda x: x[p], row) for row in rows], last_return[p],
-                    last_theta[p], wall_s, compile_s) for p, r in enumerate(runs)]
+    return [_result(r, [row[p] for row in rows], last_return[p], last_theta[p], wall_s, compile_s)
+            for p, r in enumerate(runs)]
+
+
+def fetch(tree):
+    """Device arrays -> NumPy on this host; with several processes (``jax.distributed``) every
+    process gathers the whole batch."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
+    return jax.device_get(tree)
 
 
 def _result(run: Run, rows, last_return, last_theta, wall_s, compile_s):
