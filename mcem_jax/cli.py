@@ -93,7 +93,7 @@ def cmd_run(args) -> int:
     _write_config(out, runs)
     results = []
     for run in runs:
-        res = train(run, progress=not args.quiet)
+        res = train(run, progress=not args.quiet, devices=_devices(args))
         results.append((run, res))
         print(summary_line(run, res), flush=True)
     write_metrics(out / "metrics.csv", results)
@@ -123,7 +123,7 @@ def cmd_landscape(args) -> int:
         print(f"{run.label:<28s} J(theta) on {V.shape[0]}x{V.shape[1]} grid ({V.size * spec.rollouts} "
               f"rollouts): max {V.max():.3g} at theta[{spec.params[0]}]={xs[a]:.3g}, "
               f"theta[{spec.params[1]}]={ys[b]:.3g}; {time.perf_counter() - t0:.1f} s", flush=True)
-        trained = [] if args.no_paths else paths(run, spec, progress=not args.quiet)
+        trained = [] if args.no_paths else paths(run, spec, progress=not args.quiet, devices=_devices(args))
         for r, res in trained:
             print(summary_line(r, res), flush=True)
         results += trained
@@ -197,37 +197,56 @@ def cmd_flights(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    from tqdm.auto import tqdm
+
     from mcem_jax import __version__
+    from mcem_jax.config import load_sweep_grid
+    from mcem_jax.distributed import is_main
     from mcem_jax.store import Store, fingerprint
-    from mcem_jax.sweep import count_programs, expand, parse_grid
+    from mcem_jax.sweep import chunk_size, chunks, count_programs, expand, parse_grid
     from mcem_jax.train import group_runs, train_batch
 
-    grid = parse_grid(args.grid or [])
+    grid = {**load_sweep_grid(args.config), **parse_grid(args.grid or [])}
     pairs = expand(args.config, grid, _overrides(args))
+    chunk_size(args.chunk, pairs[0][1], 1)                    # a bad --chunk fails here
     stem = Path(args.config).stem
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{stem}"
+    main = is_main()
+    devices = _devices(args)
     keyed = [(fingerprint({"name": run.name, **_plain(run.resolved)}, __version__), point, run)
              for point, run in pairs]
-    with Store(out / "sweep.sqlite") as store:
-        todo = [k for k in keyed if not store.has(k[0])]
+    with Store(out / "sweep.sqlite") if main else _NoStore() as store:
+        todo = _agree([k for k in keyed if not store.has(k[0])], keyed)
         n_grid = max(1, len({json_key(p) for _, p, _ in keyed}))
-        print(f"sweep {stem}: {len(keyed)} points ({n_grid} grid point(s) x "
-              f"{len(keyed) // n_grid} variant(s)), {keyed[0][2].seeds} seeds each, in "
-              f"{count_programs([r for _, _, r in keyed])} compiled program(s); "
-              f"{len(keyed) - len(todo)} already in {out / 'sweep.sqlite'}, {len(todo)} to run",
-              flush=True)
         groups = [[todo[i] for i in idx] for idx in group_runs([run for _, _, run in todo])]
+        pieces = [(n, piece, size) for n, group in enumerate(groups, 1)
+                  for piece, size in chunks(group, args.chunk, lambda k: k[2])]
+        if main:
+            print(f"sweep {stem}: {len(keyed)} points ({n_grid} grid point(s) x "
+                  f"{len(keyed) // n_grid} variant(s)), {keyed[0][2].seeds} seeds each, in "
+                  f"{count_programs([r for _, _, r in keyed])} compiled program(s) on "
+                  f"{len(devices)} device(s); {len(keyed) - len(todo)} already in "
+                  f"{out / 'sweep.sqlite'}, {len(todo)} to run in {len(pieces)} piece(s)",
+                  flush=True)
         t0 = time.perf_counter()
-        for n, group in enumerate(groups, 1):
-            t_group = time.perf_counter()
-            results = train_batch([run for _, _, run in group], progress=not args.quiet)
+        bar = tqdm(total=len(todo), desc="points", unit="pt",
+                   disable=None if (main and not args.quiet) else True)
+        for n, piece, size in pieces:
+            t_piece = time.perf_counter()
+            results = train_batch([run for _, _, run in piece], progress=main and not args.quiet,
+                                  devices=devices, pad_to=size)
             store.put_many([(key, stem, run.name, point, _plain(run.resolved), res)
-                            for (key, point, run), res in zip(group, results)])
-            print(f"program {n}/{len(groups)}: {len(group)} point(s) in "
-                  f"{time.perf_counter() - t_group:.1f} s (first iteration, compile included: "
-                  f"{results[0]['first_iteration_s']:.1f} s); stored", flush=True)
-        if todo:
-            print(f"trained {len(todo)} point(s) in {time.perf_counter() - t0:.1f} s")
+                            for (key, point, run), res in zip(piece, results)])
+            bar.update(len(piece))
+            bar.write(f"program {n}/{len(groups)}: {len(piece)} point(s) in "
+                      f"{time.perf_counter() - t_piece:.1f} s (first iteration, compile "
+                      f"included: {results[0]['first_iteration_s']:.1f} s); stored")
+        bar.close()
+        if todo and main:
+            print(f"trained {len(todo)} point(s) in {time.perf_counter() - t0:.1f} s, "
+                  f"{len(groups)} program(s) compiled (or read from the compilation cache)")
+        if not main:
+            return 0
         rows = {r["key"]: r for r in store.rows(stem)}
     done = [(rows[k], p, run) for k, p, run in keyed if k in rows]
     axes = list(grid)
@@ -253,7 +272,7 @@ def cmd_sweep(args) -> int:
                                 f"{res['eval_return'][s, k]:.6g}"])
     written = ["sweep.sqlite", "points.csv", "metrics.csv"]
     if done:
-        from mcem_jax.plots import heatmap, learning_curves
+        from mcem_jax.plots import heatmap, sweep_curves
 
         # the two axes with the most values span the map; the other axes (and variants) panel it
         multi = sorted((a for a in axes if len(grid[a]) > 1), key=lambda a: -len(grid[a]))
@@ -267,11 +286,53 @@ def cmd_sweep(args) -> int:
             heatmap(cells, x_axis, y_axis, out / "heatmap.png", title=f"sweep {stem}",
                     panel_axes=panel_axes)
             written.append("heatmap.png")
-        learning_curves([(run.label, row["result"]) for row, _, run in done], out / "curves.png",
-                        title=f"sweep {stem}")
+        multi_variant = len({run.name for _, _, run in done}) > 1
+        sweep_curves([({**({"variant": run.name} if multi_variant else {}), **point},
+                       row["result"]) for row, point, run in done], x_axis, out / "curves.png",
+                     title=f"sweep {stem}: mean and sd over seeds")
         written.append("curves.png")
     print(f"wrote {out}/" + ", ".join(written))
     return 0
+
+
+class _NoStore:
+    """What a process other than 0 holds instead of the store: it writes nothing."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+    def has(self, key: str) -> bool:
+        return False
+
+    def put_many(self, rows) -> None:
+        return None
+
+
+def _agree(todo, keyed):
+    """With several processes, every process trains what process 0's store lacks."""
+    import jax
+
+    if jax.process_count() == 1:
+        return todo
+    from jax.experimental import multihost_utils
+
+    keys = {k[0] for k in todo}
+    mask = np.array([k[0] in keys for k in keyed], np.int32)
+    mask = np.asarray(multihost_utils.broadcast_one_to_all(mask))
+    return [k for k, m in zip(keyed, mask) if m]
+
+
+def _devices(args):
+    import jax
+
+    devices = jax.devices()
+    n = getattr(args, "devices", None)
+    if n is not None and not 1 <= n <= len(devices):
+        raise ConfigError(f"--devices {n}: this process sees {len(devices)} device(s)")
+    return devices[:n] if n else devices
 
 
 def json_key(point: dict) -> str:
@@ -295,6 +356,8 @@ def _common(p, set_example: str, seeds_help: str, out_default: str) -> None:
     p.add_argument("--seeds", type=int, help=f"{seeds_help} (overrides train.seeds)")
     p.add_argument("--out", help=f"output folder (default {out_default})")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--devices", type=int, help="shard seeds and points over the first N devices "
+                   "(default: all of jax.devices())")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -327,6 +390,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--grid", action="append", metavar="KEY=V1,V2",
                     help="an axis, e.g. --grid algo.gamma=0.85,0.95 (repeatable; lists in [..])")
     _common(sw, "algo.sigma=0.5", "seeds per point", "runs/sweep-<config>; reruns resume")
+    sw.add_argument("--coordinator", metavar="HOST:PORT", help="join a multi-process sweep "
+                    "(jax.distributed; 'auto' on SLURM/MPI/TPU); with --num-processes, --process-id")
+    sw.add_argument("--num-processes", type=int, help="processes in the multi-process sweep")
+    sw.add_argument("--process-id", type=int, help="this process's index; 0 writes the results")
+    sw.add_argument("--chunk", default="auto", help="points per compiled call: a program's "
+                    "points run in pieces of this many (default auto: at most 2^20 concurrent "
+                    "rollouts, i.e. points x seeds x rollouts); each piece is stored when done")
     sw.set_defaults(func=cmd_sweep)
     return p
 
@@ -334,6 +404,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        from mcem_jax.cache import enable_compilation_cache
+        from mcem_jax.distributed import initialize
+
+        if getattr(args, "coordinator", None) is not None:
+            initialize(args.coordinator, args.num_processes, args.process_id)
+        enable_compilation_cache()
         return args.func(args)
     except (ConfigError, TrainingError) as e:
         print(f"mcem-jax: error: {e}", file=sys.stderr)

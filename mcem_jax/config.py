@@ -83,7 +83,11 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "on_nonfinite": ("str", "error"),
     },
 }
-TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants", "landscape"}
+TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants", "landscape",
+             "sweep"}
+# [sweep] (read by `mcem-jax sweep`): grid = {"algo.gamma" = [0.85, 0.95], ...}, the axes
+# the command line's --grid adds to (a --grid axis replaces the config's axis of that name).
+SWEEP = {"grid"}
 # [landscape] (read by `mcem-jax landscape`): J(theta) on a grid over two parameters, and the
 # learning paths of runs from several starts. field -> (kind, default); None: must be given.
 LANDSCAPE = {
@@ -357,6 +361,34 @@ def load_landscape(source: str | Path | dict, overrides: list[str] = ()):
 def load_config(source: str | Path | dict, overrides: list[str] = ()):
     """``(runs, landscape)``: one :class:`Run` per variant, and the validated
     ``[landscape]`` table (``None`` without one; a typo there fails every command)."""
+    raw = _read(source)
+    variants = raw.pop("variants", None)
+    raw = apply_overrides(raw, list(overrides))
+    runs_raw = {k: v for k, v in raw.items() if k not in ("landscape", "sweep")}
+    if variants is not None and (not isinstance(variants, dict) or not variants):
+        raise ConfigError("[variants] must hold at least one [variants.NAME] table")
+    runs = [] if variants is not None else [resolve(runs_raw)]
+    for name, table in (variants or {}).items():
+        if not isinstance(table, dict):
+            raise ConfigError(f"variants.{name} must be a table")
+        table = dict(table)
+        label = table.pop("label", name)
+        if not isinstance(label, str):
+            raise ConfigError(f"variants.{name}.label must be a string")
+        for whole in ("landscape", "sweep"):
+            if whole in table:
+                raise ConfigError(f"variants.{name}: [{whole}] belongs to the whole config, "
+                                  "not to a variant")
+        try:
+            merged = apply_overrides(_deep_merge(runs_raw, table), list(overrides))
+            runs.append(resolve(merged, name=name, label=label))
+        except ConfigError as e:
+            raise ConfigError(f"variant '{name}': {e}") from None
+    return runs, resolve_landscape(raw, runs[0]) if "landscape" in raw else None
+
+
+def _read(source: str | Path | dict) -> dict:
+    """The raw config table of a path or dict, its top-level keys checked."""
     if isinstance(source, dict):
         raw = copy.deepcopy(source)
     else:
@@ -370,25 +402,24 @@ def load_config(source: str | Path | dict, overrides: list[str] = ()):
     for key in raw:
         if key not in TOP_LEVEL:
             raise _unknown(key, TOP_LEVEL, "")
-    variants = raw.pop("variants", None)
-    raw = apply_overrides(raw, list(overrides))
-    runs_raw = {k: v for k, v in raw.items() if k != "landscape"}
-    if variants is not None and (not isinstance(variants, dict) or not variants):
-        raise ConfigError("[variants] must hold at least one [variants.NAME] table")
-    runs = [] if variants is not None else [resolve(runs_raw)]
-    for name, table in (variants or {}).items():
-        if not isinstance(table, dict):
-            raise ConfigError(f"variants.{name} must be a table")
-        table = dict(table)
-        label = table.pop("label", name)
-        if not isinstance(label, str):
-            raise ConfigError(f"variants.{name}.label must be a string")
-        if "landscape" in table:
-            raise ConfigError(f"variants.{name}: [landscape] belongs to the whole config, "
-                              "not to a variant")
-        try:
-            merged = apply_overrides(_deep_merge(runs_raw, table), list(overrides))
-            runs.append(resolve(merged, name=name, label=label))
-        except ConfigError as e:
-            raise ConfigError(f"variant '{name}': {e}") from None
-    return runs, resolve_landscape(raw, runs[0]) if "landscape" in raw else None
+    return raw
+
+
+def load_sweep_grid(source: str | Path | dict) -> dict[str, list]:
+    """The config's ``[sweep] grid`` table, ``{"section.key": [values...]}`` (``{}`` without one).
+    The axes' values are validated with the points (:func:`mcem_jax.sweep.expand`)."""
+    table = _read(source).get("sweep", {})
+    if not isinstance(table, dict):
+        raise ConfigError("[sweep] must be a table with grid = {\"section.key\" = [values]}")
+    for key in table:
+        if key not in SWEEP:
+            raise _unknown(key, SWEEP, "sweep.")
+    grid = table.get("grid", {})
+    if not isinstance(grid, dict):
+        raise ConfigError("sweep.grid must be a table of \"section.key\" = [values]")
+    for path, values in grid.items():
+        if path.count(".") < 1 or not all(path.split(".")):
+            raise ConfigError(f"sweep.grid: axis {path!r} must be \"section.key\" (quoted)")
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"sweep.grid.\"{path}\" must be a non-empty list of values")
+    return {path: list(values) for path, values in grid.items()}

@@ -173,3 +173,30 @@ def heatmap(cells, x_axis: str, y_axis: str, path: str | Path, title: str = "",
         ax.set_title(", ".join(f"{a}={v}" for a, v in zip(panel_axes, panel)), fontsize=9)
     fig.colorbar(im, ax=axes[0].tolist(), label="final return (mean over seeds)")
     return _save(fig, path, title, tight=False)
+
+
+def sweep_curves(items, panel_axis: str | None, path: str | Path, title: str = "",
+                 ylabel: str = "return of the deterministic policy"):
+    """A sweep's learning curves against rollouts used: one panel per value of
+    ``panel_axis``, in each one line (mean, band of one sd over seeds) per combination of the
+    other axes. ``items``: ``[(point, result)]``, ``point`` a dict ``{axis: value}``."""
+    values = list(dict.fromkeys(p.get(panel_axis) for p, _ in items)) if panel_axis else [None]
+    fig, axes = plt.subplots(1, len(values), figsize=(4.6 * len(values), 3.8), sharey=True,
+                             squeeze=False)
+    colors = plt.get_cmap("tab10").colors
+    for ax, v in zip(axes[0], values):
+        mine = [(p, r) for p, r in items if panel_axis is None or p.get(panel_axis) == v]
+        for c, (p, res) in zip(colors * 10, mine):
+            y = np.asarray(res["eval_return"], float)
+            x = np.mean(res["rollouts"], 0)
+            mean, std = y.mean(0), y.std(0)
+            label = ", ".join(f"{k.split('.')[-1]}={w}" for k, w in p.items()
+                              if k != panel_axis) or "run"
+            ax.plot(x, mean, color=c, label=label, lw=1.2)
+            ax.fill_between(x, mean - std, mean + std, color=c, alpha=0.15, lw=0)
+        ax.set_title(f"{panel_axis} = {v}" if panel_axis else "", fontsize=10)
+        ax.set_xlabel("rollouts used")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel(ylabel)
+    return _save(fig, path, title)

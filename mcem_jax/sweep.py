@@ -91,3 +91,30 @@ def expand(config, grid: dict[str, list], overrides: list[str] = ()) -> list[tup
 
 def count_programs(runs: list[Run]) -> int:
     return len(group_runs(runs))
+
+
+MAX_CONCURRENT_ROLLOUTS = 2 ** 20
+
+
+def chunk_size(chunk, run: Run, n_points: int) -> int:
+    """Points per compiled call: ``chunk`` (a positive int), or for ``"auto"`` the most points
+    whose rollouts (points x seeds x rollouts) stay within :data:`MAX_CONCURRENT_ROLLOUTS`."""
+    if str(chunk) == "auto":
+        per_point = run.seeds * max(run.em.rollouts, run.eval_rollouts)
+        return max(1, min(n_points, MAX_CONCURRENT_ROLLOUTS // per_point))
+    try:
+        size = int(chunk)
+    except (TypeError, ValueError):
+        size = 0
+    if size < 1 or str(size) != str(chunk).strip():
+        raise ConfigError(f"--chunk must be 'auto' or a positive number of points, got {chunk!r}")
+    return min(size, n_points)
+
+
+def chunks(group: list, chunk, run_of=lambda x: x):
+    """Split one program's points into pieces: ``[(piece, size)]``, every piece trained
+    padded to ``size`` so all pieces share one compiled program."""
+    if not group:
+        return []
+    size = chunk_size(chunk, run_of(group[0]), len(group))
+    return [(group[i:i + size], size) for i in range(0, len(group), size)]

@@ -88,8 +88,9 @@ def test_sweep_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path)
     grid = ["--grid", "algo.gamma=0.85,0.95", "--grid", "algo.name=mcem,power"]
     cmd = [sys.executable, "-m", "mcem_jax.cli", "sweep", str(cfg), *grid, "--quiet"]
     killed, clean = tmp_path / "killed", tmp_path / "clean"
+    # no compilation cache: the first program must still be compiling the second when it is killed
     proc = subprocess.Popen(cmd + ["--out", str(killed)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.DEVNULL, env={**os.environ, "MCEM_JAX_CACHE_DIR": "off"})
     db = killed / "sweep.sqlite"
     deadline = time.time() + 240
     stored = 0
@@ -139,3 +140,29 @@ def test_one_trace_per_compiled_program_however_many_points(monkeypatch):
     _, programs = train_grouped(runs, progress=False)
     assert programs == 2 and len(runs) == 12
     assert sorted(traces) == ["mcem", "power"]
+
+
+def test_a_config_sweep_table_gives_the_axes_and_the_command_line_adds_to_them(tmp_path, capsys):
+    from mcem_jax.config import load_sweep_grid
+
+    cfg = tmp_path / "grid.toml"
+    cfg.write_text(TINY + '[sweep.grid]\n"algo.gamma" = [0.85, 0.95]\n"env.noise" = [0.003, 0.03]\n')
+    assert load_sweep_grid(cfg) == {"algo.gamma": [0.85, 0.95], "env.noise": [0.003, 0.03]}
+    argv = ["sweep", str(cfg), "--grid", "env.noise=0.01", "--grid", "algo.name=mcem,power",
+            "--out", str(tmp_path / "sw"), "--quiet", "--set", "train.iterations=1"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "4 points (4 grid point(s) x 1 variant(s))" in out and "2 compiled program(s)" in out
+    with Store(tmp_path / "sw" / "sweep.sqlite") as s:
+        got = sorted((r["point"]["algo.gamma"], r["point"]["env.noise"], r["point"]["algo.name"])
+                     for r in s.rows())
+    assert got == sorted((g, 0.01, a) for g in (0.85, 0.95) for a in ("mcem", "power"))
+    for text, msg in [('[sweep]\ngrid = 3\n', "sweep.grid must be a table"),
+                      ('[sweep]\ngird = {}\n', "sweep.gird.*did you mean 'grid'"),
+                      ('[sweep.grid]\n"algo.gamma" = []\n', "non-empty list"),
+                      ('[sweep.grid]\ngamma = [0.9]\n', "section.key"),
+                      ('[variants.a.sweep.grid]\n"algo.gamma" = [0.9]\n', "whole config")]:
+        cfg.write_text(TINY + text)
+        with pytest.raises(ConfigError, match=msg):
+            load_sweep_grid(cfg)
+            load_runs(cfg)
