@@ -71,6 +71,7 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "ls_steps": ("int", 0),
         "reuse": ("int", 0),
         "variance": ("str", "constant"),
+        "rng_block": ("int", 0),
         "sigma_decay": ("float", 1.0),
         "sigma_band": ("floats", [0.1, 10.0]),
     },
@@ -331,7 +332,8 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
                   horizon=None if a["horizon"] == "auto" else a["horizon"],
                   weights=None if a["weights"] == "auto" else a["weights"],
                   line_search=a["line_search"], ls_rollouts=a["ls_rollouts"], ls_max=a["ls_max"],
-                  ls_steps=a["ls_steps"], reuse=a["reuse"], variance=a["variance"])
+                  ls_steps=a["ls_steps"], reuse=a["reuse"], variance=a["variance"],
+                  rng_block=a["rng_block"])
     try:
         check_config(em)      # the engine's own checks (elite range, ...), named by field
     except ValueError as e:

@@ -31,11 +31,18 @@ class Trajectory(NamedTuple):
 
 def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, *,
             T_max: int, per_episode: bool = False, explore: bool = True,
-            trajectory: bool = False, second_moment: bool = False):
+            trajectory: bool = False, second_moment: bool = False, rng_block: int = 0):
     """One rollout of horizon ``horizon`` (``horizon + 1`` steps) under ``theta + eps_t``.
 
     Returns ``(RolloutStats, Trajectory | None)``. ``b(t) = b0 * rho^t``.
     ``second_moment`` also accumulates ``num2 = sum_t Q_t eps_t^2``.
+
+    Random numbers: with ``rng_block = 0`` step ``t`` derives its keys as
+    ``split(fold_in(k, t))`` (five threefry hashes a step with ``d = 2``). With
+    ``rng_block = B`` the steps run in blocks of ``B``: block ``j`` draws the exploration of
+    its ``B`` steps and their ``B`` environment keys at once from ``fold_in(k, j)`` (three
+    hashes a step), memory ``O(B)``, still flat in ``T_max``. Same distribution, another
+    stream, so other numbers than ``rng_block = 0``.
     """
     d, K = policy.n_params, env.num_rewards
     k_reset, k_eps, k_steps = jax.random.split(key, 3)
@@ -43,20 +50,24 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
     dtype = jnp.result_type(theta)
     eps_episode = sigma * jax.random.normal(k_eps, (d,), dtype)
 
-    def body(carry, t):
-        state, obs, alive, cum_eps, cum_eps2, stats = carry
-        k_t = jax.random.fold_in(k_steps, t)
-        k_explore, k_env = jax.random.split(k_t)
+    def exploration(k_explore, shape=()):
         if not explore:
-            eps = jnp.zeros((d,), dtype)
-        elif per_episode:
-            eps = eps_episode
+            return jnp.zeros(shape + (d,), dtype)
+        if per_episode:
+            return jnp.broadcast_to(eps_episode, shape + (d,))
+        return sigma * jax.random.normal(k_explore, shape + (d,), dtype)
+
+    def body(carry, t, drawn=None):
+        state, obs, alive, cum_eps, cum_eps2, stats = carry
+        if drawn is None:
+            k_explore, k_env = jax.random.split(jax.random.fold_in(k_steps, t))
+            eps = exploration(k_explore)
         else:
-            eps = sigma * jax.random.normal(k_explore, (d,), dtype)
+            eps, k_env = drawn
         action = policy.apply(theta + eps, obs)
         state, next_obs, reward, done = env.step(state, action, k_env, env_params)
         reward = as_reward_vector(reward, K)
-        mask = alive & (t <= horizon)
+        mask = alive & (t <= horizon) & (t < T_max)      # blocks may pad past T_max
         cum_eps = cum_eps + eps
         cum_eps2 = cum_eps2 + eps * eps if second_moment else None
         b_t = b0 * rho ** t.astype(dtype)
@@ -70,7 +81,21 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
     zeros = jnp.zeros((d,), dtype)
     carry = (state, obs, jnp.ones((), bool), zeros, zeros if second_moment else None,
              init_stats(d, K, dtype))
-    (*_, stats), traj = jax.lax.scan(body, carry, jnp.arange(T_max))
+    if not rng_block:
+        (*_, stats), traj = jax.lax.scan(body, carry, jnp.arange(T_max))
+        return stats, traj
+    B = min(rng_block, T_max)
+    n_blocks = -(-T_max // B)
+
+    def block(carry, j):
+        k_e, k_s = jax.random.split(jax.random.fold_in(k_steps, j))
+        eps, env_keys = exploration(k_e, (B,)), jax.random.split(k_s, B)
+        return jax.lax.scan(lambda c, x: body(c, x[0], x[1:]), carry,
+                            (j * B + jnp.arange(B), eps, env_keys))
+
+    (*_, stats), traj = jax.lax.scan(block, carry, jnp.arange(n_blocks))
+    if traj is not None:
+        traj = jax.tree.map(lambda x: x.reshape((n_blocks * B,) + x.shape[2:])[:T_max], traj)
     return stats, traj
 
 

@@ -118,3 +118,30 @@ def test_the_compilation_cache_is_filled_once_and_then_read(tmp_path):
         assert cache_dir() is None
     finally:
         os.environ["MCEM_JAX_CACHE_DIR"] = old
+
+
+SHARDED_UPDATE = """
+import jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from mcem_jax import EMConfig, EMHParams, get_env, get_policy, make_em
+env = get_env("synthetic"); policy = get_policy(env)
+sh = NamedSharding(Mesh(np.array(jax.devices()), ("rollouts",)), PartitionSpec("rollouts"))
+cfg = EMConfig(rollouts=16, T_max=30, elite=3, reuse=4, rng_block=10)
+hp = EMHParams(0.95, 0.99, jnp.ones(2), env.make_params(noise=0.01))
+out = []
+for sharding in (None, sh):
+    alg = make_em(env, policy, cfg, rollout_sharding=sharding)
+    state = alg.init(jnp.array([-10.0, 3.0]))
+    for i in range(3):
+        state, metrics = jax.jit(alg.update)(state, jax.random.key(i), hp)
+    out.append(np.asarray(state.theta))
+assert jax.device_count() == 4
+np.testing.assert_allclose(out[0], out[1], rtol=1e-5)
+print("OK", out[1])
+"""
+
+
+def test_one_update_sharded_over_four_devices_equals_it_unsharded():
+    p = subprocess.run([sys.executable, "-c", SHARDED_UPDATE], capture_output=True, text=True,
+                       env={**os.environ, "JAX_NUM_CPU_DEVICES": "4"}, timeout=300)
+    assert p.returncode == 0 and "OK" in p.stdout, p.stdout + p.stderr

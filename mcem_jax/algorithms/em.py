@@ -69,6 +69,8 @@ class EMConfig(NamedTuple):
     ls_steps: int = 0               # H: steps per evaluation rollout (0: T_max)
     reuse: int = 0                  # N: best past rollouts kept and reused (0: none)
     variance: str = "constant"      # "constant" | "schedule" | "adapt" (see accel/variance.py)
+    rng_block: int = 0              # exploring rollouts draw random numbers B steps at a time
+                                    # (0: per step, the default stream; see rollout.rollout)
 
     def resolved(self) -> "EMConfig":
         mcem = self.algo == "mcem"
@@ -124,6 +126,8 @@ def check_config(cfg: EMConfig) -> None:
         bad(f"algo.ls_steps must be >= 0 (0: T_max), got {cfg.ls_steps}")
     if cfg.reuse < 0:
         bad(f"algo.reuse must be >= 0, got {cfg.reuse}")
+    if cfg.rng_block < 0:
+        bad(f"algo.rng_block must be >= 0 (0: random numbers per step), got {cfg.rng_block}")
     if cfg.variance not in variance.MODES:
         bad(f"algo.variance must be one of {variance.MODES}, got {cfg.variance!r}")
     if cfg.exploration not in EXPLORATIONS:
@@ -182,11 +186,15 @@ def m_step(theta, stats: RolloutStats, horizons, *, elite: int, elite_rule: str,
     return theta + step, info
 
 
-def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig()) -> Algorithm:
+def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig(),
+            rollout_sharding=None) -> Algorithm:
     """``init(theta0) -> state`` and ``update(state, key, hparams) -> (state, metrics)``.
 
     ``update`` is a pure function (jit, vmap or shard it as you like); the
-    rollouts, E-step, selection and M-step all happen inside it.
+    rollouts, E-step, selection and M-step all happen inside it. ``rollout_sharding`` (a
+    1-D ``NamedSharding``) lays the ``m`` rollouts of one update over its devices; the
+    M-step's sums become all-reduces. Leave it ``None`` under a ``vmap`` (the training loop
+    shards its (run, seed) axis instead).
     """
     check_config(config)
     if policy.num_channels != env.num_rewards:
@@ -217,10 +225,14 @@ def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig()) -> Algorith
         dtype = theta.dtype
         sigma0 = jnp.broadcast_to(jnp.asarray(hp.sigma, dtype), theta.shape)
         sigma = sigma0 * state.sigma_scale
-        stats, _ = rollouts(env, policy, theta, sigma, horizons, jax.random.split(k_r, m),
+        keys = jax.random.split(k_r, m)
+        if rollout_sharding is not None:
+            keys = jax.lax.with_sharding_constraint(keys, rollout_sharding)
+            horizons = jax.lax.with_sharding_constraint(horizons, rollout_sharding)
+        stats, _ = rollouts(env, policy, theta, sigma, horizons, keys,
                             hp.env, jnp.asarray(b0, dtype), jnp.asarray(rho, dtype),
                             T_max=T_max, per_episode=cfg.exploration == "episode",
-                            second_moment=cfg.variance == "adapt")
+                            second_moment=cfg.variance == "adapt", rng_block=cfg.rng_block)
 
         # The M-step's pool: this iteration's rollouts, plus the re-centred buffer.
         if N:

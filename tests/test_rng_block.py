@@ -1,0 +1,67 @@
+"""Blocked random numbers (``algo.rng_block``): the same rollouts where no randomness is drawn
+per step, the same distribution where it is, padding past ``T_max`` masked."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
+from mcem_jax.config import ConfigError, load_runs
+from mcem_jax.registry import get_env, get_policy
+from mcem_jax.rollout import rollout
+
+ENV = get_env("synthetic")
+POLICY = get_policy(ENV)
+
+
+def update(block, params, exploration="episode", m=16, key=0):
+    alg = make_em(ENV, POLICY, EMConfig(rollouts=m, T_max=30, exploration=exploration,
+                                        rng_block=block))
+    hp = EMHParams(0.95, 0.99, jnp.ones(2), params)
+    return jax.jit(alg.update)(alg.init(jnp.array([-10.0, 3.0])), jax.random.key(key), hp)
+
+
+def test_without_per_step_randomness_blocks_change_nothing():
+    # no dynamics noise and exploration once per rollout: no random number is drawn per step,
+    # so blocks of 8 (padded from 30 to 32 steps) must give the per-step rollouts exactly
+    quiet = ENV.make_params(noise=0.0, start_noise=0.0)
+    a, ma = update(0, quiet)
+    b, mb = update(8, quiet)
+    np.testing.assert_allclose(np.asarray(a.theta), np.asarray(b.theta), rtol=1e-6)
+    assert int(ma["env_steps"]) == int(mb["env_steps"])
+    noisy = ENV.make_params(noise=0.01)
+    c, _ = update(8, noisy, exploration="step")
+    d, _ = update(0, noisy, exploration="step")
+    assert not np.allclose(np.asarray(c.theta), np.asarray(d.theta))     # another stream
+
+
+def test_blocked_trajectory_is_cut_to_t_max_and_masked():
+    one = jnp.ones((), jnp.float32)
+    stats, traj = rollout(ENV, POLICY, jnp.array([-10.0, 3.0]), jnp.ones(2), jnp.int32(29),
+                          jax.random.key(1), ENV.make_params(), one, one, T_max=30,
+                          trajectory=True, rng_block=8)
+    assert traj.obs.shape == (30, 2) and traj.eps.shape == (30, 2)
+    assert int(stats.steps) == 30 and int(traj.mask.sum()) == 30
+    assert np.all(np.asarray(traj.eps).std(0) > 0.5)                   # eps drawn, sigma = 1
+
+
+def test_blocked_random_numbers_have_the_per_step_distribution():
+    params = ENV.make_params(noise=0.01)
+    keys = jax.random.split(jax.random.key(3), 4000)
+    one = jnp.ones((), jnp.float32)
+
+    def returns(block):
+        fn = lambda k: rollout(ENV, POLICY, jnp.array([-10.0, 3.0]), jnp.ones(2), jnp.int32(59), k,
+                               params, one, one, T_max=60, rng_block=block)[0].ret[0]
+        return np.asarray(jax.jit(jax.vmap(fn))(keys))
+
+    a, b = returns(0), returns(20)
+    se = np.sqrt(a.var() / len(a) + b.var() / len(b))
+    assert abs(a.mean() - b.mean()) < 4 * se, (a.mean(), b.mean(), se)
+    assert 0.8 < b.std() / a.std() < 1.25
+
+
+def test_rng_block_is_validated():
+    with pytest.raises(ConfigError, match="rng_block must be >= 0"):
+        load_runs({"env": {"name": "synthetic"}, "algo": {"rng_block": -1}})
