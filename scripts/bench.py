@@ -1,0 +1,473 @@
+"""Throughput, memory and latency of the engine, against NumPy, plain Python and the C reference.
+
+    python scripts/bench.py [--repeats 7] [--quick] [--only NAME ...] [--out docs/bench_results]
+
+Every figure is the median of ``--repeats`` timed calls after a warm-up call, each call ended by
+``block_until_ready``; compilation (``jit(...).lower(...).compile()``) is timed separately. All
+implementations run side by side in this one process (the C program as a subprocess between
+them), so their ratios are measured under the same load. Sections (``--only``):
+
+``synthetic``  one MCEM update on the synthetic problem at m in {64, ..., 16384}, T_max = 100,
+               against (a) NumPy vectorised over rollouts, (b) a plain Python loop over rollouts
+               and steps (small m only) and (c) ``../shared/bench/synthetic_limit.c`` compiled
+               with ``-O3 -march=native -fopenmp`` on all cores. All do m x 100 steps of per-step
+               exploration with a streaming E-step (the C program's work; MCEM also samples
+               horizons and discounts, a few more flops per step).
+``sharded``    one update's rollouts sharded over one CPU device per core
+               (``make_em(..., rollout_sharding=...)`` in a subprocess with
+               ``JAX_NUM_CPU_DEVICES`` = cores), per-step and blocked random numbers, beside C.
+``profile``    where the synthetic update's time goes: the random numbers it draws, alone; the
+               rollouts without the M-step; the whole update.
+``helicopter`` one MCEM update of the helicopter (T_max = 600, per-step exploration).
+``memory``     XLA's peak memory (arguments + outputs + temporaries, ``memory_analysis()``) of
+               one update as T_max grows from 100 to 10,000 at m = 1024.
+``latency``    ``mcem-jax run configs/synthetic.toml`` in a fresh process with a cold and with a
+               warm compilation cache: wall time and the first iteration (compile) it reports.
+``devices``    the same iteration with its seeds sharded over 1 and over 2 CPU devices (a
+               subprocess per count): whether both cores help.
+
+Writes ``OUT.json`` (every measurement) and ``OUT.md`` (the tables, with machine, versions, date
+and command); BENCHMARKS.md quotes them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import random
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcem_jax.algorithms.em import make_em
+from mcem_jax.config import load_runs
+from provenance import git_commit, machine
+
+ROOT = Path(__file__).resolve().parents[1]
+C_SOURCE = ROOT.parent / "shared" / "bench" / "synthetic_limit.c"
+SIZES = [64, 256, 1024, 4096, 16384]
+PY_SIZES = [64, 256]
+T = 100
+# the C reference's constants: theta, per-step exploration std, dynamics noise
+THETA0, SIG, NOISE = (-1.0, -1.0), 0.1, 0.003
+BLOCK = 50          # algo.rng_block of the optimised rows
+
+
+def median_time(fn, repeats: int) -> tuple[float, list[float]]:
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), times
+
+
+def jax_timing(fn, args, repeats: int):
+    """``(compile_s, median_s, times)`` of ``jit(fn)(*args)``, compile excluded from the calls."""
+    t = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t
+    run = lambda: jax.block_until_ready(compiled(*args))
+    run()                                                   # warm-up
+    med, times = median_time(run, repeats)
+    return compile_s, med, times, compiled
+
+
+def synthetic_update(m: int, T_max: int = T, algo: str = "mcem", rng_block: int = 0,
+                     rollout_sharding=None):
+    """The engine's compiled update and its arguments, at the C reference's settings."""
+    run = load_runs(ROOT / "configs" / "synthetic.toml",
+                    [f"algo.name=\"{algo}\"", f"algo.rollouts={m}", f"algo.T_max={T_max}",
+                     f"algo.H={T_max}", f"algo.sigma={SIG}", f"env.noise={NOISE}",
+                     f"policy.theta0={list(THETA0)}", f"algo.rng_block={rng_block}"])[0]
+    alg = make_em(run.env, run.policy, run.em, rollout_sharding=rollout_sharding)
+    state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+    hp = jax.tree.map(jnp.asarray, run.hparams)
+    return (lambda s, k, h: alg.update(s, k, h)), (state, jax.random.key(0), hp), run
+
+
+# --- what a user writes without JAX ------------------------------------------------------------
+
+def numpy_iteration(theta, M, T, rng):
+    """One iteration vectorised over rollouts (float64, NumPy's default): the C program's work."""
+    x0 = 1.0 + 0.01 * rng.standard_normal(M)
+    x1 = np.zeros(M)
+    E = np.zeros((M, 2))
+    num, den = np.zeros(2), 0.0
+    for t in range(T):
+        e = SIG * rng.standard_normal((M, 2))
+        k = NOISE * rng.standard_normal((M, 2))
+        E += e
+        u = 1.0 / (1.0 + np.exp(-((theta[0] + e[:, 0]) * x0 + (theta[1] + e[:, 1]) * x1))) - 0.5
+        x1 = x1 - u + k[:, 0]
+        x0 = x0 - 0.1 * x1 + k[:, 1]
+        rew = np.exp(-0.5 * (x0 * x0 + x1 * x1) / 0.03 ** 2)
+        num += rew @ E
+        den += rew.sum() * (t + 1)
+    return theta + num / (den + 1e-12)
+
+
+def python_iteration(theta, M, T, rng: random.Random):
+    """The same with a Python loop over rollouts and steps (the thesis's code's shape)."""
+    num0 = num1 = den = 0.0
+    for _ in range(M):
+        x0, x1, E0, E1 = 1.0 + 0.01 * rng.gauss(0, 1), 0.0, 0.0, 0.0
+        for t in range(T):
+            e0, e1 = SIG * rng.gauss(0, 1), SIG * rng.gauss(0, 1)
+            E0 += e0
+            E1 += e1
+            u = 1.0 / (1.0 + math.exp(-((theta[0] + e0) * x0 + (theta[1] + e1) * x1))) - 0.5
+            x1 = x1 - u + NOISE * rng.gauss(0, 1)
+            x0 = x0 - 0.1 * x1 + NOISE * rng.gauss(0, 1)
+            rew = math.exp(-0.5 * (x0 * x0 + x1 * x1) / 0.03 ** 2)
+            num0 += rew * E0
+            num1 += rew * E1
+            den += rew * (t + 1)
+    return (theta[0] + num0 / (den + 1e-12), theta[1] + num1 / (den + 1e-12))
+
+
+def build_c() -> Path | None:
+    if not C_SOURCE.is_file() or shutil.which("gcc") is None:
+        return None
+    exe = Path(tempfile.gettempdir()) / "mcem_jax_synthetic_limit"
+    subprocess.run(["gcc", "-O3", "-march=native", "-fopenmp", "-o", str(exe), str(C_SOURCE),
+                    "-lm"], check=True)
+    return exe
+
+
+def c_iteration_s(exe: Path, M: int, iters: int, threads: int) -> float:
+    out = subprocess.run([str(exe), str(M), str(T), str(iters)], capture_output=True, text=True,
+                         env={**os.environ, "OMP_NUM_THREADS": str(threads)}, check=True).stdout
+    return float(re.search(r"([\d.]+) ms/iter", out).group(1)) / 1e3
+
+
+# --- sections ----------------------------------------------------------------------------------
+
+def bench_synthetic(args, rec):
+    exe = build_c()
+    threads = os.cpu_count() or 1
+    rows = []
+    for m in SIZES if not args.quick else SIZES[:4]:
+        fn, fargs, _ = synthetic_update(m)
+        compile_s, jax_s, jax_times, _ = jax_timing(fn, fargs, args.repeats)
+        fn, fargs, _ = synthetic_update(m, rng_block=BLOCK)
+        _, block_s, _, _ = jax_timing(fn, fargs, args.repeats)
+        rng = np.random.default_rng(0)
+        reps = args.repeats if m <= 4096 else max(3, args.repeats // 2)
+        np_s, np_times = median_time(lambda: numpy_iteration(THETA0, m, T, rng), reps)
+        py_s = None
+        if m in PY_SIZES:
+            prng = random.Random(0)
+            py_s, _ = median_time(lambda: python_iteration(THETA0, m, T, prng), 3)
+        c_s = c1_s = None
+        if exe is not None:
+            iters = max(5, int(2000 / m) + 5)
+            c_s = float(np.median([c_iteration_s(exe, m, iters, threads) for _ in range(5)]))
+            c1_s = float(np.median([c_iteration_s(exe, m, iters, 1) for _ in range(3)]))
+        row = dict(m=m, T=T, compile_s=compile_s, jax_s=jax_s, jax_times=jax_times,
+                   jax_block_s=block_s, numpy_s=np_s,
+                   python_s=py_s, c_s=c_s, c_threads=threads, c1_s=c1_s,
+                   jax_steps_per_s=m * T / jax_s)
+        rows.append(row)
+        print(f"synthetic m={m}: jax {jax_s * 1e3:.2f} ms (compile {compile_s:.2f} s), "
+              f"rng_block={BLOCK} {block_s * 1e3:.2f} ms, numpy "
+              f"{np_s * 1e3:.2f} ms, python {py_s and py_s * 1e3}, C {c_s and c_s * 1e3} ms "
+              f"({threads} threads), C 1 thread {c1_s and c1_s * 1e3}", flush=True)
+    rec["synthetic"] = rows
+
+
+def bench_profile(args, rec):
+    """The update's parts at m = 4096: its random numbers alone, its rollouts alone, all of it."""
+    m = 4096
+    fn, fargs, run = synthetic_update(m)
+    _, full_s, _, _ = jax_timing(fn, fargs, args.repeats)
+    from mcem_jax.rollout import rollouts
+
+    state, key, hp = fargs
+    horizons = jnp.full((m,), T - 1, jnp.int32)
+
+    def only_rollouts(theta, key, hp):
+        keys = jax.random.split(key, m)
+        stats, _ = rollouts(run.env, run.policy, theta, hp.sigma, horizons, keys, hp.env,
+                            jnp.float32(1), jnp.float32(0.99), T_max=T)
+        return stats
+
+    _, roll_s, _, _ = jax_timing(only_rollouts, (state.theta, key, hp), args.repeats)
+
+    def only_random(key):
+        # the draws a rollout makes: per step one fold_in, one split and two normal draws
+        def one(k):
+            def body(c, t):
+                kt = jax.random.fold_in(k, t)
+                a, b = jax.random.split(kt)
+                return c + jnp.sum(jax.random.normal(a, (2,))) + jnp.sum(
+                    jax.random.normal(b, (2,))), None
+            return jax.lax.scan(body, jnp.float32(0), jnp.arange(T))[0]
+        return jax.vmap(one)(jax.random.split(key, m))
+
+    _, rng_s, _, _ = jax_timing(only_random, (key,), args.repeats)
+
+    def dynamics_only(theta, noise):
+        # the same dynamics, policy and E-step with the random numbers given, not drawn
+        def one(z):
+            def body(c, zt):
+                x0, x1, E, num, den, t = c
+                e, k = SIG * zt[:2], NOISE * zt[2:]
+                E = E + e
+                u = jax.nn.sigmoid((theta[0] + e[0]) * x0 + (theta[1] + e[1]) * x1) - 0.5
+                x1 = x1 - u + k[0]
+                x0 = x0 - 0.1 * x1 + k[1]
+                r = jnp.exp(-0.5 * (x0 * x0 + x1 * x1) / 0.03 ** 2)
+                return (x0, x1, E, num + r * E, den + r * (t + 1), t + 1), None
+            c0 = (jnp.float32(1), jnp.float32(0), jnp.zeros(2), jnp.zeros(2), jnp.float32(0),
+                  jnp.float32(0))
+            return jax.lax.scan(body, c0, z)[0][3]
+        return jnp.sum(jax.vmap(one)(noise), 0)
+
+    noise = jax.random.normal(key, (m, T, 4))
+    _, dyn_s, _, _ = jax_timing(dynamics_only, (state.theta, noise), args.repeats)
+    rec["profile"] = dict(m=m, T=T, update_s=full_s, rollouts_s=roll_s, random_s=rng_s,
+                          dynamics_given_noise_s=dyn_s)
+    print(f"profile m={m}: update {full_s * 1e3:.2f} ms, rollouts {roll_s * 1e3:.2f} ms, random "
+          f"numbers alone {rng_s * 1e3:.2f} ms, dynamics with the noise given "
+          f"{dyn_s * 1e3:.2f} ms", flush=True)
+
+
+def bench_helicopter(args, rec):
+    rows = []
+    for m in ([64, 256, 1024, 4096] if not args.quick else [64, 256]):
+        run = load_runs(ROOT / "configs" / "fig3_11.toml",
+                        [f"algo.rollouts={m}", "algo.T_max=600", "algo.elite=0",
+                         "algo.line_search=\"off\""])[0]
+        alg = make_em(run.env, run.policy, run.em)
+        state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+        hp = jax.tree.map(jnp.asarray, run.hparams)
+        compile_s, s, times, _ = jax_timing(lambda st, k, h: alg.update(st, k, h),
+                                            (state, jax.random.key(0), hp),
+                                            max(3, args.repeats // 2) if m >= 1024 else args.repeats)
+        rows.append(dict(m=m, T=600, compile_s=compile_s, jax_s=s, jax_times=times,
+                         jax_steps_per_s=m * 600 / s))
+        print(f"helicopter m={m}: {s * 1e3:.1f} ms per update, {m * 600 / s:.3g} steps/s "
+              f"(compile {compile_s:.2f} s)", flush=True)
+    rec["helicopter"] = rows
+
+
+def bench_memory(args, rec):
+    rows = []
+    for T_max in [100, 1000, 10000]:
+        fn, fargs, _ = synthetic_update(1024, T_max)
+        mem = jax.jit(fn).lower(*fargs).compile().memory_analysis()
+        total = (mem.argument_size_in_bytes + mem.output_size_in_bytes
+                 + mem.temp_size_in_bytes - mem.alias_size_in_bytes)
+        rows.append(dict(m=1024, T_max=T_max, temp_bytes=mem.temp_size_in_bytes,
+                         argument_bytes=mem.argument_size_in_bytes,
+                         output_bytes=mem.output_size_in_bytes, peak_bytes=total))
+        print(f"memory m=1024 T_max={T_max}: peak {total / 2 ** 20:.3f} MiB "
+              f"(temporaries {mem.temp_size_in_bytes / 2 ** 20:.3f} MiB)", flush=True)
+    rec["memory"] = rows
+
+
+def bench_latency(args, rec):
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "MCEM_JAX_CACHE_DIR": str(Path(tmp) / "cache")}
+        for label in ("cold", "warm"):
+            t = time.perf_counter()
+            out = subprocess.run([sys.executable, "-m", "mcem_jax.cli", "run",
+                                  str(ROOT / "configs" / "synthetic.toml"), "--quiet", "--out",
+                                  str(Path(tmp) / label)], capture_output=True, text=True,
+                                 env=env, cwd=ROOT, check=True).stdout
+            wall = time.perf_counter() - t
+            first = float(re.search(r"first iteration \(compile\) ([\d.]+) s", out).group(1))
+            rows[label] = dict(wall_s=wall, first_iteration_s=first)
+            print(f"latency {label} cache: mcem-jax run {wall:.2f} s, first iteration "
+                  f"{first:.2f} s", flush=True)
+    rec["latency"] = rows
+
+
+DEVICE_PROBE = """
+import sys, time, jax, numpy as np
+from mcem_jax.config import load_runs
+from mcem_jax.train import train
+run = load_runs(sys.argv[1], ["algo.rollouts=2048", "train.seeds=2", "train.iterations=12",
+                              "train.eval_rollouts=2"])[0]
+res = train(run, progress=False)
+per_it = (res["wall_s"] - res["first_iteration_s"]) / (run.iterations - 1)
+print("PER_ITERATION", per_it, jax.device_count())
+"""
+
+
+def bench_devices(args, rec):
+    rows = []
+    for n in (1, 2):
+        times = []
+        for _ in range(3):
+            out = subprocess.run([sys.executable, "-c", DEVICE_PROBE,
+                                  str(ROOT / "configs" / "synthetic.toml")], capture_output=True,
+                                 text=True, env={**os.environ, "JAX_NUM_CPU_DEVICES": str(n)},
+                                 cwd=ROOT, check=True).stdout
+            times.append(float(re.search(r"PER_ITERATION ([\d.e-]+)", out).group(1)))
+        rows.append(dict(devices=n, iteration_s=float(np.median(times)), times=times))
+        print(f"devices {n}: {np.median(times) * 1e3:.1f} ms per iteration (2 seeds x 2048 "
+              f"rollouts, evaluation included)", flush=True)
+    rec["devices"] = rows
+
+
+CORES_PROBE = """
+import sys, json, numpy as np, jax
+sys.path.insert(0, sys.argv[1])
+from bench import synthetic_update, jax_timing, BLOCK
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+sh = NamedSharding(Mesh(np.array(jax.devices()), ("rollouts",)), PartitionSpec("rollouts"))
+out = {}
+for m in json.loads(sys.argv[2]):
+    for blk in (0, BLOCK):
+        fn, fargs, _ = synthetic_update(m, rng_block=blk, rollout_sharding=sh)
+        out[f"{m}/{blk}"] = jax_timing(fn, fargs, int(sys.argv[3]))[1]
+print("RESULT", json.dumps(out), jax.device_count())
+"""
+
+
+def bench_cores(args, rec):
+    """One update's rollouts sharded over one CPU device per core (``JAX_NUM_CPU_DEVICES``),
+    per-step and blocked random numbers, beside the C reference on all cores."""
+    exe = build_c()
+    cores = os.cpu_count() or 1
+    sizes = [1024, 4096, 16384] if not args.quick else [1024, 4096]
+    out = subprocess.run([sys.executable, "-c", CORES_PROBE, str(ROOT / "scripts"),
+                          json.dumps(sizes), str(args.repeats)], capture_output=True, text=True,
+                         env={**os.environ, "JAX_NUM_CPU_DEVICES": str(cores)}, cwd=ROOT,
+                         check=True).stdout
+    got = json.loads(re.search(r"RESULT (.*) \d+$", out.strip()).group(1))
+    rows = []
+    for m in sizes:
+        c_s = (float(np.median([c_iteration_s(exe, m, max(5, int(2000 / m) + 5), cores)
+                                for _ in range(5)])) if exe else None)
+        rows.append(dict(m=m, devices=cores, step_s=got[f"{m}/0"], block_s=got[f"{m}/{BLOCK}"],
+                         c_s=c_s))
+        print(f"cores m={m}: sharded over {cores} devices: per-step {got[f'{m}/0'] * 1e3:.2f} ms, "
+              f"rng_block={BLOCK} {got[f'{m}/{BLOCK}'] * 1e3:.2f} ms, C {c_s and c_s * 1e3} ms",
+              flush=True)
+    rec["sharded"] = rows
+
+
+SECTIONS = {"synthetic": bench_synthetic, "sharded": bench_cores, "profile": bench_profile,
+            "helicopter": bench_helicopter, "memory": bench_memory, "latency": bench_latency,
+            "devices": bench_devices}
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def tables(rec) -> str:
+    out = [f"Machine: {rec['cpu']}, {rec['cores']} cores; {rec['machine']}; numpy "
+           f"{np.__version__}; gcc {rec['gcc']}. Date {rec['date']}, commit {rec['commit']}.",
+           f"Command: `{rec['command']}`. Medians of {rec['repeats']} calls after a warm-up.", ""]
+    if "synthetic" in rec:
+        out += ["### Synthetic problem, one MCEM update (T_max = 100)", "",
+                "| m | JAX update | steps/s | compile | JAX `rng_block=50` | NumPy / JAX | "
+                f"Python loop / JAX | C ({rec['cores']} threads) | JAX / C | C 1 thread |",
+                "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in rec["synthetic"]:
+            c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
+            jc = f"{r['jax_s'] / r['c_s']:.2f}x" if r["c_s"] else "n/a"
+            c1 = f"{r['c1_s'] * 1e3:.2f} ms" if r["c1_s"] else "n/a"
+            py = f"{r['python_s'] / r['jax_s']:.0f}x" if r["python_s"] else "not run"
+            out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.2f} ms | {r['jax_steps_per_s']:.3g} | "
+                       f"{r['compile_s']:.2f} s | {r['jax_block_s'] * 1e3:.2f} ms | "
+                       f"{r['numpy_s'] / r['jax_s']:.2f}x | {py} | {c} | "
+                       f"{jc} | {c1} |")
+        out.append("")
+    if "sharded" in rec:
+        out += ["### One update's rollouts sharded over one CPU device per core", "",
+                "| m | devices | per-step random numbers | `rng_block=50` | C, all cores | "
+                "best JAX / C |", "|---|---|---|---|---|---|"]
+        for r in rec["sharded"]:
+            best = min(r["step_s"], r["block_s"])
+            ratio = f"{best / r['c_s']:.2f}x" if r["c_s"] else "n/a"
+            c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
+            out.append(f"| {r['m']} | {r['devices']} | {r['step_s'] * 1e3:.2f} ms | "
+                       f"{r['block_s'] * 1e3:.2f} ms | {c} | {ratio} |")
+        out.append("")
+    if "profile" in rec:
+        p = rec["profile"]
+        out += [f"### Where the update's time goes (m = {p['m']}, T = {p['T']})", "",
+                "| part | time | share of the update |", "|---|---|---|"]
+        for name, key in [("whole update", "update_s"), ("rollouts only (no M-step)", "rollouts_s"),
+                          ("its random numbers alone (fold_in, split, 2 normal draws per step)",
+                           "random_s"),
+                          ("dynamics + policy + E-step, random numbers given", "dynamics_given_noise_s")]:
+            out.append(f"| {name} | {p[key] * 1e3:.2f} ms | {p[key] / p['update_s']:.0%} |")
+        out.append("")
+    if "helicopter" in rec:
+        out += ["### Helicopter, one MCEM update (T_max = 600, per-step exploration)", "",
+                "| m | update | steps/s | compile |", "|---|---|---|---|"]
+        for r in rec["helicopter"]:
+            out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.1f} ms | {r['jax_steps_per_s']:.3g} | "
+                       f"{r['compile_s']:.2f} s |")
+        out.append("")
+    if "memory" in rec:
+        base = rec["memory"][0]["peak_bytes"]
+        out += ["### Peak memory of one update (m = 1024, XLA memory analysis)", "",
+                "| T_max | peak | temporaries | vs T_max = 100 |", "|---|---|---|---|"]
+        for r in rec["memory"]:
+            out.append(f"| {r['T_max']} | {r['peak_bytes'] / 2 ** 20:.3f} MiB | "
+                       f"{r['temp_bytes'] / 2 ** 20:.3f} MiB | {r['peak_bytes'] / base - 1:+.1%} |")
+        out.append("")
+    if "latency" in rec:
+        out += ["### First call of `mcem-jax run configs/synthetic.toml` (a fresh process)", "",
+                "| compilation cache | wall | first iteration (compile + 1 step) |",
+                "|---|---|---|"]
+        for label, r in rec["latency"].items():
+            out.append(f"| {label} | {r['wall_s']:.2f} s | {r['first_iteration_s']:.2f} s |")
+        out.append("")
+    if "devices" in rec:
+        one = rec["devices"][0]["iteration_s"]
+        out += ["### Seeds sharded over CPU devices (2 seeds x 2048 rollouts per iteration)", "",
+                "| devices | per iteration | vs 1 device |", "|---|---|---|"]
+        for r in rec["devices"]:
+            out.append(f"| {r['devices']} | {r['iteration_s'] * 1e3:.1f} ms | "
+                       f"{one / r['iteration_s']:.2f}x faster |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke test)")
+    ap.add_argument("--only", nargs="*", choices=list(SECTIONS), help="these sections only")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "bench_results"))
+    args = ap.parse_args()
+    gcc = subprocess.run(["gcc", "-dumpfullversion"], capture_output=True, text=True).stdout.strip()
+    rec = dict(commit=git_commit(), machine=machine(), cpu=cpu_name(), cores=os.cpu_count(),
+               gcc=gcc or "absent", date=time.strftime("%Y-%m-%d"), repeats=args.repeats,
+               command="python scripts/bench.py " + " ".join(sys.argv[1:]))
+    for name in args.only or SECTIONS:
+        SECTIONS[name](args, rec)
+    Path(args.out + ".json").write_text(json.dumps(rec, indent=1))
+    Path(args.out + ".md").write_text(tables(rec) + "\n")
+    print(tables(rec))
+    print(f"wrote {args.out}.json, {args.out}.md")
+
+
+if __name__ == "__main__":
+    main()
