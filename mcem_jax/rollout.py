@@ -81,8 +81,18 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
     zeros = jnp.zeros((d,), dtype)
     carry = (state, obs, jnp.ones((), bool), zeros, zeros if second_moment else None,
              init_stats(d, K, dtype))
+    # the step index rides in the carry (``xs=None``): an ``arange(T_max)`` of inputs would be
+    # the one buffer that grows with the horizon
+    def counted(step):
+        def f(c, x):
+            inner, t = c
+            inner, out = step(inner, t) if x is None else step(inner, t, x)
+            return (inner, t + 1), out
+        return f
+
+    t0 = jnp.zeros((), jnp.int32)
     if not rng_block:
-        (*_, stats), traj = jax.lax.scan(body, carry, jnp.arange(T_max))
+        ((*_, stats), _), traj = jax.lax.scan(counted(body), (carry, t0), None, length=T_max)
         return stats, traj
     B = min(rng_block, T_max)
     n_blocks = -(-T_max // B)
@@ -90,10 +100,10 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
     def block(carry, j):
         k_e, k_s = jax.random.split(jax.random.fold_in(k_steps, j))
         eps, env_keys = exploration(k_e, (B,)), jax.random.split(k_s, B)
-        return jax.lax.scan(lambda c, x: body(c, x[0], x[1:]), carry,
-                            (j * B + jnp.arange(B), eps, env_keys))
+        (carry, _), out = jax.lax.scan(counted(body), (carry, j * B), (eps, env_keys))
+        return carry, out
 
-    (*_, stats), traj = jax.lax.scan(block, carry, jnp.arange(n_blocks))
+    ((*_, stats), _), traj = jax.lax.scan(counted(block), (carry, t0), None, length=n_blocks)
     if traj is not None:
         traj = jax.tree.map(lambda x: x.reshape((n_blocks * B,) + x.shape[2:])[:T_max], traj)
     return stats, traj

@@ -237,8 +237,21 @@ def bench_profile(args, rec):
 
     noise = jax.random.normal(key, (m, T, 4))
     _, dyn_s, _, _ = jax_timing(dynamics_only, (state.theta, noise), args.repeats)
+    n = m * T * 4                       # the normals a rollout batch needs: 4 per step
+    _, bits_s, _, _ = jax_timing(lambda k: jax.random.bits(k, (n,)), (key,), args.repeats)
+    _, normal_s, _, _ = jax_timing(lambda k: jax.random.normal(k, (n,)), (key,), args.repeats)
+
+    def hash_bits(seed):
+        # a murmur3-finaliser counter hash: what a cheaper (non-cryptographic) generator costs
+        h = jnp.arange(n, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9) + seed
+        h = (h ^ (h >> 16)) * jnp.uint32(0x85EBCA6B)
+        h = (h ^ (h >> 13)) * jnp.uint32(0xC2B2AE35)
+        return h ^ (h >> 16)
+
+    _, hash_s, _, _ = jax_timing(hash_bits, (jnp.uint32(7),), args.repeats)
     rec["profile"] = dict(m=m, T=T, update_s=full_s, rollouts_s=roll_s, random_s=rng_s,
-                          dynamics_given_noise_s=dyn_s)
+                          dynamics_given_noise_s=dyn_s, flat_bits_s=bits_s,
+                          flat_normal_s=normal_s, hash_bits_s=hash_s)
     print(f"profile m={m}: update {full_s * 1e3:.2f} ms, rollouts {roll_s * 1e3:.2f} ms, random "
           f"numbers alone {rng_s * 1e3:.2f} ms, dynamics with the noise given "
           f"{dyn_s * 1e3:.2f} ms", flush=True)
@@ -414,7 +427,10 @@ def tables(rec) -> str:
         for name, key in [("whole update", "update_s"), ("rollouts only (no M-step)", "rollouts_s"),
                           ("its random numbers alone (fold_in, split, 2 normal draws per step)",
                            "random_s"),
-                          ("dynamics + policy + E-step, random numbers given", "dynamics_given_noise_s")]:
+                          ("dynamics + policy + E-step, random numbers given", "dynamics_given_noise_s"),
+                          ("the same m x T x 4 values as one flat threefry `bits` call", "flat_bits_s"),
+                          ("... as one flat `normal` call (bits + erfinv)", "flat_normal_s"),
+                          ("... as a murmur3-finaliser counter hash (bits only)", "hash_bits_s")]:
             out.append(f"| {name} | {p[key] * 1e3:.2f} ms | {p[key] / p['update_s']:.0%} |")
         out.append("")
     if "helicopter" in rec:
