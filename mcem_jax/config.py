@@ -36,7 +36,11 @@ import numpy as np
 
 from mcem_jax.accel.line_search import MODES as LINE_SEARCH_MODES
 from mcem_jax.accel.variance import MODES as VARIANCE_MODES
-from mcem_jax.algorithms.em import ALGORITHMS, EXPLORATIONS, EMConfig, EMHParams, check_config
+from mcem_jax.algorithms import ALL_METHODS, EM_METHODS, GRADIENT_METHODS
+from mcem_jax.algorithms.em import EXPLORATIONS, EMConfig, EMHParams, check_config
+from mcem_jax.baselines.cem import CEMConfig, CEMHParams, check_cem_config
+from mcem_jax.baselines.gradients import PGConfig, PGHParams, check_pg_config
+from mcem_jax.baselines.optim import OPTIMIZERS
 from mcem_jax.envs.base import Env, ParamError
 from mcem_jax.horizons import TRUNCATIONS
 from mcem_jax.policies import Policy
@@ -72,6 +76,13 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "reuse": ("int", 0),
         "variance": ("str", "constant"),
         "rng_block": ("int", 0),
+        # the comparison methods (mcem_jax/baselines): gradient step rules, CEM's refit
+        "lr": ("float", 0.01),            # learning rate (traced)
+        "optimizer": ("str", "sgd"),      # "sgd" | "adam" (optax)
+        "lr_decay": ("float", 1.0),       # lr_k = lr * lr_decay^k (traced)
+        "max_grad_norm": ("float", 0.0),  # clip the gradient's norm (0: no clipping; traced)
+        "cem_alpha": ("float", 1.0),      # CEM: smoothing of the refit (traced)
+        "cem_noise": ("float", 0.0),      # CEM: std added at each refit (traced)
         "sigma_decay": ("float", 1.0),
         "sigma_band": ("floats", [0.1, 10.0]),
     },
@@ -100,7 +111,8 @@ LANDSCAPE = {
     "steps": ("int", 0),              # steps per rollout (0: train.eval_steps)
     "starts": ("points", []),         # theta0 of each learning path ([] : policy.theta0 only)
 }
-CHOICES = {"algo.name": ALGORITHMS, "algo.exploration": EXPLORATIONS,
+CHOICES = {"algo.name": ALL_METHODS, "algo.exploration": EXPLORATIONS,
+           "algo.optimizer": OPTIMIZERS,
            "algo.truncation": TRUNCATIONS, "train.on_nonfinite": ("error", "drop"),
            "algo.horizon": ("auto", "geometric", "fixed"),
            "algo.weights": ("auto", "geometric", "uniform"),
@@ -326,25 +338,66 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
         if t[key] < 1:
             raise ConfigError(f"train.{key} must be >= 1, got {t[key]}")
 
-    steps = a["T_max"] if a["name"] == "mcem" else a["H"]
-    em = EMConfig(algo=a["name"], rollouts=a["rollouts"], T_max=steps, elite=elite,
-                  exploration=a["exploration"], truncation=a["truncation"],
-                  horizon=None if a["horizon"] == "auto" else a["horizon"],
-                  weights=None if a["weights"] == "auto" else a["weights"],
-                  line_search=a["line_search"], ls_rollouts=a["ls_rollouts"], ls_max=a["ls_max"],
-                  ls_steps=a["ls_steps"], reuse=a["reuse"], variance=a["variance"],
-                  rng_block=a["rng_block"])
-    try:
-        check_config(em)      # the engine's own checks (elite range, ...), named by field
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-    hparams = EMHParams(gamma=a["gamma"], delta=a["delta"], sigma=sigma, env=env_params,
-                        sigma_decay=a["sigma_decay"], sigma_band=band)
+    em, hparams = _algorithm(a, elite, sigma, env_params, band)
     resolved = {"title": raw.get("title", ""), **out}
     return Run(name=name, label=label or name, env=env, policy=policy, em=em, hparams=hparams,
                theta0=theta0, iterations=t["iterations"], seeds=t["seeds"], seed=t["seed"],
                eval_rollouts=t["eval_rollouts"], eval_steps=t["eval_steps"],
                on_nonfinite=t["on_nonfinite"], resolved=resolved)
+
+
+EM_ONLY = ("gamma", "delta", "T_max", "truncation", "horizon", "weights", "line_search",
+           "ls_rollouts", "ls_max", "ls_steps", "reuse", "variance", "rng_block", "sigma_decay",
+           "sigma_band")
+GRADIENT_ONLY = ("lr", "optimizer", "lr_decay", "max_grad_norm")
+CEM_ONLY = ("cem_alpha", "cem_noise")
+SELECTION = ("elite", "elite_frac")
+
+
+def _algorithm(a: dict, elite: int, sigma, env_params, band):
+    """The static config and traced hyperparameters of ``algo.name``; a key that belongs to
+    another family of methods, set away from its default, is an error."""
+    name = a["name"]
+    own = (EM_ONLY + SELECTION + ("exploration",) if name in EM_METHODS else
+           GRADIENT_ONLY + ("exploration",) if name in GRADIENT_METHODS else
+           CEM_ONLY + SELECTION)
+    for key in EM_ONLY + GRADIENT_ONLY + CEM_ONLY + SELECTION + ("exploration",):
+        if key not in own and a[key] != SCHEMA["algo"][key][1]:
+            raise ConfigError(f"algo.{key} does not apply to algo.name = {name!r}")
+    if name in EM_METHODS:
+        em = EMConfig(algo=name, rollouts=a["rollouts"],
+                      T_max=a["T_max"] if name == "mcem" else a["H"], elite=elite,
+                      exploration=a["exploration"], truncation=a["truncation"],
+                      horizon=None if a["horizon"] == "auto" else a["horizon"],
+                      weights=None if a["weights"] == "auto" else a["weights"],
+                      line_search=a["line_search"], ls_rollouts=a["ls_rollouts"],
+                      ls_max=a["ls_max"], ls_steps=a["ls_steps"], reuse=a["reuse"],
+                      variance=a["variance"], rng_block=a["rng_block"])
+        check = check_config
+        hparams = EMHParams(gamma=a["gamma"], delta=a["delta"], sigma=sigma, env=env_params,
+                            sigma_decay=a["sigma_decay"], sigma_band=band)
+    elif name in GRADIENT_METHODS:
+        em = PGConfig(algo=name, rollouts=a["rollouts"], T_max=a["H"],
+                      exploration=a["exploration"], optimizer=a["optimizer"])
+        check = check_pg_config
+        if not a["lr"] > 0 or not a["lr_decay"] > 0 or a["max_grad_norm"] < 0:
+            raise ConfigError("algo.lr and algo.lr_decay must be > 0 and algo.max_grad_norm "
+                              f">= 0, got {a['lr']}, {a['lr_decay']}, {a['max_grad_norm']}")
+        hparams = PGHParams(lr=a["lr"], sigma=sigma, env=env_params, lr_decay=a["lr_decay"],
+                            max_norm=a["max_grad_norm"] or float("inf"))
+    else:
+        em = CEMConfig(rollouts=a["rollouts"], T_max=a["H"], elite=elite)
+        check = check_cem_config
+        if not 0 < a["cem_alpha"] <= 1 or a["cem_noise"] < 0:
+            raise ConfigError(f"algo.cem_alpha must be in (0, 1] and algo.cem_noise >= 0, got "
+                              f"{a['cem_alpha']}, {a['cem_noise']}")
+        hparams = CEMHParams(sigma=sigma, env=env_params, alpha=a["cem_alpha"],
+                             noise=a["cem_noise"])
+    try:
+        check(em)      # the algorithm's own checks (elite range, ...), named by field
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    return em, hparams
 
 
 def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]:

@@ -18,7 +18,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from mcem_jax.algorithms.em import make_em
+from mcem_jax.algorithms import make_algorithm
 from mcem_jax.config import Run
 from mcem_jax.rollout import evaluate
 
@@ -30,7 +30,7 @@ class TrainingError(RuntimeError):
 def make_step(run: Run):
     """``step(state, seed_key, iteration, hparams) -> (state, metrics)``: evaluate ``theta_k``,
     then update it; the iteration's key is ``fold_in(seed_key, iteration)``."""
-    alg = make_em(run.env, run.policy, run.em)
+    alg = make_algorithm(run.env, run.policy, run.em)
 
     def step(state, seed_key, iteration, hp):
         k_eval, k_update = jax.random.split(jax.random.fold_in(seed_key, iteration))

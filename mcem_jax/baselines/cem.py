@@ -1,0 +1,98 @@
+"""The cross-entropy method over policy parameters (Rubinstein & Kroese 2004).
+
+The search distribution is ``N(mu, diag s^2)``, ``mu`` the state's ``theta``. Each iteration
+draws ``K`` candidates ``theta_k = mu + s * z_k`` (``algo.rollouts``), flies each once for ``H``
+steps without exploration, and refits to the best ``k`` (``algo.elite``; 0: 10% of ``K``):
+
+    mu <- (1 - alpha) mu + alpha mean(elite),
+    s^2 <- (1 - alpha) s^2 + alpha var(elite) + noise^2,
+
+``alpha`` (``algo.cem_alpha``) and ``noise`` (``algo.cem_noise``, keeps ``s`` from collapsing)
+traced. ``s`` starts at ``algo.sigma``. This is the black-box method whose "keep the best
+rollouts" the thesis's best-rollout selection borrows; it needs no gradient and no learning
+rate, and any sign of reward.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mcem_jax.envs.base import Env
+from mcem_jax.policies import Policy
+from mcem_jax.rollout import rollout
+from mcem_jax.baselines.gradients import Algorithm
+
+
+class CEMConfig(NamedTuple):
+    algo: str = "cem"
+    rollouts: int = 50              # K candidates per iteration
+    T_max: int = 100                # H: steps per rollout
+    elite: int = 0                  # k best (0: ceil(K / 10))
+
+
+class CEMHParams(NamedTuple):
+    sigma: Any                      # initial std of the search distribution, per parameter
+    env: Any
+    alpha: Any = 1.0                # smoothing of the refit
+    noise: Any = 0.0                # extra std added to s each refit
+
+
+class CEMState(NamedTuple):
+    theta: jax.Array                # mu
+    iteration: jax.Array
+    std: jax.Array                  # s (NaN until the first update: then sigma)
+
+
+def elite_count(config: CEMConfig) -> int:
+    return config.elite or max(1, math.ceil(config.rollouts / 10))
+
+
+def check_cem_config(config: CEMConfig) -> None:
+    if config.rollouts < 1 or config.T_max < 1:
+        raise ValueError(f"algo.rollouts and algo.H must be >= 1, got {config.rollouts}, "
+                         f"{config.T_max}")
+    if not 1 <= elite_count(config) <= config.rollouts:
+        raise ValueError(f"algo.elite = {config.elite} must be between 0 and algo.rollouts = "
+                         f"{config.rollouts}")
+
+
+def make_cem(env: Env, policy: Policy, config: CEMConfig = CEMConfig()) -> Algorithm:
+    check_cem_config(config)
+    K, H, k = config.rollouts, config.T_max, elite_count(config)
+
+    def init(theta0) -> CEMState:
+        theta = jnp.asarray(theta0, jnp.result_type(float))
+        return CEMState(theta, jnp.zeros((), jnp.int32), jnp.full_like(theta, jnp.nan))
+
+    def update(state: CEMState, key, hp: CEMHParams):
+        mu = state.theta
+        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, mu.dtype), mu.shape)
+        s = jnp.where(jnp.isnan(state.std), sigma, state.std)
+        k_cand, k_env = jax.random.split(key)
+        cands = mu + s * jax.random.normal(k_cand, (K,) + mu.shape, mu.dtype)
+        one = jnp.ones((), mu.dtype)
+        fly = lambda th, kk: rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(H - 1), kk,
+                                     hp.env, one, one, T_max=H, explore=False)[0]
+        stats = jax.vmap(fly)(cands, jax.random.split(k_env, K))
+        R = jnp.sum(stats.ret, -1)
+        good = stats.finite & jnp.isfinite(R)
+        order = jnp.argsort(jnp.where(good, -R, jnp.inf))
+        elite = cands[order[:k]]
+        alpha = jnp.asarray(hp.alpha, mu.dtype)
+        new_mu = (1 - alpha) * mu + alpha * jnp.mean(elite, 0)
+        new_s = jnp.sqrt((1 - alpha) * s ** 2 + alpha * jnp.var(elite, 0)
+                         + jnp.asarray(hp.noise, mu.dtype) ** 2)
+        ok = jnp.sum(good) >= k
+        new_mu, new_s = jnp.where(ok, new_mu, mu), jnp.where(ok, new_s, s)
+        metrics = dict(explore_return=jnp.sum(jnp.where(good, R, 0.0)) / jnp.maximum(jnp.sum(good), 1),
+                       elite_return=jnp.mean(R[order[:k]]), rollouts=jnp.asarray(K, jnp.int32),
+                       env_steps=jnp.sum(stats.steps), sigma=jnp.mean(new_s),
+                       step_norm=jnp.linalg.norm(new_mu - mu),
+                       negative_reward=jnp.zeros((), bool), nonfinite_rollouts=jnp.sum(~good))
+        return CEMState(new_mu, state.iteration + 1, new_s), metrics
+
+    return Algorithm(init, update, config)

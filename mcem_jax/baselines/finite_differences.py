@@ -1,0 +1,62 @@
+"""Finite-difference policy gradients (thesis eqs 1.15-1.16), the perturbations as one batch.
+
+Each iteration draws ``K`` perturbations ``dtheta_k = sigma * z_k``, ``z_k ~ N(0, I)``, and flies
+``theta`` and every ``theta + dtheta_k`` once, without exploration, all with the same
+environment key (common random numbers: the differences see the same noise). Then
+
+    dJ_k = J(theta + dtheta_k) - J(theta)                          (eq 1.15)
+    g_FD = (dTheta^T dTheta)^-1 dTheta^T dJ                        (eq 1.16, least squares)
+
+and an optax step along ``g_FD``. ``K + 1`` rollouts per iteration; the step size ``sigma`` is
+traced (``algo.sigma``), so is the learning rate.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mcem_jax.envs.base import Env
+from mcem_jax.policies import Policy
+from mcem_jax.rollout import rollout
+from mcem_jax.baselines.gradients import (Algorithm, PGConfig, PGHParams, PGState,
+                                          check_pg_config, finish)
+from mcem_jax.baselines.optim import make_optimizer
+
+
+def fd_gradient(d_theta, J):
+    """``g_FD = (dTheta^T dTheta)^-1 dTheta^T dJ`` from the returns ``J`` ``(K + 1,)`` of
+    ``theta`` (first) and of ``theta + dTheta_k``."""
+    g, *_ = jnp.linalg.lstsq(d_theta, J[1:] - J[0])
+    return g
+
+
+def make_fd(env: Env, policy: Policy, config: PGConfig = PGConfig(algo="fd")) -> Algorithm:
+    check_pg_config(config)
+    K, H = config.rollouts, config.T_max
+    opt = make_optimizer(config.optimizer)
+
+    def init(theta0) -> PGState:
+        theta = jnp.asarray(theta0, jnp.result_type(float))
+        return PGState(theta, jnp.zeros((), jnp.int32), opt.init(theta))
+
+    def update(state: PGState, key, hp: PGHParams):
+        theta = state.theta
+        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, theta.dtype), theta.shape)
+        k_dir, k_env = jax.random.split(key)
+        one = jnp.ones((), theta.dtype)
+
+        def fly(th):
+            stats, _ = rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(H - 1), k_env,
+                               hp.env, one, one, T_max=H, explore=False)
+            return stats
+
+        d_theta = sigma * jax.random.normal(k_dir, (K,) + theta.shape, theta.dtype)
+        stats = jax.vmap(fly)(jnp.concatenate([theta[None], theta[None] + d_theta]))
+        J = jnp.sum(stats.ret, -1)
+        good = stats.finite & jnp.isfinite(J)
+        # a NaN anywhere poisons the regression: skip the step (counted in nonfinite_rollouts)
+        g = jnp.where(jnp.all(good), fd_gradient(d_theta, J), 0.0)
+        return finish(opt, state, g, hp, stats, good, dict(fd_return=J[0]), K + 1)
+
+    return Algorithm(init, update, config)

@@ -1,0 +1,163 @@
+"""Likelihood-ratio policy gradients on the engine's rollouts: REINFORCE, G(PO)MDP and eNAC.
+
+Exploration is in parameter space, as for MCEM: step ``t`` acts with ``theta + eps_t``,
+``eps_t ~ N(0, diag sigma^2)`` drawn every step (``exploration = "step"``) or once per rollout
+(``"episode"``). The policy's randomness is the exploration, ``theta_t = theta + eps_t ~
+N(theta, sigma^2)``, so the score of a step is
+
+    grad_theta log N(theta_t; theta, sigma^2) = eps_t / sigma^2 =: g_t,
+
+and of a rollout ``psi = sum_t g_t`` (per episode: ``eps / sigma^2``, once). With ``R_i`` the
+undiscounted return of rollout ``i`` over ``H`` steps and ``< >`` the mean over rollouts:
+
+* REINFORCE (thesis eq 1.19), optimal constant baseline per parameter:
+  ``g = <psi (R - b)>``, ``b_j = <psi_j^2 R> / <psi_j^2>``;
+* G(PO)MDP (eq 1.20), time-dependent baselines: with ``G_t = sum_{k<=t} g_k``,
+  ``g = < sum_t G_t (r_t - b_t) >``, ``b_tj = <G_tj^2 r_t> / <G_tj^2>``;
+* episodic Natural Actor-Critic (eqs 1.21-1.23): least squares of ``R_i`` on ``[psi_i, 1]``,
+  ``[w; J] = (X^T X)^-1 X^T Y``; ``w`` is the natural gradient ``F^-1 grad J``
+  (``F = Cov(psi)``, the Fisher information of the exploration).
+
+The step is an optax rule (:mod:`~mcem_jax.baselines.optim`) with a traced learning rate.
+Unlike EM, nothing here needs non-negative rewards. With several reward channels, ``r_t`` is
+their sum.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mcem_jax.envs.base import Env
+from mcem_jax.policies import Policy
+from mcem_jax.rollout import rollouts
+from mcem_jax.baselines.optim import OPTIMIZERS, ascend, make_optimizer
+
+METHODS = ("reinforce", "gpomdp", "enac")
+
+
+class PGConfig(NamedTuple):
+    """Static configuration of a gradient method (changing a field recompiles)."""
+
+    algo: str = "reinforce"         # "reinforce" | "gpomdp" | "enac" | "fd"
+    rollouts: int = 50              # m (fd: perturbations)
+    T_max: int = 100                # H: steps per rollout
+    exploration: str = "step"       # "step" | "episode"
+    optimizer: str = "sgd"          # "sgd" | "adam"
+
+
+class PGHParams(NamedTuple):
+    """Traced hyperparameters: a learning-rate sweep is a vmap over ``lr``."""
+
+    lr: Any
+    sigma: Any                      # exploration std (fd: perturbation size), per parameter
+    env: Any
+    lr_decay: Any = 1.0             # lr_k = lr * lr_decay^k
+    max_norm: Any = jnp.inf         # gradient clipping by global norm (inf: none)
+
+
+class PGState(NamedTuple):
+    theta: jax.Array
+    iteration: jax.Array
+    opt_state: Any
+
+
+class Algorithm(NamedTuple):
+    init: Any
+    update: Any
+    config: Any
+
+
+def check_pg_config(cfg: PGConfig) -> None:
+    if cfg.rollouts < 2:
+        raise ValueError(f"algo.rollouts must be >= 2 for a gradient estimate, got {cfg.rollouts}")
+    if cfg.T_max < 1:
+        raise ValueError(f"algo.H must be >= 1, got {cfg.T_max}")
+    if cfg.exploration not in ("step", "episode"):
+        raise ValueError(f"algo.exploration must be 'step' or 'episode', got {cfg.exploration!r}")
+    if cfg.optimizer not in OPTIMIZERS:
+        raise ValueError(f"algo.optimizer must be one of {OPTIMIZERS}, got {cfg.optimizer!r}")
+
+
+def explore(env: Env, policy: Policy, theta, sigma, key, env_params, m: int, H: int,
+            per_episode: bool):
+    """``m`` exploring rollouts of ``H`` steps with their trajectories (O(m H d) memory)."""
+    one = jnp.ones((), theta.dtype)
+    stats, traj = rollouts(env, policy, theta, sigma, jnp.full((m,), H - 1, jnp.int32),
+                           jax.random.split(key, m), env_params, one, one, T_max=H,
+                           per_episode=per_episode, trajectory=True)
+    live = traj.mask.astype(theta.dtype)                               # (m, H)
+    rewards = jnp.sum(traj.reward, -1) * live                          # (m, H)
+    good = stats.finite & jnp.all(jnp.isfinite(rewards), -1)
+    rewards = jnp.where(good[:, None], rewards, 0.0)
+    return stats, traj, live, rewards, good
+
+
+def estimate(method: str, eps, live, rewards, good, sigma, per_episode: bool):
+    """The ascent direction of ``method`` from one batch (see the module docstring).
+
+    ``eps`` ``(m, H, d)``, ``live``/``rewards`` ``(m, H)``, ``good`` ``(m,)``.
+    Returns ``(direction, info)``."""
+    w = good.astype(eps.dtype)
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    mean = lambda x: jnp.sum(w.reshape((-1,) + (1,) * (x.ndim - 1)) * x, 0) / n
+    g = eps / sigma ** 2 * live[..., None]                             # (m, H, d) step scores
+    psi = g[:, 0] if per_episode else jnp.sum(g, 1)                    # (m, d)
+    R = jnp.sum(rewards, 1)                                            # (m,)
+    if method == "reinforce":
+        b = mean(psi ** 2 * R[:, None]) / jnp.maximum(mean(psi ** 2), 1e-30)
+        return mean(psi * (R[:, None] - b)), dict(baseline=jnp.mean(b))
+    if method == "gpomdp":
+        G = jnp.broadcast_to(g[:, :1], g.shape) if per_episode else jnp.cumsum(g, 1)
+        G = G * live[..., None]
+        b = mean(G ** 2 * rewards[..., None]) / jnp.maximum(mean(G ** 2), 1e-30)   # (H, d)
+        return mean(jnp.sum(G * (rewards[..., None] - b), 1)), dict(baseline=jnp.mean(b))
+    if method == "enac":
+        X = jnp.concatenate([psi, jnp.ones_like(R)[:, None]], 1) * w[:, None]
+        sol, *_ = jnp.linalg.lstsq(X, R * w)
+        return sol[:-1], dict(baseline=sol[-1])
+    raise ValueError(f"unknown gradient method {method!r}; known: {METHODS}")
+
+
+def make_pg(env: Env, policy: Policy, config: PGConfig = PGConfig()) -> Algorithm:
+    """REINFORCE, G(PO)MDP or eNAC as ``init(theta0)`` / ``update(state, key, hparams)``."""
+    check_pg_config(config)
+    if config.algo not in METHODS:
+        raise ValueError(f"make_pg: algo must be one of {METHODS}, got {config.algo!r}")
+    m, H = config.rollouts, config.T_max
+    per_episode = config.exploration == "episode"
+    opt = make_optimizer(config.optimizer)
+
+    def init(theta0) -> PGState:
+        theta = jnp.asarray(theta0, jnp.result_type(float))
+        return PGState(theta, jnp.zeros((), jnp.int32), opt.init(theta))
+
+    def update(state: PGState, key, hp: PGHParams):
+        theta = state.theta
+        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, theta.dtype), theta.shape)
+        stats, traj, live, rewards, good = explore(env, policy, theta, sigma, key, hp.env, m, H,
+                                                   per_episode)
+        direction, info = estimate(config.algo, traj.eps, live, rewards, good, sigma,
+                                   per_episode)
+        return finish(opt, state, direction, hp, stats, good, info, m)
+
+    return Algorithm(init, update, config)
+
+
+def finish(opt, state: PGState, direction, hp, stats, good, info, rollouts_used,
+           env_steps=None):
+    """The optax step and the metrics every method reports (the training loop reads them)."""
+    lr = hp.lr * jnp.asarray(hp.lr_decay, state.theta.dtype) ** state.iteration
+    direction = jnp.where(jnp.all(jnp.isfinite(direction)), direction, 0.0)
+    theta, opt_state = ascend(opt, state.opt_state, state.theta, direction, lr, hp.max_norm)
+    ret = jnp.sum(stats.ret, -1)
+    metrics = dict(info, grad_norm=jnp.linalg.norm(direction), lr=lr,
+                   step_norm=jnp.linalg.norm(theta - state.theta),
+                   explore_return=jnp.sum(jnp.where(good, ret, 0.0)) / jnp.maximum(jnp.sum(good), 1),
+                   rollouts=jnp.asarray(rollouts_used, jnp.int32),
+                   env_steps=jnp.sum(stats.steps) if env_steps is None else env_steps,
+                   negative_reward=jnp.zeros((), bool),
+                   nonfinite_rollouts=jnp.sum(~good))
+    return PGState(theta, state.iteration + 1, opt_state), metrics
