@@ -20,7 +20,7 @@ from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import rollout
 from mcem_jax.baselines.gradients import (Algorithm, PGConfig, PGHParams, PGState,
-                                          check_pg_config, finish)
+                                          check_pg_config, finish, pg_init)
 from mcem_jax.baselines.optim import make_optimizer
 
 
@@ -34,11 +34,7 @@ def fd_gradient(d_theta, J):
 def make_fd(env: Env, policy: Policy, config: PGConfig = PGConfig(algo="fd")) -> Algorithm:
     check_pg_config(config)
     K, H = config.rollouts, config.T_max
-    opt = make_optimizer(config.optimizer)
-
-    def init(theta0) -> PGState:
-        theta = jnp.asarray(theta0, jnp.result_type(float))
-        return PGState(theta, jnp.zeros((), jnp.int32), opt.init(theta))
+    opt, init = make_optimizer(config.optimizer), pg_init(config)
 
     def update(state: PGState, key, hp: PGHParams):
         theta = state.theta

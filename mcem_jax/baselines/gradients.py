@@ -128,11 +128,7 @@ def make_pg(env: Env, policy: Policy, config: PGConfig = PGConfig()) -> Algorith
         raise ValueError(f"make_pg: algo must be one of {METHODS}, got {config.algo!r}")
     m, H = config.rollouts, config.T_max
     per_episode = config.exploration == "episode"
-    opt = make_optimizer(config.optimizer)
-
-    def init(theta0) -> PGState:
-        theta = jnp.asarray(theta0, jnp.result_type(float))
-        return PGState(theta, jnp.zeros((), jnp.int32), opt.init(theta))
+    opt, init = make_optimizer(config.optimizer), pg_init(config)
 
     def update(state: PGState, key, hp: PGHParams):
         theta = state.theta
@@ -144,6 +140,17 @@ def make_pg(env: Env, policy: Policy, config: PGConfig = PGConfig()) -> Algorith
         return finish(opt, state, direction, hp, stats, good, info, m)
 
     return Algorithm(init, update, config)
+
+
+def pg_init(config: PGConfig):
+    """``init(theta0) -> PGState`` with the optimiser's state for ``theta0``."""
+    opt = make_optimizer(config.optimizer)
+
+    def init(theta0) -> PGState:
+        theta = jnp.asarray(theta0, jnp.result_type(float))
+        return PGState(theta, jnp.zeros((), jnp.int32), opt.init(theta))
+
+    return init
 
 
 def finish(opt, state: PGState, direction, hp, stats, good, info, rollouts_used,
