@@ -13,6 +13,8 @@ in the helicopter); single-channel policies map every parameter to 0.
 
 from __future__ import annotations
 
+import functools
+
 import dataclasses
 from typing import Callable
 
@@ -90,3 +92,14 @@ def helicopter_blocks(channels: bool = True) -> Policy:
 
     return Policy("helicopter_blocks", 12, apply, _HELI_CHANNEL_OF if channels else (0,) * 12,
                   HELICOPTER_BASELINE)
+
+
+@functools.lru_cache(maxsize=None)
+def robba_state_feedback() -> Policy:
+    """RobBa's controller ``v = theta^T [tilt, tilt rate, velocity, displacement]`` (volts),
+    started at the LQR gains of the linearised analytic model times ``envs.robba.DETUNE``."""
+    from mcem_jax.envs.robba import DETUNE, lqr_gains
+
+    base = linear(4)
+    start = tuple(float(g) for g in DETUNE * lqr_gains())
+    return dataclasses.replace(base, name="robba_state_feedback", default_theta=start)

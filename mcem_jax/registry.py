@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from mcem_jax.envs import ENVIRONMENTS, Env
-from mcem_jax.policies import Policy, helicopter_blocks, sigmoid_linear
+from mcem_jax.policies import Policy, helicopter_blocks, robba_state_feedback, sigmoid_linear
 
 # The policy each environment is learned with (thesis's controllers).
 DEFAULT_POLICIES = {
@@ -11,6 +11,7 @@ DEFAULT_POLICIES = {
     "helicopter": lambda env: helicopter_blocks(channels=False),
     "helicopter_channels": lambda env: helicopter_blocks(channels=True),
     "helicopter_expcost": lambda env: helicopter_blocks(channels=False),
+    "robba": lambda env: robba_state_feedback(),
 }
 
 
