@@ -4,8 +4,8 @@
 
 At each noise level (0.003, 0.01, 0.03), from theta0 = [0, 0], 50 rollouts per iteration:
 
-* MCEM and PoWER, plain and with their accelerations (line search, best 2), which have no
-  learning rate;
+* MCEM and PoWER, plain and with their accelerations (line search, best 2), and MCEM with
+  exploration drawn once per rollout (as CEM's is), which have no learning rate;
 * REINFORCE, G(PO)MDP, eNAC and finite differences with SGD and with Adam (optax). For each,
   a learning-rate sweep over ``LR_GRID`` (one compiled program: the rate is traced), the best
   rate by final return, then that rate and 0.3x and 3x of it (one more program). The noise
@@ -34,12 +34,15 @@ from provenance import git_commit, machine
 
 ROOT = Path(__file__).resolve().parents[1]
 NOISES = [0.003, 0.01, 0.03]
-LR_GRID = {"sgd": [10.0 ** k for k in range(-2, 7)], "adam": [10.0 ** k for k in range(-3, 2)]}
+# half-decade grids; a best rate on a grid's edge is reported as such
+LR_GRID = {"sgd": [round(10.0 ** (k / 2), 6) for k in range(-10, 3)],      # 1e-5 .. 10
+           "adam": [round(10.0 ** (k / 2), 6) for k in range(-6, 3)]}      # 1e-3 .. 10
 GRADIENT = ["reinforce", "gpomdp", "enac", "fd"]
 EM = {  # label -> overrides
     "MCEM": ['algo.name="mcem"'],
     "MCEM + line search + best 2": ['algo.name="mcem"', 'algo.line_search="sequential"',
                                     "algo.elite=2"],
+    "MCEM, exploration per rollout": ['algo.name="mcem"', 'algo.exploration="episode"'],
     "PoWER": ['algo.name="power"'],
     "PoWER + line search + best 2": ['algo.name="power"', 'algo.line_search="sequential"',
                                      "algo.elite=2"],
@@ -105,9 +108,10 @@ def main() -> None:
             label = f"{method} ({opt})"
             for n in NOISES:
                 low, mid, high = next(near_res), next(near_res), next(near_res)
+                edge = best[n] in (grid[0], grid[-1])
                 entries[n][label] = dict(result=mid, lr=best[n], sweep=dict(zip(grid, finals[n])),
                                          low=float(final(low).mean()),
-                                         high=float(final(high).mean()))
+                                         high=float(final(high).mean()), edge=edge)
                 print(f"noise {n}: {label}: best lr {best[n]:g} -> {final(mid).mean():.2f}; "
                       f"0.3x {entries[n][label]['low']:.2f}, 3x {entries[n][label]['high']:.2f}",
                       flush=True)
@@ -125,7 +129,8 @@ def main() -> None:
                                reached=int(np.sum(~np.isnan(hit))),
                                median_rollouts_to_90=(float(np.nanmedian(hit))
                                                       if np.any(~np.isnan(hit)) else None),
-                               low=e.get("low"), high=e.get("high"), sweep=e.get("sweep"))
+                               low=e.get("low"), high=e.get("high"), sweep=e.get("sweep"),
+                               edge=e.get("edge", False))
             print(f"noise {noise}: {label:<32s} final {y.mean():7.2f} +- {y.std():5.2f}; "
                   f"{rows[label]['reached']}/{len(y)} seeds reach {level:.1f}", flush=True)
         report["noise"][str(noise)] = dict(best_any=best_any, level=level, methods=rows)
@@ -154,6 +159,7 @@ def write_markdown(report, args, path: Path) -> None:
                   "|---|---|---|---|---|---|"]
         for label, r in block["methods"].items():
             lr = f"{r['lr']:g}" if r["lr"] is not None else "none"
+            lr += " (grid's edge)" if r.get("edge") else ""
             to = f"{r['median_rollouts_to_90']:.0f}" if r["median_rollouts_to_90"] else "never"
             sens = f"{r['low']:.2f} / {r['high']:.2f}" if r["low"] is not None else ""
             lines.append(f"| {label} | {lr} | {r['final_mean']:.2f} +- {r['final_sd']:.2f} | "
