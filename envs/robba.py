@@ -257,6 +257,34 @@ def step(state: RobBaState, action, key, params: RobBaParams):
     return new, obs, reward[None], fallen
 
 
+def record(theta, keys, params: RobBaParams, T: int = 200) -> dict:
+    """Episodes under ``v = theta^T obs``, one per key, every step recorded (true state):
+    ``tilt``, ``tilt_hat`` (the filter's), ``accel_angle`` (the raw, noisy accelerometer
+    angle), ``velocity``, ``position``, ``voltage`` (applied, pulse included), ``reward``,
+    ``fallen``; each ``(n, T)``. Jit it (``T`` static)."""
+
+    def one(key):
+        state, obs = reset(key, params)
+
+        def body(c, t):
+            state, obs = c
+            action = jnp.dot(theta, obs)
+            v = voltage(state, action, params)
+            k = jax.random.fold_in(key, t)
+            state, obs, r, _ = step(state, action, k, params)
+            up, fwd = accelerometer_angle(state.q, v, params)
+            na = params.accel_noise * jax.random.normal(jax.random.fold_in(k, 1), (2,))
+            out = dict(tilt=state.q[1], tilt_hat=state.kf[0],
+                       accel_angle=jnp.arctan2(-(fwd + na[1]), up + na[0]),
+                       velocity=params.R * state.q[2], position=params.R * state.q[0],
+                       voltage=v, reward=r[0], fallen=state.fallen)
+            return (state, obs), out
+
+        return jax.lax.scan(body, (state, obs), jnp.arange(T))[1]
+
+    return jax.vmap(one)(keys)
+
+
 def check_params(p: RobBaParams):
     for name in ("wheel_mass", "body_mass", "R", "L", "K_t", "K_b", "R_m", "v_max", "counts",
                  "tilt_unit", "vel_unit", "fall_angle", "kf_r"):

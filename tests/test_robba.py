@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from mcem_jax.config import load_runs
-from mcem_jax.envs.robba import (DETUNE, ROBBA, RobBaParams, accelerometer_angle,
-                                 continuous_growth_rate, energy, integrate, lqr_gains, reset, step,
-                                 voltage)
+from mcem_jax.envs.robba import (DETUNE, ROBBA, RobBaParams,
+                                 continuous_growth_rate, energy, integrate, lqr_gains, record)
 from mcem_jax.registry import get_policy
 
 P = RobBaParams()
@@ -58,25 +57,9 @@ def test_energy_is_conserved_without_motor_losses_and_friction():
 
 
 def episodes(theta, n, params=P, T=200):
-    theta = jnp.asarray(theta, jnp.float32)
-
-    def one(key):
-        state, obs = reset(key, params)
-
-        def body(c, t):
-            state, obs = c
-            action = jnp.dot(theta, obs)
-            v = voltage(state, action, params)
-            state, obs, r, done = step(state, action, jax.random.fold_in(key, t), params)
-            up, fwd = accelerometer_angle(state.q, v, params)
-            na = params.accel_noise * jax.random.normal(jax.random.fold_in(key, T + t), (2,))
-            raw = jnp.arctan2(-(fwd + na[1]), up + na[0])
-            return (state, obs), (state.q[1], state.kf[0], raw, r[0], state.fallen)
-
-        return jax.lax.scan(body, (state, obs), jnp.arange(T))[1]
-
-    out = jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(42), n))
-    return [np.asarray(x) for x in out]
+    rec = jax.jit(record, static_argnums=3)(jnp.asarray(theta, jnp.float32),
+                                            jax.random.split(jax.random.key(42), n), params, T)
+    return [np.asarray(rec[k]) for k in ("tilt", "tilt_hat", "accel_angle", "reward", "fallen")]
 
 
 def test_kalman_filter_tilt_is_accurate_and_beats_the_raw_accelerometer():
