@@ -167,16 +167,21 @@ def energy(q, p: RobBaParams):
     return kinetic + p.body_mass * p.g * p.L * jnp.cos(q[1])
 
 
-def accelerometer_angle(q, v, p: RobBaParams):
-    """The accelerometer's raw tilt, noise-free: its specific force includes the body's motion."""
-    _, psi, dth, dpsi = q
-    ddth, ddpsi = accelerations(q, v, p)
+def specific_force(q, ddx, ddz, ddpsi, p: RobBaParams):
+    """``(up, forward)`` body-frame specific force at the accelerometer, ``accel_height`` up
+    the body, from the axle's acceleration ``(ddx, ddz)`` and the body's ``ddpsi``: gravity
+    and the body's own motion, both."""
+    psi, dpsi = q[1], q[3]
     h = p.accel_height
-    ax = p.R * ddth + h * (ddpsi * jnp.cos(psi) - dpsi ** 2 * jnp.sin(psi))
-    az = -h * (ddpsi * jnp.sin(psi) + dpsi ** 2 * jnp.cos(psi)) + p.g
-    up = ax * jnp.sin(psi) + az * jnp.cos(psi)
-    fwd = ax * jnp.cos(psi) - az * jnp.sin(psi)
-    return up, fwd
+    ax = ddx + h * (ddpsi * jnp.cos(psi) - dpsi ** 2 * jnp.sin(psi))
+    az = ddz - h * (ddpsi * jnp.sin(psi) + dpsi ** 2 * jnp.cos(psi)) + p.g
+    return ax * jnp.sin(psi) + az * jnp.cos(psi), ax * jnp.cos(psi) - az * jnp.sin(psi)
+
+
+def accelerometer_angle(q, v, p: RobBaParams):
+    """The accelerometer's noise-free ``(up, forward)`` reading in the analytic model."""
+    ddth, ddpsi = accelerations(q, v, p)
+    return specific_force(q, p.R * ddth, 0.0, ddpsi, p)
 
 
 def kalman(kf, P, gyro, z, p: RobBaParams):
@@ -191,12 +196,15 @@ def kalman(kf, P, gyro, z, p: RobBaParams):
     return kf, P
 
 
-def _observe(state: RobBaState, q, v, key, p: RobBaParams):
-    """Sensors and estimator after a period ending at ``q`` (voltage ``v`` applied)."""
+def observe(state: RobBaState, q, v, key, p: RobBaParams, accel=None):
+    """Sensors and estimator after a period ending at ``q`` (voltage ``v`` applied).
+
+    ``accel``: the axle's and body's ``(ddx, ddz, ddpsi)`` for the accelerometer (default:
+    this model's). Returns ``(obs, kf, P, x_hat, v_hat, raw accelerometer angle)``."""
     k_g, k_a = jax.random.split(key)
     dtype = q.dtype
     gyro = q[3] + state.bias + p.gyro_noise * jax.random.normal(k_g, (), dtype)
-    up, fwd = accelerometer_angle(q, v, p)
+    up, fwd = accelerometer_angle(q, v, p) if accel is None else specific_force(q, *accel, p)
     na = p.accel_noise * jax.random.normal(k_a, (2,), dtype)
     z = jnp.arctan2(-(fwd + na[1]), up + na[0])
     kf, P = kalman(state.kf, state.P, gyro, z, p)
@@ -205,9 +213,14 @@ def _observe(state: RobBaState, q, v, key, p: RobBaParams):
     x_hat = p.R * (counts * turn + kf[0])
     v_hat = state.v_hat + p.vel_filter * ((x_hat - state.x_hat) / DT - state.v_hat)
     estimate = jnp.stack([kf[0], gyro - kf[1], v_hat, x_hat])
-    true = true_observation(q, p)
-    obs = jnp.where(p.true_state, true, estimate)
+    obs = jnp.where(p.true_state, true_observation(q, p), estimate)
     return obs, kf, P, x_hat, v_hat, z
+
+
+def step_reward(q, p: RobBaParams):
+    """``exp(-(psi / tilt_unit)^2) + exp(-(v / vel_unit)^2)``."""
+    return (jnp.exp(-(q[1] / p.tilt_unit) ** 2)
+            + jnp.exp(-(p.R * q[2] / p.vel_unit) ** 2))
 
 
 def true_observation(q, p: RobBaParams):
@@ -248,11 +261,9 @@ def voltage(state: RobBaState, action, params: RobBaParams):
 def step(state: RobBaState, action, key, params: RobBaParams):
     v = voltage(state, action, params)
     q = integrate(state.q, v, params)
-    obs, kf, P, x_hat, v_hat, _ = _observe(state, q, v, key, params)
+    obs, kf, P, x_hat, v_hat, _ = observe(state, q, v, key, params)
     fallen = state.fallen | (jnp.abs(q[1]) > params.fall_angle)
-    r = (jnp.exp(-(q[1] / params.tilt_unit) ** 2)
-         + jnp.exp(-(params.R * q[2] / params.vel_unit) ** 2))
-    reward = jnp.where(fallen, 0.0, r)
+    reward = jnp.where(fallen, 0.0, step_reward(q, params))
     new = RobBaState(q, state.t + 1, state.bias, state.kick, kf, P, x_hat, v_hat, fallen)
     return new, obs, reward[None], fallen
 

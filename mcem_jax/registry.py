@@ -12,6 +12,7 @@ DEFAULT_POLICIES = {
     "helicopter_channels": lambda env: helicopter_blocks(channels=True),
     "helicopter_expcost": lambda env: helicopter_blocks(channels=False),
     "robba": lambda env: robba_state_feedback(),
+    "robba_mjx": lambda env: robba_state_feedback(),
 }
 
 
