@@ -185,7 +185,7 @@ def plot(curves, path: Path) -> None:
         for c, (label, res) in zip(colors, entries.items()):
             y = np.asarray(res["eval_return"], float)
             x = np.mean(res["rollouts"], 0)
-            style = "-" if label.split(" ")[0] in ("MCEM", "PoWER", "CEM") else "--"
+            style = "-" if label.startswith(("MCEM", "PoWER", "CEM")) else "--"
             ax.plot(x, y.mean(0), style, color=c, lw=1.3, label=label)
             ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), color=c, alpha=0.12,
                             lw=0)

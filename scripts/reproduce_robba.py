@@ -69,6 +69,7 @@ def main() -> None:
                        f"(gamma {run.hparams.gamma}, delta {run.hparams.delta})", res))
         finals = res["theta"][:, -1]
         per_seed = [check(th, params) for th in finals]
+        at_10 = [check(th, params)["falls"] for th in res["theta"][:, min(10, run.iterations)]]
         y = res["eval_return"]
         report["configs"][stem] = dict(
             start_return=float(y[:, 0].mean()), final_return_mean=float(y[:, -1].mean()),
@@ -77,7 +78,8 @@ def main() -> None:
             seeds_all_balanced=int(sum(c["balanced"] == EVAL for c in per_seed)),
             falls_total=int(sum(c["falls"] for c in per_seed)),
             late_tilt_max=float(max(c["late_tilt_max"] for c in per_seed)),
-            per_seed=per_seed, theta_mean=finals.mean(0).tolist(), wall_s=res["wall_s"])
+            per_seed=per_seed, theta_mean=finals.mean(0).tolist(), wall_s=res["wall_s"],
+            falls_at_iteration_10=at_10)
         learned[stem] = finals
         print(f"{stem}: return {y[:, 0].mean():.1f} -> {y[:, -1].mean():.1f} +- "
               f"{y[:, -1].std():.1f}; seeds without a fall in {EVAL}: "
@@ -161,7 +163,8 @@ def write_markdown(report, path: Path) -> None:
                   f"{c['iterations']} iterations; seeds with no fall in {EVAL}: "
                   f"{c['seeds_without_fall']}/{len(c['per_seed'])}; seeds balanced in all "
                   f"{EVAL}: {c['seeds_all_balanced']}; falls in all: {c['falls_total']}; largest "
-                  f"late |tilt|: {c['late_tilt_max']:.3f} rad. Mean gains: "
+                  f"late |tilt|: {c['late_tilt_max']:.3f} rad. At iteration 10, falls in {EVAL} "
+                  f"per seed: {', '.join(str(f) for f in c['falls_at_iteration_10'])}. Mean gains: "
                   + ", ".join(f"{v:.2f}" for v in c["theta_mean"]) + ".", "",
                   "| seed | falls | balanced | median late |tilt| | return |",
                   "|---|---|---|---|---|"]
