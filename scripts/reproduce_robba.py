@@ -106,7 +106,12 @@ def main() -> None:
     learning_curves(curves, out / "img" / "robba_curves.png",
                     title="RobBa: MCEM with rollout reuse, mean and sd over seeds",
                     ylabel="return of the deterministic policy (5 episodes)")
-    before_after(DETUNE * lqr, learned["robba"][0], params, out / "img" / "robba_before_after.png")
+    # the learned controller shown: the seed of median return in its 100 test episodes
+    returns = [c["return_mean"] for c in report["configs"]["robba"]["per_seed"]]
+    shown = int(np.argsort(returns)[len(returns) // 2])
+    report["before_after_seed"] = shown
+    before_after(DETUNE * lqr, learned["robba"][shown], params,
+                 out / "img" / "robba_before_after.png")
     write_markdown(report, out / "robba_results.md")
     print(f"wrote {out / 'robba_results.md'} in {report['wall_s']:.0f} s")
 
@@ -114,7 +119,8 @@ def main() -> None:
 def before_after(start, learned, params, path: Path) -> None:
     keys = jax.random.split(jax.random.key(7), 8)
     recs = {name: record_jit(jnp.asarray(th, jnp.float32), keys, params, 200)
-            for name, th in (("before (detuned LQR)", start), ("after learning", learned))}
+            for name, th in (("before (detuned LQR)", start),
+                             ("after learning (the median seed)", learned))}
     # the first of the 8 episodes in which the start falls, so the difference shows
     fell = np.asarray(recs["before (detuned LQR)"]["fallen"][:, -1])
     i = int(np.argmax(fell)) if fell.any() else 0
