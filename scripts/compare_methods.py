@@ -2,7 +2,8 @@
 
     python scripts/compare_methods.py [--seeds 10] [--iterations 100] [--out docs]
 
-At each noise level (0.003, 0.01, 0.03), from theta0 = [0, 0], 50 rollouts per iteration:
+On the synthetic problem at each noise level (0.003, 0.01, 0.03), from theta0 = [0, 0], 50
+rollouts per iteration, 100 iterations:
 
 * MCEM and PoWER, plain and with their accelerations (line search, best 2), and MCEM with
   exploration drawn once per rollout (as CEM's is), which have no learning rate;
@@ -12,8 +13,12 @@ At each noise level (0.003, 0.01, 0.03), from theta0 = [0, 0], 50 rollouts per i
   levels are traced too, so each method is two compiled programs in all;
 * CEM (population 50, the best 5, ``sigma`` 5, ``alpha`` 0.7), which has no learning rate.
 
-The return is the deterministic policy's (10 rollouts of 100 steps), the learning curves are
-against rollouts used. The script writes ``OUT/comparison_results.md`` (one table per noise
+And on RobBa (analytic model), from the detuned LQR start, 20 rollouts per iteration of 200
+steps, 15 iterations, exploration once per rollout with half the starting gains as std: MCEM
+and PoWER with rollout reuse (20), CEM (the best 4 of 20) and the gradient methods as above.
+
+The return is the deterministic policy's (synthetic: 10 rollouts of 100 steps; RobBa: 5 of
+200), the learning curves are against rollouts used. The script writes ``OUT/comparison_results.md`` (one table per noise
 level: rollouts until a seed first reaches 90% of the best mean return any method reached,
 final return, the sensitivity to the learning rate), ``OUT/comparison_results.json`` and
 ``OUT/img/compare_methods.png``.
@@ -71,10 +76,83 @@ def rollouts_to(res, level: float):
     return np.asarray(out)
 
 
+ROBBA_EM = {
+    "MCEM + reuse": ['algo.name="mcem"', "algo.T_max=200", "algo.gamma=0.99",
+                     "algo.delta=0.999", "algo.reuse=20", 'algo.exploration="episode"'],
+    "PoWER + reuse": ['algo.name="power"', "algo.reuse=20", 'algo.exploration="episode"'],
+    "CEM": ['algo.name="cem"', "algo.elite=4", "algo.cem_alpha=0.7"],
+}
+
+
+def robba_base(iterations: int, seeds: int) -> dict:
+    return {"env": {"name": "robba"},
+            "algo": {"rollouts": 20, "H": 200, "sigma": [17.0, 1.2, 6.0, 0.45]},
+            "train": {"iterations": iterations, "seeds": seeds, "eval_rollouts": 5,
+                      "eval_steps": 200}}
+
+
+def compare(cfgs: dict, em: dict, fd_sigma: str | None, grad_extra: list[str] = ()):
+    """Every method at every level of ``cfgs`` (``{level: base config}``; the levels differ
+    only in traced values, so each method is one program per step). Returns
+    ``{level: {label: entry}}``."""
+    levels = list(cfgs)
+    entries = {lv: {} for lv in levels}
+    for label, sets in em.items():
+        for lv, res in zip(levels, train_batch([load_runs(cfgs[lv], sets)[0] for lv in levels],
+                                               progress=False)):
+            entries[lv][label] = dict(result=res, lr=None)
+        print(f"{label}: " + ", ".join(f"{lv}: {final(entries[lv][label]['result']).mean():.2f}"
+                                       for lv in levels), flush=True)
+    for method in GRADIENT:
+        for opt in ("sgd", "adam"):
+            sets = [f'algo.name="{method}"', f'algo.optimizer="{opt}"']
+            sets += list(grad_extra) if method != "fd" else []    # fd does not explore
+            if method == "fd" and fd_sigma:
+                sets.append(f"algo.sigma={fd_sigma}")  # perturbation size, the same for every rate
+            grid = LR_GRID[opt]
+            runs = [load_runs(cfgs[lv], sets + [f"algo.lr={lr}"])[0] for lv in levels for lr in grid]
+            sweep = iter(train_batch(runs, progress=False))
+            finals = {lv: [float(final(next(sweep)).mean()) for _ in grid] for lv in levels}
+            best = {lv: grid[int(np.nanargmax(finals[lv]))] for lv in levels}
+            near = [load_runs(cfgs[lv], sets + [f"algo.lr={f * best[lv]}"])[0]
+                    for lv in levels for f in (0.3, 1.0, 3.0)]
+            near_res = iter(train_batch(near, progress=False))
+            label = f"{method} ({opt})"
+            for lv in levels:
+                low, mid, high = next(near_res), next(near_res), next(near_res)
+                edge = best[lv] in (grid[0], grid[-1])
+                entries[lv][label] = dict(result=mid, lr=best[lv], sweep=dict(zip(grid, finals[lv])),
+                                          low=float(final(low).mean()),
+                                          high=float(final(high).mean()), edge=edge)
+                print(f"{lv}: {label}: best lr {best[lv]:g} -> {final(mid).mean():.2f}; "
+                      f"0.3x {entries[lv][label]['low']:.2f}, 3x {entries[lv][label]['high']:.2f}",
+                      flush=True)
+    return entries
+
+
+def summarise(entries) -> dict:
+    best_any = max(float(e["result"]["eval_return"].mean(0).max()) for e in entries.values())
+    level = 0.9 * best_any
+    rows = {}
+    for label, e in entries.items():
+        res = e["result"]
+        hit = rollouts_to(res, level)
+        y = final(res)
+        rows[label] = dict(lr=e["lr"], final_mean=float(y.mean()), final_sd=float(y.std()),
+                           reached=int(np.sum(~np.isnan(hit))),
+                           median_rollouts_to_90=(float(np.nanmedian(hit))
+                                                  if np.any(~np.isnan(hit)) else None),
+                           low=e.get("low"), high=e.get("high"), sweep=e.get("sweep"),
+                           edge=e.get("edge", False))
+    return dict(best_any=best_any, level=level, methods=rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--iterations", type=int, default=100)
+    ap.add_argument("--robba-iterations", type=int, default=15)
+    ap.add_argument("--only", choices=["synthetic", "robba"], help="one problem only")
     ap.add_argument("--out", default=str(ROOT / "docs"))
     args = ap.parse_args()
     out = Path(args.out)
@@ -82,59 +160,24 @@ def main() -> None:
     t0 = time.perf_counter()
     report = {"commit": git_commit(), "machine": machine(), "date": time.strftime("%Y-%m-%d"),
               "command": f"python scripts/compare_methods.py --seeds {args.seeds} "
-                         f"--iterations {args.iterations}", "noise": {}}
-    # every noise level of a method is one program (noise is traced), and so is every rate
-    entries = {noise: {} for noise in NOISES}
-    cfgs = {noise: base(noise, args.iterations, args.seeds) for noise in NOISES}
-    for label, sets in EM.items():
-        for noise, res in zip(NOISES, train_batch([load_runs(cfgs[n], sets)[0] for n in NOISES],
-                                                  progress=False)):
-            entries[noise][label] = dict(result=res, lr=None)
-        print(f"{label}: " + ", ".join(f"noise {n}: {final(entries[n][label]['result']).mean():.2f}"
-                                       for n in NOISES), flush=True)
-    for method in GRADIENT:
-        for opt in ("sgd", "adam"):
-            sets = [f'algo.name="{method}"', f'algo.optimizer="{opt}"']
-            if method == "fd":
-                sets.append("algo.sigma=0.5")       # perturbation size, the same for every rate
-            grid = LR_GRID[opt]
-            runs = [load_runs(cfgs[n], sets + [f"algo.lr={lr}"])[0] for n in NOISES for lr in grid]
-            sweep = iter(train_batch(runs, progress=False))
-            finals = {n: [float(final(next(sweep)).mean()) for _ in grid] for n in NOISES}
-            best = {n: grid[int(np.nanargmax(finals[n]))] for n in NOISES}
-            near = [load_runs(cfgs[n], sets + [f"algo.lr={f * best[n]}"])[0]
-                    for n in NOISES for f in (0.3, 1.0, 3.0)]
-            near_res = iter(train_batch(near, progress=False))
-            label = f"{method} ({opt})"
-            for n in NOISES:
-                low, mid, high = next(near_res), next(near_res), next(near_res)
-                edge = best[n] in (grid[0], grid[-1])
-                entries[n][label] = dict(result=mid, lr=best[n], sweep=dict(zip(grid, finals[n])),
-                                         low=float(final(low).mean()),
-                                         high=float(final(high).mean()), edge=edge)
-                print(f"noise {n}: {label}: best lr {best[n]:g} -> {final(mid).mean():.2f}; "
-                      f"0.3x {entries[n][label]['low']:.2f}, 3x {entries[n][label]['high']:.2f}",
-                      flush=True)
+                         f"--iterations {args.iterations} --robba-iterations "
+                         f"{args.robba_iterations}" + (f" --only {args.only}" if args.only else ""),
+              "noise": {}}
     curves = {}
-    for noise in NOISES:
-        best_any = max(float(e["result"]["eval_return"].mean(0).max())
-                       for e in entries[noise].values())
-        level = 0.9 * best_any
-        rows = {}
-        for label, e in entries[noise].items():
-            res = e["result"]
-            hit = rollouts_to(res, level)
-            y = final(res)
-            rows[label] = dict(lr=e["lr"], final_mean=float(y.mean()), final_sd=float(y.std()),
-                               reached=int(np.sum(~np.isnan(hit))),
-                               median_rollouts_to_90=(float(np.nanmedian(hit))
-                                                      if np.any(~np.isnan(hit)) else None),
-                               low=e.get("low"), high=e.get("high"), sweep=e.get("sweep"),
-                               edge=e.get("edge", False))
-            print(f"noise {noise}: {label:<32s} final {y.mean():7.2f} +- {y.std():5.2f}; "
-                  f"{rows[label]['reached']}/{len(y)} seeds reach {level:.1f}", flush=True)
-        report["noise"][str(noise)] = dict(best_any=best_any, level=level, methods=rows)
-        curves[noise] = {label: e["result"] for label, e in entries[noise].items()}
+    if args.only in (None, "synthetic"):
+        cfgs = {f"noise {n}": base(n, args.iterations, args.seeds) for n in NOISES}
+        for lv, ent in compare(cfgs, EM, "0.5").items():
+            report["noise"][lv] = summarise(ent)
+            curves[lv] = {label: e["result"] for label, e in ent.items()}
+    if args.only in (None, "robba"):
+        cfgs = {"RobBa": robba_base(args.robba_iterations, args.seeds)}
+        for lv, ent in compare(cfgs, ROBBA_EM, None, ['algo.exploration="episode"']).items():
+            report["noise"][lv] = summarise(ent)
+            curves[lv] = {label: e["result"] for label, e in ent.items()}
+    for lv, block in report["noise"].items():
+        for label, r in block["methods"].items():
+            print(f"{lv}: {label:<32s} final {r['final_mean']:7.2f} +- {r['final_sd']:5.2f}; "
+                  f"{r['reached']} seeds reach {block['level']:.1f}", flush=True)
     report["wall_s"] = time.perf_counter() - t0
     (out / "comparison_results.json").write_text(json.dumps(report, indent=1))
     write_markdown(report, args, out / "comparison_results.md")
@@ -151,7 +194,7 @@ def write_markdown(report, args, path: Path) -> None:
              f"steps, {args.seeds} seeds. Gradient methods at their best learning rate of the "
              "sweep; 'at 0.3x / 3x' is the final return with that rate scaled.", ""]
     for noise, block in report["noise"].items():
-        lines += [f"## noise {noise}", "",
+        lines += [f"## {noise}", "",
                   f"Best mean return any method reached: {block['best_any']:.2f}; the 90% level: "
                   f"{block['level']:.2f}.", "",
                   "| method | learning rate | final return (mean +- sd) | seeds reaching 90% | "
@@ -189,7 +232,7 @@ def plot(curves, path: Path) -> None:
             ax.plot(x, y.mean(0), style, color=c, lw=1.3, label=label)
             ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), color=c, alpha=0.12,
                             lw=0)
-        ax.set_title(f"noise {noise}", fontsize=10)
+        ax.set_title(noise, fontsize=10)
         ax.set_xlabel("rollouts used")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("return of the deterministic policy")
