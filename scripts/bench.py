@@ -19,6 +19,7 @@ them), so their ratios are measured under the same load. Sections (``--only``):
 ``profile``    where the synthetic update's time goes: the random numbers it draws, alone; the
                rollouts without the M-step; the whole update.
 ``helicopter`` one MCEM update of the helicopter (T_max = 600, per-step exploration).
+``robba``      one MCEM update (with reuse) of RobBa, analytic and MJX, T_max = 200.
 ``memory``     XLA's peak memory (arguments + outputs + temporaries, ``memory_analysis()``) of
                one update as T_max grows from 100 to 10,000 at m = 1024.
 ``latency``    ``mcem-jax run configs/synthetic.toml`` in a fresh process with a cold and with a
@@ -276,6 +277,27 @@ def bench_helicopter(args, rec):
     rec["helicopter"] = rows
 
 
+def bench_robba(args, rec):
+    """One MCEM update of RobBa's analytic model (T_max = 200, RK4 x 4 and the Kalman filter a
+    step) and of its MJX model (10 MuJoCo steps a period, through the brax adapter)."""
+    rows = []
+    for env_name, sizes in (("robba", [64, 256, 1024, 4096]), ("robba_mjx", [64, 256])):
+        for m in (sizes if not args.quick else sizes[:2]):
+            run = load_runs(ROOT / "configs" / "robba.toml",
+                            [f'env.name="{env_name}"', f"algo.rollouts={m}"])[0]
+            alg = make_em(run.env, run.policy, run.em)
+            state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+            hp = jax.tree.map(jnp.asarray, run.hparams)
+            reps = args.repeats if m <= 256 else max(3, args.repeats // 2)
+            compile_s, s, times, _ = jax_timing(lambda st, k, h: alg.update(st, k, h),
+                                                (state, jax.random.key(0), hp), reps)
+            rows.append(dict(env=env_name, m=m, T=200, compile_s=compile_s, jax_s=s,
+                             jax_times=times, jax_steps_per_s=m * 200 / s))
+            print(f"{env_name} m={m}: {s * 1e3:.1f} ms per update, {m * 200 / s:.3g} steps/s "
+                  f"(compile {compile_s:.2f} s)", flush=True)
+    rec["robba"] = rows
+
+
 def bench_memory(args, rec):
     rows = []
     for T_max in [100, 1000, 10000]:
@@ -376,7 +398,8 @@ def bench_cores(args, rec):
 
 
 SECTIONS = {"synthetic": bench_synthetic, "sharded": bench_cores, "profile": bench_profile,
-            "helicopter": bench_helicopter, "memory": bench_memory, "latency": bench_latency,
+            "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
+            "latency": bench_latency,
             "devices": bench_devices}
 
 
@@ -439,6 +462,13 @@ def tables(rec) -> str:
         for r in rec["helicopter"]:
             out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.1f} ms | {r['jax_steps_per_s']:.3g} | "
                        f"{r['compile_s']:.2f} s |")
+        out.append("")
+    if "robba" in rec:
+        out += ["### RobBa, one MCEM update with reuse (T_max = 200)", "",
+                "| model | m | update | steps/s | compile |", "|---|---|---|---|---|"]
+        for r in rec["robba"]:
+            out.append(f"| {r['env']} | {r['m']} | {r['jax_s'] * 1e3:.1f} ms | "
+                       f"{r['jax_steps_per_s']:.3g} | {r['compile_s']:.2f} s |")
         out.append("")
     if "memory" in rec:
         base = rec["memory"][0]["peak_bytes"]
