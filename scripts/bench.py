@@ -80,7 +80,17 @@ def jax_timing(fn, args, repeats: int):
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t
     run = lambda: jax.block_until_ready(compiled(*args))
-    run()                                                   # warm-up
+    try:
+        run()                                               # warm-up
+    except TypeError:
+        # programs that close over large constants (the MJX model) cannot be called ahead of
+        # time with their arguments alone: time the jitted function's first call instead
+        jitted = jax.jit(fn)
+        t = time.perf_counter()
+        jax.block_until_ready(jitted(*args))
+        compile_s = time.perf_counter() - t                 # compilation plus one call
+        compiled = jitted
+        run = lambda: jax.block_until_ready(compiled(*args))
     med, times = median_time(run, repeats)
     return compile_s, med, times, compiled
 
@@ -281,14 +291,15 @@ def bench_robba(args, rec):
     """One MCEM update of RobBa's analytic model (T_max = 200, RK4 x 4 and the Kalman filter a
     step) and of its MJX model (10 MuJoCo steps a period, through the brax adapter)."""
     rows = []
-    for env_name, sizes in (("robba", [64, 256, 1024, 4096]), ("robba_mjx", [64, 256])):
+    # MJX with contacts on a CPU: about 6 s per update already at m = 64
+    for env_name, sizes in (("robba", [64, 256, 1024, 4096]), ("robba_mjx", [64])):
         for m in (sizes if not args.quick else sizes[:2]):
             run = load_runs(ROOT / "configs" / "robba.toml",
                             [f'env.name="{env_name}"', f"algo.rollouts={m}"])[0]
             alg = make_em(run.env, run.policy, run.em)
             state = alg.init(jnp.asarray(run.theta0, jnp.float32))
             hp = jax.tree.map(jnp.asarray, run.hparams)
-            reps = args.repeats if m <= 256 else max(3, args.repeats // 2)
+            reps = args.repeats if m <= 256 and env_name == "robba" else 3
             compile_s, s, times, _ = jax_timing(lambda st, k, h: alg.update(st, k, h),
                                                 (state, jax.random.key(0), hp), reps)
             rows.append(dict(env=env_name, m=m, T=200, compile_s=compile_s, jax_s=s,
