@@ -408,6 +408,13 @@ def main(argv=None) -> int:
         from mcem_jax.distributed import initialize
 
         if getattr(args, "coordinator", None) is not None:
+            if args.coordinator != "auto" and (args.num_processes is None
+                                               or args.process_id is None):
+                raise ConfigError("--coordinator HOST:PORT needs --num-processes and "
+                                  "--process-id (or use --coordinator auto on SLURM/MPI/TPU)")
+            if args.coordinator != "auto" and not 0 <= args.process_id < args.num_processes:
+                raise ConfigError(f"--process-id must be in 0..{args.num_processes - 1}, "
+                                  f"got {args.process_id}")
             initialize(args.coordinator, args.num_processes, args.process_id)
         enable_compilation_cache()
         return args.func(args)

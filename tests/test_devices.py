@@ -86,6 +86,16 @@ def test_two_processes_with_jax_distributed_give_the_same_sweep(reference):
     assert_same(ref, results(tmp / "proc0"))
 
 
+def test_multi_process_flags_are_checked_before_anything_starts(reference, capsys):
+    tmp, _ = reference
+    for flags, msg in [(["--coordinator", "localhost:1"], "needs --num-processes"),
+                       (["--coordinator", "localhost:1", "--num-processes", "2",
+                         "--process-id", "2"], "--process-id must be in 0..1"),
+                       (["--devices", "0"], "--devices 0")]:
+        assert main(["sweep", str(tmp / "tiny.toml"), "--out", str(tmp / "bad"), *flags]) == 2
+        assert msg in capsys.readouterr().err
+
+
 def test_a_sweep_in_pieces_equals_it_whole(reference, capsys):
     tmp, ref = reference
     assert main(["sweep", str(tmp / "tiny.toml"), "--out", str(tmp / "pieces"), "--quiet",
