@@ -154,9 +154,19 @@ def main() -> None:
     ap.add_argument("--robba-iterations", type=int, default=15)
     ap.add_argument("--only", choices=["synthetic", "robba"], help="one problem only")
     ap.add_argument("--out", default=str(ROOT / "docs"))
+    ap.add_argument("--plot-only", action="store_true",
+                    help="redraw the figure from OUT/comparison_curves.npz, no training")
     args = ap.parse_args()
     out = Path(args.out)
     (out / "img").mkdir(parents=True, exist_ok=True)
+    if args.plot_only:
+        saved = np.load(out / "comparison_curves.npz")
+        curves: dict = {}
+        for name in saved.files:
+            lv, label, key = name.split("|")
+            curves.setdefault(lv, {}).setdefault(label, {})[key] = saved[name]
+        plot(curves, out / "img" / "compare_methods.png")
+        return
     t0 = time.perf_counter()
     report = {"commit": git_commit(), "machine": machine(), "date": time.strftime("%Y-%m-%d"),
               "command": f"python scripts/compare_methods.py --seeds {args.seeds} "
@@ -180,6 +190,10 @@ def main() -> None:
                   f"{r['reached']} seeds reach {block['level']:.1f}", flush=True)
     report["wall_s"] = time.perf_counter() - t0
     (out / "comparison_results.json").write_text(json.dumps(report, indent=1))
+    np.savez_compressed(out / "comparison_curves.npz", **{
+        f"{lv}|{label}|{key}": np.asarray(res[key])
+        for lv, ent in curves.items() for label, res in ent.items()
+        for key in ("eval_return", "rollouts")})
     write_markdown(report, args, out / "comparison_results.md")
     plot(curves, out / "img" / "compare_methods.png")
     print(f"wrote {out / 'comparison_results.md'}, .json, img/compare_methods.png "
@@ -236,7 +250,13 @@ def plot(curves, path: Path) -> None:
         ax.set_xlabel("rollouts used")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("return of the deterministic policy")
-    axes[0][-1].legend(fontsize=6.5, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    # one legend per set of methods: the synthetic panels share theirs, RobBa has its own
+    seen = set()
+    for ax, entries in zip(axes[0], curves.values()):
+        labels = tuple(entries)
+        if labels not in seen:
+            seen.add(labels)
+            ax.legend(fontsize=6, loc="lower right")
     _save(fig, path, "MCEM and PoWER (solid) against gradient methods at their best learning "
                      "rate (dashed); mean and sd over seeds", tight=False)
 
