@@ -160,6 +160,9 @@ def main() -> None:
     out = Path(args.out)
     (out / "img").mkdir(parents=True, exist_ok=True)
     if args.plot_only:
+        if not (out / "comparison_curves.npz").is_file():
+            raise SystemExit(f"--plot-only: no {out / 'comparison_curves.npz'}; run the "
+                             "comparison once first")
         saved = np.load(out / "comparison_curves.npz")
         curves: dict = {}
         for name in saved.files:
