@@ -93,6 +93,7 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "eval_rollouts": ("int", 10),
         "eval_steps": ("int", 100),
         "on_nonfinite": ("str", "error"),
+        "prng": ("str", "threefry"),     # or "hash": a cheaper generator (mcem_jax/prng.py)
     },
 }
 TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants", "landscape",
@@ -114,6 +115,7 @@ LANDSCAPE = {
 CHOICES = {"algo.name": ALL_METHODS, "algo.exploration": EXPLORATIONS,
            "algo.optimizer": OPTIMIZERS,
            "algo.truncation": TRUNCATIONS, "train.on_nonfinite": ("error", "drop"),
+           "train.prng": ("threefry", "hash"),
            "algo.horizon": ("auto", "geometric", "fixed"),
            "algo.weights": ("auto", "geometric", "uniform"),
            "algo.line_search": LINE_SEARCH_MODES, "algo.variance": VARIANCE_MODES}
@@ -208,6 +210,7 @@ class Run:
     eval_steps: int
     on_nonfinite: str
     resolved: dict    # the fully-populated config table of this run
+    prng: str = "threefry"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -343,7 +346,7 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     return Run(name=name, label=label or name, env=env, policy=policy, em=em, hparams=hparams,
                theta0=theta0, iterations=t["iterations"], seeds=t["seeds"], seed=t["seed"],
                eval_rollouts=t["eval_rollouts"], eval_steps=t["eval_steps"],
-               on_nonfinite=t["on_nonfinite"], resolved=resolved)
+               on_nonfinite=t["on_nonfinite"], resolved=resolved, prng=t["prng"])
 
 
 EM_ONLY = ("gamma", "delta", "T_max", "truncation", "horizon", "weights", "line_search",

@@ -18,6 +18,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
+from mcem_jax import prng
 from mcem_jax.algorithms import make_algorithm
 from mcem_jax.config import Run
 from mcem_jax.rollout import evaluate
@@ -48,7 +49,7 @@ def make_step(run: Run):
 
 
 def seed_keys(run: Run):
-    return jnp.stack([jax.random.key(run.seed + s) for s in range(run.seeds)])
+    return jnp.stack([prng.key(run.seed + s, run.prng) for s in range(run.seeds)])
 
 
 def _check(run: Run, it: int, metrics: dict):
@@ -69,7 +70,7 @@ def _check(run: Run, it: int, metrics: dict):
 
 
 STATIC_FIELDS = ("em", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
-                 "on_nonfinite")
+                 "on_nonfinite", "prng")
 
 
 def train(run: Run, progress: bool = True, devices=None) -> dict[str, Any]:
@@ -169,7 +170,8 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     placed = jax.tree.map(lambda x: jax.make_array_from_callback(x.shape, sharding,
                                                                  lambda i, x=x: x[i]), host)
     hp = placed["hp"]
-    keys = jax.jit(jax.vmap(jax.random.wrap_key_data))(placed["key"])
+    wrap = lambda d: jax.random.wrap_key_data(d, impl=prng.impl(run.prng))
+    keys = jax.jit(jax.vmap(wrap))(placed["key"])
     state = jax.jit(jax.vmap(alg.init))(placed["theta0"])
     step_fn = jax.jit(jax.vmap(step, in_axes=(0, 0, None, 0)))
     eval_fn = jax.jit(jax.vmap(final_eval, in_axes=(0, 0, None, 0)))

@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mcem_jax import prng
 from mcem_jax.algorithms.em import make_em
 from mcem_jax.config import load_runs
 from provenance import git_commit, machine
@@ -174,25 +175,27 @@ def bench_synthetic(args, rec):
         compile_s, jax_s, jax_times, _ = jax_timing(fn, fargs, args.repeats)
         fn, fargs, _ = synthetic_update(m, rng_block=BLOCK)
         _, block_s, _, _ = jax_timing(fn, fargs, args.repeats)
+        fn, fargs, _ = synthetic_update(m)
+        _, hash_s, _, _ = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]), args.repeats)
         rng = np.random.default_rng(0)
         reps = args.repeats if m <= 4096 else max(3, args.repeats // 2)
         np_s, np_times = median_time(lambda: numpy_iteration(THETA0, m, T, rng), reps)
         py_s = None
         if m in PY_SIZES:
-            prng = random.Random(0)
-            py_s, _ = median_time(lambda: python_iteration(THETA0, m, T, prng), 3)
+            py_rng = random.Random(0)
+            py_s, _ = median_time(lambda: python_iteration(THETA0, m, T, py_rng), 3)
         c_s = c1_s = None
         if exe is not None:
             iters = max(5, int(2000 / m) + 5)
             c_s = float(np.median([c_iteration_s(exe, m, iters, threads) for _ in range(5)]))
             c1_s = float(np.median([c_iteration_s(exe, m, iters, 1) for _ in range(3)]))
         row = dict(m=m, T=T, compile_s=compile_s, jax_s=jax_s, jax_times=jax_times,
-                   jax_block_s=block_s, numpy_s=np_s,
+                   jax_block_s=block_s, jax_hash_s=hash_s, numpy_s=np_s,
                    python_s=py_s, c_s=c_s, c_threads=threads, c1_s=c1_s,
                    jax_steps_per_s=m * T / jax_s)
         rows.append(row)
         print(f"synthetic m={m}: jax {jax_s * 1e3:.2f} ms (compile {compile_s:.2f} s), "
-              f"rng_block={BLOCK} {block_s * 1e3:.2f} ms, numpy "
+              f"rng_block={BLOCK} {block_s * 1e3:.2f} ms, prng=hash {hash_s * 1e3:.2f} ms, numpy "
               f"{np_s * 1e3:.2f} ms, python {py_s and py_s * 1e3}, C {c_s and c_s * 1e3} ms "
               f"({threads} threads), C 1 thread {c1_s and c1_s * 1e3}", flush=True)
     rec["synthetic"] = rows
@@ -374,6 +377,7 @@ CORES_PROBE = """
 import sys, json, numpy as np, jax
 sys.path.insert(0, sys.argv[1])
 from bench import synthetic_update, jax_timing, BLOCK
+from mcem_jax import prng
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 sh = NamedSharding(Mesh(np.array(jax.devices()), ("rollouts",)), PartitionSpec("rollouts"))
 out = {}
@@ -381,6 +385,8 @@ for m in json.loads(sys.argv[2]):
     for blk in (0, BLOCK):
         fn, fargs, _ = synthetic_update(m, rng_block=blk, rollout_sharding=sh)
         out[f"{m}/{blk}"] = jax_timing(fn, fargs, int(sys.argv[3]))[1]
+    fn, fargs, _ = synthetic_update(m, rollout_sharding=sh)
+    out[f"{m}/hash"] = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]), int(sys.argv[3]))[1]
 print("RESULT", json.dumps(out), jax.device_count())
 """
 
@@ -401,7 +407,7 @@ def bench_cores(args, rec):
         c_s = (float(np.median([c_iteration_s(exe, m, max(5, int(2000 / m) + 5), cores)
                                 for _ in range(5)])) if exe else None)
         rows.append(dict(m=m, devices=cores, step_s=got[f"{m}/0"], block_s=got[f"{m}/{BLOCK}"],
-                         c_s=c_s))
+                         hash_s=got[f"{m}/hash"], c_s=c_s))
         print(f"cores m={m}: sharded over {cores} devices: per-step {got[f'{m}/0'] * 1e3:.2f} ms, "
               f"rng_block={BLOCK} {got[f'{m}/{BLOCK}'] * 1e3:.2f} ms, C {c_s and c_s * 1e3} ms",
               flush=True)
@@ -430,9 +436,9 @@ def tables(rec) -> str:
            f"Command: `{rec['command']}`. Medians of {rec['repeats']} calls after a warm-up.", ""]
     if "synthetic" in rec:
         out += ["### Synthetic problem, one MCEM update (T_max = 100)", "",
-                "| m | JAX update | steps/s | compile | JAX `rng_block=50` | NumPy / JAX | "
-                f"Python loop / JAX | C ({rec['cores']} threads) | JAX / C | C 1 thread |",
-                "|---|---|---|---|---|---|---|---|---|---|"]
+                "| m | JAX update | steps/s | compile | JAX `rng_block=50` | JAX `prng=hash` | "
+                f"NumPy / JAX | Python loop / JAX | C ({rec['cores']} threads) | JAX / C | "
+                "C 1 thread |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rec["synthetic"]:
             c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
             jc = f"{r['jax_s'] / r['c_s']:.2f}x" if r["c_s"] else "n/a"
@@ -440,19 +446,24 @@ def tables(rec) -> str:
             py = f"{r['python_s'] / r['jax_s']:.0f}x" if r["python_s"] else "not run"
             out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.2f} ms | {r['jax_steps_per_s']:.3g} | "
                        f"{r['compile_s']:.2f} s | {r['jax_block_s'] * 1e3:.2f} ms | "
+                       f"{r['jax_hash_s'] * 1e3:.2f} ms | "
                        f"{r['numpy_s'] / r['jax_s']:.2f}x | {py} | {c} | "
                        f"{jc} | {c1} |")
         out.append("")
     if "sharded" in rec:
         out += ["### One update's rollouts sharded over one CPU device per core", "",
-                "| m | devices | per-step random numbers | `rng_block=50` | C, all cores | "
-                "best JAX / C |", "|---|---|---|---|---|---|"]
+                "| m | devices | per-step random numbers | `rng_block=50` | `prng=hash` | "
+                "C, all cores | best JAX / C | NumPy / best JAX |",
+                "|---|---|---|---|---|---|---|---|"]
+        numpy = {r["m"]: r["numpy_s"] for r in rec.get("synthetic", [])}
         for r in rec["sharded"]:
-            best = min(r["step_s"], r["block_s"])
+            best = min(r["step_s"], r["block_s"], r["hash_s"])
             ratio = f"{best / r['c_s']:.2f}x" if r["c_s"] else "n/a"
             c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
+            vs_np = f"{numpy[r['m']] / best:.2f}x" if r["m"] in numpy else "n/a"
             out.append(f"| {r['m']} | {r['devices']} | {r['step_s'] * 1e3:.2f} ms | "
-                       f"{r['block_s'] * 1e3:.2f} ms | {c} | {ratio} |")
+                       f"{r['block_s'] * 1e3:.2f} ms | {r['hash_s'] * 1e3:.2f} ms | {c} | "
+                       f"{ratio} | {vs_np} |")
         out.append("")
     if "profile" in rec:
         p = rec["profile"]
