@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from . import robba
+from .brax_adapter import from_brax
 from .robba import RobBaParams, RobBaState
 
 N_FRAMES = 10             # MuJoCo steps per control period
@@ -130,13 +131,5 @@ def robba_mjx_env(params: RobBaParams = RobBaParams()):
     return _brax_env_class()(params)
 
 
-ROBBA_MJX = None   # set below (an engine Env through the brax adapter)
-
-
-def _make_default():
-    return robba_mjx_env()
-
-
-from .brax_adapter import from_brax  # noqa: E402
-
-ROBBA_MJX = from_brax(_make_default, "robba_mjx", obs_size=4, action_size=1)
+# the engine's environment ``robba_mjx`` (brax is imported when it is first reset or stepped)
+ROBBA_MJX = from_brax(robba_mjx_env, "robba_mjx", obs_size=4, action_size=1)

@@ -278,7 +278,8 @@ def cmd_sweep(args) -> int:
         multi = sorted((a for a in axes if len(grid[a]) > 1), key=lambda a: -len(grid[a]))
         x_axis = multi[0] if multi else None
         y_axis = multi[1] if len(multi) > 1 else None
-        panel_axes = ["variant"] * (len({run.name for _, _, run in done}) > 1) + [
+        multi_variant = len({run.name for _, _, run in done}) > 1
+        panel_axes = ["variant"] * multi_variant + [
             a for a in axes if a not in (x_axis, y_axis) and len(grid[a]) > 1]
         if x_axis:
             cells = [({**point, "variant": run.name}, row["result"]["eval_return"][:, -1])
@@ -286,7 +287,6 @@ def cmd_sweep(args) -> int:
             heatmap(cells, x_axis, y_axis, out / "heatmap.png", title=f"sweep {stem}",
                     panel_axes=panel_axes)
             written.append("heatmap.png")
-        multi_variant = len({run.name for _, _, run in done}) > 1
         sweep_curves([({**({"variant": run.name} if multi_variant else {}), **point},
                        row["result"]) for row, point, run in done], x_axis, out / "curves.png",
                      title=f"sweep {stem}: mean and sd over seeds")

@@ -100,9 +100,12 @@ class EMState(NamedTuple):
 
 
 class Algorithm(NamedTuple):
+    """``init(theta0) -> state``, ``update(state, key, hparams) -> (state, metrics)`` and the
+    static config they were made from (any method's: ``EMConfig``, ``PGConfig``, ...)."""
+
     init: Any
     update: Any
-    config: EMConfig
+    config: Any
 
 
 def check_config(cfg: EMConfig) -> None:

@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mcem_jax.algorithms.em import Algorithm
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import rollouts
@@ -62,12 +63,6 @@ class PGState(NamedTuple):
     theta: jax.Array
     iteration: jax.Array
     opt_state: Any
-
-
-class Algorithm(NamedTuple):
-    init: Any
-    update: Any
-    config: Any
 
 
 def check_pg_config(cfg: PGConfig) -> None:
