@@ -17,6 +17,12 @@ performance of the state a step reached, reported by evaluation when it
 differs from the learning reward (the helicopter learns from non-negative
 reward channels and is scored by the competition's cost). Without it the
 score of a step is the sum of its reward channels.
+
+An environment may also split its step into a draw and a deterministic transition,
+``noise(key, params)`` (one step's random inputs, a pytree) and
+``step_noise(state, action, noise, params)``, with ``step(state, action, key, params) ==
+step_noise(state, action, noise(key, params), params)``. A rollout with blocked random numbers
+(``algo.rng_block``) then draws a whole block's noise in one batch, outside the steps' loop.
 """
 
 from __future__ import annotations
@@ -47,6 +53,9 @@ class Env:
         field for a value out of range (called on the host, before tracing).
       score: ``(state, params) -> scalar``, the evaluation measure of the state
         a step reached (``None``: the sum of the step's rewards).
+      noise, step_noise: optional, together: ``(key, params) -> noise`` and
+        ``(state, action, noise, params) -> (state, obs, reward, done)``, the step as a
+        draw and a deterministic transition (``step`` must equal their composition).
     """
 
     name: str
@@ -58,6 +67,13 @@ class Env:
     num_rewards: int = 1
     check_params: Callable[[Any], None] = lambda params: None
     score: Callable[[Any, Any], Any] | None = None
+    noise: Callable[[Any, Any], Any] | None = None
+    step_noise: Callable[..., Any] | None = None
+
+    def __post_init__(self):
+        if (self.noise is None) != (self.step_noise is None):
+            raise ValueError(f"environment {self.name!r}: give both noise and step_noise, "
+                             "or neither")
 
     def step_score(self, state, reward, params):
         """The score of a step that reached ``state`` with ``reward``."""
@@ -103,11 +119,14 @@ class StepOut(NamedTuple):
 def scale_rewards(env: Env, factor: float) -> Env:
     """The same environment with every reward multiplied by ``factor``."""
 
-    def step(state, action, key, params):
-        state, obs, reward, done = env.step(state, action, key, params)
-        return state, obs, reward * factor, done
+    def scaled(step):
+        def step_(state, action, key_or_noise, params):
+            state, obs, reward, done = step(state, action, key_or_noise, params)
+            return state, obs, reward * factor, done
+        return step_
 
-    return dataclasses.replace(env, name=f"{env.name}*{factor}", step=step)
+    return dataclasses.replace(env, name=f"{env.name}*{factor}", step=scaled(env.step),
+                               step_noise=env.step_noise and scaled(env.step_noise))
 
 
 def as_reward_vector(reward, num_rewards: int) -> jax.Array:

@@ -216,6 +216,11 @@ def reset(key, params: HelicopterParams):
     return state, observe(state)
 
 
+def noise(key, params: HelicopterParams):
+    """One step's six standard-normal gust draws."""
+    return jax.random.normal(key, (6,), jnp.result_type(float))
+
+
 def step(state, action, key, params: HelicopterParams):
     normals = jax.random.normal(key, (6,), state.vel.dtype)
     return step_with_gusts(state, action, normals, params)
@@ -231,23 +236,25 @@ def check_params(params: HelicopterParams):
             raise ParamError(f"env.{name} must be > 0, got {getattr(params, name)}")
 
 
-def _with_reward(reward_fn):
-    def step_(state, action, key, params):
-        state, obs, _, done = step(state, action, key, params)
-        return state, obs, reward_fn(state, params), done
-    return step_
+def _env(name, num_rewards, reward_fn=None):
+    def rewarded(step_fn):
+        if reward_fn is None:
+            return step_fn
 
+        def step_(state, action, key_or_noise, params):
+            state, obs, _, done = step_fn(state, action, key_or_noise, params)
+            return state, obs, reward_fn(state, params), done
+        return step_
 
-def _env(name, step_fn, num_rewards):
-    return Env(name=name, reset=reset, step=step_fn, params_type=HelicopterParams, obs_size=12,
-               action_size=4, num_rewards=num_rewards, check_params=check_params,
-               score=lambda state, params: competition_reward(state))
+    return Env(name=name, reset=reset, step=rewarded(step), params_type=HelicopterParams,
+               obs_size=12, action_size=4, num_rewards=num_rewards, check_params=check_params,
+               score=lambda state, params: competition_reward(state), noise=noise,
+               step_noise=rewarded(step_with_gusts))
 
 
 # The simulator with the competition's reward (negative: for scoring, and for methods that do
 # not need non-negative rewards); the thesis's four channels; a one-channel exp(-cost).
-HELICOPTER = _env("helicopter", step, 1)
-HELICOPTER_CHANNELS = _env("helicopter_channels",
-                           _with_reward(lambda state, params: channel_rewards(
-                               state, params.channel_scale)), 4)
-HELICOPTER_EXPCOST = _env("helicopter_expcost", _with_reward(expcost_reward), 1)
+HELICOPTER = _env("helicopter", 1)
+HELICOPTER_CHANNELS = _env("helicopter_channels", 4,
+                           lambda state, params: channel_rewards(state, params.channel_scale))
+HELICOPTER_EXPCOST = _env("helicopter_expcost", 1, expcost_reward)

@@ -196,16 +196,31 @@ def kalman(kf, P, gyro, z, p: RobBaParams):
     return kf, P
 
 
+class SensorNoise(NamedTuple):
+    """One step's standard-normal sensor draws."""
+
+    gyro: jax.Array     # ()
+    accel: jax.Array    # (2,)  up, forward
+
+
+def sensor_noise(key, params: RobBaParams = None) -> SensorNoise:
+    """The draws :func:`observe` takes from ``key``."""
+    k_g, k_a = jax.random.split(key)
+    dtype = jnp.result_type(float)
+    return SensorNoise(jax.random.normal(k_g, (), dtype), jax.random.normal(k_a, (2,), dtype))
+
+
 def observe(state: RobBaState, q, v, key, p: RobBaParams, accel=None):
     """Sensors and estimator after a period ending at ``q`` (voltage ``v`` applied).
 
-    ``accel``: the axle's and body's ``(ddx, ddz, ddpsi)`` for the accelerometer (default:
-    this model's). Returns ``(obs, kf, P, x_hat, v_hat, raw accelerometer angle)``."""
-    k_g, k_a = jax.random.split(key)
+    ``key``: a PRNG key, or its draws (a :class:`SensorNoise`). ``accel``: the axle's and body's
+    ``(ddx, ddz, ddpsi)`` for the accelerometer (default: this model's). Returns
+    ``(obs, kf, P, x_hat, v_hat, raw accelerometer angle)``."""
+    z = key if isinstance(key, SensorNoise) else sensor_noise(key)
     dtype = q.dtype
-    gyro = q[3] + state.bias + p.gyro_noise * jax.random.normal(k_g, (), dtype)
+    gyro = q[3] + state.bias + p.gyro_noise * z.gyro.astype(dtype)
     up, fwd = accelerometer_angle(q, v, p) if accel is None else specific_force(q, *accel, p)
-    na = p.accel_noise * jax.random.normal(k_a, (2,), dtype)
+    na = p.accel_noise * z.accel.astype(dtype)
     z = jnp.arctan2(-(fwd + na[1]), up + na[0])
     kf, P = kalman(state.kf, state.P, gyro, z, p)
     turn = 2 * jnp.pi / p.counts
@@ -259,6 +274,7 @@ def voltage(state: RobBaState, action, params: RobBaParams):
 
 
 def step(state: RobBaState, action, key, params: RobBaParams):
+    """One 50 Hz period; ``key`` may also be the period's :class:`SensorNoise` (``step_noise``)."""
     v = voltage(state, action, params)
     q = integrate(state.q, v, params)
     obs, kf, P, x_hat, v_hat, _ = observe(state, q, v, key, params)
@@ -312,7 +328,8 @@ def check_params(p: RobBaParams):
 
 
 ROBBA = Env(name="robba", reset=reset, step=step, params_type=RobBaParams, obs_size=4,
-            action_size=1, num_rewards=1, check_params=check_params)
+            action_size=1, num_rewards=1, check_params=check_params, noise=sensor_noise,
+            step_noise=step)
 
 
 # --- the linearised model and LQR ---------------------------------------------------------------

@@ -52,13 +52,23 @@ def reward(x, params: SyntheticParams):
     return jnp.where(params.sparse, sparse, smooth)
 
 
-def step(state, action, key, params: SyntheticParams):
-    kappa = params.noise * jax.random.normal(key, (2,), dtype=state.dtype)
+def noise(key, params: SyntheticParams):
+    """One step's standard-normal draws ``(z1, z2)``; ``kappa = noise * z``."""
+    return jax.random.normal(key, (2,), jnp.result_type(float))
+
+
+def step_noise(state, action, z, params: SyntheticParams):
+    """The step given its draws (:func:`noise`)."""
+    kappa = params.noise * z.astype(state.dtype)
     u = jnp.reshape(action, ())
     x2 = state[1] - u + kappa[1]
     x1 = state[0] - 0.1 * x2 + kappa[0]
     x = jnp.stack([x1, x2])
     return x, x, reward(x, params)[None], jnp.zeros((), bool)
+
+
+def step(state, action, key, params: SyntheticParams):
+    return step_noise(state, action, noise(key, params), params)
 
 
 def check_params(params: SyntheticParams):
@@ -79,4 +89,6 @@ SYNTHETIC = Env(
     action_size=1,
     num_rewards=1,
     check_params=check_params,
+    noise=noise,
+    step_noise=step_noise,
 )

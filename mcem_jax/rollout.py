@@ -41,8 +41,9 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
     ``split(fold_in(k, t))`` (five threefry hashes a step with ``d = 2``). With
     ``rng_block = B`` the steps run in blocks of ``B``: block ``j`` draws the exploration of
     its ``B`` steps and their ``B`` environment keys at once from ``fold_in(k, j)`` (three
-    hashes a step), memory ``O(B)``, still flat in ``T_max``. Same distribution, another
-    stream, so other numbers than ``rng_block = 0``.
+    hashes a step), and an environment with ``noise`` (see :mod:`mcem_jax.envs.base`) has its
+    ``B`` steps' noise drawn from those keys in the same batch; memory ``O(B)``, still flat in
+    ``T_max``. Same distribution, another stream, so other numbers than ``rng_block = 0``.
     """
     d, K = policy.n_params, env.num_rewards
     k_reset, k_eps, k_steps = jax.random.split(key, 3)
@@ -63,9 +64,10 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
             k_explore, k_env = jax.random.split(jax.random.fold_in(k_steps, t))
             eps = exploration(k_explore)
         else:
-            eps, k_env = drawn
+            eps, k_env = drawn          # a key, or with env.noise that key's draws
         action = policy.apply(theta + eps, obs)
-        state, next_obs, reward, done = env.step(state, action, k_env, env_params)
+        step = env.step_noise if drawn is not None and env.noise is not None else env.step
+        state, next_obs, reward, done = step(state, action, k_env, env_params)
         reward = as_reward_vector(reward, K)
         mask = alive & (t <= horizon) & (t < T_max)      # blocks may pad past T_max
         cum_eps = cum_eps + eps
@@ -97,13 +99,21 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
     B = min(rng_block, T_max)
     n_blocks = -(-T_max // B)
 
-    def block(carry, j):
-        k_e, k_s = jax.random.split(jax.random.fold_in(k_steps, j))
-        eps, env_keys = exploration(k_e, (B,)), jax.random.split(k_s, B)
-        (carry, _), out = jax.lax.scan(counted(body), (carry, j * B), (eps, env_keys))
-        return carry, out
+    def block_keys(j):
+        return tuple(jax.random.split(jax.random.fold_in(k_steps, j)))
 
-    ((*_, stats), _), traj = jax.lax.scan(counted(block), (carry, t0), None, length=n_blocks)
+    # block j's keys ride in the carry, computed at the end of block j - 1: a loop carry is
+    # materialised, so XLA cannot fuse (and recompute) their derivation into every draw
+    def block(c, _):
+        (carry, (k_e, k_s)), j = c
+        eps, noise = exploration(k_e, (B,)), jax.random.split(k_s, B)
+        if env.noise is not None:       # the block's noise in one batch: no draw left in a step
+            noise = jax.vmap(env.noise, (0, None))(noise, env_params)
+        (carry, _), out = jax.lax.scan(counted(body), (carry, j * B), (eps, noise))
+        return ((carry, block_keys(j + 1)), j + 1), out
+
+    (((*_, stats), _), _), traj = jax.lax.scan(block, ((carry, block_keys(t0)), t0), None,
+                                               length=n_blocks)
     if traj is not None:
         traj = jax.tree.map(lambda x: x.reshape((n_blocks * B,) + x.shape[2:])[:T_max], traj)
     return stats, traj

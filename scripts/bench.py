@@ -12,7 +12,9 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                and steps (small m only) and (c) ``../shared/bench/synthetic_limit.c`` compiled
                with ``-O3 -march=native -fopenmp`` on all cores. All do m x 100 steps of per-step
                exploration with a streaming E-step (the C program's work; MCEM also samples
-               horizons and discounts, a few more flops per step).
+               horizons and discounts, a few more flops per step). The engine runs four ways:
+               by default, with ``algo.rng_block=50``, with ``train.prng="hash"``, and with
+               both ("both").
 ``sharded``    one update's rollouts sharded over one CPU device per core
                (``make_em(..., rollout_sharding=...)`` in a subprocess with
                ``JAX_NUM_CPU_DEVICES`` = cores), per-step and blocked random numbers, beside C.
@@ -177,6 +179,9 @@ def bench_synthetic(args, rec):
         _, block_s, _, _ = jax_timing(fn, fargs, args.repeats)
         fn, fargs, _ = synthetic_update(m)
         _, hash_s, _, _ = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]), args.repeats)
+        fn, fargs, _ = synthetic_update(m, rng_block=BLOCK)
+        _, hash_block_s, _, _ = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]),
+                                           args.repeats)
         rng = np.random.default_rng(0)
         reps = args.repeats if m <= 4096 else max(3, args.repeats // 2)
         np_s, np_times = median_time(lambda: numpy_iteration(THETA0, m, T, rng), reps)
@@ -190,12 +195,14 @@ def bench_synthetic(args, rec):
             c_s = float(np.median([c_iteration_s(exe, m, iters, threads) for _ in range(5)]))
             c1_s = float(np.median([c_iteration_s(exe, m, iters, 1) for _ in range(3)]))
         row = dict(m=m, T=T, compile_s=compile_s, jax_s=jax_s, jax_times=jax_times,
-                   jax_block_s=block_s, jax_hash_s=hash_s, numpy_s=np_s,
+                   jax_block_s=block_s, jax_hash_s=hash_s, jax_hash_block_s=hash_block_s,
+                   numpy_s=np_s,
                    python_s=py_s, c_s=c_s, c_threads=threads, c1_s=c1_s,
                    jax_steps_per_s=m * T / jax_s)
         rows.append(row)
         print(f"synthetic m={m}: jax {jax_s * 1e3:.2f} ms (compile {compile_s:.2f} s), "
-              f"rng_block={BLOCK} {block_s * 1e3:.2f} ms, prng=hash {hash_s * 1e3:.2f} ms, numpy "
+              f"rng_block={BLOCK} {block_s * 1e3:.2f} ms, prng=hash {hash_s * 1e3:.2f} ms, both "
+              f"{hash_block_s * 1e3:.2f} ms, numpy "
               f"{np_s * 1e3:.2f} ms, python {py_s and py_s * 1e3}, C {c_s and c_s * 1e3} ms "
               f"({threads} threads), C 1 thread {c1_s and c1_s * 1e3}", flush=True)
     rec["synthetic"] = rows
@@ -274,19 +281,24 @@ def bench_profile(args, rec):
 def bench_helicopter(args, rec):
     rows = []
     for m in ([64, 256, 1024, 4096] if not args.quick else [64, 256]):
-        run = load_runs(ROOT / "configs" / "fig3_11.toml",
-                        [f"algo.rollouts={m}", "algo.T_max=600", "algo.elite=0",
-                         "algo.line_search=\"off\""])[0]
-        alg = make_em(run.env, run.policy, run.em)
-        state = alg.init(jnp.asarray(run.theta0, jnp.float32))
-        hp = jax.tree.map(jnp.asarray, run.hparams)
-        compile_s, s, times, _ = jax_timing(lambda st, k, h: alg.update(st, k, h),
-                                            (state, jax.random.key(0), hp),
-                                            max(3, args.repeats // 2) if m >= 1024 else args.repeats)
+        reps = max(3, args.repeats // 2) if m >= 1024 else args.repeats
+        got = {}
+        for blk, gen in ((0, "threefry"), (BLOCK, "hash")):
+            run = load_runs(ROOT / "configs" / "fig3_11.toml",
+                            [f"algo.rollouts={m}", "algo.T_max=600", "algo.elite=0",
+                             "algo.line_search=\"off\"", f"algo.rng_block={blk}"])[0]
+            alg = make_em(run.env, run.policy, run.em)
+            state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+            hp = jax.tree.map(jnp.asarray, run.hparams)
+            got[blk] = jax_timing(lambda st, k, h: alg.update(st, k, h),
+                                  (state, prng.key(0, gen), hp), reps)
+        compile_s, s, times, _ = got[0]
+        both_s = got[BLOCK][1]
         rows.append(dict(m=m, T=600, compile_s=compile_s, jax_s=s, jax_times=times,
-                         jax_steps_per_s=m * 600 / s))
+                         jax_steps_per_s=m * 600 / s, jax_hash_block_s=both_s))
         print(f"helicopter m={m}: {s * 1e3:.1f} ms per update, {m * 600 / s:.3g} steps/s "
-              f"(compile {compile_s:.2f} s)", flush=True)
+              f"(compile {compile_s:.2f} s); hash + rng_block={BLOCK} {both_s * 1e3:.1f} ms",
+              flush=True)
     rec["helicopter"] = rows
 
 
@@ -387,6 +399,9 @@ for m in json.loads(sys.argv[2]):
         out[f"{m}/{blk}"] = jax_timing(fn, fargs, int(sys.argv[3]))[1]
     fn, fargs, _ = synthetic_update(m, rollout_sharding=sh)
     out[f"{m}/hash"] = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]), int(sys.argv[3]))[1]
+    fn, fargs, _ = synthetic_update(m, rng_block=BLOCK, rollout_sharding=sh)
+    out[f"{m}/hash{BLOCK}"] = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]),
+                                         int(sys.argv[3]))[1]
 print("RESULT", json.dumps(out), jax.device_count())
 """
 
@@ -407,9 +422,10 @@ def bench_cores(args, rec):
         c_s = (float(np.median([c_iteration_s(exe, m, max(5, int(2000 / m) + 5), cores)
                                 for _ in range(5)])) if exe else None)
         rows.append(dict(m=m, devices=cores, step_s=got[f"{m}/0"], block_s=got[f"{m}/{BLOCK}"],
-                         hash_s=got[f"{m}/hash"], c_s=c_s))
+                         hash_s=got[f"{m}/hash"], hash_block_s=got[f"{m}/hash{BLOCK}"], c_s=c_s))
         print(f"cores m={m}: sharded over {cores} devices: per-step {got[f'{m}/0'] * 1e3:.2f} ms, "
-              f"rng_block={BLOCK} {got[f'{m}/{BLOCK}'] * 1e3:.2f} ms, C {c_s and c_s * 1e3} ms",
+              f"rng_block={BLOCK} {got[f'{m}/{BLOCK}'] * 1e3:.2f} ms, hash {got[f'{m}/hash'] * 1e3:.2f}"
+              f" ms, both {got[f'{m}/hash{BLOCK}'] * 1e3:.2f} ms, C {c_s and c_s * 1e3} ms",
               flush=True)
     rec["sharded"] = rows
 
@@ -430,6 +446,10 @@ def cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
+def ratio_or_na(a, b) -> str:
+    return f"{a / b:.2f}x" if a and b else "n/a"
+
+
 def tables(rec) -> str:
     out = [f"Machine: {rec['cpu']}, {rec['cores']} cores; {rec['machine']}; numpy "
            f"{np.__version__}; gcc {rec['gcc']}. Date {rec['date']}, commit {rec['commit']}.",
@@ -437,8 +457,9 @@ def tables(rec) -> str:
     if "synthetic" in rec:
         out += ["### Synthetic problem, one MCEM update (T_max = 100)", "",
                 "| m | JAX update | steps/s | compile | JAX `rng_block=50` | JAX `prng=hash` | "
-                f"NumPy / JAX | Python loop / JAX | C ({rec['cores']} threads) | JAX / C | "
-                "C 1 thread |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+                "JAX both | NumPy / JAX | Python loop / JAX | "
+                f"C ({rec['cores']} threads) | JAX / C | both / C | NumPy / both | C 1 thread |",
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rec["synthetic"]:
             c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
             jc = f"{r['jax_s'] / r['c_s']:.2f}x" if r["c_s"] else "n/a"
@@ -446,23 +467,25 @@ def tables(rec) -> str:
             py = f"{r['python_s'] / r['jax_s']:.0f}x" if r["python_s"] else "not run"
             out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.2f} ms | {r['jax_steps_per_s']:.3g} | "
                        f"{r['compile_s']:.2f} s | {r['jax_block_s'] * 1e3:.2f} ms | "
-                       f"{r['jax_hash_s'] * 1e3:.2f} ms | "
-                       f"{r['numpy_s'] / r['jax_s']:.2f}x | {py} | {c} | "
-                       f"{jc} | {c1} |")
+                       f"{r['jax_hash_s'] * 1e3:.2f} ms | {r['jax_hash_block_s'] * 1e3:.2f} ms | "
+                       f"{r['numpy_s'] / r['jax_s']:.2f}x | {py} | {c} | {jc} | "
+                       f"{ratio_or_na(r['jax_hash_block_s'], r['c_s'])} | "
+                       f"{r['numpy_s'] / r['jax_hash_block_s']:.2f}x | {c1} |")
         out.append("")
     if "sharded" in rec:
         out += ["### One update's rollouts sharded over one CPU device per core", "",
-                "| m | devices | per-step random numbers | `rng_block=50` | `prng=hash` | "
+                "| m | devices | per-step random numbers | `rng_block=50` | `prng=hash` | both | "
                 "C, all cores | best JAX / C | NumPy / best JAX |",
-                "|---|---|---|---|---|---|---|---|"]
+                "|---|---|---|---|---|---|---|---|---|"]
         numpy = {r["m"]: r["numpy_s"] for r in rec.get("synthetic", [])}
         for r in rec["sharded"]:
-            best = min(r["step_s"], r["block_s"], r["hash_s"])
+            best = min(r["step_s"], r["block_s"], r["hash_s"], r["hash_block_s"])
             ratio = f"{best / r['c_s']:.2f}x" if r["c_s"] else "n/a"
             c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
             vs_np = f"{numpy[r['m']] / best:.2f}x" if r["m"] in numpy else "n/a"
             out.append(f"| {r['m']} | {r['devices']} | {r['step_s'] * 1e3:.2f} ms | "
-                       f"{r['block_s'] * 1e3:.2f} ms | {r['hash_s'] * 1e3:.2f} ms | {c} | "
+                       f"{r['block_s'] * 1e3:.2f} ms | {r['hash_s'] * 1e3:.2f} ms | "
+                       f"{r['hash_block_s'] * 1e3:.2f} ms | {c} | "
                        f"{ratio} | {vs_np} |")
         out.append("")
     if "profile" in rec:
@@ -480,10 +503,13 @@ def tables(rec) -> str:
         out.append("")
     if "helicopter" in rec:
         out += ["### Helicopter, one MCEM update (T_max = 600, per-step exploration)", "",
-                "| m | update | steps/s | compile |", "|---|---|---|---|"]
+                "| m | update | steps/s | compile | both (`prng=hash`, `rng_block=50`) |",
+                "|---|---|---|---|---|"]
         for r in rec["helicopter"]:
+            both = r.get("jax_hash_block_s")
+            both = f"{both * 1e3:.1f} ms ({r['jax_s'] / both:.2f}x faster)" if both else "n/a"
             out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.1f} ms | {r['jax_steps_per_s']:.3g} | "
-                       f"{r['compile_s']:.2f} s |")
+                       f"{r['compile_s']:.2f} s | {both} |")
         out.append("")
     if "robba" in rec:
         out += ["### RobBa, one MCEM update with reuse (T_max = 200)", "",

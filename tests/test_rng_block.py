@@ -1,6 +1,8 @@
 """Blocked random numbers (``algo.rng_block``): the same rollouts where no randomness is drawn
 per step, the same distribution where it is, padding past ``T_max`` masked."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,6 +10,7 @@ import pytest
 
 from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
 from mcem_jax.config import ConfigError, load_runs
+from mcem_jax.envs import scale_rewards
 from mcem_jax.registry import get_env, get_policy
 from mcem_jax.rollout import rollout
 
@@ -65,3 +68,63 @@ def test_blocked_random_numbers_have_the_per_step_distribution():
 def test_rng_block_is_validated():
     with pytest.raises(ConfigError, match="rng_block must be >= 0"):
         load_runs({"env": {"name": "synthetic"}, "algo": {"rng_block": -1}})
+
+
+# --- environments that split a step into a draw and a transition (Env.noise / step_noise) ------
+
+NOISY_ENVS = ["synthetic", "helicopter", "helicopter_channels", "helicopter_expcost", "robba"]
+
+
+@pytest.mark.parametrize("name", NOISY_ENVS)
+def test_step_is_its_noise_then_step_noise(name):
+    env = get_env(name)
+    params = env.default_params()
+    state, _ = env.reset(jax.random.key(4), params)
+    action = 0.3 * jnp.ones((env.action_size,))
+    for i in range(3):
+        key = jax.random.key(10 + i)
+        a = env.step(state, action, key, params)
+        b = env.step_noise(state, action, env.noise(key, params), params)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        state = a[0]
+
+
+def _quiet_step_env():
+    """The synthetic problem whose ``step`` cannot be traced: only ``step_noise`` may run."""
+    def step(*_):
+        raise AssertionError("a blocked rollout called env.step")
+    return dataclasses.replace(ENV, name="synthetic-noise-only", step=step)
+
+
+def test_blocked_rollout_takes_the_noise_from_the_batch_draw_not_the_step():
+    one = jnp.ones((), jnp.float32)
+    params = ENV.make_params(noise=0.05)
+    theta = jnp.array([-10.0, 3.0])
+
+    def run(env, block):
+        return rollout(env, POLICY, theta, 0.3 * jnp.ones(2), jnp.int32(39), jax.random.key(2),
+                       params, one, one, T_max=40, trajectory=True, rng_block=block)
+
+    stats, traj = run(_quiet_step_env(), 8)
+    with pytest.raises(AssertionError, match="called env.step"):
+        run(_quiet_step_env(), 0)
+    # the same keys, drawn per step inside the loop by an environment without ``noise``:
+    # the same numbers
+    plain = dataclasses.replace(ENV, noise=None, step_noise=None)
+    stats_p, traj_p = run(plain, 8)
+    np.testing.assert_allclose(np.asarray(traj.obs), np.asarray(traj_p.obs), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(stats.num), np.asarray(stats_p.num), rtol=1e-4)
+    assert np.asarray(traj.obs).std() > 0
+
+
+def test_noise_and_step_noise_come_together_and_scale_rewards_keeps_both():
+    with pytest.raises(ValueError, match="both noise and step_noise"):
+        dataclasses.replace(ENV, step_noise=None)
+    scaled = scale_rewards(ENV, 3.0)
+    params = ENV.make_params()
+    state, _ = ENV.reset(jax.random.key(0), params)
+    z = ENV.noise(jax.random.key(1), params)
+    r = ENV.step_noise(state, jnp.zeros(1), z, params)[2]
+    r3 = scaled.step_noise(state, jnp.zeros(1), z, params)[2]
+    np.testing.assert_allclose(np.asarray(r3), 3.0 * np.asarray(r), rtol=1e-6)
