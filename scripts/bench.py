@@ -7,6 +7,8 @@ Every figure is the median of ``--repeats`` timed calls after a warm-up call, ea
 implementations run side by side in this one process (the C program as a subprocess between
 them), so their ratios are measured under the same load. Sections (``--only``):
 
+``targets``    the issue's speed targets at m = 4096: the default and the fastest update, the C
+               program and NumPy, back to back in 7 rounds (median and range of the ratios).
 ``synthetic``  one MCEM update on the synthetic problem at m in {64, ..., 16384}, T_max = 100,
                against (a) NumPy vectorised over rollouts, (b) a plain Python loop over rollouts
                and steps (small m only) and (c) ``../shared/bench/synthetic_limit.c`` compiled
@@ -206,6 +208,38 @@ def bench_synthetic(args, rec):
               f"{np_s * 1e3:.2f} ms, python {py_s and py_s * 1e3}, C {c_s and c_s * 1e3} ms "
               f"({threads} threads), C 1 thread {c1_s and c1_s * 1e3}", flush=True)
     rec["synthetic"] = rows
+
+
+TARGET_M = 4096
+TARGET_ROUNDS = 7
+
+
+def bench_targets(args, rec):
+    """The issue's two speed targets at m = 4096, in rounds: each round times the default update,
+    the fastest opt-in one ("both": ``prng=hash``, ``rng_block=50``), the C program (all cores)
+    and NumPy back to back, so every round's ratios share one load; the spread over rounds shows
+    how far one measurement can be trusted on a shared machine."""
+    exe = build_c()
+    threads = os.cpu_count() or 1
+    m = TARGET_M
+    progs = {}
+    for name, blk, gen in (("default", 0, "threefry"), ("both", BLOCK, "hash")):
+        fn, fargs, _ = synthetic_update(m, rng_block=blk)
+        _, _, _, compiled = jax_timing(fn, (fargs[0], prng.key(0, gen), fargs[2]), 1)
+        progs[name] = (compiled, (fargs[0], prng.key(0, gen), fargs[2]))
+    rng = np.random.default_rng(0)
+    rounds = []
+    for _ in range(TARGET_ROUNDS if not args.quick else 2):
+        r = {name: median_time(lambda: jax.block_until_ready(c(*a)), args.repeats)[0]
+             for name, (c, a) in progs.items()}
+        r["c_s"] = (float(np.median([c_iteration_s(exe, m, 20, threads) for _ in range(3)]))
+                    if exe else None)
+        r["numpy_s"] = median_time(lambda: numpy_iteration(THETA0, m, T, rng), 3)[0]
+        rounds.append(r)
+        print(f"targets m={m}: both {r['both'] * 1e3:.2f} ms, default {r['default'] * 1e3:.2f} "
+              f"ms, C {r['c_s'] and r['c_s'] * 1e3} ms, numpy {r['numpy_s'] * 1e3:.2f} ms",
+              flush=True)
+    rec["targets"] = dict(m=m, threads=threads, rounds=rounds)
 
 
 def bench_profile(args, rec):
@@ -430,7 +464,8 @@ def bench_cores(args, rec):
     rec["sharded"] = rows
 
 
-SECTIONS = {"synthetic": bench_synthetic, "sharded": bench_cores, "profile": bench_profile,
+SECTIONS = {"targets": bench_targets, "synthetic": bench_synthetic, "sharded": bench_cores,
+            "profile": bench_profile,
             "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
             "latency": bench_latency,
             "devices": bench_devices}
@@ -454,6 +489,27 @@ def tables(rec) -> str:
     out = [f"Machine: {rec['cpu']}, {rec['cores']} cores; {rec['machine']}; numpy "
            f"{np.__version__}; gcc {rec['gcc']}. Date {rec['date']}, commit {rec['commit']}.",
            f"Command: `{rec['command']}`. Medians of {rec['repeats']} calls after a warm-up.", ""]
+    if "targets" in rec and rec["targets"]["rounds"][0]["c_s"]:
+        tg = rec["targets"]
+        rows = tg["rounds"]
+
+        def spread(vals, fmt):
+            return (f"{fmt.format(np.median(vals))} ({fmt.format(min(vals))}-"
+                    f"{fmt.format(max(vals))})")
+
+        out += [f"### The speed targets at m = {tg['m']}, in {len(rows)} rounds (one JAX CPU "
+                f"device, C on {tg['threads']} threads)", "",
+                "Each round: the update's median of the calls, the C program, NumPy, back to "
+                "back. Median over rounds (range).", "",
+                "| | update | / C (target <= 1.25x) | NumPy / it (target >= 2x) |",
+                "|---|---|---|---|"]
+        for name, label in (("default", "default (threefry, per-step draws)"),
+                            ("both", "`train.prng=\"hash\"`, `algo.rng_block=50`")):
+            out.append(f"| {label} | {spread([r[name] * 1e3 for r in rows], '{:.2f}')} ms | "
+                       f"{spread([r[name] / r['c_s'] for r in rows], '{:.2f}')}x | "
+                       f"{spread([r['numpy_s'] / r[name] for r in rows], '{:.2f}')}x |")
+        out += [f"| C reference | {spread([r['c_s'] * 1e3 for r in rows], '{:.2f}')} ms | | |",
+                f"| NumPy | {spread([r['numpy_s'] * 1e3 for r in rows], '{:.2f}')} ms | | |", ""]
     if "synthetic" in rec:
         out += ["### Synthetic problem, one MCEM update (T_max = 100)", "",
                 "| m | JAX update | steps/s | compile | JAX `rng_block=50` | JAX `prng=hash` | "
