@@ -358,18 +358,27 @@ def bench_robba(args, rec):
     rec["robba"] = rows
 
 
+def peak_bytes(fn, fargs) -> tuple[int, object]:
+    """Arguments + outputs + temporaries - aliased, from XLA's ``memory_analysis()``."""
+    mem = jax.jit(fn).lower(*fargs).compile().memory_analysis()
+    return (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+            - mem.alias_size_in_bytes), mem
+
+
 def bench_memory(args, rec):
     rows = []
     for T_max in [100, 1000, 10000]:
         fn, fargs, _ = synthetic_update(1024, T_max)
-        mem = jax.jit(fn).lower(*fargs).compile().memory_analysis()
-        total = (mem.argument_size_in_bytes + mem.output_size_in_bytes
-                 + mem.temp_size_in_bytes - mem.alias_size_in_bytes)
+        total, mem = peak_bytes(fn, fargs)
+        fn, fargs, _ = synthetic_update(1024, T_max, rng_block=BLOCK)
+        blocked, _ = peak_bytes(fn, fargs)
         rows.append(dict(m=1024, T_max=T_max, temp_bytes=mem.temp_size_in_bytes,
                          argument_bytes=mem.argument_size_in_bytes,
-                         output_bytes=mem.output_size_in_bytes, peak_bytes=total))
+                         output_bytes=mem.output_size_in_bytes, peak_bytes=total,
+                         block_peak_bytes=blocked))
         print(f"memory m=1024 T_max={T_max}: peak {total / 2 ** 20:.3f} MiB "
-              f"(temporaries {mem.temp_size_in_bytes / 2 ** 20:.3f} MiB)", flush=True)
+              f"(temporaries {mem.temp_size_in_bytes / 2 ** 20:.3f} MiB); rng_block={BLOCK} "
+              f"{blocked / 2 ** 20:.3f} MiB", flush=True)
     rec["memory"] = rows
 
 
@@ -577,10 +586,16 @@ def tables(rec) -> str:
     if "memory" in rec:
         base = rec["memory"][0]["peak_bytes"]
         out += ["### Peak memory of one update (m = 1024, XLA memory analysis)", "",
-                "| T_max | peak | temporaries | vs T_max = 100 |", "|---|---|---|---|"]
+                "| T_max | peak | temporaries | vs T_max = 100 | `rng_block=50`: peak | vs T_max = 100 |",
+                "|---|---|---|---|---|---|"]
+        base_b = rec["memory"][0].get("block_peak_bytes")
         for r in rec["memory"]:
+            b = r.get("block_peak_bytes")
+            blk = (f"{b / 2 ** 20:.3f} MiB | {b / base_b - 1:+.1%}" if b and base_b
+                   else "n/a | n/a")
             out.append(f"| {r['T_max']} | {r['peak_bytes'] / 2 ** 20:.3f} MiB | "
-                       f"{r['temp_bytes'] / 2 ** 20:.3f} MiB | {r['peak_bytes'] / base - 1:+.1%} |")
+                       f"{r['temp_bytes'] / 2 ** 20:.3f} MiB | {r['peak_bytes'] / base - 1:+.1%} | "
+                       f"{blk} |")
         out.append("")
     if "latency" in rec:
         out += ["### First call of `mcem-jax run configs/synthetic.toml` (a fresh process)", "",
