@@ -8,7 +8,9 @@ implementations run side by side in this one process (the C program as a subproc
 them), so their ratios are measured under the same load. Sections (``--only``):
 
 ``targets``    the issue's speed targets at m = 4096: the default and the fastest update, the C
-               program and NumPy, back to back in 7 rounds (median and range of the ratios).
+               program and NumPy, back to back in 7 rounds (median and range of the ratios),
+               beside a hand-fused JAX program of the C program's work (``floor_update``):
+               what XLA:CPU does with this problem without the engine's generality.
 ``synthetic``  one MCEM update on the synthetic problem at m in {64, ..., 16384}, T_max = 100,
                against (a) NumPy vectorised over rollouts, (b) a plain Python loop over rollouts
                and steps (small m only) and (c) ``../shared/bench/synthetic_limit.c`` compiled
@@ -214,6 +216,43 @@ TARGET_M = 4096
 TARGET_ROUNDS = 7
 
 
+def floor_update(M: int, T_max: int = T):
+    """What XLA:CPU can do with this problem at all: the C program's work written by hand in JAX,
+    rollouts as the minor axis of every array (no vmap), the 4 normals of a step from one
+    counter hash, no horizons, masks or statistics beyond the two sums. Not the engine."""
+    from jax import lax
+    from mcem_jax.prng import _fmix
+
+    u32 = jnp.uint32
+
+    def normal(bits):
+        f = lax.bitcast_convert_type((bits >> 9) | u32(0x3F800000), jnp.float32) - 1.0
+        return np.float32(np.sqrt(2.0)) * lax.erf_inv(jnp.maximum(-0.99999994, 2 * f - 0.99999994))
+
+    def update(theta, seed):
+        lane = jnp.arange(M, dtype=u32)
+        lane_key = _fmix(lane * u32(0x9E3779B9) ^ seed)
+
+        def body(c, t):
+            x0, x1, E0, E1, n0, n1, den = c
+            base = lane_key + t.astype(u32) * u32(0x85EBCA77)
+            z = normal(_fmix(base[None, :] + jnp.arange(4, dtype=u32)[:, None] * u32(0x27D4EB2F)))
+            e0, e1 = SIG * z[0], SIG * z[1]
+            E0, E1 = E0 + e0, E1 + e1
+            u = jax.nn.sigmoid((theta[0] + e0) * x0 + (theta[1] + e1) * x1) - 0.5
+            x1 = x1 - u + NOISE * z[2]
+            x0 = x0 - 0.1 * x1 + NOISE * z[3]
+            r = jnp.exp(-0.5 * (x0 * x0 + x1 * x1) / 0.03 ** 2)
+            return (x0, x1, E0, E1, n0 + r * E0, n1 + r * E1, den + r * (t + 1)), None
+
+        zero = jnp.zeros(M, jnp.float32)
+        c, _ = lax.scan(body, (1.0 + zero, zero, zero, zero, zero, zero, zero),
+                        jnp.arange(T_max))
+        return theta + jnp.stack([c[4].sum(), c[5].sum()]) / (c[6].sum() + 1e-12)
+
+    return update, (jnp.asarray(THETA0, jnp.float32), jnp.uint32(7))
+
+
 def bench_targets(args, rec):
     """The issue's two speed targets at m = 4096, in rounds: each round times the default update,
     the fastest opt-in one ("both": ``prng=hash``, ``rng_block=50``), the C program (all cores)
@@ -227,6 +266,8 @@ def bench_targets(args, rec):
         fn, fargs, _ = synthetic_update(m, rng_block=blk)
         _, _, _, compiled = jax_timing(fn, (fargs[0], prng.key(0, gen), fargs[2]), 1)
         progs[name] = (compiled, (fargs[0], prng.key(0, gen), fargs[2]))
+    fn, fargs = floor_update(m)
+    progs["floor"] = (jax_timing(fn, fargs, 1)[3], fargs)
     rng = np.random.default_rng(0)
     rounds = []
     for _ in range(TARGET_ROUNDS if not args.quick else 2):
@@ -237,7 +278,7 @@ def bench_targets(args, rec):
         r["numpy_s"] = median_time(lambda: numpy_iteration(THETA0, m, T, rng), 3)[0]
         rounds.append(r)
         print(f"targets m={m}: both {r['both'] * 1e3:.2f} ms, default {r['default'] * 1e3:.2f} "
-              f"ms, C {r['c_s'] and r['c_s'] * 1e3} ms, numpy {r['numpy_s'] * 1e3:.2f} ms",
+              f"ms, hand-fused floor {r['floor'] * 1e3:.2f} ms, C {r['c_s'] and r['c_s'] * 1e3} ms, numpy {r['numpy_s'] * 1e3:.2f} ms",
               flush=True)
     rec["targets"] = dict(m=m, threads=threads, rounds=rounds)
 
@@ -513,7 +554,10 @@ def tables(rec) -> str:
                 "| | update | / C (target <= 1.25x) | NumPy / it (target >= 2x) |",
                 "|---|---|---|---|"]
         for name, label in (("default", "default (threefry, per-step draws)"),
-                            ("both", "`train.prng=\"hash\"`, `algo.rng_block=50`")):
+                            ("both", "`train.prng=\"hash\"`, `algo.rng_block=50`"),
+                            ("floor", "not the engine: the same work hand-fused in JAX")):
+            if name not in rows[0]:
+                continue
             out.append(f"| {label} | {spread([r[name] * 1e3 for r in rows], '{:.2f}')} ms | "
                        f"{spread([r[name] / r['c_s'] for r in rows], '{:.2f}')}x | "
                        f"{spread([r['numpy_s'] / r[name] for r in rows], '{:.2f}')}x |")
