@@ -210,13 +210,12 @@ def sensor_noise(key, params: RobBaParams = None) -> SensorNoise:
     return SensorNoise(jax.random.normal(k_g, (), dtype), jax.random.normal(k_a, (2,), dtype))
 
 
-def observe(state: RobBaState, q, v, key, p: RobBaParams, accel=None):
-    """Sensors and estimator after a period ending at ``q`` (voltage ``v`` applied).
+def observe(state: RobBaState, q, v, z: SensorNoise, p: RobBaParams, accel=None):
+    """Sensors and estimator after a period ending at ``q`` (voltage ``v`` applied), with the
+    period's sensor draws ``z`` (:func:`sensor_noise`).
 
-    ``key``: a PRNG key, or its draws (a :class:`SensorNoise`). ``accel``: the axle's and body's
-    ``(ddx, ddz, ddpsi)`` for the accelerometer (default: this model's). Returns
-    ``(obs, kf, P, x_hat, v_hat, raw accelerometer angle)``."""
-    z = key if isinstance(key, SensorNoise) else sensor_noise(key)
+    ``accel``: the axle's and body's ``(ddx, ddz, ddpsi)`` for the accelerometer (default: this
+    model's). Returns ``(obs, kf, P, x_hat, v_hat, raw accelerometer angle)``."""
     dtype = q.dtype
     gyro = q[3] + state.bias + p.gyro_noise * z.gyro.astype(dtype)
     up, fwd = accelerometer_angle(q, v, p) if accel is None else specific_force(q, *accel, p)
@@ -273,15 +272,19 @@ def voltage(state: RobBaState, action, params: RobBaParams):
     return u + jnp.where(kicking, state.kick, 0.0)
 
 
-def step(state: RobBaState, action, key, params: RobBaParams):
-    """One 50 Hz period; ``key`` may also be the period's :class:`SensorNoise` (``step_noise``)."""
+def step_noise(state: RobBaState, action, z: SensorNoise, params: RobBaParams):
+    """One 50 Hz period with its sensor draws ``z``."""
     v = voltage(state, action, params)
     q = integrate(state.q, v, params)
-    obs, kf, P, x_hat, v_hat, _ = observe(state, q, v, key, params)
+    obs, kf, P, x_hat, v_hat, _ = observe(state, q, v, z, params)
     fallen = state.fallen | (jnp.abs(q[1]) > params.fall_angle)
     reward = jnp.where(fallen, 0.0, step_reward(q, params))
     new = RobBaState(q, state.t + 1, state.bias, state.kick, kf, P, x_hat, v_hat, fallen)
     return new, obs, reward[None], fallen
+
+
+def step(state: RobBaState, action, key, params: RobBaParams):
+    return step_noise(state, action, sensor_noise(key, params), params)
 
 
 def record(theta, keys, params: RobBaParams, T: int = 200) -> dict:
@@ -329,7 +332,7 @@ def check_params(p: RobBaParams):
 
 ROBBA = Env(name="robba", reset=reset, step=step, params_type=RobBaParams, obs_size=4,
             action_size=1, num_rewards=1, check_params=check_params, noise=sensor_noise,
-            step_noise=step)
+            step_noise=step_noise)
 
 
 # --- the linearised model and LQR ---------------------------------------------------------------

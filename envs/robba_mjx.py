@@ -105,7 +105,8 @@ def _brax_env_class():
             ps = self.pipeline_step(state.pipeline_state, jnp.reshape(v, (1,)))
             q = robot_state(ps)
             accel = (ps.qacc[0], ps.qacc[1], ps.qacc[2])          # x'', z'', psi''
-            obs, kf, P, x_hat, v_hat, _ = robba.observe(sensing, q, v, k_obs, p, accel)
+            z = robba.sensor_noise(k_obs, p)
+            obs, kf, P, x_hat, v_hat, _ = robba.observe(sensing, q, v, z, p, accel)
             fallen = sensing.fallen | (jnp.abs(q[1]) > p.fall_angle)
             reward = jnp.where(fallen, 0.0, robba.step_reward(q, p))
             sensing = RobBaState(q, sensing.t + 1, sensing.bias, sensing.kick, kf, P, x_hat,
