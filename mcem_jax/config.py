@@ -76,6 +76,7 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "reuse": ("int", 0),
         "variance": ("str", "constant"),
         "rng_block": ("int", 0),
+        "rollout_axis": ("str", "first"),
         # the comparison methods (mcem_jax/baselines): gradient step rules, CEM's refit
         "lr": ("float", 0.01),            # learning rate (traced)
         "optimizer": ("str", "sgd"),      # "sgd" | "adam" (optax)
@@ -350,8 +351,8 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
 
 
 EM_ONLY = ("gamma", "delta", "T_max", "truncation", "horizon", "weights", "line_search",
-           "ls_rollouts", "ls_max", "ls_steps", "reuse", "variance", "rng_block", "sigma_decay",
-           "sigma_band")
+           "ls_rollouts", "ls_max", "ls_steps", "reuse", "variance", "rng_block", "rollout_axis",
+           "sigma_decay", "sigma_band")
 GRADIENT_ONLY = ("lr", "optimizer", "lr_decay", "max_grad_norm")
 CEM_ONLY = ("cem_alpha", "cem_noise")
 SELECTION = ("elite", "elite_frac")
@@ -375,7 +376,8 @@ def _algorithm(a: dict, elite: int, sigma, env_params, band):
                       weights=None if a["weights"] == "auto" else a["weights"],
                       line_search=a["line_search"], ls_rollouts=a["ls_rollouts"],
                       ls_max=a["ls_max"], ls_steps=a["ls_steps"], reuse=a["reuse"],
-                      variance=a["variance"], rng_block=a["rng_block"])
+                      variance=a["variance"], rng_block=a["rng_block"],
+                      rollout_axis=a["rollout_axis"])
         check = check_config
         hparams = EMHParams(gamma=a["gamma"], delta=a["delta"], sigma=sigma, env=env_params,
                             sigma_decay=a["sigma_decay"], sigma_band=band)

@@ -1,10 +1,17 @@
-"""Rollouts: ``m`` episodes as a ``vmap`` over a ``lax.scan`` of ``T_max`` steps.
+"""Rollouts: ``m`` episodes of ``T_max`` steps, a ``lax.scan`` over a ``vmap`` of the step.
 
 Variable horizons are masks: step ``t`` of rollout ``i`` counts while
 ``t <= T_i`` and the episode has not ended (a step that reports ``done``
 counts, the ones after it do not). Random numbers are keyed by
 ``fold_in(key, t)``, so the first steps of a rollout do not depend on
 ``T_max``.
+
+:func:`rollout` runs one episode; :func:`rollouts` runs ``m`` with the same per-rollout
+functions, vmapped step by step. ``rollout_axis`` places the batch in every array of a step:
+``"first"`` (the default, what ``vmap`` of a whole rollout gives: ``(m, n)`` states) or
+``"last"`` (``(n, m)``: each state component a contiguous row over the rollouts, which XLA:CPU
+vectorises better for a small state at large ``m``; BENCHMARKS.md). The layout changes no
+number beyond float rounding, only speed.
 """
 
 from __future__ import annotations
@@ -29,40 +36,59 @@ class Trajectory(NamedTuple):
     mask: jax.Array     # (T_max,)
 
 
-def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, *,
-            T_max: int, per_episode: bool = False, explore: bool = True,
-            trajectory: bool = False, second_moment: bool = False, rng_block: int = 0):
-    """One rollout of horizon ``horizon`` (``horizon + 1`` steps) under ``theta + eps_t``.
+def _mapper(axis: int | None):
+    """Identity for one rollout (``axis=None``), else ``vmap`` with the rollouts' axis at
+    ``axis`` of every array in and out (or at ``out_axis`` of the outputs)."""
+    def bmap(f, in_axes, out_axis=None):
+        if axis is None:
+            return f
+        return jax.vmap(f, in_axes=tuple(None if a is None else axis for a in in_axes),
+                        out_axes=axis if out_axis is None else out_axis)
+    return bmap
 
-    Returns ``(RolloutStats, Trajectory | None)``. ``b(t) = b0 * rho^t``.
-    ``second_moment`` also accumulates ``num2 = sum_t Q_t eps_t^2``.
 
-    Random numbers: with ``rng_block = 0`` step ``t`` derives its keys as
-    ``split(fold_in(k, t))`` (five threefry hashes a step with ``d = 2``). With
-    ``rng_block = B`` the steps run in blocks of ``B``: block ``j`` draws the exploration of
-    its ``B`` steps and their ``B`` environment keys at once from ``fold_in(k, j)`` (three
-    hashes a step), and an environment with ``noise`` (see :mod:`mcem_jax.envs.base`) has its
-    ``B`` steps' noise drawn from those keys in the same batch; memory ``O(B)``, still flat in
-    ``T_max``. Same distribution, another stream, so other numbers than ``rng_block = 0``.
-    """
+def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, axis, *,
+         T_max: int, per_episode: bool, explore: bool, trajectory: bool, second_moment: bool,
+         rng_block: int):
+    """The rollout program. Its per-rollout functions run as they are for one rollout
+    (``axis=None``) or vmapped over a batch on ``axis`` (``horizon`` and ``key`` carry it)."""
+    bmap = _mapper(axis)
     d, K = policy.n_params, env.num_rewards
-    k_reset, k_eps, k_steps = jax.random.split(key, 3)
-    state, obs = env.reset(k_reset, env_params)
     dtype = jnp.result_type(theta)
-    eps_episode = sigma * jax.random.normal(k_eps, (d,), dtype)
+    B = min(rng_block, T_max) if rng_block else 0
+    R = 0      # in_axes marker: this argument carries the batch
 
-    def exploration(k_explore, shape=()):
+    def start(key):
+        k_reset, k_eps, k_steps = jax.random.split(key, 3)
+        state, obs = env.reset(k_reset, env_params)
+        eps_episode = sigma * jax.random.normal(k_eps, (d,), dtype)
+        zeros = jnp.zeros((d,), dtype)
+        carry = (state, obs, jnp.ones((), bool), zeros, zeros if second_moment else None,
+                 init_stats(d, K, dtype))
+        return carry, k_steps, eps_episode
+
+    def exploration(k_explore, eps_episode, shape=()):
         if not explore:
             return jnp.zeros(shape + (d,), dtype)
         if per_episode:
             return jnp.broadcast_to(eps_episode, shape + (d,))
         return sigma * jax.random.normal(k_explore, shape + (d,), dtype)
 
-    def body(carry, t, drawn=None):
+    def block_keys(k_steps, j):
+        return tuple(jax.random.split(jax.random.fold_in(k_steps, j)))
+
+    def block_draws(keys, eps_episode):
+        k_e, k_s = keys
+        eps, noise = exploration(k_e, eps_episode, (B,)), jax.random.split(k_s, B)
+        if env.noise is not None:       # the block's noise in one batch: no draw left in a step
+            noise = jax.vmap(env.noise, (0, None))(noise, env_params)
+        return eps, noise
+
+    def body(carry, t, horizon, k_steps, eps_episode, drawn):
         state, obs, alive, cum_eps, cum_eps2, stats = carry
         if drawn is None:
             k_explore, k_env = jax.random.split(jax.random.fold_in(k_steps, t))
-            eps = exploration(k_explore)
+            eps = exploration(k_explore, eps_episode)
         else:
             eps, k_env = drawn          # a key, or with env.noise that key's draws
         action = policy.apply(theta + eps, obs)
@@ -80,52 +106,85 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
         out = Trajectory(obs, action, eps, reward, mask) if trajectory else None
         return (state, next_obs, alive, cum_eps, cum_eps2, stats), out
 
-    zeros = jnp.zeros((d,), dtype)
-    carry = (state, obs, jnp.ones((), bool), zeros, zeros if second_moment else None,
-             init_stats(d, K, dtype))
+    carry, k_steps, eps_episode = bmap(start, (R,))(key)
+    step_fn = bmap(body, (R, None, R, R, R, None if B == 0 else R))
+
     # the step index rides in the carry (``xs=None``): an ``arange(T_max)`` of inputs would be
     # the one buffer that grows with the horizon
-    def counted(step):
-        def f(c, x):
-            inner, t = c
-            inner, out = step(inner, t) if x is None else step(inner, t, x)
-            return (inner, t + 1), out
-        return f
+    def counted(c, drawn):
+        inner, t = c
+        inner, out = step_fn(inner, t, horizon, k_steps, eps_episode, drawn)
+        return (inner, t + 1), out
 
     t0 = jnp.zeros((), jnp.int32)
-    if not rng_block:
-        ((*_, stats), _), traj = jax.lax.scan(counted(body), (carry, t0), None, length=T_max)
+    if not B:
+        ((*_, stats), _), traj = jax.lax.scan(counted, (carry, t0), None, length=T_max)
         return stats, traj
-    B = min(rng_block, T_max)
     n_blocks = -(-T_max // B)
-
-    def block_keys(j):
-        return tuple(jax.random.split(jax.random.fold_in(k_steps, j)))
+    next_keys = bmap(block_keys, (R, None))
+    # a block's draws have its B steps first, for the inner scan to slice them
+    draws = bmap(block_draws, (R, R), out_axis=1 if axis == 0 else -1)
 
     # block j's keys ride in the carry, computed at the end of block j - 1: a loop carry is
     # materialised, so XLA cannot fuse (and recompute) their derivation into every draw
     def block(c, _):
-        (carry, (k_e, k_s)), j = c
-        eps, noise = exploration(k_e, (B,)), jax.random.split(k_s, B)
-        if env.noise is not None:       # the block's noise in one batch: no draw left in a step
-            noise = jax.vmap(env.noise, (0, None))(noise, env_params)
-        (carry, _), out = jax.lax.scan(counted(body), (carry, j * B), (eps, noise))
-        return ((carry, block_keys(j + 1)), j + 1), out
+        (carry, keys), j = c
+        (carry, _), out = jax.lax.scan(counted, (carry, j * B), draws(keys, eps_episode))
+        return ((carry, next_keys(k_steps, j + 1)), j + 1), out
 
-    (((*_, stats), _), _), traj = jax.lax.scan(block, ((carry, block_keys(t0)), t0), None,
-                                               length=n_blocks)
+    (((*_, stats), _), _), traj = jax.lax.scan(
+        block, ((carry, next_keys(k_steps, t0)), t0), None, length=n_blocks)
     if traj is not None:
         traj = jax.tree.map(lambda x: x.reshape((n_blocks * B,) + x.shape[2:])[:T_max], traj)
     return stats, traj
 
 
-def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, **static):
-    """``rollout`` vmapped over ``(horizons, keys)``: one batch of ``m`` episodes."""
-    fn = lambda h, k: rollout(env, policy, theta, sigma, h, k, env_params, b0, rho, **static)
-    return jax.vmap(fn)(horizons, keys)
+def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, *,
+            T_max: int, per_episode: bool = False, explore: bool = True,
+            trajectory: bool = False, second_moment: bool = False, rng_block: int = 0):
+    """One rollout of horizon ``horizon`` (``horizon + 1`` steps) under ``theta + eps_t``.
+
+    Returns ``(RolloutStats, Trajectory | None)``. ``b(t) = b0 * rho^t``.
+    ``second_moment`` also accumulates ``num2 = sum_t Q_t eps_t^2``.
+
+    Random numbers: with ``rng_block = 0`` step ``t`` derives its keys as
+    ``split(fold_in(k, t))`` (five threefry hashes a step with ``d = 2``). With
+    ``rng_block = B`` the steps run in blocks of ``B``: block ``j`` draws the exploration of
+    its ``B`` steps and their ``B`` environment keys at once from ``fold_in(k, j)`` (three
+    hashes a step), and an environment with ``noise`` (see :mod:`mcem_jax.envs.base`) has its
+    ``B`` steps' noise drawn from those keys in the same batch; memory ``O(B)``, still flat in
+    ``T_max``. Same distribution, another stream, so other numbers than ``rng_block = 0``.
+    """
+    return _run(env, policy, theta, sigma, horizon, key, env_params, b0, rho, None,
+                T_max=T_max, per_episode=per_episode, explore=explore, trajectory=trajectory,
+                second_moment=second_moment, rng_block=rng_block)
 
 
-def evaluate(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int):
+ROLLOUT_AXES = {"first": 0, "last": -1}
+
+
+def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, *,
+             rollout_axis: str = "first", **static):
+    """``m`` rollouts, one per ``(horizons[i], keys[i])``: :func:`rollout`'s numbers, every
+    step vmapped over the batch, which sits on ``rollout_axis`` (``"first"`` or ``"last"``)
+    of the arrays inside the loop. Results have the rollouts first (``(m, ...)``), like
+    ``vmap(rollout)``."""
+    if rollout_axis not in ROLLOUT_AXES:
+        raise ValueError(f"rollout_axis must be one of {tuple(ROLLOUT_AXES)}, "
+                         f"got {rollout_axis!r}")
+    axis = ROLLOUT_AXES[rollout_axis]
+    static = dict(dict(per_episode=False, explore=True, trajectory=False, second_moment=False,
+                       rng_block=0), **static)
+    stats, traj = _run(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, axis,
+                       **static)
+    # the scan stacks the steps on a new axis 0: a trajectory's batch sits at 1 (or last)
+    first = lambda a: lambda x: jnp.moveaxis(x, a, 0)
+    return (jax.tree.map(first(axis), stats),
+            jax.tree.map(first(1 if axis == 0 else -1), traj))
+
+
+def evaluate(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int,
+             rollout_axis: str = "first"):
     """Mean undiscounted score of ``n`` rollouts of ``T`` steps without exploration.
 
     The score is the environment's ``score`` (the reward channels summed when it has none).
@@ -134,5 +193,5 @@ def evaluate(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int
     horizons = jnp.full((n,), T - 1, jnp.int32)
     one = jnp.ones((), jnp.result_type(theta))
     stats, _ = rollouts(env, policy, theta, jnp.zeros_like(theta), horizons, keys, env_params,
-                        one, one, T_max=T, explore=False)
+                        one, one, T_max=T, explore=False, rollout_axis=rollout_axis)
     return jnp.mean(stats.score), stats

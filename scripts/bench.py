@@ -7,7 +7,7 @@ Every figure is the median of ``--repeats`` timed calls after a warm-up call, ea
 implementations run side by side in this one process (the C program as a subprocess between
 them), so their ratios are measured under the same load. Sections (``--only``):
 
-``targets``    the issue's speed targets at m = 4096: the default and the fastest update, the C
+``targets``    the issue's speed targets at m = 4096: the default and the opt-in updates, the C
                program and NumPy, back to back in 7 rounds (median and range of the ratios),
                beside a hand-fused JAX program of the C program's work (``floor_update``):
                what XLA:CPU does with this problem without the engine's generality.
@@ -17,11 +17,13 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                with ``-O3 -march=native -fopenmp`` on all cores. All do m x 100 steps of per-step
                exploration with a streaming E-step (the C program's work; MCEM also samples
                horizons and discounts, a few more flops per step). The engine runs four ways:
-               by default, with ``algo.rng_block=50``, with ``train.prng="hash"``, and with
-               both ("both").
+               by default, with ``algo.rng_block=50``, with ``train.prng="hash"``, with
+               both ("both"), and with both and ``algo.rollout_axis="last"`` ("fast").
 ``sharded``    one update's rollouts sharded over one CPU device per core
                (``make_em(..., rollout_sharding=...)`` in a subprocess with
                ``JAX_NUM_CPU_DEVICES`` = cores), per-step and blocked random numbers, beside C.
+``layout``     ``algo.rollout_axis`` "first" (default) against "last", side by side: the
+               synthetic problem at m = 256 ... 16384 and the helicopter at m = 256, 1024.
 ``profile``    where the synthetic update's time goes: the random numbers it draws, alone; the
                rollouts without the M-step; the whole update.
 ``helicopter`` one MCEM update of the helicopter (T_max = 600, per-step exploration).
@@ -70,6 +72,14 @@ T = 100
 # the C reference's constants: theta, per-step exploration std, dynamics noise
 THETA0, SIG, NOISE = (-1.0, -1.0), 0.1, 0.003
 BLOCK = 50          # algo.rng_block of the optimised rows
+FAST_LABEL = '`train.prng="hash"`, `algo.rng_block=50`, `algo.rollout_axis="last"`'
+
+
+def fast_update(m: int, **kw):
+    """The fastest opt-in update on a CPU ("fast"): hash generator, blocked random numbers,
+    rollouts on the arrays' last axis. ``(fn, args)``."""
+    fn, fargs, _ = synthetic_update(m, rng_block=BLOCK, rollout_axis="last", **kw)
+    return fn, (fargs[0], prng.key(0, "hash"), fargs[2])
 
 
 def median_time(fn, repeats: int) -> tuple[float, list[float]]:
@@ -103,12 +113,13 @@ def jax_timing(fn, args, repeats: int):
 
 
 def synthetic_update(m: int, T_max: int = T, algo: str = "mcem", rng_block: int = 0,
-                     rollout_sharding=None):
+                     rollout_sharding=None, rollout_axis: str = "first"):
     """The engine's compiled update and its arguments, at the C reference's settings."""
     run = load_runs(ROOT / "configs" / "synthetic.toml",
                     [f"algo.name=\"{algo}\"", f"algo.rollouts={m}", f"algo.T_max={T_max}",
                      f"algo.H={T_max}", f"algo.sigma={SIG}", f"env.noise={NOISE}",
-                     f"policy.theta0={list(THETA0)}", f"algo.rng_block={rng_block}"])[0]
+                     f"policy.theta0={list(THETA0)}", f"algo.rng_block={rng_block}",
+                     f"algo.rollout_axis=\"{rollout_axis}\""])[0]
     alg = make_em(run.env, run.policy, run.em, rollout_sharding=rollout_sharding)
     state = alg.init(jnp.asarray(run.theta0, jnp.float32))
     hp = jax.tree.map(jnp.asarray, run.hparams)
@@ -186,6 +197,7 @@ def bench_synthetic(args, rec):
         fn, fargs, _ = synthetic_update(m, rng_block=BLOCK)
         _, hash_block_s, _, _ = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]),
                                            args.repeats)
+        _, fast_s, _, _ = jax_timing(*fast_update(m), args.repeats)
         rng = np.random.default_rng(0)
         reps = args.repeats if m <= 4096 else max(3, args.repeats // 2)
         np_s, np_times = median_time(lambda: numpy_iteration(THETA0, m, T, rng), reps)
@@ -200,13 +212,13 @@ def bench_synthetic(args, rec):
             c1_s = float(np.median([c_iteration_s(exe, m, iters, 1) for _ in range(3)]))
         row = dict(m=m, T=T, compile_s=compile_s, jax_s=jax_s, jax_times=jax_times,
                    jax_block_s=block_s, jax_hash_s=hash_s, jax_hash_block_s=hash_block_s,
-                   numpy_s=np_s,
+                   jax_fast_s=fast_s, numpy_s=np_s,
                    python_s=py_s, c_s=c_s, c_threads=threads, c1_s=c1_s,
                    jax_steps_per_s=m * T / jax_s)
         rows.append(row)
         print(f"synthetic m={m}: jax {jax_s * 1e3:.2f} ms (compile {compile_s:.2f} s), "
               f"rng_block={BLOCK} {block_s * 1e3:.2f} ms, prng=hash {hash_s * 1e3:.2f} ms, both "
-              f"{hash_block_s * 1e3:.2f} ms, numpy "
+              f"{hash_block_s * 1e3:.2f} ms, fast {fast_s * 1e3:.2f} ms, numpy "
               f"{np_s * 1e3:.2f} ms, python {py_s and py_s * 1e3}, C {c_s and c_s * 1e3} ms "
               f"({threads} threads), C 1 thread {c1_s and c1_s * 1e3}", flush=True)
     rec["synthetic"] = rows
@@ -255,9 +267,10 @@ def floor_update(M: int, T_max: int = T):
 
 def bench_targets(args, rec):
     """The issue's two speed targets at m = 4096, in rounds: each round times the default update,
-    the fastest opt-in one ("both": ``prng=hash``, ``rng_block=50``), the C program (all cores)
-    and NumPy back to back, so every round's ratios share one load; the spread over rounds shows
-    how far one measurement can be trusted on a shared machine."""
+    the opt-in ones ("both": ``prng=hash``, ``rng_block=50``; "fast": both and
+    ``rollout_axis="last"``), the C program (all cores) and NumPy back to back, so every round's
+    ratios share one load; the spread over rounds shows how far one measurement can be trusted
+    on a shared machine."""
     exe = build_c()
     threads = os.cpu_count() or 1
     m = TARGET_M
@@ -266,6 +279,8 @@ def bench_targets(args, rec):
         fn, fargs, _ = synthetic_update(m, rng_block=blk)
         _, _, _, compiled = jax_timing(fn, (fargs[0], prng.key(0, gen), fargs[2]), 1)
         progs[name] = (compiled, (fargs[0], prng.key(0, gen), fargs[2]))
+    fn, fargs = fast_update(m)
+    progs["fast"] = (jax_timing(fn, fargs, 1)[3], fargs)
     fn, fargs = floor_update(m)
     progs["floor"] = (jax_timing(fn, fargs, 1)[3], fargs)
     rng = np.random.default_rng(0)
@@ -277,7 +292,8 @@ def bench_targets(args, rec):
                     if exe else None)
         r["numpy_s"] = median_time(lambda: numpy_iteration(THETA0, m, T, rng), 3)[0]
         rounds.append(r)
-        print(f"targets m={m}: both {r['both'] * 1e3:.2f} ms, default {r['default'] * 1e3:.2f} "
+        print(f"targets m={m}: fast {r['fast'] * 1e3:.2f} ms, both {r['both'] * 1e3:.2f} ms, "
+              f"default {r['default'] * 1e3:.2f} "
               f"ms, hand-fused floor {r['floor'] * 1e3:.2f} ms, C {r['c_s'] and r['c_s'] * 1e3} ms, numpy {r['numpy_s'] * 1e3:.2f} ms",
               flush=True)
     rec["targets"] = dict(m=m, threads=threads, rounds=rounds)
@@ -353,20 +369,26 @@ def bench_profile(args, rec):
           f"{dyn_s * 1e3:.2f} ms", flush=True)
 
 
+def helicopter_update(m: int, rng_block: int = 0, rollout_axis: str = "first"):
+    """The helicopter's compiled-update function and its arguments (threefry key)."""
+    run = load_runs(ROOT / "configs" / "fig3_11.toml",
+                    [f"algo.rollouts={m}", "algo.T_max=600", "algo.elite=0",
+                     "algo.line_search=\"off\"", f"algo.rng_block={rng_block}",
+                     f"algo.rollout_axis=\"{rollout_axis}\""])[0]
+    alg = make_em(run.env, run.policy, run.em)
+    state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+    hp = jax.tree.map(jnp.asarray, run.hparams)
+    return (lambda st, k, h: alg.update(st, k, h)), (state, jax.random.key(0), hp), run
+
+
 def bench_helicopter(args, rec):
     rows = []
     for m in ([64, 256, 1024, 4096] if not args.quick else [64, 256]):
         reps = max(3, args.repeats // 2) if m >= 1024 else args.repeats
         got = {}
         for blk, gen in ((0, "threefry"), (BLOCK, "hash")):
-            run = load_runs(ROOT / "configs" / "fig3_11.toml",
-                            [f"algo.rollouts={m}", "algo.T_max=600", "algo.elite=0",
-                             "algo.line_search=\"off\"", f"algo.rng_block={blk}"])[0]
-            alg = make_em(run.env, run.policy, run.em)
-            state = alg.init(jnp.asarray(run.theta0, jnp.float32))
-            hp = jax.tree.map(jnp.asarray, run.hparams)
-            got[blk] = jax_timing(lambda st, k, h: alg.update(st, k, h),
-                                  (state, prng.key(0, gen), hp), reps)
+            fn, fargs, _ = helicopter_update(m, blk)
+            got[blk] = jax_timing(fn, (fargs[0], prng.key(0, gen), fargs[2]), reps)
         compile_s, s, times, _ = got[0]
         both_s = got[BLOCK][1]
         rows.append(dict(m=m, T=600, compile_s=compile_s, jax_s=s, jax_times=times,
@@ -375,6 +397,37 @@ def bench_helicopter(args, rec):
               f"(compile {compile_s:.2f} s); hash + rng_block={BLOCK} {both_s * 1e3:.1f} ms",
               flush=True)
     rec["helicopter"] = rows
+
+
+def bench_layout(args, rec):
+    """``algo.rollout_axis`` "first" against "last", timed side by side in 3 rounds: the
+    synthetic problem (state of 2) and the helicopter (state of 20), each with the default
+    random numbers and with both opt-in ones. The evidence for the default."""
+    cases = ([("synthetic", m) for m in (256, 1024, 4096, 16384)]
+             + [("helicopter", m) for m in (256, 1024)])
+    if args.quick:
+        cases = [("synthetic", 256), ("helicopter", 64)]
+    build = {"synthetic": lambda m, blk, ax: synthetic_update(m, rng_block=blk, rollout_axis=ax),
+             "helicopter": lambda m, blk, ax: helicopter_update(m, blk, ax)}
+    rows = []
+    for env, m in cases:
+        reps = 3 if env == "helicopter" or m >= 16384 else args.repeats
+        for label, blk, gen in (("default", 0, "threefry"), ("both", BLOCK, "hash")):
+            progs = {}
+            for axis in ("first", "last"):
+                fn, fargs, _ = build[env](m, blk, axis)
+                fargs = (fargs[0], prng.key(0, gen), fargs[2])
+                progs[axis] = (jax_timing(fn, fargs, 1)[3], fargs)
+            rounds = [{axis: median_time(lambda: jax.block_until_ready(c(*a)), reps)[0]
+                       for axis, (c, a) in progs.items()} for _ in range(3)]
+            row = dict(env=env, m=m, random=label,
+                       first_s=float(np.median([r["first"] for r in rounds])),
+                       last_s=float(np.median([r["last"] for r in rounds])),
+                       last_over_first=float(np.median([r["last"] / r["first"] for r in rounds])))
+            rows.append(row)
+            print(f"layout {env} m={m} {label}: first {row['first_s'] * 1e3:.2f} ms, last "
+                  f"{row['last_s'] * 1e3:.2f} ms ({row['last_over_first']:.2f}x)", flush=True)
+    rec["layout"] = rows
 
 
 def bench_robba(args, rec):
@@ -472,7 +525,7 @@ def bench_devices(args, rec):
 CORES_PROBE = """
 import sys, json, numpy as np, jax
 sys.path.insert(0, sys.argv[1])
-from bench import synthetic_update, jax_timing, BLOCK
+from bench import synthetic_update, fast_update, jax_timing, BLOCK
 from mcem_jax import prng
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 sh = NamedSharding(Mesh(np.array(jax.devices()), ("rollouts",)), PartitionSpec("rollouts"))
@@ -486,6 +539,7 @@ for m in json.loads(sys.argv[2]):
     fn, fargs, _ = synthetic_update(m, rng_block=BLOCK, rollout_sharding=sh)
     out[f"{m}/hash{BLOCK}"] = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]),
                                          int(sys.argv[3]))[1]
+    out[f"{m}/fast"] = jax_timing(*fast_update(m, rollout_sharding=sh), int(sys.argv[3]))[1]
 print("RESULT", json.dumps(out), jax.device_count())
 """
 
@@ -506,16 +560,18 @@ def bench_cores(args, rec):
         c_s = (float(np.median([c_iteration_s(exe, m, max(5, int(2000 / m) + 5), cores)
                                 for _ in range(5)])) if exe else None)
         rows.append(dict(m=m, devices=cores, step_s=got[f"{m}/0"], block_s=got[f"{m}/{BLOCK}"],
-                         hash_s=got[f"{m}/hash"], hash_block_s=got[f"{m}/hash{BLOCK}"], c_s=c_s))
+                         hash_s=got[f"{m}/hash"], hash_block_s=got[f"{m}/hash{BLOCK}"],
+                         fast_s=got[f"{m}/fast"], c_s=c_s))
         print(f"cores m={m}: sharded over {cores} devices: per-step {got[f'{m}/0'] * 1e3:.2f} ms, "
               f"rng_block={BLOCK} {got[f'{m}/{BLOCK}'] * 1e3:.2f} ms, hash {got[f'{m}/hash'] * 1e3:.2f}"
-              f" ms, both {got[f'{m}/hash{BLOCK}'] * 1e3:.2f} ms, C {c_s and c_s * 1e3} ms",
+              f" ms, both {got[f'{m}/hash{BLOCK}'] * 1e3:.2f} ms, fast {got[f'{m}/fast'] * 1e3:.2f}"
+              f" ms, C {c_s and c_s * 1e3} ms",
               flush=True)
     rec["sharded"] = rows
 
 
 SECTIONS = {"targets": bench_targets, "synthetic": bench_synthetic, "sharded": bench_cores,
-            "profile": bench_profile,
+            "profile": bench_profile, "layout": bench_layout,
             "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
             "latency": bench_latency,
             "devices": bench_devices}
@@ -555,6 +611,7 @@ def tables(rec) -> str:
                 "|---|---|---|---|"]
         for name, label in (("default", "default (threefry, per-step draws)"),
                             ("both", "`train.prng=\"hash\"`, `algo.rng_block=50`"),
+                            ("fast", FAST_LABEL),
                             ("floor", "not the engine: the same work hand-fused in JAX")):
             if name not in rows[0]:
                 continue
@@ -566,9 +623,9 @@ def tables(rec) -> str:
     if "synthetic" in rec:
         out += ["### Synthetic problem, one MCEM update (T_max = 100)", "",
                 "| m | JAX update | steps/s | compile | JAX `rng_block=50` | JAX `prng=hash` | "
-                "JAX both | NumPy / JAX | Python loop / JAX | "
-                f"C ({rec['cores']} threads) | JAX / C | both / C | NumPy / both | C 1 thread |",
-                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                "JAX both | JAX fast | NumPy / JAX | Python loop / JAX | "
+                f"C ({rec['cores']} threads) | JAX / C | fast / C | NumPy / fast | C 1 thread |",
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rec["synthetic"]:
             c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
             jc = f"{r['jax_s'] / r['c_s']:.2f}x" if r["c_s"] else "n/a"
@@ -577,24 +634,25 @@ def tables(rec) -> str:
             out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.2f} ms | {r['jax_steps_per_s']:.3g} | "
                        f"{r['compile_s']:.2f} s | {r['jax_block_s'] * 1e3:.2f} ms | "
                        f"{r['jax_hash_s'] * 1e3:.2f} ms | {r['jax_hash_block_s'] * 1e3:.2f} ms | "
+                       f"{r['jax_fast_s'] * 1e3:.2f} ms | "
                        f"{r['numpy_s'] / r['jax_s']:.2f}x | {py} | {c} | {jc} | "
-                       f"{ratio_or_na(r['jax_hash_block_s'], r['c_s'])} | "
-                       f"{r['numpy_s'] / r['jax_hash_block_s']:.2f}x | {c1} |")
+                       f"{ratio_or_na(r['jax_fast_s'], r['c_s'])} | "
+                       f"{r['numpy_s'] / r['jax_fast_s']:.2f}x | {c1} |")
         out.append("")
     if "sharded" in rec:
         out += ["### One update's rollouts sharded over one CPU device per core", "",
                 "| m | devices | per-step random numbers | `rng_block=50` | `prng=hash` | both | "
-                "C, all cores | best JAX / C | NumPy / best JAX |",
-                "|---|---|---|---|---|---|---|---|---|"]
+                "fast | C, all cores | best JAX / C | NumPy / best JAX |",
+                "|---|---|---|---|---|---|---|---|---|---|"]
         numpy = {r["m"]: r["numpy_s"] for r in rec.get("synthetic", [])}
         for r in rec["sharded"]:
-            best = min(r["step_s"], r["block_s"], r["hash_s"], r["hash_block_s"])
+            best = min(r["step_s"], r["block_s"], r["hash_s"], r["hash_block_s"], r["fast_s"])
             ratio = f"{best / r['c_s']:.2f}x" if r["c_s"] else "n/a"
             c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
             vs_np = f"{numpy[r['m']] / best:.2f}x" if r["m"] in numpy else "n/a"
             out.append(f"| {r['m']} | {r['devices']} | {r['step_s'] * 1e3:.2f} ms | "
                        f"{r['block_s'] * 1e3:.2f} ms | {r['hash_s'] * 1e3:.2f} ms | "
-                       f"{r['hash_block_s'] * 1e3:.2f} ms | {c} | "
+                       f"{r['hash_block_s'] * 1e3:.2f} ms | {r['fast_s'] * 1e3:.2f} ms | {c} | "
                        f"{ratio} | {vs_np} |")
         out.append("")
     if "profile" in rec:
@@ -609,6 +667,16 @@ def tables(rec) -> str:
                           ("... as one flat `normal` call (bits + erfinv)", "flat_normal_s"),
                           ("... as a murmur3-finaliser counter hash (bits only)", "hash_bits_s")]:
             out.append(f"| {name} | {p[key] * 1e3:.2f} ms | {p[key] / p['update_s']:.0%} |")
+        out.append("")
+    if "layout" in rec:
+        out += ["### Rollouts first or last in a step's arrays (`algo.rollout_axis`), 3 rounds",
+                "", "| problem | m | random numbers | `\"first\"` (default) | `\"last\"` | "
+                "last / first (median of rounds) |", "|---|---|---|---|---|---|"]
+        for r in rec["layout"]:
+            rnd = ("threefry, per step" if r["random"] == "default"
+                   else "`prng=hash`, `rng_block=50`")
+            out.append(f"| {r['env']} | {r['m']} | {rnd} | {r['first_s'] * 1e3:.2f} ms | "
+                       f"{r['last_s'] * 1e3:.2f} ms | {r['last_over_first']:.2f}x |")
         out.append("")
     if "helicopter" in rec:
         out += ["### Helicopter, one MCEM update (T_max = 600, per-step exploration)", "",

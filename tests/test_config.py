@@ -41,6 +41,7 @@ def base(**sections):
     (base(algo={"reuse": -1}), "algo.reuse"),
     (base(algo={"elite": 56, "rollouts": 50, "reuse": 5}), "algo.elite"),  # > rollouts + reuse
     (base(algo={"variance": "adaptive"}), "algo.variance"),
+    (base(algo={"rollout_axis": "middle"}), "algo.rollout_axis"),
     (base(algo={"sigma_band": [1.5, 2.0]}), "algo.sigma_band"),  # start outside the band
     (base(algo={"sigma_band": [0.5]}), "algo.sigma_band"),
     (base(algo={"sigma_decay": 0.0}), "algo.sigma_decay"),

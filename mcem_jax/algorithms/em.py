@@ -44,7 +44,7 @@ from mcem_jax.accel import reuse, variance
 from mcem_jax.accel.elite import elite_mask, scores
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import evaluate, rollouts
+from mcem_jax.rollout import ROLLOUT_AXES, evaluate, rollouts
 from mcem_jax.statistics import RolloutStats
 
 ALGORITHMS = ("mcem", "power")
@@ -71,6 +71,8 @@ class EMConfig(NamedTuple):
     variance: str = "constant"      # "constant" | "schedule" | "adapt" (see accel/variance.py)
     rng_block: int = 0              # exploring rollouts draw random numbers B steps at a time
                                     # (0: per step, the default stream; see rollout.rollout)
+    rollout_axis: str = "first"     # where the rollouts sit in a step's arrays: "first" | "last"
+                                    # (speed only; see rollout.rollouts)
 
     def resolved(self) -> "EMConfig":
         mcem = self.algo == "mcem"
@@ -131,6 +133,8 @@ def check_config(cfg: EMConfig) -> None:
         bad(f"algo.reuse must be >= 0, got {cfg.reuse}")
     if cfg.rng_block < 0:
         bad(f"algo.rng_block must be >= 0 (0: random numbers per step), got {cfg.rng_block}")
+    if cfg.rollout_axis not in ROLLOUT_AXES:
+        bad(f"algo.rollout_axis must be one of {tuple(ROLLOUT_AXES)}, got {cfg.rollout_axis!r}")
     if cfg.variance not in variance.MODES:
         bad(f"algo.variance must be one of {variance.MODES}, got {cfg.variance!r}")
     if cfg.exploration not in EXPLORATIONS:
@@ -235,7 +239,8 @@ def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig(),
         stats, _ = rollouts(env, policy, theta, sigma, horizons, keys,
                             hp.env, jnp.asarray(b0, dtype), jnp.asarray(rho, dtype),
                             T_max=T_max, per_episode=cfg.exploration == "episode",
-                            second_moment=cfg.variance == "adapt", rng_block=cfg.rng_block)
+                            second_moment=cfg.variance == "adapt", rng_block=cfg.rng_block,
+                            rollout_axis=cfg.rollout_axis)
 
         # The M-step's pool: this iteration's rollouts, plus the re-centred buffer.
         if N:
@@ -265,7 +270,8 @@ def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig(),
         extra = {}
         if cfg.line_search != "off":
             def value(th, k):
-                v, st = evaluate(env, policy, th, k, hp.env, n=cfg.ls_rollouts, T=cfg.ls_steps)
+                v, st = evaluate(env, policy, th, k, hp.env, n=cfg.ls_rollouts, T=cfg.ls_steps,
+                                 rollout_axis=cfg.rollout_axis)
                 return v, jnp.sum(st.steps)
             res = ls.line_search(value, theta, theta_em - theta, jax.random.fold_in(key, 1),
                                  max_multiple=cfg.ls_max, mode=cfg.line_search)
