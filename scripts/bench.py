@@ -26,8 +26,12 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                synthetic problem at m = 256 ... 16384 and the helicopter at m = 256, 1024.
 ``profile``    where the synthetic update's time goes: the random numbers it draws, alone; the
                rollouts without the M-step; the whole update.
-``helicopter`` one MCEM update of the helicopter (T_max = 600, per-step exploration).
-``robba``      one MCEM update (with reuse) of RobBa, analytic and MJX, T_max = 200.
+``helicopter`` one MCEM update of the helicopter (T_max = 600, per-step exploration), against
+               the same work in NumPy and, at m = 64, in a Python loop
+               (``scripts/numpy_helicopter.py``).
+``robba``      one MCEM update (with reuse) of RobBa, analytic and MJX, T_max = 200; the
+               analytic model's work in NumPy and, at m = 64, in a Python loop
+               (``scripts/numpy_robba.py``).
 ``memory``     XLA's peak memory (arguments + outputs + temporaries, ``memory_analysis()``) of
                one update as T_max grows from 100 to 10,000 at m = 1024.
 ``latency``    ``mcem-jax run configs/synthetic.toml`` in a fresh process with a cold and with a
@@ -62,12 +66,16 @@ import numpy as np
 from mcem_jax import prng
 from mcem_jax.algorithms.em import make_em
 from mcem_jax.config import load_runs
+import numpy_helicopter
+import numpy_robba
 from provenance import git_commit, machine
 
 ROOT = Path(__file__).resolve().parents[1]
 C_SOURCE = ROOT.parent / "shared" / "bench" / "synthetic_limit.c"
 SIZES = [64, 256, 1024, 4096, 16384]
 PY_SIZES = [64, 256]
+HELI_PY_SIZES = [64]     # the helicopter's Python loop takes about 1 s per rollout
+ROBBA_PY_SIZES = [64]
 T = 100
 # the C reference's constants: theta, per-step exploration std, dynamics noise
 THETA0, SIG, NOISE = (-1.0, -1.0), 0.1, 0.003
@@ -387,15 +395,23 @@ def bench_helicopter(args, rec):
         reps = max(3, args.repeats // 2) if m >= 1024 else args.repeats
         got = {}
         for blk, gen in ((0, "threefry"), (BLOCK, "hash")):
-            fn, fargs, _ = helicopter_update(m, blk)
+            fn, fargs, run = helicopter_update(m, blk)
             got[blk] = jax_timing(fn, (fargs[0], prng.key(0, gen), fargs[2]), reps)
         compile_s, s, times, _ = got[0]
         both_s = got[BLOCK][1]
+        # the same work without JAX (scripts/numpy_helicopter.py), float64
+        rng, sigma = np.random.default_rng(0), np.asarray(run.hparams.sigma, float)
+        theta0 = np.asarray(run.theta0, float)
+        np_s, _ = median_time(lambda: numpy_helicopter.numpy_iteration(theta0, sigma, m, 600, rng),
+                              3 if m <= 1024 else 2)
+        py_s = (median_time(lambda: numpy_helicopter.python_iteration(theta0, sigma, m, 600, rng),
+                            1)[0] if m in HELI_PY_SIZES and not args.quick else None)
         rows.append(dict(m=m, T=600, compile_s=compile_s, jax_s=s, jax_times=times,
-                         jax_steps_per_s=m * 600 / s, jax_hash_block_s=both_s))
+                         jax_steps_per_s=m * 600 / s, jax_hash_block_s=both_s, numpy_s=np_s,
+                         python_s=py_s))
         print(f"helicopter m={m}: {s * 1e3:.1f} ms per update, {m * 600 / s:.3g} steps/s "
-              f"(compile {compile_s:.2f} s); hash + rng_block={BLOCK} {both_s * 1e3:.1f} ms",
-              flush=True)
+              f"(compile {compile_s:.2f} s); hash + rng_block={BLOCK} {both_s * 1e3:.1f} ms; "
+              f"numpy {np_s * 1e3:.0f} ms, python loop {py_s and py_s * 1e3} ms", flush=True)
     rec["helicopter"] = rows
 
 
@@ -445,10 +461,21 @@ def bench_robba(args, rec):
             reps = args.repeats if m <= 256 and env_name == "robba" else 3
             compile_s, s, times, _ = jax_timing(lambda st, k, h: alg.update(st, k, h),
                                                 (state, jax.random.key(0), hp), reps)
+            np_s = py_s = None
+            if env_name == "robba":       # the same work without JAX (scripts/numpy_robba.py)
+                rng, sigma = np.random.default_rng(0), np.asarray(run.hparams.sigma, float)
+                theta0 = np.asarray(run.theta0, float)
+                np_s = median_time(lambda: numpy_robba.numpy_iteration(theta0, sigma, m, 200,
+                                                                       rng), 3)[0]
+                if m in ROBBA_PY_SIZES and not args.quick:
+                    py_s = median_time(lambda: numpy_robba.python_iteration(
+                        theta0, sigma, m, 200, rng), 1)[0]
             rows.append(dict(env=env_name, m=m, T=200, compile_s=compile_s, jax_s=s,
-                             jax_times=times, jax_steps_per_s=m * 200 / s))
+                             jax_times=times, jax_steps_per_s=m * 200 / s, numpy_s=np_s,
+                             python_s=py_s))
             print(f"{env_name} m={m}: {s * 1e3:.1f} ms per update, {m * 200 / s:.3g} steps/s "
-                  f"(compile {compile_s:.2f} s)", flush=True)
+                  f"(compile {compile_s:.2f} s); numpy {np_s and np_s * 1e3} ms, python loop "
+                  f"{py_s and py_s * 1e3} ms", flush=True)
     rec["robba"] = rows
 
 
@@ -680,20 +707,34 @@ def tables(rec) -> str:
         out.append("")
     if "helicopter" in rec:
         out += ["### Helicopter, one MCEM update (T_max = 600, per-step exploration)", "",
-                "| m | update | steps/s | compile | both (`prng=hash`, `rng_block=50`) |",
-                "|---|---|---|---|---|"]
+                "NumPy and the Python loop: `scripts/numpy_helicopter.py` (float64), the same "
+                "rollouts, channels and E-step.", "",
+                "| m | update | steps/s | compile | both (`prng=hash`, `rng_block=50`) | NumPy | "
+                "NumPy / JAX | NumPy / both | Python loop / JAX |",
+                "|---|---|---|---|---|---|---|---|---|"]
         for r in rec["helicopter"]:
             both = r.get("jax_hash_block_s")
-            both = f"{both * 1e3:.1f} ms ({r['jax_s'] / both:.2f}x faster)" if both else "n/a"
+            both_txt = f"{both * 1e3:.1f} ms ({r['jax_s'] / both:.2f}x faster)" if both else "n/a"
+            np_s, py_s = r.get("numpy_s"), r.get("python_s")
             out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.1f} ms | {r['jax_steps_per_s']:.3g} | "
-                       f"{r['compile_s']:.2f} s | {both} |")
+                       f"{r['compile_s']:.2f} s | {both_txt} | "
+                       + (f"{np_s:.2f} s | {np_s / r['jax_s']:.1f}x | {ratio_or_na(np_s, both)} | "
+                          if np_s else "n/a | n/a | n/a | ")
+                       + (f"{py_s / r['jax_s']:.0f}x |" if py_s else "not run |"))
         out.append("")
     if "robba" in rec:
         out += ["### RobBa, one MCEM update with reuse (T_max = 200)", "",
-                "| model | m | update | steps/s | compile |", "|---|---|---|---|---|"]
+                "NumPy and the Python loop: `scripts/numpy_robba.py` (float64), the analytic "
+                "model's rollouts and E-step without the reuse.", "",
+                "| model | m | update | steps/s | compile | NumPy | NumPy / JAX | "
+                "Python loop / JAX |", "|---|---|---|---|---|---|---|---|"]
         for r in rec["robba"]:
+            np_s, py_s = r.get("numpy_s"), r.get("python_s")
             out.append(f"| {r['env']} | {r['m']} | {r['jax_s'] * 1e3:.1f} ms | "
-                       f"{r['jax_steps_per_s']:.3g} | {r['compile_s']:.2f} s |")
+                       f"{r['jax_steps_per_s']:.3g} | {r['compile_s']:.2f} s | "
+                       + (f"{np_s * 1e3:.0f} ms | {np_s / r['jax_s']:.1f}x | " if np_s
+                          else "n/a | n/a | ")
+                       + (f"{py_s / r['jax_s']:.0f}x |" if py_s else "not run |"))
         out.append("")
     if "memory" in rec:
         base = rec["memory"][0]["peak_bytes"]
