@@ -24,7 +24,7 @@ import numpy as np
 
 from mcem_jax.config import load_sweep_grid
 from mcem_jax.sweep import expand
-from mcem_jax.train import train, train_grouped
+from mcem_jax.train import group_runs, train, train_grouped
 from provenance import git_commit, machine
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,9 +44,10 @@ def main() -> None:
         t = time.perf_counter()
         together, programs = train_grouped(runs, progress=False)
         rec["sweep"].append(time.perf_counter() - t)
-        # programs run one after the other: steady state = wall minus each program's first iteration
-        rec["sweep_steady"].append(rec["sweep"][-1] - sum(sorted(set(
-            r["first_iteration_s"] for r in together))))
+        # programs run one after the other: steady state = wall minus each program's first
+        # iteration, which every run of the program (group) reports alike
+        rec["sweep_steady"].append(rec["sweep"][-1] - sum(
+            together[idx[0]]["first_iteration_s"] for idx in group_runs(runs)))
         t = time.perf_counter()
         alone = [train(r, progress=False) for r in runs]
         rec["loop"].append(time.perf_counter() - t)
