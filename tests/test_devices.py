@@ -136,18 +136,20 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mcem_jax import EMConfig, EMHParams, get_env, get_policy, make_em
 env = get_env("synthetic"); policy = get_policy(env)
 sh = NamedSharding(Mesh(np.array(jax.devices()), ("rollouts",)), PartitionSpec("rollouts"))
-cfg = EMConfig(rollouts=16, T_max=30, elite=3, reuse=4, rng_block=10)
 hp = EMHParams(0.95, 0.99, jnp.ones(2), env.make_params(noise=0.01))
 out = []
-for sharding in (None, sh):
+for sharding, axis in ((None, "first"), (sh, "first"), (sh, "last")):
+    cfg = EMConfig(rollouts=16, T_max=30, elite=3, reuse=4, rng_block=10, rollout_axis=axis)
     alg = make_em(env, policy, cfg, rollout_sharding=sharding)
     state = alg.init(jnp.array([-10.0, 3.0]))
     for i in range(3):
         state, metrics = jax.jit(alg.update)(state, jax.random.key(i), hp)
     out.append(np.asarray(state.theta))
 assert jax.device_count() == 4
-np.testing.assert_allclose(out[0], out[1], rtol=1e-5)
-print("OK", out[1])
+assert not np.allclose(out[0], [-10.0, 3.0])
+for o in out[1:]:
+    np.testing.assert_allclose(out[0], o, rtol=1e-5)
+print("OK", out[1:])
 """
 
 
