@@ -618,6 +618,18 @@ def ratio_or_na(a, b) -> str:
     return f"{a / b:.2f}x" if a and b else "n/a"
 
 
+def without_jax_cells(r, both_s=False) -> str:
+    """A row's NumPy time, NumPy / JAX (and NumPy / ``both_s`` unless False) and Python loop /
+    JAX table cells."""
+    np_s, py_s = r.get("numpy_s"), r.get("python_s")
+    cells = ([f"{np_s:.2f} s" if np_s >= 1 else f"{np_s * 1e3:.0f} ms", f"{np_s / r['jax_s']:.1f}x"]
+             if np_s else ["n/a", "n/a"])
+    if both_s is not False:
+        cells.append(ratio_or_na(np_s, both_s))
+    cells.append(f"{py_s / r['jax_s']:.0f}x" if py_s else "not run")
+    return " | ".join(cells)
+
+
 def tables(rec) -> str:
     out = [f"Machine: {rec['cpu']}, {rec['cores']} cores; {rec['machine']}; numpy "
            f"{np.__version__}; gcc {rec['gcc']}. Date {rec['date']}, commit {rec['commit']}.",
@@ -715,12 +727,8 @@ def tables(rec) -> str:
         for r in rec["helicopter"]:
             both = r.get("jax_hash_block_s")
             both_txt = f"{both * 1e3:.1f} ms ({r['jax_s'] / both:.2f}x faster)" if both else "n/a"
-            np_s, py_s = r.get("numpy_s"), r.get("python_s")
             out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.1f} ms | {r['jax_steps_per_s']:.3g} | "
-                       f"{r['compile_s']:.2f} s | {both_txt} | "
-                       + (f"{np_s:.2f} s | {np_s / r['jax_s']:.1f}x | {ratio_or_na(np_s, both)} | "
-                          if np_s else "n/a | n/a | n/a | ")
-                       + (f"{py_s / r['jax_s']:.0f}x |" if py_s else "not run |"))
+                       f"{r['compile_s']:.2f} s | {both_txt} | {without_jax_cells(r, both)} |")
         out.append("")
     if "robba" in rec:
         out += ["### RobBa, one MCEM update with reuse (T_max = 200)", "",
@@ -729,12 +737,9 @@ def tables(rec) -> str:
                 "| model | m | update | steps/s | compile | NumPy | NumPy / JAX | "
                 "Python loop / JAX |", "|---|---|---|---|---|---|---|---|"]
         for r in rec["robba"]:
-            np_s, py_s = r.get("numpy_s"), r.get("python_s")
             out.append(f"| {r['env']} | {r['m']} | {r['jax_s'] * 1e3:.1f} ms | "
                        f"{r['jax_steps_per_s']:.3g} | {r['compile_s']:.2f} s | "
-                       + (f"{np_s * 1e3:.0f} ms | {np_s / r['jax_s']:.1f}x | " if np_s
-                          else "n/a | n/a | ")
-                       + (f"{py_s / r['jax_s']:.0f}x |" if py_s else "not run |"))
+                       f"{without_jax_cells(r)} |")
         out.append("")
     if "memory" in rec:
         base = rec["memory"][0]["peak_bytes"]
