@@ -37,12 +37,13 @@ class Trajectory(NamedTuple):
 
 
 def _mapper(axis: int | None):
-    """Identity for one rollout (``axis=None``), else ``vmap`` with the rollouts' axis at
-    ``axis`` of every array in and out (or at ``out_axis`` of the outputs)."""
-    def bmap(f, in_axes, out_axis=None):
+    """Identity for one rollout (``axis=None``), else ``vmap`` over the arguments flagged in
+    ``batched``, with the rollouts' axis at ``axis`` of every array in and out (or at
+    ``out_axis`` of the outputs)."""
+    def bmap(f, batched, out_axis=None):
         if axis is None:
             return f
-        return jax.vmap(f, in_axes=tuple(None if a is None else axis for a in in_axes),
+        return jax.vmap(f, in_axes=tuple(axis if b else None for b in batched),
                         out_axes=axis if out_axis is None else out_axis)
     return bmap
 
@@ -56,7 +57,6 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
     d, K = policy.n_params, env.num_rewards
     dtype = jnp.result_type(theta)
     B = min(rng_block, T_max) if rng_block else 0
-    R = 0      # in_axes marker: this argument carries the batch
 
     def start(key):
         k_reset, k_eps, k_steps = jax.random.split(key, 3)
@@ -106,8 +106,8 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
         out = Trajectory(obs, action, eps, reward, mask) if trajectory else None
         return (state, next_obs, alive, cum_eps, cum_eps2, stats), out
 
-    carry, k_steps, eps_episode = bmap(start, (R,))(key)
-    step_fn = bmap(body, (R, None, R, R, R, None if B == 0 else R))
+    carry, k_steps, eps_episode = bmap(start, (True,))(key)
+    step_fn = bmap(body, (True, False, True, True, True, B > 0))
 
     # the step index rides in the carry (``xs=None``): an ``arange(T_max)`` of inputs would be
     # the one buffer that grows with the horizon
@@ -121,9 +121,9 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
         ((*_, stats), _), traj = jax.lax.scan(counted, (carry, t0), None, length=T_max)
         return stats, traj
     n_blocks = -(-T_max // B)
-    next_keys = bmap(block_keys, (R, None))
+    next_keys = bmap(block_keys, (True, False))
     # a block's draws have its B steps first, for the inner scan to slice them
-    draws = bmap(block_draws, (R, R), out_axis=1 if axis == 0 else -1)
+    draws = bmap(block_draws, (True, True), out_axis=1 if axis == 0 else -1)
 
     # block j's keys ride in the carry, computed at the end of block j - 1: a loop carry is
     # materialised, so XLA cannot fuse (and recompute) their derivation into every draw
