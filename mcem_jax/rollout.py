@@ -49,8 +49,8 @@ def _mapper(axis: int | None):
 
 
 def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, axis, *,
-         T_max: int, per_episode: bool, explore: bool, trajectory: bool, second_moment: bool,
-         rng_block: int):
+         T_max: int, per_episode: bool = False, explore: bool = True, trajectory: bool = False,
+         second_moment: bool = False, rng_block: int = 0):
     """The rollout program. Its per-rollout functions run as they are for one rollout
     (``axis=None``) or vmapped over a batch on ``axis`` (``horizon`` and ``key`` carry it)."""
     bmap = _mapper(axis)
@@ -173,8 +173,6 @@ def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, *,
         raise ValueError(f"rollout_axis must be one of {tuple(ROLLOUT_AXES)}, "
                          f"got {rollout_axis!r}")
     axis = ROLLOUT_AXES[rollout_axis]
-    static = dict(dict(per_episode=False, explore=True, trajectory=False, second_moment=False,
-                       rng_block=0), **static)
     stats, traj = _run(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, axis,
                        **static)
     # the scan stacks the steps on a new axis 0: a trajectory's batch sits at 1 (or last)
