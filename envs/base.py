@@ -18,6 +18,11 @@ differs from the learning reward (the helicopter learns from non-negative
 reward channels and is scored by the competition's cost). Without it the
 score of a step is the sum of its reward channels.
 
+An environment carries the policy it is learned with by default, ``policy(env) -> Policy``
+(``None``: a linear policy from the observation to the action). Registering it
+(:func:`register_env`) lets a config name it; a config can also name any environment by import
+path (``env.name = "package.module:ATTR"``).
+
 An environment may also split its step into a draw and a deterministic transition,
 ``noise(key, params)`` (one step's random inputs, a pytree) and
 ``step_noise(state, action, noise, params)``, with ``step(state, action, key, params) ==
@@ -28,10 +33,12 @@ step_noise(state, action, noise(key, params), params)``. A rollout with blocked 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 class ParamError(ValueError):
@@ -53,6 +60,7 @@ class Env:
         field for a value out of range (called on the host, before tracing).
       score: ``(state, params) -> scalar``, the evaluation measure of the state
         a step reached (``None``: the sum of the step's rewards).
+      policy: ``env -> Policy``, the policy it is learned with by default (``None``: linear).
       noise, step_noise: optional, together: ``(key, params) -> noise`` and
         ``(state, action, noise, params) -> (state, obs, reward, done)``, the step as a
         draw and a deterministic transition (``step`` must equal their composition).
@@ -69,6 +77,7 @@ class Env:
     score: Callable[[Any, Any], Any] | None = None
     noise: Callable[[Any, Any], Any] | None = None
     step_noise: Callable[..., Any] | None = None
+    policy: Callable[["Env"], Any] | None = None
 
     def __post_init__(self):
         if (self.noise is None) != (self.step_noise is None):
@@ -101,12 +110,50 @@ class Env:
             elif isinstance(default, (int, float)):
                 if isinstance(value, bool) or not isinstance(value, (int, float)):
                     raise ParamError(f"env.{name} must be a number, got {value!r}")
+                if isinstance(default, int) and not isinstance(value, int):
+                    raise ParamError(f"env.{name} must be an integer, got {value!r}")
+                if isinstance(value, float) and not math.isfinite(value):
+                    raise ParamError(f"env.{name} must be a finite number, got {value!r}")
                 converted[name] = float(value) if isinstance(default, float) else value
+            elif isinstance(default, (np.ndarray, jax.Array, tuple, list)) and not isinstance(
+                    value, (np.ndarray, jax.Array)):
+                converted[name] = _array_param(name, value, np.shape(default))
             else:
                 converted[name] = value
         params = defaults._replace(**converted)
         self.check_params(params)
         return params
+
+
+def _array_param(name: str, value, shape) -> np.ndarray:
+    """A list from a config for an array parameter: numbers only, of the default's shape."""
+    try:
+        arr = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        raise ParamError(f"env.{name} must be an array of numbers of shape {shape}, "
+                         f"got {value!r}") from None
+    if arr.shape != tuple(shape):
+        raise ParamError(f"env.{name} must have shape {tuple(shape)}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ParamError(f"env.{name} must be finite, got {value!r}")
+    return arr
+
+
+_ENVIRONMENTS: dict[str, Env] = {}
+
+
+def register_env(env: Env) -> Env:
+    """Make ``env`` findable by ``env.name = env.name`` in configs; returns it."""
+    if not isinstance(env, Env):
+        raise TypeError(f"register_env expects an Env, got {type(env).__name__}")
+    _ENVIRONMENTS[env.name] = env
+    return env
+
+
+def registered_envs() -> dict[str, Env]:
+    """Every registered environment by name (the built-ins once ``mcem_jax.envs`` is imported,
+    and any a user or a test registered)."""
+    return dict(_ENVIRONMENTS)
 
 
 class StepOut(NamedTuple):

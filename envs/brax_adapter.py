@@ -1,4 +1,5 @@
-"""The engine on brax environments: ``from_brax(env)`` wraps any ``brax.envs.base.Env``.
+"""The engine on brax environments: ``from_brax(make_env)`` wraps any ``brax.envs.base.Env``,
+and ``brax_env(name)`` any environment brax registers (``env.name = "brax:NAME"`` in a config).
 
 brax's ``reset(rng) -> State`` and ``step(state, action) -> State`` become the engine's
 ``reset(key, params) -> (state, obs)`` and ``step(state, action, key, params) -> (state, obs,
@@ -12,28 +13,70 @@ otherwise).
 
 from __future__ import annotations
 
+import functools
 from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
 
-from .base import Env
+from .base import Env, ParamError
+
+BACKENDS = ("generalized", "positional", "spring", "mjx")
 
 
 class BraxParams(NamedTuple):
     """A brax environment's parameters are its own: none are traced."""
 
 
-def from_brax(make_env: Callable[[], object], name: str, obs_size: int, action_size: int) -> Env:
-    """An engine :class:`~.base.Env` around the brax environment ``make_env()`` (built on first
-    use, so that importing this module does not import brax)."""
+def from_brax(make_env: Callable[[], object], name: str, obs_size: int | None = None,
+              action_size: int | None = None, policy=None) -> Env:
+    """An engine :class:`~.base.Env` around the brax environment ``make_env()``.
+
+    Sizes left ``None`` are read from the brax environment (``observation_size``,
+    ``action_size``; this builds it); sizes given are checked against it when it is first
+    built, with a ``ValueError`` naming the size that differs."""
+    checked = []
+
+    def built():
+        env = make_env()
+        if not checked:
+            for what, given, actual in (("obs_size", obs_size, env.observation_size),
+                                        ("action_size", action_size, env.action_size)):
+                if given is not None and given != actual:
+                    raise ValueError(f"from_brax({name!r}): {what} = {given}, but the brax "
+                                     f"environment has {actual}")
+            checked.append(True)
+        return env
+
+    if obs_size is None or action_size is None:
+        env = built()
+        obs_size, action_size = int(env.observation_size), int(env.action_size)
 
     def reset(key, params):
-        state = make_env().reset(key)
+        state = built().reset(key)
         return state, state.obs
 
     def step(state, action, key, params):
-        new = make_env().step(state, jnp.reshape(action, (action_size,)))
+        new = built().step(state, jnp.reshape(action, (action_size,)))
         return new, new.obs, jnp.reshape(new.reward, (1,)), new.done > 0
 
     return Env(name=name, reset=reset, step=step, params_type=BraxParams, obs_size=obs_size,
-               action_size=action_size, num_rewards=1, check_params=lambda p: None)
+               action_size=action_size, num_rewards=1, check_params=lambda p: None,
+               policy=policy)
+
+
+@functools.lru_cache(maxsize=None)
+def brax_env(name: str, backend: str = "generalized") -> Env:
+    """brax's registered environment ``name`` on ``backend``, as an engine ``Env`` named
+    ``brax:NAME`` (its default policy: linear from the observation to the action). Raises
+    :class:`~.base.ParamError` for an unknown name or backend."""
+    from brax import envs
+
+    if backend not in BACKENDS:
+        raise ParamError(f"env.backend must be one of {list(BACKENDS)}, got {backend!r}")
+    known = sorted(envs._envs)      # brax's registry (brax.envs.register_environment)
+    if name not in known:
+        raise ParamError(f"env.name = 'brax:{name}': brax has no environment {name!r}; "
+                         f"known: {known}")
+    make = functools.lru_cache(maxsize=None)(
+        lambda: envs.get_environment(name, backend=backend))
+    return from_brax(make, f"brax:{name}")

@@ -44,7 +44,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .base import Env, ParamError
+from mcem_jax.policies import helicopter_blocks
+
+from .base import Env, ParamError, register_env
 
 DT = 0.01
 SUBSTEPS = 10
@@ -236,7 +238,7 @@ def check_params(params: HelicopterParams):
             raise ParamError(f"env.{name} must be > 0, got {getattr(params, name)}")
 
 
-def _env(name, num_rewards, reward_fn=None):
+def _env(name, num_rewards, reward_fn=None, channels=False):
     def rewarded(step_fn):
         if reward_fn is None:
             return step_fn
@@ -249,12 +251,14 @@ def _env(name, num_rewards, reward_fn=None):
     return Env(name=name, reset=reset, step=rewarded(step), params_type=HelicopterParams,
                obs_size=12, action_size=4, num_rewards=num_rewards, check_params=check_params,
                score=lambda state, params: competition_reward(state), noise=noise,
-               step_noise=rewarded(step_with_gusts))
+               step_noise=rewarded(step_with_gusts),
+               policy=lambda env: helicopter_blocks(channels=channels))
 
 
 # The simulator with the competition's reward (negative: for scoring, and for methods that do
 # not need non-negative rewards); the thesis's four channels; a one-channel exp(-cost).
-HELICOPTER = _env("helicopter", 1)
-HELICOPTER_CHANNELS = _env("helicopter_channels", 4,
-                           lambda state, params: channel_rewards(state, params.channel_scale))
-HELICOPTER_EXPCOST = _env("helicopter_expcost", 1, expcost_reward)
+HELICOPTER = register_env(_env("helicopter", 1))
+HELICOPTER_CHANNELS = register_env(_env(
+    "helicopter_channels", 4, lambda state, params: channel_rewards(state, params.channel_scale),
+    channels=True))
+HELICOPTER_EXPCOST = register_env(_env("helicopter_expcost", 1, expcost_reward))

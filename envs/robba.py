@@ -64,7 +64,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .base import Env, ParamError
+import dataclasses
+import functools
+
+from mcem_jax.policies import Policy, linear
+
+from .base import Env, ParamError, register_env
 
 
 class RobBaParams(NamedTuple):
@@ -330,9 +335,18 @@ def check_params(p: RobBaParams):
         raise ParamError(f"env.vel_filter must be in (0, 1], got {p.vel_filter}")
 
 
-ROBBA = Env(name="robba", reset=reset, step=step, params_type=RobBaParams, obs_size=4,
-            action_size=1, num_rewards=1, check_params=check_params, noise=sensor_noise,
-            step_noise=step_noise)
+@functools.lru_cache(maxsize=None)
+def robba_state_feedback() -> Policy:
+    """RobBa's controller ``v = theta^T [tilt, tilt rate, velocity, displacement]`` (volts),
+    started at the LQR gains of the linearised analytic model times :data:`DETUNE`."""
+    start = tuple(float(g) for g in DETUNE * lqr_gains())
+    return dataclasses.replace(linear(4), name="robba_state_feedback", default_theta=start)
+
+
+ROBBA = register_env(Env(
+    name="robba", reset=reset, step=step, params_type=RobBaParams, obs_size=4, action_size=1,
+    num_rewards=1, check_params=check_params, noise=sensor_noise, step_noise=step_noise,
+    policy=lambda env: robba_state_feedback()))
 
 
 # --- the linearised model and LQR ---------------------------------------------------------------

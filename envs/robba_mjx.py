@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from . import robba
+from .base import register_env
 from .brax_adapter import from_brax
 from .robba import RobBaParams, RobBaState
 
@@ -133,4 +134,5 @@ def robba_mjx_env(params: RobBaParams = RobBaParams()):
 
 
 # the engine's environment ``robba_mjx`` (brax is imported when it is first reset or stepped)
-ROBBA_MJX = from_brax(robba_mjx_env, "robba_mjx", obs_size=4, action_size=1)
+ROBBA_MJX = register_env(from_brax(robba_mjx_env, "robba_mjx", obs_size=4, action_size=1,
+                                   policy=lambda env: robba.robba_state_feedback()))

@@ -27,7 +27,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .base import Env, ParamError
+from mcem_jax.policies import sigmoid_linear
+
+from .base import Env, ParamError, register_env
 
 
 class SyntheticParams(NamedTuple):
@@ -80,7 +82,7 @@ def check_params(params: SyntheticParams):
             raise ParamError(f"env.{name} must be > 0, got {getattr(params, name)}")
 
 
-SYNTHETIC = Env(
+SYNTHETIC = register_env(Env(
     name="synthetic",
     reset=reset,
     step=step,
@@ -91,4 +93,5 @@ SYNTHETIC = Env(
     check_params=check_params,
     noise=noise,
     step_noise=step_noise,
-)
+    policy=lambda env: sigmoid_linear(env.obs_size),
+))

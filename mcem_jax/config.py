@@ -1,25 +1,23 @@
-"""Experiment configs: TOML -> validated, resolved settings; static versus traced split.
+"""Experiment configs: TOML -> validated :class:`~mcem_jax.experiment.Run`\ s.
 
-A config has four tables, every key optional (defaults below), plus
-optional variants that are run side by side and drawn on one plot::
+A config has four tables, every key optional, plus optional variants run side by side and
+drawn on one plot::
 
     title = "..."
-    [env]      name = "synthetic", then that environment's parameters (traced)
-    [policy]   theta0 = [0.0, 0.0]             (a number is broadcast)
-    [algo]     name = "mcem" | "power", rollouts, T_max, H, gamma, delta, sigma,
-               elite | elite_frac, exploration, truncation,
-               horizon = "auto" | "geometric" | "fixed"   (auto: the algorithm's own)
-               weights = "auto" | "geometric" | "uniform"
-               line_search = "off" | "sequential" | "batch", ls_rollouts, ls_max,
-               ls_steps (0: T_max / H), reuse (best past rollouts kept),
-               variance = "constant" | "schedule" | "adapt", sigma_decay, sigma_band
-    [train]    iterations, seeds, seed, eval_rollouts, eval_steps,
-               on_nonfinite = "error" | "drop"   (a NaN/inf from the environment)
+    [env]      name = a registered name | "brax:NAME" | "package.module:ENV"; the other keys
+               are the environment's parameters (traced), and for brax ``backend``
+    [policy]   name = "default" | a family ("linear", ...) | "package.module:POLICY";
+               theta0 = [...] (a number is broadcast); the other keys: the family's options
+    [algo]     name = a registered method | "package.module:METHOD"; the other keys are that
+               method's (each method declares them, with defaults and checks: mcem_jax.base)
+    [train]    iterations, seeds, seed, eval_rollouts, eval_steps, on_nonfinite, prng
     [variants.NAME]                            a partial config merged over the base;
                label = "..."                  its ``label`` names the curve
 
-Errors are :class:`ConfigError` naming the field (``algo.gamma``), raised
-before anything is compiled.
+This module knows no method's keys: it reads ``[algo]`` through the registered
+:class:`~mcem_jax.base.Method`. Import paths resolve with the config file's folder importable,
+so ``my_env.py`` beside ``my.toml`` works from any working directory. Errors are
+:class:`ConfigError` naming the field (``algo.gamma``), raised before anything is compiled.
 """
 
 from __future__ import annotations
@@ -28,65 +26,25 @@ import copy
 import dataclasses
 import difflib
 import math
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mcem_jax.accel.line_search import MODES as LINE_SEARCH_MODES
-from mcem_jax.accel.variance import MODES as VARIANCE_MODES
-from mcem_jax.algorithms import ALL_METHODS, EM_METHODS, GRADIENT_METHODS
-from mcem_jax.algorithms.em import EXPLORATIONS, EMConfig, EMHParams, check_config
-from mcem_jax.baselines.cem import CEMConfig, CEMHParams, check_cem_config
-from mcem_jax.baselines.gradients import PGConfig, PGHParams, check_pg_config
-from mcem_jax.baselines.optim import OPTIMIZERS
+from mcem_jax.base import BuildContext, Method, NameError_, get_method, registered_methods
 from mcem_jax.envs.base import Env, ParamError
-from mcem_jax.horizons import TRUNCATIONS
-from mcem_jax.policies import Policy
+from mcem_jax.experiment import ON_NONFINITE, PRNGS, Run, check_policy, make_run
 from mcem_jax.registry import get_env, get_policy
-from mcem_jax.envs import ENVIRONMENTS
 
 
 class ConfigError(ValueError):
     """A config is malformed: unknown key, wrong type, value out of range."""
 
 
-# field -> (kind, default). Kinds: int, float, str, floats (number or list of numbers).
+# field -> (kind, default). Kinds: int, float, str, floats (number or list of numbers), bool.
 SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
-    "policy": {"theta0": ("floats", None)},   # None: the policy's default start (else 0)
-    "algo": {
-        "name": ("str", "mcem"),
-        "rollouts": ("int", 50),
-        "T_max": ("int", 100),
-        "H": ("int", 100),
-        "gamma": ("float", 0.95),
-        "delta": ("float", 0.99),
-        "sigma": ("floats", 1.0),
-        "elite": ("int", 0),
-        "elite_frac": ("float", 0.0),
-        "exploration": ("str", "step"),
-        "truncation": ("str", "renormalise"),
-        "horizon": ("str", "auto"),
-        "weights": ("str", "auto"),
-        "line_search": ("str", "off"),
-        "ls_rollouts": ("int", 10),
-        "ls_max": ("int", 10),
-        "ls_steps": ("int", 0),
-        "reuse": ("int", 0),
-        "variance": ("str", "constant"),
-        "rng_block": ("int", 0),
-        "rollout_axis": ("str", "first"),
-        # the comparison methods (mcem_jax/baselines): gradient step rules, CEM's refit
-        "lr": ("float", 0.01),            # learning rate (traced)
-        "optimizer": ("str", "sgd"),      # "sgd" | "adam" (optax)
-        "lr_decay": ("float", 1.0),       # lr_k = lr * lr_decay^k (traced)
-        "max_grad_norm": ("float", 0.0),  # clip the gradient's norm (0: no clipping; traced)
-        "cem_alpha": ("float", 1.0),      # CEM: smoothing of the refit (traced)
-        "cem_noise": ("float", 0.0),      # CEM: std added at each refit (traced)
-        "sigma_decay": ("float", 1.0),
-        "sigma_band": ("floats", [0.1, 10.0]),
-    },
     "train": {
         "iterations": ("int", 100),
         "seeds": ("int", 10),
@@ -113,13 +71,7 @@ LANDSCAPE = {
     "steps": ("int", 0),              # steps per rollout (0: train.eval_steps)
     "starts": ("points", []),         # theta0 of each learning path ([] : policy.theta0 only)
 }
-CHOICES = {"algo.name": ALL_METHODS, "algo.exploration": EXPLORATIONS,
-           "algo.optimizer": OPTIMIZERS,
-           "algo.truncation": TRUNCATIONS, "train.on_nonfinite": ("error", "drop"),
-           "train.prng": ("threefry", "hash"),
-           "algo.horizon": ("auto", "geometric", "fixed"),
-           "algo.weights": ("auto", "geometric", "uniform"),
-           "algo.line_search": LINE_SEARCH_MODES, "algo.variance": VARIANCE_MODES}
+CHOICES = {"train.on_nonfinite": ON_NONFINITE, "train.prng": PRNGS}
 
 
 def _unknown(key: str, known, where: str) -> ConfigError:
@@ -131,7 +83,10 @@ def _unknown(key: str, known, where: str) -> ConfigError:
 def _check_type(path: str, kind: str, value):
     def is_num(v):
         return isinstance(v, (int, float)) and not isinstance(v, bool)
+    def finite(v):
+        return not isinstance(v, float) or math.isfinite(v)
     ok = {
+        "bool": isinstance(value, bool),
         "int": isinstance(value, int) and not isinstance(value, bool),
         "float": is_num(value),
         "str": isinstance(value, str),
@@ -142,11 +97,16 @@ def _check_type(path: str, kind: str, value):
             isinstance(p, list) and p and all(map(is_num, p)) for p in value),
     }[kind]
     if not ok:
-        want = {"int": "an integer", "float": "a number", "str": "a string",
+        want = {"int": "an integer", "float": "a number", "str": "a string", "bool": "true or false",
                 "floats": "a number or a non-empty list of numbers",
                 "ints": "a non-empty list of integers",
                 "points": "a list of lists of numbers"}[kind]
         raise ConfigError(f"{path} must be {want}, got {value!r} ({type(value).__name__})")
+    if kind in ("float", "floats", "points") and not all(
+            finite(v) for v in np.ravel(np.asarray(value, dtype=object))):
+        raise ConfigError(f"{path} must be finite, got {value!r}")
+    if kind == "int" and not -2 ** 63 <= value < 2 ** 63:
+        raise ConfigError(f"{path} must fit in 64 bits, got {value!r}")
     if kind == "float":
         return float(value)
     if kind == "floats":
@@ -191,27 +151,6 @@ def _deep_merge(base: dict, over: dict) -> dict:
         else:
             out[k] = copy.deepcopy(v)
     return out
-
-
-@dataclasses.dataclass(frozen=True)
-class Run:
-    """One resolved run: everything the training loop needs, validated."""
-
-    name: str
-    label: str
-    env: Env
-    policy: Policy
-    em: EMConfig
-    hparams: EMHParams
-    theta0: np.ndarray
-    iterations: int
-    seeds: int
-    seed: int
-    eval_rollouts: int
-    eval_steps: int
-    on_nonfinite: str
-    resolved: dict    # the fully-populated config table of this run
-    prng: str = "threefry"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -266,143 +205,143 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     for key in raw:
         if key not in TOP_LEVEL - {"variants"} | {"label"}:
             raise _unknown(key, TOP_LEVEL - {"variants"}, "")
-    out: dict[str, Any] = {}
-    for section, fields in SCHEMA.items():
-        table = raw.get(section, {})
-        if not isinstance(table, dict):
-            raise ConfigError(f"[{section}] must be a table, got {table!r}")
-        for key in table:
-            if key not in fields:
-                raise _unknown(key, fields, f"{section}.")
-        out[section] = {k: _check_type(f"{section}.{k}", kind, table[k]) if k in table else default
-                        for k, (kind, default) in fields.items()}
+    for section in ("env", "policy", "algo", "train"):
+        if not isinstance(raw.get(section, {}), dict):
+            raise ConfigError(f"[{section}] must be a table, got {raw[section]!r}")
+    train = _table("train", raw.get("train", {}), SCHEMA["train"])
     for path, choices in CHOICES.items():
         sec, key = path.split(".")
-        if out[sec][key] not in choices:
-            raise ConfigError(f"{path} must be one of {list(choices)}, got {out[sec][key]!r}")
+        if train[key] not in choices:
+            raise ConfigError(f"{path} must be one of {list(choices)}, got {train[key]!r}")
 
-    # Environment: its name, then that environment's own parameters.
-    env_table = dict(raw.get("env", {}))
-    if not isinstance(raw.get("env", {}), dict):
-        raise ConfigError("[env] must be a table")
-    env_name = env_table.pop("name", "synthetic")
-    if env_name not in ENVIRONMENTS:
-        raise ConfigError(f"env.name must be one of {sorted(ENVIRONMENTS)}, got {env_name!r}")
-    env = get_env(env_name)
-    for key in env_table:
-        if key not in env.params_type._fields:
-            raise _unknown(key, env.params_type._fields, "env.")
+    env, env_params, env_resolved = resolve_env(dict(raw.get("env", {})))
+    policy, policy_resolved = resolve_policy(dict(raw.get("policy", {})), env)
     try:
-        env_params = env.make_params(**env_table)
-    except ParamError as e:
-        raise ConfigError(str(e)) from None
-    out["env"] = {"name": env_name, **env_params._asdict()}
-
-    policy = get_policy(env)
-    a, t = out["algo"], out["train"]
-    d = policy.n_params
-
-    def vector(path, value):
-        v = np.atleast_1d(np.asarray(value, np.float64))
-        if v.shape not in ((1,), (d,)):
-            raise ConfigError(f"{path} must be a number or a list of {d} numbers, got {value!r}")
-        return np.broadcast_to(v, (d,)).copy()
-
-    if out["policy"]["theta0"] is None:
-        out["policy"]["theta0"] = list(policy.default_theta or [0.0] * d)
-    theta0 = vector("policy.theta0", out["policy"]["theta0"])
-    sigma = vector("algo.sigma", a["sigma"])
-    if not np.all(sigma > 0):
-        raise ConfigError(f"algo.sigma must be > 0, got {a['sigma']!r}")
-    if not 0 < a["gamma"] < 1:
-        raise ConfigError(f"algo.gamma must be in (0, 1), got {a['gamma']}")
-    if not 0 < a["delta"] <= 1:
-        raise ConfigError(f"algo.delta must be in (0, 1], got {a['delta']}")
-    if a["gamma"] >= a["delta"]:
-        raise ConfigError(f"algo.gamma = {a['gamma']} must be < algo.delta = {a['delta']} "
-                          "(b(t) = (1 - gamma/delta)(gamma/delta)^t needs gamma/delta < 1)")
-    for key in ("rollouts", "T_max", "H"):
-        if a[key] < 1:
-            raise ConfigError(f"algo.{key} must be >= 1, got {a[key]}")
-    if not 0 <= a["elite_frac"] <= 1:
-        raise ConfigError(f"algo.elite_frac must be in [0, 1], got {a['elite_frac']}")
-    if a["elite"] and a["elite_frac"]:
-        raise ConfigError("give algo.elite (a count) or algo.elite_frac (a fraction), not both")
-    elite = a["elite"] or math.ceil(a["elite_frac"] * a["rollouts"])
-    band = np.atleast_1d(np.asarray(a["sigma_band"], np.float64))
-    if band.shape != (2,) or not 0 < band[0] <= 1 <= band[1]:
-        raise ConfigError(f"algo.sigma_band must be [lo, hi] with 0 < lo <= 1 <= hi (factors on "
-                          f"algo.sigma), got {a['sigma_band']!r}")
-    if not a["sigma_decay"] > 0:
-        raise ConfigError(f"algo.sigma_decay must be > 0, got {a['sigma_decay']}")
-    for key in ("iterations", "seed"):
-        if t[key] < 0:
-            raise ConfigError(f"train.{key} must be >= 0, got {t[key]}")
-    for key in ("seeds", "eval_rollouts", "eval_steps"):
-        if t[key] < 1:
-            raise ConfigError(f"train.{key} must be >= 1, got {t[key]}")
-
-    em, hparams = _algorithm(a, elite, sigma, env_params, band)
-    resolved = {"title": raw.get("title", ""), **out}
-    return Run(name=name, label=label or name, env=env, policy=policy, em=em, hparams=hparams,
-               theta0=theta0, iterations=t["iterations"], seeds=t["seeds"], seed=t["seed"],
-               eval_rollouts=t["eval_rollouts"], eval_steps=t["eval_steps"],
-               on_nonfinite=t["on_nonfinite"], resolved=resolved, prng=t["prng"])
-
-
-EM_ONLY = ("gamma", "delta", "T_max", "truncation", "horizon", "weights", "line_search",
-           "ls_rollouts", "ls_max", "ls_steps", "reuse", "variance", "rng_block", "rollout_axis",
-           "sigma_decay", "sigma_band")
-GRADIENT_ONLY = ("lr", "optimizer", "lr_decay", "max_grad_norm")
-CEM_ONLY = ("cem_alpha", "cem_noise")
-SELECTION = ("elite", "elite_frac")
-
-
-def _algorithm(a: dict, elite: int, sigma, env_params, band):
-    """The static config and traced hyperparameters of ``algo.name``; a key that belongs to
-    another family of methods, set away from its default, is an error."""
-    name = a["name"]
-    own = (EM_ONLY + SELECTION + ("exploration",) if name in EM_METHODS else
-           GRADIENT_ONLY + ("exploration",) if name in GRADIENT_METHODS else
-           CEM_ONLY + SELECTION)
-    for key in EM_ONLY + GRADIENT_ONLY + CEM_ONLY + SELECTION + ("exploration",):
-        if key not in own and a[key] != SCHEMA["algo"][key][1]:
-            raise ConfigError(f"algo.{key} does not apply to algo.name = {name!r}")
-    if name in EM_METHODS:
-        em = EMConfig(algo=name, rollouts=a["rollouts"],
-                      T_max=a["T_max"] if name == "mcem" else a["H"], elite=elite,
-                      exploration=a["exploration"], truncation=a["truncation"],
-                      horizon=None if a["horizon"] == "auto" else a["horizon"],
-                      weights=None if a["weights"] == "auto" else a["weights"],
-                      line_search=a["line_search"], ls_rollouts=a["ls_rollouts"],
-                      ls_max=a["ls_max"], ls_steps=a["ls_steps"], reuse=a["reuse"],
-                      variance=a["variance"], rng_block=a["rng_block"],
-                      rollout_axis=a["rollout_axis"])
-        check = check_config
-        hparams = EMHParams(gamma=a["gamma"], delta=a["delta"], sigma=sigma, env=env_params,
-                            sigma_decay=a["sigma_decay"], sigma_band=band)
-    elif name in GRADIENT_METHODS:
-        em = PGConfig(algo=name, rollouts=a["rollouts"], T_max=a["H"],
-                      exploration=a["exploration"], optimizer=a["optimizer"])
-        check = check_pg_config
-        if not a["lr"] > 0 or not a["lr_decay"] > 0 or a["max_grad_norm"] < 0:
-            raise ConfigError("algo.lr and algo.lr_decay must be > 0 and algo.max_grad_norm "
-                              f">= 0, got {a['lr']}, {a['lr_decay']}, {a['max_grad_norm']}")
-        hparams = PGHParams(lr=a["lr"], sigma=sigma, env=env_params, lr_decay=a["lr_decay"],
-                            max_norm=a["max_grad_norm"] or float("inf"))
-    else:
-        em = CEMConfig(rollouts=a["rollouts"], T_max=a["H"], elite=elite)
-        check = check_cem_config
-        if not 0 < a["cem_alpha"] <= 1 or a["cem_noise"] < 0:
-            raise ConfigError(f"algo.cem_alpha must be in (0, 1] and algo.cem_noise >= 0, got "
-                              f"{a['cem_alpha']}, {a['cem_noise']}")
-        hparams = CEMHParams(sigma=sigma, env=env_params, alpha=a["cem_alpha"],
-                             noise=a["cem_noise"])
+        check_policy(env, policy)
+    except ValueError as e:
+        raise ConfigError(f"policy.name: {e}") from None
+    algo_name = raw.get("algo", {}).get("name", "mcem")
+    method, values = resolve_algo(dict(raw.get("algo", {})))
+    ctx = BuildContext(env=env, policy=policy, env_params=env_params, n_params=policy.n_params)
     try:
-        check(em)      # the algorithm's own checks (elite range, ...), named by field
+        config, hparams = method.build(values, ctx)
+        theta0 = policy_resolved["theta0"]
+        run = make_run(env, policy, config, hparams, theta0=theta0, method=method,
+                       name=name, label=label, resolved={}, **train)
+    except ConfigError:
+        raise
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    return em, hparams
+    policy_resolved["theta0"] = run.theta0.tolist()
+    resolved = {"title": raw.get("title", ""), "env": env_resolved, "policy": policy_resolved,
+                "algo": {"name": algo_name, **values}, "train": train}
+    return dataclasses.replace(run, resolved=resolved)
+
+
+def _table(section: str, table: dict, fields: dict) -> dict:
+    for key in table:
+        if key not in fields:
+            raise _unknown(key, fields, f"{section}.")
+    return {k: _check_type(f"{section}.{k}", kind, table[k]) if k in table else default
+            for k, (kind, default) in fields.items()}
+
+
+def resolve_env(table: dict) -> tuple[Env, Any, dict]:
+    """``[env]`` -> ``(env, params, resolved table)``: the name, then its parameters."""
+    name = table.pop("name", "synthetic")
+    backend = table.pop("backend", None)
+    if not isinstance(name, str):
+        raise ConfigError(f"env.name must be a string, got {name!r}")
+    if backend is not None and not isinstance(backend, str):
+        raise ConfigError(f"env.backend must be a string, got {backend!r}")
+    try:
+        env = get_env(name, backend)
+    except NameError_ as e:
+        raise ConfigError(str(e)) from None
+    fields = env.params_type._fields
+    for key in table:
+        if key not in fields:
+            known = list(fields) + (["backend"] if name.startswith("brax:") else [])
+            raise _unknown(key, ["name", *known], "env.")
+    try:
+        params = env.make_params(**table)
+    except (ParamError, ValueError, TypeError) as e:
+        raise ConfigError(str(e) if isinstance(e, ParamError) else f"env: {e}") from None
+    plain = {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)
+             for k, v in params._asdict().items()}
+    return env, params, {"name": name, **({"backend": backend} if backend else {}), **plain}
+
+
+def resolve_policy(table: dict, env: Env):
+    """``[policy]`` -> ``(policy, resolved table)`` (``theta0`` still as given)."""
+    name = table.pop("name", "default")
+    theta0 = table.pop("theta0", None)
+    if not isinstance(name, str):
+        raise ConfigError(f"policy.name must be a string, got {name!r}")
+    try:
+        policy = get_policy(env, name, **table)
+    except NameError_ as e:
+        raise ConfigError(str(e)) from None
+    if theta0 is not None:
+        theta0 = _check_type("policy.theta0", "floats", theta0)
+        v = np.atleast_1d(np.asarray(theta0, np.float64))
+        if v.shape not in ((1,), (policy.n_params,)):
+            raise ConfigError(f"policy.theta0 must be a number or a list of {policy.n_params} "
+                              f"numbers, got {theta0!r}")
+    resolved = {"name": name, **table, "theta0": theta0}
+    if name == "default":
+        resolved.pop("name")
+    return policy, resolved
+
+
+def _foreign_defaults(method: Method) -> dict[str, list]:
+    """Keys other registered methods declare (not ``method``), with their defaults."""
+    out: dict[str, list] = {}
+    for other in registered_methods().values():
+        if other.name != method.name:
+            for key, opt in other.options.items():
+                if key not in method.options:
+                    out.setdefault(key, []).append(opt.default)
+    return out
+
+
+def resolve_algo(table: dict) -> tuple[Method, dict]:
+    """``[algo]`` -> ``(method, values)``: every option of the method, typed and checked.
+
+    A key another method declares is accepted at that method's default (one config can hold
+    several methods' variants) or when the method lists it in ``accepts``; set to anything else
+    it is an error, as is a key no method knows."""
+    name = table.pop("name", "mcem")
+    if not isinstance(name, str):
+        raise ConfigError(f"algo.name must be a string, got {name!r}")
+    try:
+        method = get_method(name)
+    except NameError_ as e:
+        raise ConfigError(str(e)) from None
+    foreign = _foreign_defaults(method)
+    values = {}
+    for key, value in table.items():
+        if key in method.options:
+            continue
+        if key in method.accepts:
+            continue
+        if key in foreign:
+            if any(value == d for d in foreign[key]):
+                continue
+            raise ConfigError(f"algo.{key} does not apply to algo.name = {method.name!r} "
+                              f"(its keys: {sorted(method.options)})")
+        raise _unknown(key, ["name", *method.options], "algo.")
+    for key, opt in method.options.items():
+        v = _check_type(f"algo.{key}", opt.kind, table[key]) if key in table else opt.default
+        if opt.choices is not None and v not in opt.choices:
+            raise ConfigError(f"algo.{key} must be one of {list(opt.choices)}, got {v!r}")
+        if opt.check is not None:
+            try:
+                opt.check(v)
+            except ValueError as e:
+                raise ConfigError(str(e)) from None
+        values[key] = v
+    return method, values
 
 
 def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]:
@@ -456,13 +395,25 @@ def _read(source: str | Path | dict) -> dict:
         if not path.is_file():
             raise ConfigError(f"config file not found: {path}")
         try:
-            raw = tomllib.loads(path.read_text())
+            raw = tomllib.loads(path.read_bytes().decode("utf-8"))
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"{path}: not a UTF-8 text file ({e.reason} at byte "
+                              f"{e.start})") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: not valid TOML: {e}") from None
+        importable(path.resolve().parent)
     for key in raw:
         if key not in TOP_LEVEL:
             raise _unknown(key, TOP_LEVEL, "")
     return raw
+
+
+def importable(folder: Path) -> None:
+    """Put a config's folder on ``sys.path`` (once), so its import paths find modules beside
+    it from any working directory."""
+    folder = str(folder)
+    if folder not in sys.path:
+        sys.path.insert(0, folder)
 
 
 def load_sweep_grid(source: str | Path | dict) -> dict[str, list]:

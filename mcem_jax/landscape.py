@@ -16,7 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax.config import Landscape, Run
+from mcem_jax.config import Landscape
+from mcem_jax.experiment import Run
 from mcem_jax.rollout import evaluate
 from mcem_jax.train import train_batch
 

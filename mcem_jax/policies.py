@@ -13,8 +13,6 @@ in the helicopter); single-channel policies map every parameter to 0.
 
 from __future__ import annotations
 
-import functools
-
 import dataclasses
 from typing import Callable
 
@@ -56,7 +54,7 @@ def linear(n_features: int, n_actions: int = 1, clip: float | None = None) -> Po
     return Policy("linear", n_features * n_actions, apply, (0,) * (n_features * n_actions))
 
 
-# The helicopter controller (thesis eqs 3.5-3.8, SPEC §3.2): four linear sub-controllers, 12
+# The helicopter controller (thesis eqs 3.5-3.8, §3.2): four linear sub-controllers, 12
 # weights in the order below. The competition's weak baseline has this form and these weights.
 HELICOPTER_WEIGHTS = ("y", "roll", "v", "x", "pitch", "u", "yaw", "z", "w",
                       "trim_a", "trim_e", "trim_c")
@@ -92,14 +90,3 @@ def helicopter_blocks(channels: bool = True) -> Policy:
 
     return Policy("helicopter_blocks", 12, apply, _HELI_CHANNEL_OF if channels else (0,) * 12,
                   HELICOPTER_BASELINE)
-
-
-@functools.lru_cache(maxsize=None)
-def robba_state_feedback() -> Policy:
-    """RobBa's controller ``v = theta^T [tilt, tilt rate, velocity, displacement]`` (volts),
-    started at the LQR gains of the linearised analytic model times ``envs.robba.DETUNE``."""
-    from mcem_jax.envs.robba import DETUNE, lqr_gains
-
-    base = linear(4)
-    start = tuple(float(g) for g in DETUNE * lqr_gains())
-    return dataclasses.replace(base, name="robba_state_feedback", default_theta=start)

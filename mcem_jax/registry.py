@@ -1,26 +1,119 @@
-"""Names -> environments, their default policies, and algorithms."""
+"""Environments and policies by name: registered names, ``brax:NAME``, or import paths.
+
+* ``env.name``: a registered environment (:func:`mcem_jax.envs.register_env`), ``"brax:NAME"``
+  (any brax environment, with ``env.backend``), or ``"package.module:ATTR"`` (an ``Env``, or a
+  callable returning one);
+* ``policy.name``: ``"default"`` (the environment's own, ``Env.policy``), a policy family
+  (:data:`POLICY_FAMILIES`: ``"linear"``, ``"sigmoid_linear"``) or ``"package.module:ATTR"``
+  (a ``Policy``, or a callable ``(env, **options) -> Policy``); the other ``[policy]`` keys
+  but ``theta0`` are the options of the family or callable.
+
+Errors are :class:`mcem_jax.base.NameError_` naming the field.
+"""
 
 from __future__ import annotations
 
-from mcem_jax.envs import ENVIRONMENTS, Env
-from mcem_jax.policies import Policy, helicopter_blocks, robba_state_feedback, sigmoid_linear
+import inspect
 
-# The policy each environment is learned with (thesis's controllers).
-DEFAULT_POLICIES = {
-    "synthetic": lambda env: sigmoid_linear(env.obs_size),
-    "helicopter": lambda env: helicopter_blocks(channels=False),
-    "helicopter_channels": lambda env: helicopter_blocks(channels=True),
-    "helicopter_expcost": lambda env: helicopter_blocks(channels=False),
-    "robba": lambda env: robba_state_feedback(),
-    "robba_mjx": lambda env: robba_state_feedback(),
-}
+from mcem_jax import envs as _envs  # noqa: F401  (registers the built-in environments)
+from mcem_jax.base import NameError_, import_object
+from mcem_jax.envs.base import Env, ParamError, registered_envs
+from mcem_jax.policies import Policy, linear, sigmoid_linear
 
 
-def get_env(name: str) -> Env:
-    if name not in ENVIRONMENTS:
-        raise KeyError(f"unknown environment {name!r}; known: {sorted(ENVIRONMENTS)}")
-    return ENVIRONMENTS[name]
+def _linear(env: Env, clip: float | None = None) -> Policy:
+    """``u = clip(W obs)``: ``W`` of shape ``(action_size, obs_size)``."""
+    return linear(env.obs_size, env.action_size, clip)
 
 
-def get_policy(env: Env) -> Policy:
-    return DEFAULT_POLICIES[env.name](env)
+def _sigmoid_linear(env: Env) -> Policy:
+    """``u = sigmoid(theta^T obs) - 0.5`` (one action)."""
+    return sigmoid_linear(env.obs_size)
+
+
+# policy families by name: ``(env, **options) -> Policy``
+POLICY_FAMILIES = {"linear": _linear, "sigmoid_linear": _sigmoid_linear}
+
+
+def get_env(name: str, backend: str | None = None) -> Env:
+    """The environment ``name`` names (see the module docstring)."""
+    known = registered_envs()
+    if backend is not None and not name.startswith("brax:"):
+        raise NameError_(f"env.backend applies to brax environments ('brax:NAME'), not "
+                         f"{name!r}")
+    if name in known:
+        return known[name]
+    if name.startswith("brax:"):
+        from mcem_jax.envs.brax_adapter import brax_env
+
+        try:
+            return brax_env(name[5:], backend or "generalized")
+        except ParamError as e:
+            raise NameError_(str(e)) from None
+    if ":" in name:
+        obj = import_object(name, "env.name")
+        if callable(obj) and not isinstance(obj, Env):
+            try:
+                obj = obj()
+            except Exception as e:      # noqa: BLE001 - the user's constructor failed
+                raise NameError_(f"env.name = {name!r}: calling it failed "
+                                 f"({type(e).__name__}: {e})") from None
+        if not isinstance(obj, Env):
+            raise NameError_(f"env.name = {name!r} gives a {type(obj).__name__}, not a "
+                             "mcem_jax.envs.Env (or a callable returning one)")
+        return obj
+    raise NameError_(f"env.name must be one of {sorted(known)}, 'brax:NAME' or an import path "
+                     f"'package.module:ENV', got {name!r}")
+
+
+def policy_options(name: str) -> list[str] | None:
+    """The option names a policy family or callable takes (``None``: any)."""
+    fn = POLICY_FAMILIES.get(name)
+    if fn is None:
+        return None
+    return [p for p in inspect.signature(fn).parameters if p != "env"]
+
+
+def get_policy(env: Env, name: str = "default", **options) -> Policy:
+    """The policy ``name`` names for ``env``, with the family's ``options``."""
+    if name == "default":
+        if options:
+            raise NameError_(f"policy.{sorted(options)[0]}: the default policy takes no options "
+                             "(name a family, e.g. policy.name = \"linear\")")
+        return env.policy(env) if env.policy is not None else _linear(env)
+    if name in POLICY_FAMILIES:
+        fn = POLICY_FAMILIES[name]
+    elif ":" in name:
+        fn = import_object(name, "policy.name")
+        if isinstance(fn, Policy):
+            if options:
+                raise NameError_(f"policy.{sorted(options)[0]}: policy.name = {name!r} is a "
+                                 "Policy, which takes no options")
+            return fn
+        if not callable(fn):
+            raise NameError_(f"policy.name = {name!r} is a {type(fn).__name__}, not a Policy "
+                             "or a callable (env, **options) -> Policy")
+    else:
+        raise NameError_(f"policy.name must be 'default', one of {sorted(POLICY_FAMILIES)} or "
+                         f"an import path 'package.module:POLICY', got {name!r}")
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        params = None
+    if params is not None and not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        for key in options:
+            if key not in params or key == "env":
+                known = [p for p in params if p != "env"]
+                raise NameError_(f"unknown key 'policy.{key}' for policy.name = {name!r}; "
+                                 f"known: {['name', 'theta0', *known]}")
+    try:
+        policy = fn(env, **options)
+    except NameError_:
+        raise
+    except Exception as e:              # noqa: BLE001 - the user's factory failed
+        raise NameError_(f"policy.name = {name!r}: building the policy failed "
+                         f"({type(e).__name__}: {e})") from None
+    if not isinstance(policy, Policy):
+        raise NameError_(f"policy.name = {name!r} returned a {type(policy).__name__}, not a "
+                         "mcem_jax.policies.Policy")
+    return policy

@@ -16,7 +16,8 @@ from __future__ import annotations
 import dataclasses
 import itertools
 
-from mcem_jax.config import ConfigError, Run, load_runs, parse_value
+from mcem_jax.config import ConfigError, load_runs, parse_value
+from mcem_jax.experiment import Run
 from mcem_jax.train import group_runs
 
 
@@ -100,7 +101,7 @@ def chunk_size(chunk, run: Run, n_points: int) -> int:
     """Points per compiled call: ``chunk`` (a positive int), or for ``"auto"`` the most points
     whose rollouts (points x seeds x rollouts) stay within :data:`MAX_CONCURRENT_ROLLOUTS`."""
     if str(chunk) == "auto":
-        per_point = run.seeds * max(run.em.rollouts, run.eval_rollouts)
+        per_point = run.seeds * max(getattr(run.config, "rollouts", 1), run.eval_rollouts)
         return max(1, min(n_points, MAX_CONCURRENT_ROLLOUTS // per_point))
     try:
         size = int(chunk)

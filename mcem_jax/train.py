@@ -19,8 +19,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from mcem_jax import prng
-from mcem_jax.algorithms import make_algorithm
-from mcem_jax.config import Run
+from mcem_jax.base import Metrics
+from mcem_jax.experiment import Run
 from mcem_jax.rollout import evaluate
 
 
@@ -31,14 +31,17 @@ class TrainingError(RuntimeError):
 def make_step(run: Run):
     """``step(state, seed_key, iteration, hparams) -> (state, metrics)``: evaluate ``theta_k``,
     then update it; the iteration's key is ``fold_in(seed_key, iteration)``."""
-    alg = make_algorithm(run.env, run.policy, run.em)
+    alg = run.method.make(run.env, run.policy, run.config)
 
     def step(state, seed_key, iteration, hp):
         k_eval, k_update = jax.random.split(jax.random.fold_in(seed_key, iteration))
         eval_return, _ = evaluate(run.env, run.policy, state.theta, k_eval, hp.env,
                                   n=run.eval_rollouts, T=run.eval_steps)
         new_state, metrics = alg.update(state, k_update, hp)
-        return new_state, dict(metrics, eval_return=eval_return, theta=state.theta)
+        if not isinstance(metrics, Metrics):
+            raise TypeError(f"method {run.method.name!r}: update must return (state, "
+                            f"mcem_jax.base.Metrics), got {type(metrics).__name__}")
+        return new_state, dict(metrics.as_dict(), eval_return=eval_return, theta=state.theta)
 
     def final_eval(state, seed_key, iteration, hp):
         k_eval, _ = jax.random.split(jax.random.fold_in(seed_key, iteration))
@@ -53,6 +56,13 @@ def seed_keys(run: Run):
 
 
 def _check(run: Run, it: int, metrics: dict):
+    theta = np.asarray(metrics["theta"])
+    if not np.all(np.isfinite(theta)):
+        seed = run.seed + int(np.argmax(~np.all(np.isfinite(theta.reshape(len(theta), -1)), 1)))
+        raise TrainingError(
+            f"[{run.name}] theta became NaN or inf before iteration {it} (seed {seed}) of "
+            f"method '{run.method.name}': check its hyperparameters (learning rate, clipping, "
+            "exploration)")
     neg = np.asarray(metrics["negative_reward"])
     if neg.any():
         raise TrainingError(
@@ -69,7 +79,7 @@ def _check(run: Run, it: int, metrics: dict):
             "dropping them.")
 
 
-STATIC_FIELDS = ("em", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
+STATIC_FIELDS = ("method", "config", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
                  "on_nonfinite", "prng")
 
 
@@ -114,8 +124,10 @@ def train_batch(runs: list[Run], progress: bool = True, devices=None,
 
 def static_settings(run: Run) -> dict[str, Any]:
     """What must agree for runs to share one compiled program (see :func:`train_batch`)."""
-    return {"env.name": run.env.name, "policy": (run.policy.name, run.policy.n_params),
-            **{f: getattr(run, f) for f in STATIC_FIELDS}}
+    out = {"env.name": run.env.name, "policy": (run.policy.name, run.policy.n_params),
+           **{f: getattr(run, f) for f in STATIC_FIELDS}}
+    out["method"] = run.method.name
+    return out
 
 
 def static_key(run: Run):

@@ -128,7 +128,7 @@ def synthetic_update(m: int, T_max: int = T, algo: str = "mcem", rng_block: int 
                      f"algo.H={T_max}", f"algo.sigma={SIG}", f"env.noise={NOISE}",
                      f"policy.theta0={list(THETA0)}", f"algo.rng_block={rng_block}",
                      f"algo.rollout_axis=\"{rollout_axis}\""])[0]
-    alg = make_em(run.env, run.policy, run.em, rollout_sharding=rollout_sharding)
+    alg = make_em(run.env, run.policy, run.config, rollout_sharding=rollout_sharding)
     state = alg.init(jnp.asarray(run.theta0, jnp.float32))
     hp = jax.tree.map(jnp.asarray, run.hparams)
     return (lambda s, k, h: alg.update(s, k, h)), (state, jax.random.key(0), hp), run
@@ -383,7 +383,7 @@ def helicopter_update(m: int, rng_block: int = 0, rollout_axis: str = "first"):
                     [f"algo.rollouts={m}", "algo.T_max=600", "algo.elite=0",
                      "algo.line_search=\"off\"", f"algo.rng_block={rng_block}",
                      f"algo.rollout_axis=\"{rollout_axis}\""])[0]
-    alg = make_em(run.env, run.policy, run.em)
+    alg = make_em(run.env, run.policy, run.config)
     state = alg.init(jnp.asarray(run.theta0, jnp.float32))
     hp = jax.tree.map(jnp.asarray, run.hparams)
     return (lambda st, k, h: alg.update(st, k, h)), (state, jax.random.key(0), hp), run
@@ -455,7 +455,7 @@ def bench_robba(args, rec):
         for m in (sizes if not args.quick else sizes[:2]):
             run = load_runs(ROOT / "configs" / "robba.toml",
                             [f'env.name="{env_name}"', f"algo.rollouts={m}"])[0]
-            alg = make_em(run.env, run.policy, run.em)
+            alg = make_em(run.env, run.policy, run.config)
             state = alg.init(jnp.asarray(run.theta0, jnp.float32))
             hp = jax.tree.map(jnp.asarray, run.hparams)
             reps = args.repeats if m <= 256 and env_name == "robba" else 3

@@ -100,7 +100,7 @@ def main():
             print(f"{stem:16s} {run.label:22s} baseline {b['mean']:9.0f}  learned "
                   f"{means.mean():9.0f} +- {means.std():5.0f}  crashes {crashes}  cost "
                   f"{change:+.0f}%  (flights {time.perf_counter() - t0:.0f} s)", flush=True)
-            if stem == "helicopter" and run.em.algo == "mcem" and not shown:
+            if stem == "helicopter" and run.method.name == "mcem" and not shown:
                 best = int(np.argmax(means))
                 shown = [("weak baseline", trajectory(run, run.theta0)),
                          (f"{run.label}, seed {run.seed + best}",

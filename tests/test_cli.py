@@ -42,7 +42,7 @@ def test_run_writes_config_metrics_and_plot(tmp_path, capsys):
     # the resolved config of a variant is itself a loadable config
     table = dict(resolved["variants"]["power"])
     table.pop("label")
-    assert load_runs(table)[0].em.algo == "power"
+    assert load_runs(table)[0].method.name == "power"
     assert "MCEM" in capsys.readouterr().out
 
 

@@ -59,9 +59,9 @@ def test_accelerations_reach_the_engine():
     run = load_runs(base(algo={"line_search": "batch", "ls_rollouts": 4, "ls_max": 3, "reuse": 7,
                                "elite": 55, "rollouts": 50, "variance": "adapt",
                                "sigma_band": [0.5, 2.0], "sigma_decay": 0.9}))[0]
-    assert (run.em.line_search, run.em.ls_rollouts, run.em.ls_max, run.em.reuse, run.em.elite,
-            run.em.variance) == ("batch", 4, 3, 7, 55, "adapt")
-    assert run.em.resolved().ls_steps == 100           # 0: the algorithm's own T_max
+    assert (run.config.line_search, run.config.ls_rollouts, run.config.ls_max, run.config.reuse, run.config.elite,
+            run.config.variance) == ("batch", 4, 3, 7, 55, "adapt")
+    assert run.config.resolved().ls_steps == 100           # 0: the algorithm's own T_max
     assert list(run.hparams.sigma_band) == [0.5, 2.0] and run.hparams.sigma_decay == 0.9
 
 
@@ -75,11 +75,11 @@ def test_overrides_and_variants():
     cfg["variants"] = {"a": {"label": "A", "algo": {"gamma": 0.85}}, "b": {"algo": {"name": "power"}}}
     runs = load_runs(cfg, ["env.noise=0.03", "algo.rollouts=20"])
     assert [r.label for r in runs] == ["A", "b"]
-    assert runs[0].hparams.gamma == 0.85 and runs[1].em.algo == "power"
-    assert all(r.hparams.env.noise == 0.03 and r.em.rollouts == 20 for r in runs)
+    assert runs[0].hparams.gamma == 0.85 and runs[1].method.name == "power"
+    assert all(r.hparams.env.noise == 0.03 and r.config.rollouts == 20 for r in runs)
     with pytest.raises(ConfigError, match="variant 'a'.*algo.gamma"):
         load_runs(cfg, ["algo.gamma=0.999"])
-    fixed = load_runs(base(algo={"horizon": "fixed", "weights": "uniform"}))[0].em.resolved()
+    fixed = load_runs(base(algo={"horizon": "fixed", "weights": "uniform"}))[0].config.resolved()
     assert (fixed.algo, fixed.horizon, fixed.weights) == ("mcem", "fixed", "uniform")
     with pytest.raises(ConfigError, match="algo.horizon"):
         load_runs(base(algo={"horizon": "random"}))

@@ -128,7 +128,7 @@ def test_one_trace_per_compiled_program_however_many_points(monkeypatch):
         alg, step, final_eval = real(run)
 
         def traced(*a):
-            traces.append(run.em.algo)
+            traces.append(run.method.name)
             return step(*a)
         return alg, traced, final_eval
 

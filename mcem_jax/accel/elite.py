@@ -1,4 +1,4 @@
-"""Acceleration 1: run the M-step on the best rollouts only (SPEC §2.3).
+"""Acceleration 1: run the M-step on the best rollouts only (thesis §2.5.1).
 
 Each rollout is scored per reward channel and only the best ``k`` per
 channel enter the M-step (as in the cross-entropy method):
@@ -39,3 +39,35 @@ def elite_mask(s, k: int):
     _, idx = jax.lax.top_k(s.T, k)                      # (K, k)
     mask = jnp.zeros((K, m), s.dtype).at[jnp.arange(K)[:, None], idx].set(1.0)
     return mask.T
+
+
+def _frac_check(v):
+    if not 0 <= v <= 1:
+        raise ValueError(f"algo.elite_frac must be in [0, 1], got {v}")
+
+
+def _elite_check(v):
+    if v < 0:
+        raise ValueError(f"algo.elite must be >= 0, got {v}")
+
+
+def selection_options():
+    """The ``[algo]`` keys of best-rollout selection (``elite`` or ``elite_frac``)."""
+    from mcem_jax.base import Option
+
+    return {"elite": Option("int", 0, "best rollouts kept for the update (0: all)",
+                            check=_elite_check),
+            "elite_frac": Option("float", 0.0, "the same as a fraction of algo.rollouts",
+                                 check=_frac_check)}
+
+
+SELECTION_OPTIONS = selection_options
+
+
+def resolve_elite(values: dict) -> int:
+    """``algo.elite``, or ``ceil(elite_frac * rollouts)``; giving both is an error."""
+    import math
+
+    if values["elite"] and values["elite_frac"]:
+        raise ValueError("give algo.elite (a count) or algo.elite_frac (a fraction), not both")
+    return values["elite"] or math.ceil(values["elite_frac"] * values["rollouts"])

@@ -1,23 +1,20 @@
-"""The algorithms by name: MCEM and PoWER (:mod:`.em`) and the comparison methods
-(:mod:`mcem_jax.baselines`), all ``init(theta0)`` / ``update(state, key, hparams)``."""
+"""MCEM and PoWER (:mod:`.em`), registered as ``mcem_jax.base.Method`` objects by their module."""
 
-EM_METHODS = ("mcem", "power")
-GRADIENT_METHODS = ("reinforce", "gpomdp", "enac", "fd")
-ALL_METHODS = EM_METHODS + GRADIENT_METHODS + ("cem",)
+from mcem_jax.algorithms import em  # noqa: F401  (registration)
 
 
-def make_algorithm(env, policy, config):
-    """The algorithm a static config names: ``EMConfig`` -> MCEM/PoWER, ``PGConfig`` ->
-    REINFORCE/G(PO)MDP/eNAC/finite differences, ``CEMConfig`` -> the cross-entropy method."""
-    from mcem_jax.algorithms.em import EMConfig, make_em
-    from mcem_jax.baselines.cem import CEMConfig, make_cem
-    from mcem_jax.baselines.finite_differences import make_fd
-    from mcem_jax.baselines.gradients import PGConfig, make_pg
+def make_algorithm(env, policy, config, method: str | None = None):
+    """The algorithm for a static ``config``: the registered method whose ``config_type`` it
+    is (``method`` names it when several share a type, as the gradient methods do)."""
+    from mcem_jax.base import registered_methods
 
-    if isinstance(config, EMConfig):
-        return make_em(env, policy, config)
-    if isinstance(config, PGConfig):
-        return (make_fd if config.algo == "fd" else make_pg)(env, policy, config)
-    if isinstance(config, CEMConfig):
-        return make_cem(env, policy, config)
-    raise TypeError(f"no algorithm for config {config!r}")
+    methods = registered_methods()
+    if method is not None:
+        return methods[method].make(env, policy, config)
+    name = getattr(config, "algo", None)
+    if name in methods and isinstance(config, methods[name].config_type):
+        return methods[name].make(env, policy, config)
+    for m in methods.values():
+        if type(config) is m.config_type:
+            return m.make(env, policy, config)
+    raise TypeError(f"no registered method takes a config of type {type(config).__name__}")

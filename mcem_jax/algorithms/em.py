@@ -1,13 +1,13 @@
 """MCEM (Vlassis et al. 2009) and PoWER (Kober & Peters 2008): one implementation.
 
-One iteration from ``theta_k`` (SPEC §2.1):
+One iteration from ``theta_k`` (Vlassis et al. 2009, §3; thesis §2.3):
 
 1. draw ``T_i ~ a(T)`` and run ``m`` rollouts with exploration ``eps_it``;
 2. ``Q_it = sum_{tau=t}^{T_i} b(tau) r_{i,tau}``;
 3. ``theta_{k+1} = theta_k + [sum_i 1/(T_i+1) sum_t Q_it eps_it] / [sum_i 1/(T_i+1) sum_t Q_it]``.
 
 PoWER is the case ``a(T) = 1{T = H-1}`` (``H`` steps) and constant ``b``
-(SPEC §2.2); both are computed from streaming statistics
+(Kober & Peters 2008, eq 7; thesis §2.4); both are computed from streaming statistics
 (:mod:`mcem_jax.statistics`), optionally on the best rollouts only
 (:mod:`mcem_jax.accel.elite`). With ``K`` reward channels each parameter is
 updated by the channel that drives it (``policy.channel_of_param``).
@@ -20,8 +20,8 @@ Bad data never reaches ``theta``: rollouts with a non-finite reward or
 observation are dropped from the M-step (``metrics['nonfinite_rollouts']``);
 a negative reward among the counted steps (the EM update needs
 non-negative rewards) leaves ``theta`` unchanged and sets
-``metrics['negative_reward']``; so does a channel with no reward at all
-(``metrics['no_reward']``, a 0/0 update). :func:`mcem_jax.train.train` turns
+``metrics.negative_reward``; a channel whose counted rewards are all zero (a 0/0 update)
+leaves it unchanged too and sets ``metrics.no_reward``. :func:`mcem_jax.train.train` turns
 the first two into errors.
 
 The accelerations all happen inside the same update: best-rollout selection
@@ -37,11 +37,14 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mcem_jax.envs.base import Env
 from mcem_jax.accel import line_search as ls
 from mcem_jax.accel import reuse, variance
-from mcem_jax.accel.elite import elite_mask, scores
+from mcem_jax.accel.elite import SELECTION_OPTIONS, elite_mask, resolve_elite, scores
+from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, check_range,
+                           concrete, param_vector, register_method, validated)
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import ROLLOUT_AXES, evaluate, rollouts
@@ -83,8 +86,35 @@ class EMConfig(NamedTuple):
             ls_steps=self.ls_steps or self.T_max)
 
 
+def check_exploration_hparams(hp) -> None:
+    """``sigma > 0``, ``sigma_decay > 0``, ``sigma_band = (lo, hi)`` with ``0 < lo <= 1 <= hi``:
+    the checks every EM hyperparameter type runs on concrete values."""
+    check_range("algo.sigma", hp.sigma, 0, lo_open=True)
+    if hp.sigma_decay is not None:
+        check_range("algo.sigma_decay", hp.sigma_decay, 0, lo_open=True)
+    band = concrete(hp.sigma_band) if hp.sigma_band is not None else None
+    if band is not None and (band.shape != (2,) or not np.all(np.isfinite(band))
+                             or not 0 < band[0] <= 1 <= band[1]):
+        raise ValueError("algo.sigma_band must be [lo, hi] with 0 < lo <= 1 <= hi (factors on "
+                         f"algo.sigma), got {np.asarray(hp.sigma_band).tolist()!r}")
+
+
+def check_em_hparams(hp) -> None:
+    """``0 < gamma < delta <= 1`` (``b(t) = (1 - gamma/delta)(gamma/delta)^t`` needs
+    ``gamma/delta < 1``), and the exploration checks."""
+    check_range("algo.gamma", hp.gamma, 0, 1, lo_open=True, hi_open=True)
+    check_range("algo.delta", hp.delta, 0, 1, lo_open=True)
+    g, d = concrete(hp.gamma), concrete(hp.delta)
+    if g is not None and d is not None and np.any(g >= d):
+        raise ValueError(f"algo.gamma = {hp.gamma} must be < algo.delta = {hp.delta} "
+                         "(b(t) = (1 - gamma/delta)(gamma/delta)^t needs gamma/delta < 1)")
+    check_exploration_hparams(hp)
+
+
+@validated(check_em_hparams)
 class EMHParams(NamedTuple):
-    """Traced hyperparameters (a pytree): sweep them with ``vmap``."""
+    """Traced hyperparameters of MCEM (a pytree): sweep them with ``vmap``. Built from concrete
+    values they are checked (``ValueError`` naming the field); traced values are not."""
 
     gamma: Any       # reward-weight discount, 0 < gamma < delta
     delta: Any       # horizon-prior parameter, delta <= 1
@@ -94,6 +124,17 @@ class EMHParams(NamedTuple):
     sigma_band: Any = None   # (lo, hi) clip of the scale s_k (None: (0.1, 10.0))
 
 
+@validated(check_exploration_hparams)
+class PoWERHParams(NamedTuple):
+    """Traced hyperparameters of PoWER: its horizon is fixed and its weights constant, so it
+    has no ``gamma``/``delta``."""
+
+    sigma: Any
+    env: Any
+    sigma_decay: Any = None
+    sigma_band: Any = None
+
+
 class EMState(NamedTuple):
     theta: jax.Array
     iteration: jax.Array
@@ -101,16 +142,35 @@ class EMState(NamedTuple):
     buffer: reuse.Buffer     # best past rollouts (size EMConfig.reuse; may be 0)
 
 
-class Algorithm(NamedTuple):
-    """``init(theta0) -> state``, ``update(state, key, hparams) -> (state, metrics)`` and the
-    static config they were made from (any method's: ``EMConfig``, ``PGConfig``, ...)."""
+class PoWERConfig(NamedTuple):
+    """PoWER's static configuration: ``H`` steps per rollout (MCEM's ``EMConfig`` with a fixed
+    horizon ``H - 1`` and constant weights ``1/H``); the accelerations as in ``EMConfig``."""
 
-    init: Any
-    update: Any
-    config: Any
+    rollouts: int = 50
+    H: int = 100
+    elite: int = 0
+    exploration: str = "step"
+    line_search: str = "off"
+    ls_rollouts: int = 10
+    ls_max: int = 10
+    ls_steps: int = 0
+    reuse: int = 0
+    variance: str = "constant"
+    rng_block: int = 0
+    rollout_axis: str = "first"
+
+    def em_config(self) -> EMConfig:
+        fields = self._asdict()
+        return EMConfig(algo="power", T_max=fields.pop("H"), **fields)
 
 
-def check_config(cfg: EMConfig) -> None:
+def check_config(cfg: EMConfig | PoWERConfig) -> None:
+    """Static checks, with the config's field names (``ValueError``)."""
+    if isinstance(cfg, PoWERConfig):
+        if cfg.H < 1:
+            raise ValueError(f"algo.H must be >= 1, got {cfg.H}")
+        cfg = cfg.em_config()
+
     def bad(msg):
         raise ValueError(msg)
     if cfg.algo not in ALGORITHMS:
@@ -182,20 +242,24 @@ def m_step(theta, stats: RolloutStats, horizons, *, elite: int, elite_rule: str,
     den_j = den_total[ch]
     negative = jnp.any(usable & (stats.min_reward < 0))
     ok = (den_j > 0) & ~negative
+    # with valid hyperparameters b(t) > 0, so without negative rewards den <= 0 means den == 0
     step = jnp.where(ok, num_total / jnp.where(ok, den_j, 1.0), 0.0)
     counted = ~usable if valid is None else valid & ~usable
     info = dict(
         negative_reward=negative,
-        no_reward=jnp.any(den_total <= 0),
+        no_reward=~negative & jnp.any(den_total <= 0),
         nonfinite_rollouts=jnp.sum(counted),
         step_norm=jnp.linalg.norm(step),
     )
     return theta + step, info
 
 
-def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig(),
+def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(),
             rollout_sharding=None) -> Algorithm:
-    """``init(theta0) -> state`` and ``update(state, key, hparams) -> (state, metrics)``.
+    """``init(theta0) -> state`` and ``update(state, key, hparams) -> (state, Metrics)``.
+
+    ``config``: an ``EMConfig`` (MCEM, or ``algo="power"``) or a ``PoWERConfig``; ``hparams``
+    an ``EMHParams`` (or, for PoWER, a ``PoWERHParams``).
 
     ``update`` is a pure function (jit, vmap or shard it as you like); the
     rollouts, E-step, selection and M-step all happen inside it. ``rollout_sharding`` (a
@@ -204,6 +268,9 @@ def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig(),
     shards its (run, seed) axis instead).
     """
     check_config(config)
+    given = config
+    if isinstance(config, PoWERConfig):
+        config = config.em_config()
     if policy.num_channels != env.num_rewards:
         raise ValueError(f"policy '{policy.name}' has {policy.num_channels} reward channel(s), "
                          f"environment '{env.name}' gives {env.num_rewards}")
@@ -286,11 +353,118 @@ def make_em(env: Env, policy: Policy, config: EMConfig = EMConfig(),
         good = stats.finite
         explore_return = (jnp.sum(jnp.where(good, jnp.sum(stats.ret, -1), 0.0))
                           / jnp.maximum(jnp.sum(good), 1))
-        metrics = dict(info, **extra, explore_return=explore_return, rollouts=used_rollouts,
-                       env_steps=env_steps, mean_horizon=jnp.mean(horizons + 1.0),
-                       sigma=jnp.mean(sigma))
+        extra["mean_horizon"] = jnp.mean(horizons + 1.0)
         if N:
-            metrics["buffer_fill"] = jnp.sum(buffer.valid)
+            extra["buffer_fill"] = jnp.sum(buffer.valid)
+        metrics = Metrics(explore_return=explore_return, rollouts=used_rollouts,
+                          env_steps=env_steps, step_norm=jnp.linalg.norm(theta_new - theta),
+                          sigma=jnp.mean(sigma), negative_reward=info["negative_reward"],
+                          no_reward=info["no_reward"],
+                          nonfinite_rollouts=info["nonfinite_rollouts"],
+                          extra=dict(extra, em_step_norm=info["step_norm"]))
         return EMState(theta_new, state.iteration + 1, scale, buffer), metrics
 
-    return Algorithm(init, update, config)
+    return Algorithm(init, update, given)
+
+
+# ---------------------------------------------------------------------------------------------
+# The two methods as configs see them (mcem_jax.base.Method)
+
+def _choice(name, default, choices, help_):
+    return Option("str", default, help_, choices=tuple(choices))
+
+
+def _shared_options() -> dict[str, Option]:
+    """The keys MCEM and PoWER share: rollouts, exploration and the accelerations."""
+    from mcem_jax.base import positive_int
+
+    return {
+        "rollouts": Option("int", 50, "m, exploring rollouts per iteration",
+                           check=positive_int("algo.rollouts")),
+        "sigma": Option("floats", 1.0, "exploration std per parameter (a number is broadcast)"),
+        **SELECTION_OPTIONS(),
+        "exploration": _choice("exploration", "step", EXPLORATIONS,
+                               "eps drawn every step, or once per rollout"),
+        "line_search": _choice("line_search", "off", ls.MODES, "line search along the EM step"),
+        "ls_rollouts": Option("int", 10, "rollouts per line-search evaluation",
+                              check=positive_int("algo.ls_rollouts")),
+        "ls_max": Option("int", 10, "largest multiple of the EM step tried",
+                         check=positive_int("algo.ls_max")),
+        "ls_steps": Option("int", 0, "steps per line-search rollout (0: the horizon)",
+                           check=positive_int("algo.ls_steps", 0)),
+        "reuse": Option("int", 0, "best past rollouts kept and reused",
+                        check=positive_int("algo.reuse", 0)),
+        "variance": _choice("variance", "constant", variance.MODES, "exploration variance"),
+        "sigma_decay": Option("float", 1.0, "variance = schedule: s_k = decay^k"),
+        "sigma_band": Option("floats", [0.1, 10.0], "[lo, hi] clip of the scale s_k"),
+        "rng_block": Option("int", 0, "draw random numbers this many steps at a time (0: per "
+                            "step)", check=positive_int("algo.rng_block", 0)),
+        "rollout_axis": _choice("rollout_axis", "first", ROLLOUT_AXES,
+                                "where the rollouts sit in a step's arrays (speed only)"),
+    }
+
+
+MCEM_ONLY = ("T_max", "gamma", "delta", "truncation")
+
+
+def _mcem_options() -> dict[str, Option]:
+    from mcem_jax.base import positive_int
+
+    return {
+        **_shared_options(),
+        "T_max": Option("int", 100, "longest rollout (steps)", check=positive_int("algo.T_max")),
+        "gamma": Option("float", 0.95, "reward weights b(t) = (1 - gamma/delta)(gamma/delta)^t"),
+        "delta": Option("float", 0.99, "horizon prior a(T) = (1 - delta) delta^T"),
+        "truncation": _choice("truncation", "renormalise", TRUNCATIONS,
+                              "how a(T) is cut at T_max"),
+        "horizon": _choice("horizon", "auto", ("auto", "geometric", "fixed"),
+                           "the horizon prior (auto: geometric)"),
+        "weights": _choice("weights", "auto", ("auto", "geometric", "uniform"),
+                           "the reward weights (auto: geometric)"),
+    }
+
+
+def _power_options() -> dict[str, Option]:
+    from mcem_jax.base import positive_int
+
+    return {**_shared_options(),
+            "H": Option("int", 100, "steps per rollout", check=positive_int("algo.H"))}
+
+
+def _statics(v: dict, elite: int) -> dict:
+    keys = ("rollouts", "exploration", "line_search", "ls_rollouts", "ls_max", "ls_steps",
+            "reuse", "variance", "rng_block", "rollout_axis")
+    return dict({k: v[k] for k in keys}, elite=elite)
+
+
+def _build_mcem(v: dict, ctx: BuildContext):
+    elite = resolve_elite(v)
+    config = EMConfig(algo="mcem", T_max=v["T_max"], truncation=v["truncation"],
+                      horizon=None if v["horizon"] == "auto" else v["horizon"],
+                      weights=None if v["weights"] == "auto" else v["weights"],
+                      **_statics(v, elite))
+    hparams = EMHParams(gamma=v["gamma"], delta=v["delta"],
+                        sigma=param_vector("algo.sigma", v["sigma"], ctx.n_params),
+                        env=ctx.env_params, sigma_decay=v["sigma_decay"],
+                        sigma_band=np.asarray(v["sigma_band"], np.float64))
+    return config, hparams
+
+
+def _build_power(v: dict, ctx: BuildContext):
+    config = PoWERConfig(H=v["H"], **_statics(v, resolve_elite(v)))
+    hparams = PoWERHParams(sigma=param_vector("algo.sigma", v["sigma"], ctx.n_params),
+                           env=ctx.env_params, sigma_decay=v["sigma_decay"],
+                           sigma_band=np.asarray(v["sigma_band"], np.float64))
+    return config, hparams
+
+
+MCEM = register_method(Method(
+    name="mcem", config_type=EMConfig, hparams_type=EMHParams, options=_mcem_options(),
+    build=_build_mcem, make=make_em, accepts=("H",),
+    doc="Monte Carlo EM: geometric horizons a(T), reward weights b(t) (Vlassis et al. 2009); "
+        "accepts PoWER's H so one config holds both, and does not read it"))
+POWER = register_method(Method(
+    name="power", config_type=PoWERConfig, hparams_type=PoWERHParams, options=_power_options(),
+    build=_build_power, make=make_em, accepts=MCEM_ONLY,
+    doc="PoWER: H-step rollouts, reward-to-go weights (Kober & Peters 2008); accepts MCEM's "
+        "T_max, gamma, delta and truncation so one config holds both, and reads none of them"))

@@ -1,2 +1,4 @@
-"""The comparison methods (issue 8): likelihood-ratio policy gradients, finite differences and
-the cross-entropy method, in the engine's ``init`` / ``update(state, key, hparams)`` shape."""
+"""The comparison methods: likelihood-ratio policy gradients, finite differences and the
+cross-entropy method, each a ``mcem_jax.base.Method`` registered by its own module."""
+
+from mcem_jax.baselines import cem, finite_differences, gradients  # noqa: F401  (registration)

@@ -21,10 +21,12 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mcem_jax.accel.elite import SELECTION_OPTIONS, resolve_elite
+from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, check_range,
+                           param_vector, positive_int, register_method, validated)
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import rollout
-from mcem_jax.baselines.gradients import Algorithm
 
 
 class CEMConfig(NamedTuple):
@@ -34,6 +36,13 @@ class CEMConfig(NamedTuple):
     elite: int = 0                  # k best (0: ceil(K / 10))
 
 
+def check_cem_hparams(hp) -> None:
+    check_range("algo.sigma", hp.sigma, 0, lo_open=True)
+    check_range("algo.cem_alpha", hp.alpha, 0, 1, lo_open=True)
+    check_range("algo.cem_noise", hp.noise, 0)
+
+
+@validated(check_cem_hparams)
 class CEMHParams(NamedTuple):
     sigma: Any                      # initial std of the search distribution, per parameter
     env: Any
@@ -88,11 +97,33 @@ def make_cem(env: Env, policy: Policy, config: CEMConfig = CEMConfig()) -> Algor
                          + jnp.asarray(hp.noise, mu.dtype) ** 2)
         ok = jnp.sum(good) >= k
         new_mu, new_s = jnp.where(ok, new_mu, mu), jnp.where(ok, new_s, s)
-        metrics = dict(explore_return=jnp.sum(jnp.where(good, R, 0.0)) / jnp.maximum(jnp.sum(good), 1),
-                       elite_return=jnp.mean(R[order[:k]]), rollouts=jnp.asarray(K, jnp.int32),
-                       env_steps=jnp.sum(stats.steps), sigma=jnp.mean(new_s),
-                       step_norm=jnp.linalg.norm(new_mu - mu),
-                       negative_reward=jnp.zeros((), bool), nonfinite_rollouts=jnp.sum(~good))
+        metrics = Metrics(
+            explore_return=jnp.sum(jnp.where(good, R, 0.0)) / jnp.maximum(jnp.sum(good), 1),
+            rollouts=jnp.asarray(K, jnp.int32), env_steps=jnp.sum(stats.steps),
+            step_norm=jnp.linalg.norm(new_mu - mu), sigma=jnp.mean(new_s),
+            negative_reward=jnp.zeros((), bool), no_reward=jnp.zeros((), bool),
+            nonfinite_rollouts=jnp.sum(~good),
+            extra=dict(elite_return=jnp.mean(R[order[:k]]), usable_rollouts=jnp.sum(good)))
         return CEMState(new_mu, state.iteration + 1, new_s), metrics
 
     return Algorithm(init, update, config)
+
+
+def _build_cem(v: dict, ctx: BuildContext):
+    config = CEMConfig(rollouts=v["rollouts"], T_max=v["H"], elite=resolve_elite(v))
+    hparams = CEMHParams(sigma=param_vector("algo.sigma", v["sigma"], ctx.n_params),
+                         env=ctx.env_params, alpha=v["cem_alpha"], noise=v["cem_noise"])
+    return config, hparams
+
+
+CEM = register_method(Method(
+    name="cem", config_type=CEMConfig, hparams_type=CEMHParams,
+    options={"rollouts": Option("int", 50, "K candidates per iteration",
+                                check=positive_int("algo.rollouts")),
+             "H": Option("int", 100, "steps per rollout", check=positive_int("algo.H")),
+             "sigma": Option("floats", 1.0, "initial std of the search distribution"),
+             **SELECTION_OPTIONS(),
+             "cem_alpha": Option("float", 1.0, "smoothing of the refit (traced)"),
+             "cem_noise": Option("float", 0.0, "std added at each refit (traced)")},
+    build=_build_cem, make=make_cem,
+    doc="the cross-entropy method over policy parameters (Rubinstein & Kroese 2004)"))

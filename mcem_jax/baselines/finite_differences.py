@@ -19,8 +19,9 @@ import jax.numpy as jnp
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import rollout
-from mcem_jax.baselines.gradients import (Algorithm, PGConfig, PGHParams, PGState,
-                                          check_pg_config, finish, pg_init)
+from mcem_jax.base import Algorithm, Method, register_method
+from mcem_jax.baselines.gradients import (PGConfig, PGHParams, PGState, build_pg,
+                                          check_pg_config, finish, pg_init, pg_options)
 from mcem_jax.baselines.optim import make_optimizer
 
 
@@ -56,3 +57,9 @@ def make_fd(env: Env, policy: Policy, config: PGConfig = PGConfig(algo="fd")) ->
         return finish(opt, state, g, hp, stats, good, dict(fd_return=J[0]), K + 1)
 
     return Algorithm(init, update, config)
+
+
+FD = register_method(Method(
+    name="fd", config_type=PGConfig, hparams_type=PGHParams, options=pg_options(0.01),
+    build=lambda v, ctx: build_pg(v, ctx, "fd"), make=make_fd,
+    doc="finite-difference gradients, K perturbations by least squares (thesis eqs 1.15-1.16)"))

@@ -29,8 +29,10 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from mcem_jax.algorithms.em import Algorithm
+from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, check_range,
+                           param_vector, positive_int, register_method, validated)
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import rollouts
@@ -49,8 +51,18 @@ class PGConfig(NamedTuple):
     optimizer: str = "sgd"          # "sgd" | "adam"
 
 
+def check_pg_hparams(hp) -> None:
+    """``lr > 0``, ``sigma > 0``, ``lr_decay > 0``, ``max_norm > 0`` (``inf``: no clipping)."""
+    check_range("algo.lr", hp.lr, 0, lo_open=True)
+    check_range("algo.sigma", hp.sigma, 0, lo_open=True)
+    check_range("algo.lr_decay", hp.lr_decay, 0, lo_open=True)
+    check_range("algo.max_grad_norm", hp.max_norm, 0, lo_open=True, allow_inf=True)
+
+
+@validated(check_pg_hparams)
 class PGHParams(NamedTuple):
-    """Traced hyperparameters: a learning-rate sweep is a vmap over ``lr``."""
+    """Traced hyperparameters: a learning-rate sweep is a vmap over ``lr``. Concrete values are
+    checked when built (``ValueError`` naming the field)."""
 
     lr: Any
     sigma: Any                      # exploration std (fd: perturbation size), per parameter
@@ -155,11 +167,54 @@ def finish(opt, state: PGState, direction, hp, stats, good, info, rollouts_used,
     direction = jnp.where(jnp.all(jnp.isfinite(direction)), direction, 0.0)
     theta, opt_state = ascend(opt, state.opt_state, state.theta, direction, lr, hp.max_norm)
     ret = jnp.sum(stats.ret, -1)
-    metrics = dict(info, grad_norm=jnp.linalg.norm(direction), lr=lr,
-                   step_norm=jnp.linalg.norm(theta - state.theta),
-                   explore_return=jnp.sum(jnp.where(good, ret, 0.0)) / jnp.maximum(jnp.sum(good), 1),
-                   rollouts=jnp.asarray(rollouts_used, jnp.int32),
-                   env_steps=jnp.sum(stats.steps) if env_steps is None else env_steps,
-                   negative_reward=jnp.zeros((), bool),
-                   nonfinite_rollouts=jnp.sum(~good))
+    sigma = jnp.mean(jnp.broadcast_to(jnp.asarray(hp.sigma, theta.dtype), theta.shape))
+    metrics = Metrics(
+        explore_return=jnp.sum(jnp.where(good, ret, 0.0)) / jnp.maximum(jnp.sum(good), 1),
+        rollouts=jnp.asarray(rollouts_used, jnp.int32),
+        env_steps=jnp.sum(stats.steps) if env_steps is None else env_steps,
+        step_norm=jnp.linalg.norm(theta - state.theta), sigma=sigma,
+        negative_reward=jnp.zeros((), bool), no_reward=jnp.zeros((), bool),
+        nonfinite_rollouts=jnp.sum(~good),
+        extra=dict(info, grad_norm=jnp.linalg.norm(direction), lr=lr))
     return PGState(theta, state.iteration + 1, opt_state), metrics
+
+
+# ---------------------------------------------------------------------------------------------
+# The gradient methods as configs see them (mcem_jax.base.Method)
+
+def pg_options(lr: float) -> dict[str, Option]:
+    """The ``[algo]`` keys of a gradient method, its learning-rate default ``lr``."""
+    return {
+        "rollouts": Option("int", 50, "rollouts per gradient estimate (fd: perturbations)",
+                           check=positive_int("algo.rollouts", 2)),
+        "H": Option("int", 100, "steps per rollout", check=positive_int("algo.H")),
+        "sigma": Option("floats", 1.0, "exploration std per parameter (fd: perturbation size)"),
+        "exploration": Option("str", "step", "eps drawn every step, or once per rollout",
+                              choices=("step", "episode")),
+        "optimizer": Option("str", "sgd", "the optax step rule", choices=OPTIMIZERS),
+        "lr": Option("float", lr, "learning rate (traced)"),
+        "lr_decay": Option("float", 1.0, "lr_k = lr * lr_decay^k (traced)"),
+        "max_grad_norm": Option("float", 0.0, "clip the gradient's norm (0: no clipping)",
+                                check=lambda v: check_range("algo.max_grad_norm", v, 0)),
+    }
+
+
+def build_pg(v: dict, ctx: BuildContext, name: str):
+    config = PGConfig(algo=name, rollouts=v["rollouts"], T_max=v["H"],
+                      exploration=v["exploration"], optimizer=v["optimizer"])
+    hparams = PGHParams(lr=v["lr"], sigma=param_vector("algo.sigma", v["sigma"], ctx.n_params),
+                        env=ctx.env_params, lr_decay=v["lr_decay"],
+                        max_norm=v["max_grad_norm"] or np.inf)
+    return config, hparams
+
+
+# Learning-rate defaults: each method's best SGD rate on the synthetic problem at noise 0.003
+# in the comparison's half-decade grid (docs/comparison_results.md), rounded down to a decade.
+_LR = {"reinforce": 0.01, "gpomdp": 0.01, "enac": 1.0}
+_DOC = {"reinforce": "REINFORCE with the optimal baseline (thesis eq 1.19)",
+        "gpomdp": "G(PO)MDP with time-dependent baselines (thesis eq 1.20)",
+        "enac": "episodic Natural Actor-Critic (thesis eqs 1.21-1.23)"}
+for _name in METHODS:
+    register_method(Method(
+        name=_name, config_type=PGConfig, hparams_type=PGHParams, options=pg_options(_LR[_name]),
+        build=lambda v, ctx, n=_name: build_pg(v, ctx, n), make=make_pg, doc=_DOC[_name]))

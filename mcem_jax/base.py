@@ -1,0 +1,278 @@
+"""The method contract: what every learning method is, emits and declares.
+
+A method is ``init(theta0) -> state`` and ``update(state, key, hparams) -> (state, metrics)``
+(:class:`Algorithm`), made from a static config (a NamedTuple: changing a field recompiles)
+and run with traced hyperparameters (a pytree: a sweep is a ``vmap``). ``metrics`` is a
+:class:`Metrics` record. A :class:`Method` describes one method for configs and the command
+line: its name, config and hyperparameter types, its ``[algo]`` keys (:class:`Option`, with
+defaults and checks) and how to build and make it. Registering one (:func:`register_method`)
+is all it takes for ``algo.name`` to find it; a method outside the package is also found by
+import path (``algo.name = "package.module:ATTR"``).
+
+Hyperparameter types validate concrete values when they are built
+(:func:`validated`): ``EMHParams(gamma=0.99, delta=0.95, ...)`` raises ``ValueError`` naming
+the field, while JAX's own rebuilding of the pytree (tracing, ``vmap``) checks nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import numbers
+from typing import Any, Callable, Generic, NamedTuple, TypeVar
+
+import jax
+import numpy as np
+
+State = TypeVar("State")
+
+
+class Metrics(NamedTuple):
+    """What every update emits, one value per update (``extra``: the method's own, by name).
+
+    The training loop reads ``negative_reward``, ``no_reward`` and ``nonfinite_rollouts`` to
+    stop with an error naming the iteration and seed, and counts ``rollouts`` and
+    ``env_steps``; the rest is reported."""
+
+    explore_return: Any       # mean undiscounted return of the update's usable rollouts
+    rollouts: Any             # rollouts the update used (int32), line-search ones included
+    env_steps: Any            # environment steps those rollouts took (int)
+    step_norm: Any            # ||theta_{k+1} - theta_k||
+    sigma: Any                # mean exploration std of the update
+    negative_reward: Any = False   # a counted step earned r < 0 (EM: theta left unchanged)
+    no_reward: Any = False         # every counted step earned exactly 0 (EM: a 0/0 update)
+    nonfinite_rollouts: Any = 0    # rollouts dropped for a NaN or inf
+    extra: dict = {}
+
+    def as_dict(self) -> dict:
+        d = self._asdict()
+        return {**{k: v for k, v in d.items() if k != "extra"}, **d["extra"]}
+
+    def __getitem__(self, name):
+        if isinstance(name, str):
+            return self.as_dict()[name]
+        return tuple.__getitem__(self, name)
+
+
+class Algorithm(NamedTuple, Generic[State]):
+    """``init(theta0) -> state``, ``update(state, key, hparams) -> (state, Metrics)`` and the
+    static config they were made from."""
+
+    init: Callable[[Any], State]
+    update: Callable[[State, jax.Array, Any], tuple[State, Metrics]]
+    config: Any
+
+
+# ---------------------------------------------------------------------------------------------
+# Hyperparameters that validate themselves
+
+def is_concrete(value) -> bool:
+    """A Python or NumPy number/array (not a tracer, not a placeholder JAX rebuilds with)."""
+    if isinstance(value, jax.core.Tracer):
+        return False
+    return isinstance(value, (numbers.Number, np.ndarray, np.generic, jax.Array, list, tuple))
+
+
+def concrete(value):
+    """``value`` as a float64 NumPy array, or ``None`` when it is not concrete."""
+    if not is_concrete(value):
+        return None
+    try:
+        return np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        return None
+
+
+def check_finite(path: str, value, allow_inf: bool = False) -> None:
+    v = concrete(value)
+    if v is None:
+        return
+    bad = np.isnan(v) if allow_inf else ~np.isfinite(v)
+    if np.any(bad):
+        raise ValueError(f"{path} must be a finite number, got {value!r}")
+
+
+def check_range(path: str, value, lo=None, hi=None, lo_open=False, hi_open=False,
+                allow_inf: bool = False) -> None:
+    """``value`` (each entry) finite and in the interval; concrete values only."""
+    v = concrete(value)
+    if v is None:
+        return
+    check_finite(path, value, allow_inf)
+    bad = np.zeros(v.shape, bool)
+    if lo is not None:
+        bad |= (v <= lo) if lo_open else (v < lo)
+    if hi is not None:
+        bad |= (v >= hi) if hi_open else (v > hi)
+    if np.any(bad):
+        lb = "" if lo is None else ("(" if lo_open else "[") + f"{lo}"
+        hb = "" if hi is None else f"{hi}" + (")" if hi_open else "]")
+        where = (f"in {lb}, {hb}" if lo is not None and hi is not None else
+                 f"{'>' if lo_open else '>='} {lo}" if lo is not None else
+                 f"{'<' if hi_open else '<='} {hi}")
+        shown = value.tolist() if isinstance(value, np.ndarray) else value
+        raise ValueError(f"{path} must be {where}, got {shown!r}")
+
+
+def validated(check: Callable[[Any], None]):
+    """Class decorator for a NamedTuple of hyperparameters: building it with concrete values
+    runs ``check(instance)`` (raising ``ValueError``); JAX rebuilds it without the check."""
+
+    def wrap(cls):
+        new = cls.__new__
+
+        def __new__(klass, *args, **kwargs):
+            self = new(klass, *args, **kwargs)
+            check(self)
+            return self
+
+        cls.__new__ = __new__
+        jax.tree_util.register_pytree_with_keys(
+            cls,
+            lambda x: (tuple((jax.tree_util.GetAttrKey(f), v) for f, v in zip(x._fields, x)),
+                       None),
+            lambda _, children: tuple.__new__(cls, children),
+            lambda x: (tuple(x), None))
+        return cls
+
+    return wrap
+
+
+# ---------------------------------------------------------------------------------------------
+# Methods for configs and the command line
+
+KINDS = ("int", "float", "str", "floats", "bool")
+
+
+@dataclasses.dataclass(frozen=True)
+class Option:
+    """One ``[algo]`` key: its kind, default and help; ``choices`` for a string; ``check``
+    (``value -> None``, raising ``ValueError``) for a range."""
+
+    kind: str
+    default: Any
+    help: str = ""
+    choices: tuple | None = None
+    check: Callable[[Any], None] | None = None
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"Option kind must be one of {KINDS}, got {self.kind!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """A learning method as configs see it.
+
+    ``options``: the ``[algo]`` keys it reads (``name`` is implied). ``build(values, ctx)``
+    turns the checked values (every option, defaults filled in) into ``(config, hparams)``;
+    ``ctx`` is a :class:`BuildContext`. ``make(env, policy, config) -> Algorithm``.
+    ``accepts``: keys of other methods it tolerates at any value (documented as unread), so
+    one config can hold variants of several methods.
+    """
+
+    name: str
+    config_type: type
+    hparams_type: type
+    options: dict[str, Option]
+    build: Callable[[dict, "BuildContext"], tuple[Any, Any]]
+    make: Callable[..., Algorithm]
+    doc: str = ""
+    accepts: tuple[str, ...] = ()
+
+
+class BuildContext(NamedTuple):
+    """What ``Method.build`` knows besides its options."""
+
+    env: Any              # the Env
+    policy: Any           # the Policy
+    env_params: Any       # the environment's params pytree
+    n_params: int         # the policy's parameter count d
+
+
+_METHODS: dict[str, Method] = {}
+# packages whose import registers the built-in methods (each method file registers itself)
+BUILTIN_PACKAGES = ("mcem_jax.algorithms", "mcem_jax.baselines")
+
+
+def register_method(method: Method) -> Method:
+    """Make ``method`` findable by ``algo.name = method.name``; returns it."""
+    if not isinstance(method, Method):
+        raise TypeError(f"register_method expects a Method, got {type(method).__name__}")
+    old = _METHODS.get(method.name)
+    if old is not None and old is not method:
+        if (old.make, old.build) != (method.make, method.build):
+            raise ValueError(f"a different method is already registered as {method.name!r}")
+    _METHODS[method.name] = method
+    return method
+
+
+def _load_builtins() -> None:
+    for pkg in BUILTIN_PACKAGES:
+        importlib.import_module(pkg)
+
+
+def registered_methods() -> dict[str, Method]:
+    """Every registered method by name (the built-ins, and any a user registered)."""
+    _load_builtins()
+    return dict(_METHODS)
+
+
+class NameError_(LookupError):
+    """A name or import path that does not resolve (the message says which and why)."""
+
+
+def import_object(path: str, field: str):
+    """``"package.module:attr"`` (dots after the colon walk attributes) -> the object.
+
+    Errors name ``field``: a module that fails to import, a missing attribute."""
+    module_name, _, attr = path.partition(":")
+    if not module_name or not attr:
+        raise NameError_(f"{field} = {path!r}: an import path is 'package.module:attr'")
+    try:
+        obj = importlib.import_module(module_name)
+    except Exception as e:          # noqa: BLE001 - any failure of the user's module is reported
+        raise NameError_(f"{field} = {path!r}: cannot import module {module_name!r} "
+                         f"({type(e).__name__}: {e})") from None
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise NameError_(f"{field} = {path!r}: module {module_name!r} has no attribute "
+                             f"{attr!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def get_method(name: str) -> Method:
+    """The method ``name`` names: a registered name, or an import path to a :class:`Method`."""
+    methods = registered_methods()
+    if name in methods:
+        return methods[name]
+    if ":" in name:
+        obj = import_object(name, "algo.name")
+        if not isinstance(obj, Method):
+            raise NameError_(f"algo.name = {name!r} is a {type(obj).__name__}, not a "
+                             "mcem_jax.Method")
+        return obj
+    raise NameError_(f"algo.name must be one of {sorted(methods)} or an import path "
+                     f"'package.module:METHOD', got {name!r}")
+
+
+def param_vector(path: str, value, d: int) -> np.ndarray:
+    """A number or a list of ``d`` numbers -> a ``(d,)`` float64 vector (config values)."""
+    v = np.atleast_1d(np.asarray(value, np.float64))
+    if v.shape not in ((1,), (d,)):
+        raise ValueError(f"{path} must be a number or a list of {d} numbers, got {value!r}")
+    return np.broadcast_to(v, (d,)).copy()
+
+
+def positive_int(path: str, lo: int = 1):
+    """An ``Option.check``: an integer ``>= lo``."""
+    def check(v):
+        if v < lo:
+            raise ValueError(f"{path} must be >= {lo}, got {v}")
+    return check
+
+
+def in_range(path: str, lo=None, hi=None, lo_open=False, hi_open=False):
+    """An ``Option.check``: :func:`check_range` on the value."""
+    return lambda v: check_range(path, v, lo, hi, lo_open, hi_open)

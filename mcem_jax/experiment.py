@@ -1,0 +1,153 @@
+"""An experiment from objects: :class:`Run` is everything training needs, validated.
+
+A config file resolves to runs (:mod:`mcem_jax.config`); a Python user builds one directly::
+
+    run = make_run(env, policy, PoWERConfig(rollouts=20, H=200), PoWERHParams(sigma, env_params),
+                   iterations=50, seeds=5)
+    result = train(run)                  # or train_batch([...]), or mcem_jax.sweep.run_sweep
+
+and gets the same evaluation, metrics, plots and store as the command line. ``make_run``
+checks what a config would: the method's static config (``Method.make``), the hyperparameters
+(their types check themselves when built), the policy against the environment (parameter count,
+reward channels, the action's shape) and the training settings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcem_jax.base import Method, registered_methods
+from mcem_jax.envs.base import Env
+from mcem_jax.policies import Policy
+
+ON_NONFINITE = ("error", "drop")
+PRNGS = ("threefry", "hash")
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One resolved run: environment, policy, method (its static ``config`` and traced
+    ``hparams``), start and training settings. ``resolved`` is the fully populated config
+    table it corresponds to (written to ``config.toml``, and the sweep store's fingerprint)."""
+
+    name: str
+    label: str
+    env: Env
+    policy: Policy
+    method: Method
+    config: Any
+    hparams: Any
+    theta0: np.ndarray
+    iterations: int
+    seeds: int
+    seed: int
+    eval_rollouts: int
+    eval_steps: int
+    on_nonfinite: str
+    resolved: dict
+    prng: str = "threefry"
+
+
+def method_of(config, method: "str | Method | None" = None) -> Method:
+    """The method of ``config``: ``method`` itself (a Method, or a registered name), else the
+    registered method whose static config type ``config`` is."""
+    methods = registered_methods()
+    if isinstance(method, Method):
+        return method
+    if method is not None:
+        if method not in methods:
+            raise ValueError(f"method {method!r} is not registered; known: {sorted(methods)}")
+        return methods[method]
+    name = getattr(config, "algo", None)
+    if name in methods and isinstance(config, methods[name].config_type):
+        return methods[name]
+    for m in methods.values():
+        if type(config) is m.config_type:
+            return m
+    if name in methods:
+        return methods[name]
+    raise ValueError(f"no registered method takes a config of type {type(config).__name__}")
+
+
+def check_policy(env: Env, policy: Policy) -> None:
+    """The policy fits the environment: its reward channels, and the action it computes from an
+    observation has the environment's action size (``ValueError`` saying which)."""
+    if policy.num_channels != env.num_rewards:
+        raise ValueError(f"policy '{policy.name}' has {policy.num_channels} reward channel(s), "
+                         f"environment '{env.name}' gives {env.num_rewards}")
+    theta = jax.ShapeDtypeStruct((policy.n_params,), jnp.float32)
+    obs = jax.ShapeDtypeStruct((env.obs_size,), jnp.float32)
+    try:
+        action = jax.eval_shape(policy.apply, theta, obs)
+    except Exception as e:              # noqa: BLE001 - a shape error inside the user's policy
+        raise ValueError(f"policy '{policy.name}' ({policy.n_params} parameters) cannot act on "
+                         f"environment '{env.name}''s observation of size {env.obs_size}: "
+                         f"{type(e).__name__}: {str(e).splitlines()[0]}") from None
+    if int(np.prod(action.shape)) != env.action_size:
+        raise ValueError(f"policy '{policy.name}' gives actions of shape {action.shape}, "
+                         f"environment '{env.name}' takes {env.action_size} action(s)")
+
+
+def _plain(x):
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x).tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, tuple) and hasattr(x, "_asdict"):
+        return {k: _plain(v) for k, v in x._asdict().items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if x is None:
+        return "none"
+    return x
+
+
+def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
+             method: "str | Method | None" = None,
+             name: str = "main", label: str | None = None, iterations: int = 100,
+             seeds: int = 10, seed: int = 0, eval_rollouts: int = 10, eval_steps: int = 100,
+             on_nonfinite: str = "error", prng: str = "threefry",
+             resolved: dict | None = None) -> Run:
+    """A validated :class:`Run` from objects (``ValueError`` naming what is wrong).
+
+    ``theta0`` defaults to the policy's default start (else zeros); ``method`` is found from
+    ``config``'s type when not given. ``resolved`` (the config table) is built from the
+    objects when not given."""
+    spec = method_of(config, method)
+    check_policy(env, policy)
+    spec.make(env, policy, config)          # the method's static checks
+    d = policy.n_params
+    theta0 = np.asarray(policy.default_theta or [0.0] * d if theta0 is None else theta0,
+                        np.float64)
+    theta0 = np.broadcast_to(theta0, (d,)).copy() if theta0.shape in ((), (1,)) else theta0
+    if theta0.shape != (d,) or not np.all(np.isfinite(theta0)):
+        raise ValueError(f"policy.theta0 must be {d} finite numbers, got {theta0.tolist()!r}")
+    for key, value, lo in (("iterations", iterations, 0), ("seeds", seeds, 1), ("seed", seed, 0),
+                           ("eval_rollouts", eval_rollouts, 1), ("eval_steps", eval_steps, 1)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
+            raise ValueError(f"train.{key} must be an integer >= {lo}, got {value!r}")
+    if seed + seeds > 2 ** 32:
+        raise ValueError(f"train.seed + train.seeds must be at most 2^32, got {seed + seeds}")
+    if on_nonfinite not in ON_NONFINITE:
+        raise ValueError(f"train.on_nonfinite must be one of {list(ON_NONFINITE)}, got "
+                         f"{on_nonfinite!r}")
+    if prng not in PRNGS:
+        raise ValueError(f"train.prng must be one of {list(PRNGS)}, got {prng!r}")
+    if resolved is None:
+        hp = {k: v for k, v in hparams._asdict().items() if k != "env"}
+        resolved = {"title": "", "env": {"name": env.name, **_plain(hparams.env._asdict())},
+                    "policy": {"name": policy.name, "theta0": theta0.tolist()},
+                    "algo": {"name": spec.name, **_plain(config._asdict()), **_plain(hp)},
+                    "train": dict(iterations=iterations, seeds=seeds, seed=seed,
+                                  eval_rollouts=eval_rollouts, eval_steps=eval_steps,
+                                  on_nonfinite=on_nonfinite, prng=prng)}
+    return Run(name=name, label=label or name, env=env, policy=policy, method=spec,
+               config=config, hparams=hparams, theta0=theta0, iterations=int(iterations),
+               seeds=int(seeds), seed=int(seed), eval_rollouts=int(eval_rollouts),
+               eval_steps=int(eval_steps), on_nonfinite=on_nonfinite, resolved=resolved,
+               prng=prng)
