@@ -10,7 +10,7 @@ The public surface::
 PoWER is ``make_em(env, policy, PoWERConfig(H=100))`` with ``PoWERHParams(sigma, env_params)``.
 For whole experiments: ``load_runs`` (configs) or ``make_run`` (objects), then ``train``,
 ``train_batch`` (runs that differ only in traced values, as one compiled program) or
-``mcem_jax.sweep.run_sweep``. Methods are ``mcem_jax.base.Method``\ s (``register_method``).
+``mcem_jax.sweep.run_sweep``. Methods are ``mcem_jax.base.Method`` objects (``register_method``).
 """
 
 from mcem_jax.algorithms.em import (EMConfig, EMHParams, EMState, PoWERConfig, PoWERHParams,

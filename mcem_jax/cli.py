@@ -197,132 +197,19 @@ def cmd_flights(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from tqdm.auto import tqdm
-
-    from mcem_jax import __version__
-    from mcem_jax.config import load_sweep_grid
     from mcem_jax.distributed import is_main
-    from mcem_jax.store import Store, fingerprint
-    from mcem_jax.sweep import chunk_size, chunks, count_programs, expand, parse_grid
-    from mcem_jax.train import group_runs, train_batch
+    from mcem_jax.sweep import export, parse_grid, run_sweep
 
-    grid = {**load_sweep_grid(args.config), **parse_grid(args.grid or [])}
-    pairs = expand(args.config, grid, _overrides(args))
-    chunk_size(args.chunk, pairs[0][1], 1)                    # a bad --chunk fails here
     stem = Path(args.config).stem
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{stem}"
-    main = is_main()
-    devices = _devices(args)
-    keyed = [(fingerprint({"name": run.name, **_plain(run.resolved)}, __version__), point, run)
-             for point, run in pairs]
-    with Store(out / "sweep.sqlite") if main else _NoStore() as store:
-        todo = _agree([k for k in keyed if not store.has(k[0])], keyed)
-        n_grid = max(1, len({json_key(p) for _, p, _ in keyed}))
-        groups = [[todo[i] for i in idx] for idx in group_runs([run for _, _, run in todo])]
-        pieces = [(n, piece, size) for n, group in enumerate(groups, 1)
-                  for piece, size in chunks(group, args.chunk, lambda k: k[2])]
-        if main:
-            print(f"sweep {stem}: {len(keyed)} points ({n_grid} grid point(s) x "
-                  f"{len(keyed) // n_grid} variant(s)), {keyed[0][2].seeds} seeds each, in "
-                  f"{count_programs([r for _, _, r in keyed])} compiled program(s) on "
-                  f"{len(devices)} device(s); {len(keyed) - len(todo)} already in "
-                  f"{out / 'sweep.sqlite'}, {len(todo)} to run in {len(pieces)} piece(s)",
-                  flush=True)
-        t0 = time.perf_counter()
-        bar = tqdm(total=len(todo), desc="points", unit="pt",
-                   disable=None if (main and not args.quiet) else True)
-        for n, piece, size in pieces:
-            t_piece = time.perf_counter()
-            results = train_batch([run for _, _, run in piece], progress=main and not args.quiet,
-                                  devices=devices, pad_to=size)
-            store.put_many([(key, stem, run.name, point, _plain(run.resolved), res)
-                            for (key, point, run), res in zip(piece, results)])
-            bar.update(len(piece))
-            bar.write(f"program {n}/{len(groups)}: {len(piece)} point(s) in "
-                      f"{time.perf_counter() - t_piece:.1f} s (first iteration, compile "
-                      f"included: {results[0]['first_iteration_s']:.1f} s); stored")
-        bar.close()
-        if todo and main:
-            print(f"trained {len(todo)} point(s) in {time.perf_counter() - t0:.1f} s, "
-                  f"{len(groups)} program(s) compiled (or read from the compilation cache)")
-        if not main:
-            return 0
-        rows = {r["key"]: r for r in store.rows(stem)}
-    done = [(rows[k], p, run) for k, p, run in keyed if k in rows]
-    axes = list(grid)
-    with (out / "points.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["variant", *axes, "seeds", "final_return_mean", "final_return_sd",
-                    "rollouts", "key"])
-        for row, point, run in done:
-            y = row["result"]["eval_return"][:, -1]
-            w.writerow([run.name, *[point[a] for a in axes], len(y), f"{y.mean():.6g}",
-                        f"{y.std():.6g}", int(row["result"]["rollouts"][:, -1].mean()), row["key"]])
-            print(f"{run.label:<44s} return {y.mean():9.3f} +- {y.std():.3f}")
-    with (out / "metrics.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["variant", *axes, "seed", "iteration", "rollouts", "env_steps",
-                    "eval_return"])
-        for row, point, run in done:
-            res = row["result"]
-            for s in range(res["eval_return"].shape[0]):
-                for k in range(res["eval_return"].shape[1]):
-                    w.writerow([run.name, *[point[a] for a in axes], run.seed + s, k,
-                                int(res["rollouts"][s, k]), int(res["env_steps"][s, k]),
-                                f"{res['eval_return'][s, k]:.6g}"])
-    written = ["sweep.sqlite", "points.csv", "metrics.csv"]
-    if done:
-        from mcem_jax.plots import heatmap, sweep_curves
-
-        # the two axes with the most values span the map; the other axes (and variants) panel it
-        multi = sorted((a for a in axes if len(grid[a]) > 1), key=lambda a: -len(grid[a]))
-        x_axis = multi[0] if multi else None
-        y_axis = multi[1] if len(multi) > 1 else None
-        multi_variant = len({run.name for _, _, run in done}) > 1
-        panel_axes = ["variant"] * multi_variant + [
-            a for a in axes if a not in (x_axis, y_axis) and len(grid[a]) > 1]
-        if x_axis:
-            cells = [({**point, "variant": run.name}, row["result"]["eval_return"][:, -1])
-                     for row, point, run in done]
-            heatmap(cells, x_axis, y_axis, out / "heatmap.png", title=f"sweep {stem}",
-                    panel_axes=panel_axes)
-            written.append("heatmap.png")
-        sweep_curves([({**({"variant": run.name} if multi_variant else {}), **point},
-                       row["result"]) for row, point, run in done], x_axis, out / "curves.png",
-                     title=f"sweep {stem}: mean and sd over seeds")
-        written.append("curves.png")
+    result = run_sweep(args.config, parse_grid(args.grid or []), _overrides(args), out=out,
+                       chunk=args.chunk, devices=_devices(args), progress=not args.quiet,
+                       log=lambda line: print(line, flush=True))
+    if not is_main():
+        return 0
+    written = export(result)
     print(f"wrote {out}/" + ", ".join(written))
     return 0
-
-
-class _NoStore:
-    """What a process other than 0 holds instead of the store: it writes nothing."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return None
-
-    def has(self, key: str) -> bool:
-        return False
-
-    def put_many(self, rows) -> None:
-        return None
-
-
-def _agree(todo, keyed):
-    """With several processes, every process trains what process 0's store lacks."""
-    import jax
-
-    if jax.process_count() == 1:
-        return todo
-    from jax.experimental import multihost_utils
-
-    keys = {k[0] for k in todo}
-    mask = np.array([k[0] in keys for k in keyed], np.int32)
-    mask = np.asarray(multihost_utils.broadcast_one_to_all(mask))
-    return [k for k, m in zip(keyed, mask) if m]
 
 
 def _devices(args):
@@ -335,18 +222,10 @@ def _devices(args):
     return devices[:n] if n else devices
 
 
-def json_key(point: dict) -> str:
-    return json.dumps(point, sort_keys=True)
-
-
 def _plain(obj):
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, np.ndarray)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
+    from mcem_jax.sweep import plain
+
+    return plain(obj)
 
 
 def _common(p, set_example: str, seeds_help: str, out_default: str) -> None:

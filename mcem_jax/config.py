@@ -1,4 +1,4 @@
-"""Experiment configs: TOML -> validated :class:`~mcem_jax.experiment.Run`\ s.
+"""Experiment configs: TOML -> validated :class:`~mcem_jax.experiment.Run` objects.
 
 A config has four tables, every key optional, plus optional variants run side by side and
 drawn on one plot::

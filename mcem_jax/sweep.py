@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from pathlib import Path
 
 from mcem_jax.config import ConfigError, load_runs, parse_value
 from mcem_jax.experiment import Run
@@ -119,3 +120,220 @@ def chunks(group: list, chunk, run_of=lambda x: x):
         return []
     size = chunk_size(chunk, run_of(group[0]), len(group))
     return [(group[i:i + size], size) for i in range(0, len(group), size)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Running a sweep: the store, pieces, several processes, and the exports
+
+@dataclasses.dataclass
+class SweepResult:
+    """A finished sweep: every ``(key, point, run)`` in grid order, the stored rows by key
+    (``row["result"]`` as :func:`mcem_jax.train.train`'s arrays), and what this call did."""
+
+    out: Path
+    name: str
+    axes: list
+    grid: dict
+    keyed: list
+    rows: dict
+    trained: int
+    programs: int
+
+    def points(self):
+        """``(row, point, run)`` of every point that is in the store."""
+        return [(self.rows[k], p, run) for k, p, run in self.keyed if k in self.rows]
+
+
+def point_key(run: Run) -> str:
+    """The store's fingerprint of a run: its resolved config, name and the package version
+    (two points that resolve alike are one run, trained once)."""
+    from mcem_jax import __version__
+    from mcem_jax.store import fingerprint
+
+    return fingerprint({"name": run.name, **plain(run.resolved)}, __version__)
+
+
+def plain(obj):
+    """Config values as plain Python (for JSON/TOML)."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {k: plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def run_sweep(config, grid: dict | None = None, overrides=(), *, out, chunk="auto",
+              devices=None, progress: bool = True, log=print) -> SweepResult:
+    """Every variant of ``config`` (a path or dict) at every point of ``grid`` (``{}``: the
+    config's own ``[sweep] grid``; a given axis replaces the config's of that name), trained
+    as the fewest compiled programs and stored in ``out/sweep.sqlite`` (a rerun resumes)."""
+    from mcem_jax.config import load_sweep_grid
+
+    axes = {**load_sweep_grid(config), **(grid or {})}
+    pairs = expand(config, axes, list(overrides))
+    name = Path(config).stem if not isinstance(config, dict) else "sweep"
+    return sweep_runs(pairs, out=out, name=name, grid=axes, chunk=chunk, devices=devices,
+                      progress=progress, log=log)
+
+
+def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
+               grid: dict | None = None, chunk="auto", devices=None, progress: bool = True,
+               log=print) -> SweepResult:
+    """The sweep of ``(point, run)`` pairs built by hand (``make_run``) or by :func:`expand`:
+    what is not in ``out/sweep.sqlite`` yet is trained, piece by piece, each piece stored when
+    done. With several processes (``jax.distributed``) every process trains, process 0 writes."""
+    import time
+
+    from tqdm.auto import tqdm
+
+    from mcem_jax.distributed import is_main
+    from mcem_jax.store import Store
+    from mcem_jax.train import train_batch
+
+    if not pairs:
+        raise ConfigError("the sweep has no points")
+    chunk_size(chunk, pairs[0][1], 1)                       # a bad chunk fails here
+    out = Path(out)
+    grid = grid if grid is not None else {a: sorted({json_value(p[a]) for p, _ in pairs})
+                                          for a in pairs[0][0]}
+    main = is_main()
+    keyed = [(point_key(run), point, run) for point, run in pairs]
+    with Store(out / "sweep.sqlite") if main else _NoStore() as store:
+        seen, todo = set(), []
+        for k in keyed:                     # one training per distinct key
+            if k[0] not in seen and not store.has(k[0]):
+                todo.append(k)
+            seen.add(k[0])
+        todo = _agree(todo, keyed)
+        n_grid = max(1, len({json_value(p) for _, p, _ in keyed}))
+        groups = [[todo[i] for i in idx] for idx in group_runs([run for _, _, run in todo])]
+        pieces = [(n, piece, size) for n, group in enumerate(groups, 1)
+                  for piece, size in chunks(group, chunk, lambda k: k[2])]
+        done_before = len({k for k, _, _ in keyed}) - len(todo)
+        if main:
+            log(f"sweep {name}: {len(keyed)} points ({n_grid} grid point(s) x "
+                f"{len(keyed) // n_grid} variant(s)), {keyed[0][2].seeds} seeds each, in "
+                f"{count_programs([r for _, _, r in keyed])} compiled program(s) on "
+                f"{len(devices) if devices is not None else 'all'} device(s); {done_before} "
+                f"already in {out / 'sweep.sqlite'}, {len(todo)} to run in {len(pieces)} "
+                "piece(s)")
+        t0 = time.perf_counter()
+        bar = tqdm(total=len(todo), desc="points", unit="pt",
+                   disable=None if (main and progress) else True)
+        for n, piece, size in pieces:
+            t_piece = time.perf_counter()
+            results = train_batch([run for _, _, run in piece], progress=main and progress,
+                                  devices=devices, pad_to=size)
+            store.put_many([(key, name, run.name, point, plain(run.resolved), res)
+                            for (key, point, run), res in zip(piece, results)])
+            bar.update(len(piece))
+            if main:
+                bar.write(f"program {n}/{len(groups)}: {len(piece)} point(s) in "
+                          f"{time.perf_counter() - t_piece:.1f} s (first iteration, compile "
+                          f"included: {results[0]['first_iteration_s']:.1f} s); stored")
+        bar.close()
+        if todo and main:
+            log(f"trained {len(todo)} point(s) in {time.perf_counter() - t0:.1f} s, "
+                f"{len(groups)} program(s) compiled (or read from the compilation cache)")
+        rows = {r["key"]: r for r in store.rows(name)} if main else {}
+    return SweepResult(out=out, name=name, axes=list(grid), grid=grid, keyed=keyed, rows=rows,
+                       trained=len(todo), programs=len(groups))
+
+
+def json_value(value) -> str:
+    import json
+
+    return json.dumps(value, sort_keys=True)
+
+
+class _NoStore:
+    """What a process other than 0 holds instead of the store: it writes nothing."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+    def has(self, key: str) -> bool:
+        return False
+
+    def put_many(self, rows) -> None:
+        return None
+
+    def rows(self, name=None):
+        return []
+
+
+def _agree(todo, keyed):
+    """With several processes, every process trains what process 0's store lacks."""
+    import jax
+    import numpy as np
+
+    if jax.process_count() == 1:
+        return todo
+    from jax.experimental import multihost_utils
+
+    keys = {k[0] for k in todo}
+    first = {}
+    for k in keyed:
+        first.setdefault(k[0], k)
+    order = list(first.values())
+    mask = np.array([k[0] in keys for k in order], np.int32)
+    mask = np.asarray(multihost_utils.broadcast_one_to_all(mask))
+    return [k for k, m in zip(order, mask) if m]
+
+
+def export(result: SweepResult, log=print) -> list[str]:
+    """``points.csv`` (one row per point), ``metrics.csv`` (every iteration), ``heatmap.png``
+    and ``curves.png`` in ``result.out``; returns the names written."""
+    import csv
+
+    done = result.points()
+    axes, grid, out = result.axes, result.grid, result.out
+    with (out / "points.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["variant", *axes, "seeds", "final_return_mean", "final_return_sd",
+                    "rollouts", "key"])
+        for row, point, run in done:
+            y = row["result"]["eval_return"][:, -1]
+            w.writerow([run.name, *[point[a] for a in axes], len(y), f"{y.mean():.6g}",
+                        f"{y.std():.6g}", int(row["result"]["rollouts"][:, -1].mean()), row["key"]])
+            log(f"{run.label:<44s} return {y.mean():9.3f} +- {y.std():.3f}")
+    with (out / "metrics.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["variant", *axes, "seed", "iteration", "rollouts", "env_steps",
+                    "eval_return"])
+        for row, point, run in done:
+            res = row["result"]
+            for s in range(res["eval_return"].shape[0]):
+                for k in range(res["eval_return"].shape[1]):
+                    w.writerow([run.name, *[point[a] for a in axes], run.seed + s, k,
+                                int(res["rollouts"][s, k]), int(res["env_steps"][s, k]),
+                                f"{res['eval_return'][s, k]:.6g}"])
+    written = ["sweep.sqlite", "points.csv", "metrics.csv"]
+    if done:
+        from mcem_jax.plots import heatmap, sweep_curves
+
+        # the two axes with the most values span the map; the other axes (and variants) panel it
+        multi = sorted((a for a in axes if len(grid[a]) > 1), key=lambda a: -len(grid[a]))
+        x_axis = multi[0] if multi else None
+        y_axis = multi[1] if len(multi) > 1 else None
+        multi_variant = len({run.name for _, _, run in done}) > 1
+        panel_axes = ["variant"] * multi_variant + [
+            a for a in axes if a not in (x_axis, y_axis) and len(grid[a]) > 1]
+        if x_axis:
+            cells = [({**point, "variant": run.name}, row["result"]["eval_return"][:, -1])
+                     for row, point, run in done]
+            heatmap(cells, x_axis, y_axis, out / "heatmap.png", title=f"sweep {result.name}",
+                    panel_axes=panel_axes)
+            written.append("heatmap.png")
+        sweep_curves([({**({"variant": run.name} if multi_variant else {}), **point},
+                       row["result"]) for row, point, run in done], x_axis, out / "curves.png",
+                     title=f"sweep {result.name}: mean and sd over seeds")
+        written.append("curves.png")
+    return written

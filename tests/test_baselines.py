@@ -152,7 +152,7 @@ def test_configs_choose_the_method_and_refuse_keys_of_another_family():
                       (['algo.name="reinforce"', "algo.gamma=0.9"], "algo.gamma does not apply"),
                       (['algo.name="cem"', 'algo.optimizer="adam"'], "algo.optimizer does not"),
                       (['algo.name="reinforce"', 'algo.optimizer="rmsprop"'], "optimizer must be"),
-                      (['algo.name="enac"', "algo.lr=-1.0"], "algo.lr .* must be > 0"),
+                      (['algo.name="enac"', "algo.lr=-1.0"], "algo.lr must be > 0"),
                       (['algo.name="reinforce"', "algo.rollouts=1"], "rollouts must be >= 2")]:
         with pytest.raises(ConfigError, match=msg):
             load_runs(base, sets)

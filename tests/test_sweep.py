@@ -58,15 +58,19 @@ def test_sweep_points_equal_single_runs_and_a_rerun_resumes(tmp_path, capsys):
             "--grid", "algo.name=mcem,power", "--out", str(out), "--quiet"]
     assert main(argv) == 0
     text = capsys.readouterr().out
-    assert "8 points" in text and "in 2 compiled program(s)" in text and "8 to run" in text
+    # PoWER reads no gamma: its points at the two gammas are one run, trained once
+    assert "8 points" in text and "in 2 compiled program(s)" in text and "6 to run" in text
     rows = list(csv.DictReader((out / "points.csv").open()))
-    assert len(rows) == 8 and len({r["key"] for r in rows}) == 8
+    assert len(rows) == 8 and len({r["key"] for r in rows}) == 6
+    power = [r for r in rows if r["algo.name"] == "power"]
+    assert len({(r["env.noise"], r["key"]) for r in power}) == 2
     for name in ("heatmap.png", "curves.png"):
         assert (out / name).stat().st_size > 10_000
     # a swept point equals the same config run alone
     with Store(out / "sweep.sqlite") as store:
-        stored = {(r["point"]["algo.gamma"], r["point"]["env.noise"], r["point"]["algo.name"]): r
-                  for r in store.rows()}
+        by_key = {r["key"]: r for r in store.rows()}
+    stored = {(float(r["algo.gamma"]), float(r["env.noise"]), r["algo.name"]): by_key[r["key"]]
+              for r in rows}
     run = load_runs(cfg, ["algo.gamma=0.85", "env.noise=0.03", 'algo.name="power"'])[0]
     alone = train(run, progress=False)
     got = stored[(0.85, 0.03, "power")]["result"]
@@ -74,12 +78,12 @@ def test_sweep_points_equal_single_runs_and_a_rerun_resumes(tmp_path, capsys):
     np.testing.assert_allclose(got["theta"], alone["theta"], rtol=1e-5, atol=1e-5)
     # the same command again: nothing to run, same table
     assert main(argv) == 0
-    assert "8 already in" in capsys.readouterr().out
+    assert "6 already in" in capsys.readouterr().out
     assert list(csv.DictReader((out / "points.csv").open())) == rows
     # a changed config is stored beside, not mixed: new keys
     assert main(argv + ["--set", "algo.rollouts=9"]) == 0
     with Store(out / "sweep.sqlite") as store:
-        assert len(store.rows()) == 16
+        assert len(store.rows()) == 12
 
 
 def test_sweep_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path):
@@ -110,7 +114,7 @@ def test_sweep_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path)
     assert subprocess.run(cmd + ["--out", str(clean)], capture_output=True).returncode == 0
     with Store(killed / "sweep.sqlite") as a, Store(clean / "sweep.sqlite") as b:
         ra, rb = {r["key"]: r for r in a.rows()}, {r["key"]: r for r in b.rows()}
-    assert len(a_keys := list(ra)) == 4 and set(a_keys) == set(rb)
+    assert len(a_keys := list(ra)) == 3 and set(a_keys) == set(rb)   # PoWER: one run per gamma-free key
     for k in ra:
         np.testing.assert_array_equal(ra[k]["result"]["eval_return"], rb[k]["result"]["eval_return"])
         np.testing.assert_array_equal(ra[k]["result"]["theta"], rb[k]["result"]["theta"])
@@ -156,7 +160,8 @@ def test_a_config_sweep_table_gives_the_axes_and_the_command_line_adds_to_them(t
     with Store(tmp_path / "sw" / "sweep.sqlite") as s:
         got = sorted((r["point"]["algo.gamma"], r["point"]["env.noise"], r["point"]["algo.name"])
                      for r in s.rows())
-    assert got == sorted((g, 0.01, a) for g in (0.85, 0.95) for a in ("mcem", "power"))
+    # PoWER's two gammas are one run (it reads no gamma): stored once
+    assert got == sorted([(g, 0.01, "mcem") for g in (0.85, 0.95)] + [(0.85, 0.01, "power")])
     for text, msg in [('[sweep]\ngrid = 3\n', "sweep.grid must be a table"),
                       ('[sweep]\ngird = {}\n', "sweep.gird.*did you mean 'grid'"),
                       ('[sweep.grid]\n"algo.gamma" = []\n', "non-empty list"),

@@ -93,7 +93,7 @@ def test_train_batch_equals_each_run_alone_and_refuses_static_differences():
         np.testing.assert_array_equal(res["rollouts"], alone["rollouts"])
     assert not np.allclose(together[0]["theta"], together[1]["theta"])
     other = load_runs(base, ["algo.rollouts=9"])[0]
-    with pytest.raises(ValueError, match="static settings.*em"):
+    with pytest.raises(ValueError, match="static settings.*config"):
         train_batch([runs[0], other], progress=False)
 
 

@@ -21,7 +21,10 @@ THETA = jnp.array([-3.0, 2.0])
 
 
 def hparams(sigma=1.0, gamma=0.95, delta=0.99, noise=0.01):
-    return EMHParams(gamma, delta, jnp.full((2,), sigma), ENV.make_params(noise=noise))
+    # sigma = 0 (no exploration) is a limit case EMHParams refuses when built: set it past the
+    # check with _replace, as a traced value would be
+    hp = EMHParams(gamma, delta, jnp.ones((2,)), ENV.make_params(noise=noise))
+    return hp._replace(sigma=jnp.full((2,), sigma))
 
 
 def one_update(env=ENV, sigma=1.0, key=0, **cfg):

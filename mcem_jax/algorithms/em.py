@@ -93,8 +93,10 @@ def check_exploration_hparams(hp) -> None:
     if hp.sigma_decay is not None:
         check_range("algo.sigma_decay", hp.sigma_decay, 0, lo_open=True)
     band = concrete(hp.sigma_band) if hp.sigma_band is not None else None
-    if band is not None and (band.shape != (2,) or not np.all(np.isfinite(band))
-                             or not 0 < band[0] <= 1 <= band[1]):
+    # (2,), or (..., 2) for hyperparameters stacked to be vmapped
+    if band is not None and (band.shape[-1:] != (2,) or not np.all(np.isfinite(band))
+                             or not np.all((0 < band[..., 0]) & (band[..., 0] <= 1)
+                                           & (1 <= band[..., 1]))):
         raise ValueError("algo.sigma_band must be [lo, hi] with 0 < lo <= 1 <= hi (factors on "
                          f"algo.sigma), got {np.asarray(hp.sigma_band).tolist()!r}")
 
