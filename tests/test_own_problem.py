@@ -123,7 +123,7 @@ def test_a_method_added_in_one_file_runs_from_a_config_and_in_a_sweep(user_folde
     assert main(["sweep", str(cfg), "--grid", "algo.sigma=0.1,0.3", "--out", "rss",
                  "--quiet"]) == 0
     assert "1 compiled program(s)" in capsys.readouterr().out
-    with pytest.raises(ConfigError, match="unknown key 'algo.gamam'.*known: \\['name', 'rollouts'"):
+    with pytest.raises(ConfigError, match="unknown key 'algo.gamam'.*known: \\['H', 'name', 'rollouts', 'sigma'\\]"):
         load_runs(cfg, ["algo.gamam=0.5"])
     # gamma is MCEM's: accepted at MCEM's default (one config can hold both), refused otherwise
     assert load_runs(cfg, ["algo.gamma=0.95"])[0].method.name == "random_search"
@@ -141,10 +141,10 @@ def test_a_method_added_in_one_file_runs_from_a_config_and_in_a_sweep(user_folde
     (["env.noise=nan"], "env.noise must be a finite number"),
     (['env.backend="mjx"'], "env.backend applies to brax"),
     (['policy.name="point_mass:gain_policy"', "policy.scael=2.0"], "policy.scael"),
-    (['policy.name="point_mass:ENV"'], "policy.name.*not a mcem_jax.policies.Policy"),
+    (['policy.name="point_mass:ENV"'], "policy.name.*is a Env, not a Policy"),
     (['policy.name="quadratic"'], "policy.name must be"),
     (['policy.name="linear"', "policy.clip=[1, 2]"], "policy"),
-    (['policy.name="sigmoid_linear"'], "policy.name: .*gives actions"),
+    (['policy.name="point_mass:wrong_size"'], "policy.name: .*cannot act on .*size 3"),
     (['algo.name="no_such_module:M"'], "algo.name.*cannot import"),
     (['algo.name="point_mass:ENV"'], "algo.name.*not a mcem_jax.Method"),
     (['algo.name="ppo"'], "algo.name must be one of"),

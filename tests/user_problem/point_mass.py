@@ -58,3 +58,8 @@ def gain_policy(env, scale: float = 1.0):
 
 
 NOT_AN_ENV = 42
+
+
+def wrong_size(env):
+    """A policy for another observation size (5, not 3)."""
+    return linear(5)
