@@ -61,6 +61,8 @@ class Env:
       score: ``(state, params) -> scalar``, the evaluation measure of the state
         a step reached (``None``: the sum of the step's rewards).
       policy: ``env -> Policy``, the policy it is learned with by default (``None``: linear).
+      nonnegative: its rewards are ``>= 0``, as the EM methods need (``False`` for an
+        environment whose reward is a cost, such as the helicopter's competition return).
       noise, step_noise: optional, together: ``(key, params) -> noise`` and
         ``(state, action, noise, params) -> (state, obs, reward, done)``, the step as a
         draw and a deterministic transition (``step`` must equal their composition).
@@ -78,6 +80,7 @@ class Env:
     noise: Callable[[Any, Any], Any] | None = None
     step_noise: Callable[..., Any] | None = None
     policy: Callable[["Env"], Any] | None = None
+    nonnegative: bool = True
 
     def __post_init__(self):
         if (self.noise is None) != (self.step_noise is None):

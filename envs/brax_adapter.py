@@ -28,7 +28,7 @@ class BraxParams(NamedTuple):
 
 
 def from_brax(make_env: Callable[[], object], name: str, obs_size: int | None = None,
-              action_size: int | None = None, policy=None) -> Env:
+              action_size: int | None = None, policy=None, nonnegative: bool = False) -> Env:
     """An engine :class:`~.base.Env` around the brax environment ``make_env()``.
 
     Sizes left ``None`` are read from the brax environment (``observation_size``,
@@ -61,7 +61,7 @@ def from_brax(make_env: Callable[[], object], name: str, obs_size: int | None = 
 
     return Env(name=name, reset=reset, step=step, params_type=BraxParams, obs_size=obs_size,
                action_size=action_size, num_rewards=1, check_params=lambda p: None,
-               policy=policy)
+               policy=policy, nonnegative=nonnegative)
 
 
 @functools.lru_cache(maxsize=None)

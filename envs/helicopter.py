@@ -238,7 +238,7 @@ def check_params(params: HelicopterParams):
             raise ParamError(f"env.{name} must be > 0, got {getattr(params, name)}")
 
 
-def _env(name, num_rewards, reward_fn=None, channels=False):
+def _env(name, num_rewards, reward_fn=None, channels=False, nonnegative=True):
     def rewarded(step_fn):
         if reward_fn is None:
             return step_fn
@@ -252,12 +252,12 @@ def _env(name, num_rewards, reward_fn=None, channels=False):
                obs_size=12, action_size=4, num_rewards=num_rewards, check_params=check_params,
                score=lambda state, params: competition_reward(state), noise=noise,
                step_noise=rewarded(step_with_gusts),
-               policy=lambda env: helicopter_blocks(channels=channels))
+               policy=lambda env: helicopter_blocks(channels=channels), nonnegative=nonnegative)
 
 
 # The simulator with the competition's reward (negative: for scoring, and for methods that do
 # not need non-negative rewards); the thesis's four channels; a one-channel exp(-cost).
-HELICOPTER = register_env(_env("helicopter", 1))
+HELICOPTER = register_env(_env("helicopter", 1, nonnegative=False))
 HELICOPTER_CHANNELS = register_env(_env(
     "helicopter_channels", 4, lambda state, params: channel_rewards(state, params.channel_scale),
     channels=True))

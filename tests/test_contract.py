@@ -1,0 +1,126 @@
+"""The method contract's shape: imports run one way, the config reader knows no method's keys,
+every registered method emits Metrics, and the flags mean what they say."""
+
+import ast
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcem_jax import EMConfig, EMHParams, make_em
+from mcem_jax.base import Metrics, registered_methods
+from mcem_jax.cli import main
+from mcem_jax.config import load_runs
+from mcem_jax.envs import Env
+from mcem_jax.envs.brax_adapter import from_brax
+from mcem_jax.policies import linear
+
+ROOT = Path(__file__).resolve().parents[1] / "mcem_jax"
+
+
+def imports_of(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            out.add(node.module)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+    return out
+
+
+def test_no_import_runs_between_the_method_packages_or_up_from_them():
+    upper = ("mcem_jax.config", "mcem_jax.train", "mcem_jax.sweep", "mcem_jax.cli",
+             "mcem_jax.experiment", "mcem_jax.registry", "mcem_jax.landscape")
+    for pkg, other in (("algorithms", "mcem_jax.baselines"), ("baselines", "mcem_jax.algorithms")):
+        for f in (ROOT / pkg).glob("*.py"):
+            imps = imports_of(f)
+            assert not any(i.startswith(other) for i in imps), (f, imps)
+            assert not any(i.startswith(u) for i in imps for u in upper), (f, imps)
+    assert not any(i.startswith(("mcem_jax.algorithms", "mcem_jax.baselines"))
+                   for i in imports_of(ROOT / "base.py"))
+
+
+def test_the_config_reader_holds_no_method_specific_key():
+    tree = ast.parse((ROOT / "config.py").read_text())
+    strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)
+               and isinstance(n.value, str)}
+    keys = {k for m in registered_methods().values() for k in m.options} - {"rollouts", "sigma"}
+    assert keys and not keys & strings, keys & strings
+
+
+@pytest.mark.parametrize("name", sorted(registered_methods()))
+def test_every_method_runs_on_the_default_config_and_emits_metrics(name):
+    run = load_runs("configs/synthetic.toml" if Path("configs").exists() else
+                    str(ROOT.parent / "configs/synthetic.toml"),
+                    [f'algo.name="{name}"', "train.seeds=1"])[0]
+    alg = run.method.make(run.env, run.policy, run.config)
+    state, metrics = jax.jit(alg.update)(alg.init(run.theta0), jax.random.key(0), run.hparams)
+    assert isinstance(metrics, Metrics)
+    assert int(metrics.rollouts) >= run.config.rollouts and int(metrics.env_steps) > 0
+    assert not bool(metrics.negative_reward) and not bool(metrics.no_reward)
+
+
+def test_no_reward_means_zero_reward_and_negative_reward_is_not_no_reward():
+    class P(NamedTuple):
+        value: float = 0.0
+
+    env = Env(name="constant", reset=lambda k, p: (jnp.zeros(()), jnp.ones(1)),
+              step=lambda s, a, k, p: (s, jnp.ones(1), jnp.full((1,), p.value), jnp.bool_(False)),
+              params_type=P, obs_size=1, action_size=1)
+    alg = make_em(env, linear(1), EMConfig(rollouts=4, T_max=5))
+    update = jax.jit(alg.update)
+    flags = {}
+    for value in (0.0, -1.0, 1.0):
+        state, m = update(alg.init(np.ones(1)), jax.random.key(0),
+                          EMHParams(0.9, 0.99, np.ones(1), P(value)))
+        flags[value] = (bool(m.no_reward), bool(m.negative_reward), float(state.theta[0]))
+    assert flags[0.0][:2] == (True, False) and flags[0.0][2] == 1.0
+    assert flags[-1.0][:2] == (False, True) and flags[-1.0][2] == 1.0
+    assert flags[1.0][:2] == (False, False) and flags[1.0][2] != 1.0
+
+
+class FakeBraxState(NamedTuple):
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+
+
+class FakeBrax:
+    """What from_brax reads of a brax environment: sizes, reset(rng), step(state, action)."""
+
+    observation_size = 3
+    action_size = 1
+
+    def __init__(self, reward=1.0):
+        self.r = reward
+
+    def reset(self, rng):
+        return FakeBraxState(jnp.zeros(3), jnp.zeros(()), jnp.zeros(()))
+
+    def step(self, state, action):
+        return FakeBraxState(state.obs + action[0], jnp.asarray(self.r), jnp.zeros(()))
+
+
+def test_from_brax_reads_and_checks_the_sizes():
+    env = from_brax(FakeBrax, "fake")
+    assert (env.obs_size, env.action_size) == (3, 1)
+    wrong = from_brax(FakeBrax, "fake", obs_size=4, action_size=1)
+    with pytest.raises(ValueError, match="obs_size = 4, but the brax environment has 3"):
+        wrong.reset(jax.random.key(0), None)
+
+
+def test_negative_brax_rewards_with_em_are_the_one_line_error(tmp_path, capsys, monkeypatch):
+    mod = tmp_path / "fake_brax_env.py"
+    mod.write_text("from mcem_jax.envs.brax_adapter import from_brax\n"
+                   "from test_contract import FakeBrax\n"
+                   "ENV = from_brax(lambda: FakeBrax(-1.0), 'fake_negative')\n")
+    cfg = tmp_path / "neg.toml"
+    cfg.write_text('[env]\nname = "fake_brax_env:ENV"\n[algo]\nname = "power"\nrollouts = 4\n'
+                   'H = 5\n[train]\niterations = 2\nseeds = 1\neval_steps = 5\n')
+    assert main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "negative reward at iteration 0" in err[0], err
