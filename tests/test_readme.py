@@ -15,3 +15,32 @@ def test_readme_example_runs(capsys):
     assert scope["states"].theta.shape == (2, 2)
     assert np.all(np.isfinite(np.asarray(scope["state"].theta)))
     assert not np.allclose(np.asarray(scope["state"].theta), 0.0)   # it learned something
+
+
+def test_readme_own_problem_section_runs_as_written(tmp_path, monkeypatch, capsys):
+    """The module, config and Python of "Your own problem", written into a folder outside the
+    repository: the commands and the Python both run."""
+    import sys
+
+    from mcem_jax.cli import main
+
+    text = Path(__file__).resolve().parents[1].joinpath("README.md").read_text()
+    section = text.split("## Your own problem", 1)[1].split("\n## ", 1)[0]
+    module, usage = re.findall(r"```python\n(.*?)```", section, re.S)
+    config = re.findall(r"```toml\n(.*?)```", section, re.S)[0]
+    commands = re.findall(r"```bash\n(.*?)```", section, re.S)[0]
+    folder = tmp_path / "my_project"
+    folder.mkdir()
+    (folder / "point.py").write_text(module)
+    (folder / "point.toml").write_text(config.replace("iterations = 20", "iterations = 4"))
+    monkeypatch.chdir(tmp_path)
+    for line in commands.strip().splitlines():
+        argv = line.split("#")[0].split()[1:]
+        assert main(argv + ["--quiet", "--out", str(tmp_path / argv[0])]) == 0, line
+    assert "3 points" in capsys.readouterr().out
+    monkeypatch.syspath_prepend(str(folder))
+    scope = {}
+    exec(compile(usage.replace("iterations=20", "iterations=4"), "README.md", "exec"), scope)
+    assert scope["result"]["eval_return"].shape == (3, 5)
+    assert scope["sweep"].trained == 3 and (tmp_path / "sw" / "points.csv").exists()
+    sys.modules.pop("point", None)
