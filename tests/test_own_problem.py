@@ -222,3 +222,19 @@ def test_power_needs_no_gamma_and_counts_its_horizon_in_H(user_folder):
                                          PoWERHParams(np.full(3, 0.5), ENV.make_params()))
     assert int(metrics.env_steps) == 5 * 12 and int(metrics.rollouts) == 5
     assert not bool(metrics.no_reward) and not bool(metrics.negative_reward)
+
+
+def test_brax_inverted_pendulum_trains_from_a_config(tmp_path):
+    """A brax environment by name (sizes read from brax); a smoke run of its config."""
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "brax_inverted_pendulum.toml"
+    run = load_runs(cfg, ["train.iterations=1", "train.seeds=1", "algo.rollouts=4",
+                          "algo.H=20", "train.eval_steps=20", "train.eval_rollouts=1"])[0]
+    assert (run.env.name, run.env.obs_size, run.env.action_size) == ("brax:inverted_pendulum",
+                                                                      4, 1)
+    res = train(run, progress=False)
+    assert res["eval_return"].shape == (1, 2) and np.all(res["eval_return"] >= 1)
+    assert np.all(np.isfinite(res["theta"])) and not np.allclose(res["theta"][0, 1], 0.0)
+    with pytest.raises(ConfigError, match="brax has no environment 'nope'"):
+        load_runs({"env": {"name": "brax:nope"}})
+    with pytest.raises(ConfigError, match="env.backend must be one of"):
+        load_runs({"env": {"name": "brax:inverted_pendulum", "backend": "warp"}})
