@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 from typing import Callable, NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from .base import Env, ParamError
@@ -37,7 +38,10 @@ def from_brax(make_env: Callable[[], object], name: str, obs_size: int | None = 
     checked = []
 
     def built():
-        env = make_env()
+        # built eagerly even when first called inside a trace: brax builds its system with jnp
+        # ops, which inside jit would be tracers cached (and leaked) by make_env's cache
+        with jax.ensure_compile_time_eval():
+            env = make_env()
         if not checked:
             for what, given, actual in (("obs_size", obs_size, env.observation_size),
                                         ("action_size", action_size, env.action_size)):

@@ -167,7 +167,10 @@ def cost(state: HeliState):
 def step_with_gusts(state: HeliState, action, gust_normals, params: HelicopterParams):
     """One 10 Hz step given the six standard-normal gust draws: ``(state, obs, reward, done)``."""
     dtype = state.vel.dtype
-    noise = NOISE_MEMORY * state.noise + NOISE_BLEND * gust_normals * NOISE_STD * 2.0
+    # the constant in the state's dtype: a NumPy constant left to JAX's conversion is cached in
+    # the dtype of the first trace, which breaks a later trace under jax.enable_x64
+    std = jnp.asarray(NOISE_STD, dtype)
+    noise = NOISE_MEMORY * state.noise + NOISE_BLEND * gust_normals * std * 2.0
     a = jnp.clip(jnp.asarray(action, dtype), -1.0, 1.0)
     wind = jnp.stack([jnp.asarray(params.wind_north, dtype), jnp.asarray(params.wind_east, dtype),
                       jnp.zeros((), dtype)])
