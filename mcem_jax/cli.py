@@ -35,11 +35,14 @@ import numpy as np
 import tomli_w
 
 from mcem_jax.config import ConfigError, load_landscape, load_runs
+from mcem_jax.files import OutputError, atomic, forget_if_empty, keep_created, output_folder
+from mcem_jax.files import write_text
+from mcem_jax.store import StoreError
 from mcem_jax.train import TrainingError, train
 
 
 def write_metrics(path: Path, results) -> None:
-    with path.open("w", newline="") as f:
+    with atomic(path, "w", newline="") as f:
         w = None
         for run, res in results:
             S, N1 = res["eval_return"].shape
@@ -72,17 +75,25 @@ def _overrides(args) -> list[str]:
 
 
 def _out_dir(args, kind: str = "") -> Path:
+    """The command's output folder: never an existing non-empty one unless --overwrite; a
+    default name unique even for two runs started in the same second."""
     stem = Path(args.config).stem + kind
-    out = Path(args.out) if args.out else Path("runs") / f"{stem}-{time.strftime('%Y%m%d-%H%M%S')}"
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+    return output_folder(args.out, str(Path("runs") / stem), overwrite=args.overwrite)
 
 
 def _write_config(out: Path, runs, extra: dict | None = None) -> None:
     table = {"variants": {r.name: {"label": r.label, **_plain(r.resolved)} for r in runs}}
     if extra:
         table.update(_plain(extra))
-    (out / "config.toml").write_text(tomli_w.dumps(table))
+    write_text(out / "config.toml", tomli_w.dumps(table))
+
+
+def _title(runs, args) -> str:
+    """A plot's title: the config's, and the methods that ran (a title written for MCEM stays
+    honest when --set algo.name= ran another)."""
+    title = runs[0].resolved.get("title") or Path(args.config).stem
+    methods = ", ".join(dict.fromkeys(r.method.name for r in runs))
+    return f"{title} [{methods}]"
 
 
 def cmd_run(args) -> int:
@@ -97,7 +108,7 @@ def cmd_run(args) -> int:
         results.append((run, res))
         print(summary_line(run, res), flush=True)
     write_metrics(out / "metrics.csv", results)
-    title = runs[0].resolved.get("title") or Path(args.config).stem
+    title = _title(runs, args)
     learning_curves([(r.label, res) for r, res in results], out / "learning_curve.png", title=title)
     print(f"wrote {out}/config.toml, metrics.csv, learning_curve.png")
     return 0
@@ -130,9 +141,10 @@ def cmd_landscape(args) -> int:
         from_starts = [(tuple(r.theta0.tolist()), res) for r, res in trained]
         panels.append((run.label, xs, ys, V, from_starts))
         by_start.append((run.label, from_starts))
-    np.savez(out / "landscape.npz", x=xs, y=ys, params=np.array(spec.params),
-             **{f"J_{name}": V for name, V in grids.items()})
-    title = runs[0].resolved.get("title") or Path(args.config).stem
+    with atomic(out / "landscape.npz", "wb") as f:
+        np.savez(f, x=xs, y=ys, params=np.array(spec.params),
+                 **{f"J_{name}": V for name, V in grids.items()})
+    title = _title(runs, args)
     landscape(panels, out / "landscape.png", title=title, params=spec.params)
     written = ["config.toml", "landscape.npz", "landscape.png"]
     if results:
@@ -190,7 +202,7 @@ def cmd_flights(args) -> int:
             traj = flight_record(run.env, run.policy, theta, jax.random.key(args.seed), env_params,
                                  T=args.steps)
             shown.append(("start" if which == "start" else f"{run.label}: {which}", traj))
-    (out / "flights.json").write_text(json.dumps(report, indent=1))
+    write_text(out / "flights.json", json.dumps(report, indent=1))
     flight(shown, out / "flight.png", title=runs[0].resolved.get("title") or "")
     print(f"wrote {out}/flights.json, flight.png")
     return 0
@@ -202,6 +214,9 @@ def cmd_sweep(args) -> int:
 
     stem = Path(args.config).stem
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{stem}"
+    # a sweep resumes into its own folder (one holding its store), never into another's files
+    output_folder(str(out), "", overwrite=args.overwrite,
+                  resume=(out / "sweep.sqlite").is_file())
     result = run_sweep(args.config, parse_grid(args.grid or []), _overrides(args), out=out,
                        chunk=args.chunk, devices=_devices(args), progress=not args.quiet,
                        log=lambda line: print(line, flush=True))
@@ -233,7 +248,10 @@ def _common(p, set_example: str, seeds_help: str, out_default: str) -> None:
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help=f"override a config value, e.g. --set {set_example} (repeatable)")
     p.add_argument("--seeds", type=int, help=f"{seeds_help} (overrides train.seeds)")
-    p.add_argument("--out", help=f"output folder (default {out_default})")
+    p.add_argument("--out", help=f"output folder (default {out_default}); an existing "
+                   "non-empty one is refused unless --overwrite")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into a non-empty --out, replacing the files this command writes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--devices", type=int, help="shard seeds and points over the first N devices "
                    "(default: all of jax.devices())")
@@ -262,6 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a config value, e.g. --set env.wind_north=3 (repeatable)")
     fl.add_argument("--out", help="output folder (default runs/<config>-flights-<time>)")
+    fl.add_argument("--overwrite", action="store_true",
+                    help="write into a non-empty --out, replacing the files this command writes")
     fl.set_defaults(func=cmd_flights)
     sw = sub.add_parser("sweep", help="every variant at every grid point, as the fewest compiled "
                         "programs; resumable (SQLite store)")
@@ -280,8 +300,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _QuietPipe:
+    """stdout that goes quiet when its reader has gone (``mcem-jax sweep ... | head``): the
+    command finishes its work and writes its files; only the printing stops."""
+
+    def __init__(self, stream):
+        self.stream, self.closed_reader = stream, False
+
+    def write(self, text):
+        if not self.closed_reader:
+            try:
+                return self.stream.write(text)
+            except BrokenPipeError:
+                self.closed_reader = True
+        return len(text)
+
+    def flush(self):
+        if not self.closed_reader:
+            try:
+                self.stream.flush()
+            except BrokenPipeError:
+                self.closed_reader = True
+
+    def __getattr__(self, name):
+        return getattr(self.stream, name)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if not isinstance(sys.stdout, _QuietPipe):
+        sys.stdout = _QuietPipe(sys.stdout)
+    ok = False
     try:
         from mcem_jax.cache import enable_compilation_cache
         from mcem_jax.distributed import initialize
@@ -296,10 +345,14 @@ def main(argv=None) -> int:
                                   f"got {args.process_id}")
             initialize(args.coordinator, args.num_processes, args.process_id)
         enable_compilation_cache()
-        return args.func(args)
-    except (ConfigError, TrainingError) as e:
+        code = args.func(args)
+        ok = True
+        return code
+    except (ConfigError, TrainingError, OutputError, StoreError) as e:
         print(f"mcem-jax: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        keep_created() if ok else forget_if_empty()
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Files the commands write: whole or not at all, into folders never overwritten unasked.
 
-* :func:`atomic` writes through a temporary file in the same folder and ``os.replace``\\ s it
-  into place, so a reader (or a kill) sees the old file or the new one, never half of one;
+* :func:`atomic` writes through a temporary file in the same folder and ``os.replace`` puts it
+  in place, so a reader (or a kill) sees the old file or the new one, never half of one;
 * :func:`output_folder` makes a command's ``--out`` folder: an existing non-empty folder is an
   error unless the user passed ``--overwrite`` (or the command resumes into it, as ``sweep``
   does); a default name is made unique by exclusive creation, so two runs started in the same
@@ -17,10 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from mcem_jax.base import NameError_
-
-
-class OutputError(NameError_):
+class OutputError(ValueError):
     """An output folder that cannot be used (the message says why and what to do)."""
 
 

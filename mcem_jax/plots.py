@@ -15,12 +15,14 @@ def _save(fig, path, title: str = "", tight: bool = True) -> Path:
     """Title, save (``tight``: tight_layout, else a tight bounding box for colorbars), close."""
     if title:
         fig.suptitle(title)
+    from mcem_jax.files import atomic
+
     path = Path(path)
     if tight:
         fig.tight_layout()
-        fig.savefig(path, dpi=110)
-    else:
-        fig.savefig(path, dpi=110, bbox_inches="tight")
+    with atomic(path, "wb") as f:          # the picture appears whole or not at all
+        fig.savefig(f, format=path.suffix[1:] or "png", dpi=110,
+                    **({} if tight else {"bbox_inches": "tight"}))
     plt.close(fig)
     return path
 

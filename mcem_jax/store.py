@@ -2,9 +2,12 @@
 
 One file, ``sweep.sqlite``. A point is keyed by a fingerprint of everything
 that determines its numbers (its fully resolved config, seeds and the
-package version); a point is written in one transaction once its whole
-training has finished, so a kill at any moment loses at most the points
-being computed, and a rerun skips every point already there. A changed
+package version); a piece of points is written in one transaction once its
+training has finished, so a kill at any moment loses at most the piece being
+computed, and a rerun skips every point already there. The journal is SQLite's
+rollback journal (``journal_mode=DELETE``), not a write-ahead log, so after every
+commit ``sweep.sqlite`` alone holds every stored point (copy it and nothing is lost).
+A file that is not a readable store is a :class:`StoreError` that names it. A changed
 config gives new fingerprints: its points are stored beside the old ones,
 never mixed with them.
 """
@@ -37,16 +40,25 @@ def fingerprint(resolved: dict, version: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
+class StoreError(ValueError):
+    """The sweep store cannot be read (the message names the file and what to do)."""
+
+
 class Store:
     """``with Store(path) as s: s.has(key); s.put(...); s.rows()``."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.db = sqlite3.connect(self.path)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute(SCHEMA)
-        self.db.commit()
+        try:
+            self.db = sqlite3.connect(self.path, timeout=60)
+            self.db.execute("PRAGMA journal_mode=DELETE")
+            self.db.execute(SCHEMA)
+            self.db.commit()
+            self.db.execute("SELECT key, sweep, variant, point, result FROM points LIMIT 1")
+        except sqlite3.DatabaseError as e:
+            raise StoreError(f"{self.path} is not a readable sweep store ({e}): move it away "
+                             "(the sweep then starts afresh) or give another --out") from None
 
     def __enter__(self):
         return self
@@ -73,7 +85,16 @@ class Store:
         if sweep is not None:
             q, args = q + " WHERE sweep = ?", (sweep,)
         out = []
-        for key, sw, variant, point, result in self.db.execute(q + " ORDER BY rowid", args):
-            res = {k: np.asarray(v) for k, v in json.loads(result).items()}
+        try:
+            found = self.db.execute(q + " ORDER BY rowid", args).fetchall()
+        except sqlite3.DatabaseError as e:
+            raise StoreError(f"{self.path}: reading the stored points failed ({e}): move it "
+                             "away (the sweep then starts afresh) or give another --out") from None
+        for key, sw, variant, point, result in found:
+            try:
+                res = {k: np.asarray(v) for k, v in json.loads(result).items()}
+            except ValueError as e:
+                raise StoreError(f"{self.path}: point {key} is garbled ({e}): move the file "
+                                 "away or give another --out") from None
             out.append(dict(key=key, sweep=sw, variant=variant, point=json.loads(point), result=res))
         return out

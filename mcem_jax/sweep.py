@@ -13,6 +13,7 @@ points go to the store (:mod:`mcem_jax.store`), so a rerun resumes.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 from pathlib import Path
@@ -96,14 +97,16 @@ def count_programs(runs: list[Run]) -> int:
 
 
 MAX_CONCURRENT_ROLLOUTS = 2 ** 20
+MAX_PIECE_POINTS = 8      # "auto" pieces: a kill loses at most this many points' training
 
 
 def chunk_size(chunk, run: Run, n_points: int) -> int:
     """Points per compiled call: ``chunk`` (a positive int), or for ``"auto"`` the most points
-    whose rollouts (points x seeds x rollouts) stay within :data:`MAX_CONCURRENT_ROLLOUTS`."""
+    whose rollouts (points x seeds x rollouts) stay within :data:`MAX_CONCURRENT_ROLLOUTS`, and
+    at most :data:`MAX_PIECE_POINTS` (each piece is stored when done)."""
     if str(chunk) == "auto":
         per_point = run.seeds * max(getattr(run.config, "rollouts", 1), run.eval_rollouts)
-        return max(1, min(n_points, MAX_CONCURRENT_ROLLOUTS // per_point))
+        return max(1, min(n_points, MAX_PIECE_POINTS, MAX_CONCURRENT_ROLLOUTS // per_point))
     try:
         size = int(chunk)
     except (TypeError, ValueError):
@@ -202,7 +205,8 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
                                           for a in pairs[0][0]}
     main = is_main()
     keyed = [(point_key(run), point, run) for point, run in pairs]
-    with Store(out / "sweep.sqlite") if main else _NoStore() as store:
+    lock = folder_lock(out / "sweep.lock", log) if main else contextlib.nullcontext()
+    with lock, Store(out / "sweep.sqlite") if main else _NoStore() as store:
         seen, todo = set(), []
         for k in keyed:                     # one training per distinct key
             if k[0] not in seen and not store.has(k[0]):
@@ -242,6 +246,25 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
         rows = {r["key"]: r for r in store.rows(name)} if main else {}
     return SweepResult(out=out, name=name, axes=list(grid), grid=grid, keyed=keyed, rows=rows,
                        trained=len(todo), programs=len(groups))
+
+
+@contextlib.contextmanager
+def folder_lock(path: Path, log=print):
+    """An exclusive lock on ``path`` (``fcntl.flock``) for the whole sweep: a second sweep into
+    the same folder waits, then finds the first one's points stored and trains none twice."""
+    import fcntl
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"another sweep is writing to {path.parent}; waiting for it to finish")
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def json_value(value) -> str:
@@ -293,9 +316,11 @@ def export(result: SweepResult, log=print) -> list[str]:
     and ``curves.png`` in ``result.out``; returns the names written."""
     import csv
 
+    from mcem_jax.files import atomic
+
     done = result.points()
     axes, grid, out = result.axes, result.grid, result.out
-    with (out / "points.csv").open("w", newline="") as f:
+    with atomic(out / "points.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["variant", *axes, "seeds", "final_return_mean", "final_return_sd",
                     "rollouts", "key"])
@@ -304,7 +329,7 @@ def export(result: SweepResult, log=print) -> list[str]:
             w.writerow([run.name, *[point[a] for a in axes], len(y), f"{y.mean():.6g}",
                         f"{y.std():.6g}", int(row["result"]["rollouts"][:, -1].mean()), row["key"]])
             log(f"{run.label:<44s} return {y.mean():9.3f} +- {y.std():.3f}")
-    with (out / "metrics.csv").open("w", newline="") as f:
+    with atomic(out / "metrics.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["variant", *axes, "seed", "iteration", "rollouts", "env_steps",
                     "eval_return"])

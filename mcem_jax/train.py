@@ -71,6 +71,17 @@ def _check(run: Run, it: int, metrics: dict):
             "probabilities and needs them >= 0; theta was left unchanged. Shift or transform "
             "the reward (e.g. exp(-cost)).")
     bad = np.asarray(metrics["nonfinite_rollouts"])
+    m = getattr(run.config, "rollouts", None)
+    if run.on_nonfinite == "drop" and m is not None and np.any(bad >= m):
+        raise TrainingError(
+            f"[{run.name}] every one of the {m} rollouts of iteration {it} (seed "
+            f"{run.seed + int(np.argmax(bad >= m))}) had a NaN or inf, so none was left to "
+            f"learn from (train.on_nonfinite = \"drop\"); environment '{run.env.name}' "
+            "produces non-finite values from these parameters")
+    if run.on_nonfinite == "drop" and not np.any(np.isfinite(metrics["eval_return"])):
+        raise TrainingError(
+            f"[{run.name}] the evaluation of iteration {it} was NaN or inf for every seed "
+            f"(train.on_nonfinite = \"drop\" drops exploring rollouts, not the evaluation)")
     if bad.any() and run.on_nonfinite == "error":
         raise TrainingError(
             f"[{run.name}] environment '{run.env.name}' produced a NaN or inf in {int(bad.max())} "
