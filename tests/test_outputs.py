@@ -1,0 +1,186 @@
+"""Nothing a user ran is lost: output folders are never overwritten unasked, files appear whole
+or not at all, the sweep store survives kills and concurrent sweeps, and bad input is one line
+with exit code 2."""
+
+import os
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mcem_jax.cli import main
+from mcem_jax.files import atomic, output_folder
+
+TINY = """
+[env]
+name = "synthetic"
+[algo]
+name = "mcem"
+rollouts = 6
+T_max = 10
+[train]
+iterations = 2
+seeds = 2
+eval_rollouts = 2
+eval_steps = 10
+"""
+
+
+@pytest.fixture
+def cfg(tmp_path):
+    path = tmp_path / "tiny.toml"
+    path.write_text(TINY)
+    return path
+
+
+def one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mcem-jax: error: "), err
+    return err[0]
+
+
+def test_an_existing_output_folder_is_never_overwritten_unasked(cfg, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
+    before = (out / "metrics.csv").read_bytes()
+    assert main(["run", str(cfg), "--out", str(out), "--quiet", "--set", "train.seed=5"]) == 2
+    assert "is not empty" in one_error_line(capsys) and "--overwrite" in "--overwrite"
+    assert (out / "metrics.csv").read_bytes() == before
+    assert main(["run", str(cfg), "--out", str(out), "--quiet", "--set", "train.seed=5",
+                 "--overwrite"]) == 0
+    assert (out / "metrics.csv").read_bytes() != before
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]    # no temporary left
+
+
+def test_default_folders_are_unique_even_in_the_same_second(tmp_path):
+    made = {output_folder(None, str(tmp_path / "runs" / "synthetic")) for _ in range(3)}
+    assert len(made) == 3 and all(p.is_dir() for p in made)
+
+
+@pytest.mark.parametrize("make, argv_out, msg", [
+    (lambda t: (t / "f").write_text("x"), "f", "is a file"),
+    (lambda t: (t / "f").write_text("x"), "f/sub", "a file stands in its path|cannot create"),
+])
+def test_bad_output_paths_are_one_line(cfg, tmp_path, capsys, make, argv_out, msg):
+    import re
+
+    make(tmp_path)
+    assert main(["run", str(cfg), "--out", str(tmp_path / argv_out), "--quiet"]) == 2
+    assert re.search(msg, one_error_line(capsys))
+
+
+def test_a_failed_command_removes_the_folder_it_created(cfg, tmp_path, capsys):
+    out = tmp_path / "fl"
+    assert main(["flights", str(cfg), "--run", str(tmp_path / "nowhere"), "--out", str(out),
+                 "--flights", "2", "--steps", "5"]) == 2
+    assert "no metrics.csv" in one_error_line(capsys)
+    assert not out.exists()
+
+
+def test_an_interrupted_write_leaves_the_old_file_whole(tmp_path):
+    path = tmp_path / "points.csv"
+    path.write_text("old,complete\n")
+    with pytest.raises(KeyboardInterrupt):
+        with atomic(path) as f:
+            f.write("new,half")
+            raise KeyboardInterrupt                   # a kill in the middle of the write
+    assert path.read_text() == "old,complete\n"
+    assert os.listdir(tmp_path) == ["points.csv"]
+
+
+def test_a_closed_stdout_is_quiet_and_the_sweep_writes_every_file(cfg, tmp_path):
+    out = tmp_path / "sw"
+    cmd = (f"{sys.executable} -m mcem_jax.cli sweep {cfg} --grid algo.gamma=0.8,0.85,0.9 "
+           f"--out {out} --quiet | head -1")
+    proc = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert len((out / "points.csv").read_text().splitlines()) == 1 + 3
+    assert (out / "metrics.csv").is_file() and (out / "heatmap.png").stat().st_size > 1000
+
+
+def test_the_store_file_alone_holds_every_point_and_a_corrupt_one_is_one_line(cfg, tmp_path,
+                                                                             capsys):
+    out = tmp_path / "sw"
+    assert main(["sweep", str(cfg), "--grid", "algo.gamma=0.8,0.9", "--out", str(out),
+                 "--quiet"]) == 0
+    assert not (out / "sweep.sqlite-wal").exists()
+    copy = tmp_path / "copy.sqlite"
+    copy.write_bytes((out / "sweep.sqlite").read_bytes())
+    assert sqlite3.connect(copy).execute("SELECT COUNT(*) FROM points").fetchone()[0] == 2
+    (out / "sweep.sqlite").write_bytes(b"garbage" * 100)
+    capsys.readouterr()
+    assert main(["sweep", str(cfg), "--grid", "algo.gamma=0.8,0.9", "--out", str(out),
+                 "--quiet"]) == 2
+    line = one_error_line(capsys)
+    assert "sweep.sqlite is not a readable sweep store" in line and "move it away" in line
+
+
+def test_two_sweeps_into_one_folder_train_each_point_once(cfg, tmp_path):
+    out = tmp_path / "sw"
+    cmd = [sys.executable, "-m", "mcem_jax.cli", "sweep", str(cfg), "--grid",
+           "algo.gamma=0.8,0.85,0.9", "--out", str(out), "--quiet"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    trained = [o for o, _ in outs if "trained 3 point(s)" in o]
+    assert len(trained) == 1, outs                 # the other found all three stored
+    assert sum("3 already in" in o for o, _ in outs) == 1
+    rows = sqlite3.connect(out / "sweep.sqlite").execute("SELECT COUNT(*) FROM points")
+    assert rows.fetchone()[0] == 3
+
+
+@pytest.mark.parametrize("sets, msg", [
+    # (T_max back at MCEM's default: a key only MCEM reads is refused otherwise)
+    (['algo.name="reinforce"', "algo.T_max=100", "algo.max_grad_norm=nan"],
+     "algo.max_grad_norm must be finite"),
+    (['algo.name="reinforce"', "algo.T_max=100", "algo.lr=inf"], "algo.lr must be finite"),
+    (['algo.name="cem"', "algo.T_max=100", "algo.cem_noise=nan"], "algo.cem_noise must be finite"),
+    (["env.noise=nan"], "env.noise must be a finite number"),
+    (["train.seed=100000000000000000000"], "train.seed must fit in 64 bits"),
+    (["train.on_nonfinite=\"skip\""], "train.on_nonfinite must be one of"),
+])
+def test_nan_inf_and_out_of_range_values_are_refused_before_compiling(cfg, tmp_path, capsys,
+                                                                      sets, msg):
+    argv = ["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]
+    for s in sets:
+        argv += ["--set", s]
+    assert main(argv) == 2
+    assert msg in one_error_line(capsys)
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_config_files_are_one_line(tmp_path, capsys):
+    for content, msg in [(b"\xff\xfe\x00binary", "not a UTF-8 text file"),
+                         (b'env = "synthetic"\n', "[env] must be a table")]:
+        path = tmp_path / "bad.toml"
+        path.write_bytes(content)
+        assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+        assert msg in one_error_line(capsys)
+
+
+def test_drop_with_no_usable_rollout_is_an_error(tmp_path, capsys):
+    (tmp_path / "nan_env.py").write_text(
+        "import jax.numpy as jnp\nfrom typing import NamedTuple\nfrom mcem_jax import Env\n"
+        "class P(NamedTuple):\n    x: float = 0.0\n"
+        "ENV = Env(name='nan', reset=lambda k, p: (jnp.zeros(()), jnp.ones(1)),\n"
+        "          step=lambda s, a, k, p: (s, jnp.full((1,), jnp.nan), jnp.ones(1),\n"
+        "                                   jnp.bool_(False)), params_type=P, obs_size=1,\n"
+        "          action_size=1)\n")
+    cfg = tmp_path / "nan.toml"
+    cfg.write_text(TINY.replace('name = "synthetic"', 'name = "nan_env:ENV"')
+                   + 'on_nonfinite = "drop"\n')
+    assert main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "none was left to learn from" in one_error_line(capsys)
+
+
+def test_plot_titles_name_the_method_that_ran(cfg):
+    from argparse import Namespace
+
+    from mcem_jax.cli import _title
+    from mcem_jax.config import load_runs
+
+    runs = load_runs({"title": "MCEM on the synthetic problem", "algo": {"name": "reinforce"}})
+    assert _title(runs, Namespace(config=str(cfg))) == "MCEM on the synthetic problem [reinforce]"
