@@ -78,10 +78,6 @@ def _check(run: Run, it: int, metrics: dict):
             f"{run.seed + int(np.argmax(bad >= m))}) had a NaN or inf, so none was left to "
             f"learn from (train.on_nonfinite = \"drop\"); environment '{run.env.name}' "
             "produces non-finite values from these parameters")
-    if run.on_nonfinite == "drop" and not np.any(np.isfinite(metrics["eval_return"])):
-        raise TrainingError(
-            f"[{run.name}] the evaluation of iteration {it} was NaN or inf for every seed "
-            f"(train.on_nonfinite = \"drop\" drops exploring rollouts, not the evaluation)")
     if bad.any() and run.on_nonfinite == "error":
         raise TrainingError(
             f"[{run.name}] environment '{run.env.name}' produced a NaN or inf in {int(bad.max())} "

@@ -67,8 +67,14 @@ def test_nan_from_the_environment_is_an_error_or_dropped():
     nan_env = CountParams(bad_after=3, bad_value=float("nan"))
     with pytest.raises(TrainingError, match="NaN or inf"):
         train(make_count_run(nan_env), progress=False)
-    res = train(make_count_run(nan_env, on_nonfinite="drop"), progress=False)
-    assert np.all(np.isfinite(res["theta"]))
+    # drop: the rollouts that reach the NaN steps are left out; short ones remain to learn from
+    late_nan = CountParams(bad_after=20, bad_value=float("nan"))
+    res = train(make_count_run(late_nan, on_nonfinite="drop"), progress=False)
+    assert np.all(np.isfinite(res["theta"])) and not np.allclose(res["theta"][:, -1], 0.0)
+    # with none left in an iteration, drop is an error (tests/test_outputs.py too)
+    with pytest.raises(TrainingError, match="none was left to learn from"):
+        train(make_count_run(CountParams(bad_after=0, bad_value=float("nan")),
+                             on_nonfinite="drop"), progress=False)
 
 
 def test_train_batch_equals_each_run_alone_and_refuses_static_differences():
