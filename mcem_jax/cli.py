@@ -166,24 +166,43 @@ def final_thetas(metrics_csv: Path, variant: str) -> np.ndarray:
     return np.array([[float(r[k]) for k in keys] for r in rows])
 
 
+def _final_thetas_or_error(metrics: Path, run) -> np.ndarray:
+    """A run folder's final parameters for ``run``, or one clear line about the file."""
+    try:
+        thetas = final_thetas(metrics, run.name)
+    except ConfigError:
+        raise
+    except (ValueError, KeyError, TypeError, csv.Error, UnicodeDecodeError) as e:
+        raise ConfigError(f"{metrics}: not a metrics.csv written by `mcem-jax run` "
+                          f"({type(e).__name__}: {e})") from None
+    if thetas.ndim != 2 or thetas.shape[1] != run.policy.n_params:
+        raise ConfigError(f"{metrics}: its parameters have {thetas.shape[-1]} entries, the "
+                          f"policy of variant '{run.name}' has {run.policy.n_params}")
+    return thetas
+
+
 def cmd_flights(args) -> int:
     import jax
     import jax.numpy as jnp
 
     from mcem_jax.evaluation import flight_record, flights
-    from mcem_jax.plots import flight
+    from mcem_jax.plots import episode_trace, flight
 
+    for name, value in (("--flights", args.flights), ("--steps", args.steps)):
+        if value < 1:
+            raise ConfigError(f"{name} must be >= 1, got {value}")
     runs = load_runs(args.config, list(args.set or []))
-    out = _out_dir(args, "-flights")
     metrics = Path(args.run) / "metrics.csv" if args.run else None
     if metrics is not None and not metrics.is_file():
         raise ConfigError(f"--run {args.run}: no metrics.csv there")
+    learned = {run.name: _final_thetas_or_error(metrics, run) for run in runs} if metrics else {}
+    out = _out_dir(args, "-flights")
     report, shown = [], []
     for run in runs:
         thetas = [("start", run.theta0)]
         if metrics is not None:
             thetas += [(f"learned, seed {run.seed + s}", th)
-                       for s, th in enumerate(final_thetas(metrics, run.name))]
+                       for s, th in enumerate(learned[run.name])]
         env_params = jax.tree.map(jnp.asarray, run.hparams.env)
         fly = jax.jit(lambda th, k: flights(run.env, run.policy, th, k, env_params, n=args.flights,
                                             T=args.steps))
@@ -203,7 +222,8 @@ def cmd_flights(args) -> int:
                                  T=args.steps)
             shown.append(("start" if which == "start" else f"{run.label}: {which}", traj))
     write_text(out / "flights.json", json.dumps(report, indent=1))
-    flight(shown, out / "flight.png", title=runs[0].resolved.get("title") or "")
+    plot = flight if all(r.env.name.startswith("helicopter") for r in runs) else episode_trace
+    plot(shown, out / "flight.png", title=_title(runs, args))
     print(f"wrote {out}/flights.json, flight.png")
     return 0
 

@@ -105,6 +105,30 @@ def curves_by_start(panels, path: str | Path, title: str = ""):
     return _save(fig, path, title)
 
 
+def episode_trace(episodes, path: str | Path, title: str = ""):
+    """Any environment's episodes, one column each (``[(label, Trajectory)]``): every
+    observation component (top) and every action (bottom) against the step; steps after the
+    episode ended are not drawn."""
+    fig, axes = plt.subplots(2, len(episodes), figsize=(5.5 * len(episodes), 5.5),
+                             sharex=True, squeeze=False)
+    for col, (label, traj) in enumerate(episodes):
+        mask = np.asarray(traj.mask, bool)
+        n = int(mask.sum())
+        for ax, values, name in ((axes[0][col], np.asarray(traj.obs, float), "obs"),
+                                 (axes[1][col], np.asarray(traj.action, float), "action")):
+            values = values.reshape(len(mask), -1)
+            for k in range(values.shape[1]):
+                ax.plot(np.arange(n), values[:n, k], lw=0.8, label=f"{name}[{k}]")
+            ax.set_ylabel(name)
+            ax.grid(alpha=0.3)
+            if values.shape[1] <= 12:
+                ax.legend(fontsize=7, loc="upper right")
+        ended = "" if n == len(mask) else f", ended at step {n}"
+        axes[0][col].set_title(f"{label}{ended}", fontsize=10)
+        axes[1][col].set_xlabel("step")
+    return _save(fig, path, title)
+
+
 def flight(flights, path: str | Path, title: str = "", dt: float = 0.1):
     """Position error and attitude over one flight each: ``[(label, Trajectory)]``.
 

@@ -184,3 +184,26 @@ def test_plot_titles_name_the_method_that_ran(cfg):
 
     runs = load_runs({"title": "MCEM on the synthetic problem", "algo": {"name": "reinforce"}})
     assert _title(runs, Namespace(config=str(cfg))) == "MCEM on the synthetic problem [reinforce]"
+
+
+@pytest.mark.parametrize("config", ["synthetic.toml", "robba.toml"])
+def test_flights_work_for_every_environment(config, tmp_path, capsys):
+    cfg = Path(__file__).resolve().parents[1] / "configs" / config
+    out = tmp_path / "fl"
+    assert main(["flights", str(cfg), "--flights", "3", "--steps", "40", "--out", str(out)]) == 0
+    assert "score" in capsys.readouterr().out
+    assert (out / "flight.png").stat().st_size > 5000 and (out / "flights.json").is_file()
+
+
+def test_bad_flights_input_is_one_line(cfg, tmp_path, capsys):
+    for argv, msg in [(["--flights", "0"], "--flights must be >= 1"),
+                      (["--steps", "-10"], "--steps must be >= 1")]:
+        assert main(["flights", str(cfg), "--out", str(tmp_path / "o"), *argv]) == 2
+        assert msg in one_error_line(capsys)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.csv").write_text("garbage\x00,\n1,2\n")
+    assert main(["flights", str(cfg), "--run", str(run), "--out", str(tmp_path / "o"),
+                 "--flights", "2", "--steps", "5"]) == 2
+    assert "not a metrics.csv written by" in one_error_line(capsys)
+    assert not (tmp_path / "o").exists()
