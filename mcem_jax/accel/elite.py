@@ -14,8 +14,12 @@ Rollouts with a non-finite value never count as elite.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
+
+from mcem_jax.base import Option, in_range, positive_int
 
 RULES = ("return", "per_step")
 
@@ -41,33 +45,16 @@ def elite_mask(s, k: int):
     return mask.T
 
 
-def _frac_check(v):
-    if not 0 <= v <= 1:
-        raise ValueError(f"algo.elite_frac must be in [0, 1], got {v}")
-
-
-def _elite_check(v):
-    if v < 0:
-        raise ValueError(f"algo.elite must be >= 0, got {v}")
-
-
 def selection_options():
     """The ``[algo]`` keys of best-rollout selection (``elite`` or ``elite_frac``)."""
-    from mcem_jax.base import Option
-
     return {"elite": Option("int", 0, "best rollouts kept for the update (0: all)",
-                            check=_elite_check),
+                            check=positive_int("algo.elite", 0)),
             "elite_frac": Option("float", 0.0, "the same as a fraction of algo.rollouts",
-                                 check=_frac_check)}
-
-
-SELECTION_OPTIONS = selection_options
+                                 check=in_range("algo.elite_frac", 0, 1))}
 
 
 def resolve_elite(values: dict) -> int:
     """``algo.elite``, or ``ceil(elite_frac * rollouts)``; giving both is an error."""
-    import math
-
     if values["elite"] and values["elite_frac"]:
         raise ValueError("give algo.elite (a count) or algo.elite_frac (a fraction), not both")
     return values["elite"] or math.ceil(values["elite_frac"] * values["rollouts"])

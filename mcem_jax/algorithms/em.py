@@ -42,9 +42,9 @@ import numpy as np
 from mcem_jax.envs.base import Env
 from mcem_jax.accel import line_search as ls
 from mcem_jax.accel import reuse, variance
-from mcem_jax.accel.elite import SELECTION_OPTIONS, elite_mask, resolve_elite, scores
+from mcem_jax.accel.elite import selection_options, elite_mask, resolve_elite, scores
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, check_range,
-                           concrete, param_vector, register_method, validated)
+                           concrete, param_vector, positive_int, register_method, validated)
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import ROLLOUT_AXES, evaluate, rollouts
@@ -378,13 +378,11 @@ def _choice(name, default, choices, help_):
 
 def _shared_options() -> dict[str, Option]:
     """The keys MCEM and PoWER share: rollouts, exploration and the accelerations."""
-    from mcem_jax.base import positive_int
-
     return {
         "rollouts": Option("int", 50, "m, exploring rollouts per iteration",
                            check=positive_int("algo.rollouts")),
         "sigma": Option("floats", 1.0, "exploration std per parameter (a number is broadcast)"),
-        **SELECTION_OPTIONS(),
+        **selection_options(),
         "exploration": _choice("exploration", "step", EXPLORATIONS,
                                "eps drawn every step, or once per rollout"),
         "line_search": _choice("line_search", "off", ls.MODES, "line search along the EM step"),
@@ -410,8 +408,6 @@ MCEM_ONLY = ("T_max", "gamma", "delta", "truncation")
 
 
 def _mcem_options() -> dict[str, Option]:
-    from mcem_jax.base import positive_int
-
     return {
         **_shared_options(),
         "T_max": Option("int", 100, "longest rollout (steps)", check=positive_int("algo.T_max")),
@@ -427,8 +423,6 @@ def _mcem_options() -> dict[str, Option]:
 
 
 def _power_options() -> dict[str, Option]:
-    from mcem_jax.base import positive_int
-
     return {**_shared_options(),
             "H": Option("int", 100, "steps per rollout", check=positive_int("algo.H"))}
 

@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mcem_jax.accel.elite import SELECTION_OPTIONS, resolve_elite
+from mcem_jax.accel.elite import selection_options, resolve_elite
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, check_range,
                            param_vector, positive_int, register_method, validated)
 from mcem_jax.envs.base import Env
@@ -122,7 +122,7 @@ CEM = register_method(Method(
                                 check=positive_int("algo.rollouts")),
              "H": Option("int", 100, "steps per rollout", check=positive_int("algo.H")),
              "sigma": Option("floats", 1.0, "initial std of the search distribution"),
-             **SELECTION_OPTIONS(),
+             **selection_options(),
              "cem_alpha": Option("float", 1.0, "smoothing of the refit (traced)"),
              "cem_noise": Option("float", 0.0, "std added at each refit (traced)")},
     build=_build_cem, make=make_cem,
