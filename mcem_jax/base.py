@@ -218,6 +218,27 @@ def registered_methods() -> dict[str, Method]:
     return dict(_METHODS)
 
 
+def method_of(config, method: "str | Method | None" = None) -> Method:
+    """The method of ``config``: ``method`` itself (a Method, or a registered name), else the
+    registered method whose static config type ``config`` is."""
+    methods = registered_methods()
+    if isinstance(method, Method):
+        return method
+    if method is not None:
+        if method not in methods:
+            raise ValueError(f"method {method!r} is not registered; known: {sorted(methods)}")
+        return methods[method]
+    name = getattr(config, "algo", None)
+    if name in methods and isinstance(config, methods[name].config_type):
+        return methods[name]
+    for m in methods.values():
+        if type(config) is m.config_type:
+            return m
+    if name in methods:
+        return methods[name]
+    raise ValueError(f"no registered method takes a config of type {type(config).__name__}")
+
+
 class NameError_(LookupError):
     """A name or import path that does not resolve (the message says which and why)."""
 

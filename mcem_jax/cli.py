@@ -35,6 +35,7 @@ import numpy as np
 import tomli_w
 
 from mcem_jax.config import ConfigError, load_landscape, load_runs
+from mcem_jax.experiment import plain
 from mcem_jax.files import OutputError, atomic, forget_if_empty, keep_created, output_folder
 from mcem_jax.files import write_text
 from mcem_jax.store import StoreError
@@ -82,9 +83,9 @@ def _out_dir(args, kind: str = "") -> Path:
 
 
 def _write_config(out: Path, runs, extra: dict | None = None) -> None:
-    table = {"variants": {r.name: {"label": r.label, **_plain(r.resolved)} for r in runs}}
+    table = {"variants": {r.name: {"label": r.label, **plain(r.resolved)} for r in runs}}
     if extra:
-        table.update(_plain(extra))
+        table.update(plain(extra))
     write_text(out / "config.toml", tomli_w.dumps(table))
 
 
@@ -255,12 +256,6 @@ def _devices(args):
     if n is not None and not 1 <= n <= len(devices):
         raise ConfigError(f"--devices {n}: this process sees {len(devices)} device(s)")
     return devices[:n] if n else devices
-
-
-def _plain(obj):
-    from mcem_jax.sweep import plain
-
-    return plain(obj)
 
 
 def _common(p, set_example: str, seeds_help: str, out_default: str) -> None:

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax.base import Method, registered_methods
+from mcem_jax.base import Method, method_of
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
 
@@ -53,27 +53,6 @@ class Run:
     prng: str = "threefry"
 
 
-def method_of(config, method: "str | Method | None" = None) -> Method:
-    """The method of ``config``: ``method`` itself (a Method, or a registered name), else the
-    registered method whose static config type ``config`` is."""
-    methods = registered_methods()
-    if isinstance(method, Method):
-        return method
-    if method is not None:
-        if method not in methods:
-            raise ValueError(f"method {method!r} is not registered; known: {sorted(methods)}")
-        return methods[method]
-    name = getattr(config, "algo", None)
-    if name in methods and isinstance(config, methods[name].config_type):
-        return methods[name]
-    for m in methods.values():
-        if type(config) is m.config_type:
-            return m
-    if name in methods:
-        return methods[name]
-    raise ValueError(f"no registered method takes a config of type {type(config).__name__}")
-
-
 def check_policy(env: Env, policy: Policy) -> None:
     """The policy fits the environment: its reward channels, and the action it computes from an
     observation has the environment's action size (``ValueError`` saying which)."""
@@ -93,18 +72,20 @@ def check_policy(env: Env, policy: Policy) -> None:
                          f"environment '{env.name}' takes {env.action_size} action(s)")
 
 
-def _plain(x):
-    if isinstance(x, (np.ndarray, jax.Array)):
-        return np.asarray(x).tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, tuple) and hasattr(x, "_asdict"):
-        return {k: _plain(v) for k, v in x._asdict().items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if x is None:
-        return "none"
-    return x
+def plain(obj, none=None):
+    """Config values as plain Python for JSON and TOML: dicts and NamedTuples as dicts, arrays
+    and sequences as lists, NumPy scalars as numbers, ``None`` as ``none`` (TOML has no null)."""
+    if isinstance(obj, dict):
+        return {k: plain(v, none) for k, v in obj.items()}
+    if isinstance(obj, tuple) and hasattr(obj, "_asdict"):
+        return plain(obj._asdict(), none)
+    if isinstance(obj, (np.ndarray, jax.Array)):
+        return np.asarray(obj).tolist()
+    if isinstance(obj, (list, tuple)):
+        return [plain(v, none) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return none if obj is None else obj
 
 
 def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
@@ -140,9 +121,9 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
         raise ValueError(f"train.prng must be one of {list(PRNGS)}, got {prng!r}")
     if resolved is None:
         hp = {k: v for k, v in hparams._asdict().items() if k != "env"}
-        resolved = {"title": "", "env": {"name": env.name, **_plain(hparams.env._asdict())},
+        resolved = {"title": "", "env": {"name": env.name, **plain(hparams.env, "none")},
                     "policy": {"name": policy.name, "theta0": theta0.tolist()},
-                    "algo": {"name": spec.name, **_plain(config._asdict()), **_plain(hp)},
+                    "algo": {"name": spec.name, **plain(config, "none"), **plain(hp, "none")},
                     "train": dict(iterations=iterations, seeds=seeds, seed=seed,
                                   eval_rollouts=eval_rollouts, eval_steps=eval_steps,
                                   on_nonfinite=on_nonfinite, prng=prng)}

@@ -19,7 +19,7 @@ import itertools
 from pathlib import Path
 
 from mcem_jax.config import ConfigError, load_runs, parse_value
-from mcem_jax.experiment import Run
+from mcem_jax.experiment import Run, plain
 from mcem_jax.train import group_runs
 
 
@@ -154,19 +154,6 @@ def point_key(run: Run) -> str:
     from mcem_jax.store import fingerprint
 
     return fingerprint({"name": run.name, **plain(run.resolved)}, __version__)
-
-
-def plain(obj):
-    """Config values as plain Python (for JSON/TOML)."""
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {k: plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, np.ndarray)):
-        return [plain(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
 
 
 def run_sweep(config, grid: dict | None = None, overrides=(), *, out, chunk="auto",
