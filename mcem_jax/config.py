@@ -220,8 +220,7 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
         check_policy(env, policy)
     except ValueError as e:
         raise ConfigError(f"policy.name: {e}") from None
-    algo_name = raw.get("algo", {}).get("name", "mcem")
-    method, values = resolve_algo(dict(raw.get("algo", {})))
+    algo_name, method, values = resolve_algo(dict(raw.get("algo", {})))
     ctx = BuildContext(env=env, policy=policy, env_params=env_params, n_params=policy.n_params)
     try:
         config, hparams = method.build(values, ctx)
@@ -305,8 +304,9 @@ def _foreign_defaults(method: Method) -> dict[str, list]:
     return out
 
 
-def resolve_algo(table: dict) -> tuple[Method, dict]:
-    """``[algo]`` -> ``(method, values)``: every option of the method, typed and checked.
+def resolve_algo(table: dict) -> tuple[str, Method, dict]:
+    """``[algo]`` -> ``(name as given, method, values)``: every option of the method, typed and
+    checked.
 
     A key another method declares is accepted at that method's default (one config can hold
     several methods' variants) or when the method lists it in ``accepts``; set to anything else
@@ -341,7 +341,7 @@ def resolve_algo(table: dict) -> tuple[Method, dict]:
             except ValueError as e:
                 raise ConfigError(str(e)) from None
         values[key] = v
-    return method, values
+    return name, method, values
 
 
 def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]:

@@ -95,10 +95,6 @@ def forget_if_empty() -> None:
             folder.rmdir()                               # only succeeds when empty
 
 
-def created_folders() -> list[Path]:
-    return list(_CREATED)
-
-
 def keep_created() -> None:
     """The command succeeded: its folders stay, whatever they hold."""
     _CREATED.clear()

@@ -86,7 +86,7 @@ def _check(run: Run, it: int, metrics: dict):
             "dropping them.")
 
 
-STATIC_FIELDS = ("method", "config", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
+STATIC_FIELDS = ("config", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
                  "on_nonfinite", "prng")
 
 
@@ -131,10 +131,8 @@ def train_batch(runs: list[Run], progress: bool = True, devices=None,
 
 def static_settings(run: Run) -> dict[str, Any]:
     """What must agree for runs to share one compiled program (see :func:`train_batch`)."""
-    out = {"env.name": run.env.name, "policy": (run.policy.name, run.policy.n_params),
-           **{f: getattr(run, f) for f in STATIC_FIELDS}}
-    out["method"] = run.method.name
-    return out
+    return {"env.name": run.env.name, "policy": (run.policy.name, run.policy.n_params),
+            "method": run.method.name, **{f: getattr(run, f) for f in STATIC_FIELDS}}
 
 
 def static_key(run: Run):
