@@ -66,14 +66,6 @@ def get_env(name: str, backend: str | None = None) -> Env:
                      f"'package.module:ENV', got {name!r}")
 
 
-def policy_options(name: str) -> list[str] | None:
-    """The option names a policy family or callable takes (``None``: any)."""
-    fn = POLICY_FAMILIES.get(name)
-    if fn is None:
-        return None
-    return [p for p in inspect.signature(fn).parameters if p != "env"]
-
-
 def get_policy(env: Env, name: str = "default", **options) -> Policy:
     """The policy ``name`` names for ``env``, with the family's ``options``."""
     if name == "default":
