@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mcem_jax.config import load_runs
+from mcem_jax.files import write_text
 from mcem_jax.plots import learning_curves
 from mcem_jax.train import train
 from provenance import git_commit, machine
@@ -48,7 +49,7 @@ def main() -> None:
                   final_sd=float(y[:, -1].std()), optimum=best,
                   final_fraction=float(y[:, -1].mean() / best), first_at_optimum=reached,
                   wall_s=wall, first_iteration_s=float(res["first_iteration_s"]))
-    (out / "brax_results.json").write_text(json.dumps(report, indent=1))
+    write_text(out / "brax_results.json", json.dumps(report, indent=1))
     learning_curves([("PoWER, linear policy", res)], out / "img" / "brax_inverted_pendulum.png",
                     title=f"brax inverted_pendulum ({args.seeds} seeds)")
     hit = [r for r in reached if r is not None]
@@ -69,7 +70,7 @@ def main() -> None:
           f"{report['first_iteration_s']:.0f} s).",
           "",
           "![learning curves](img/brax_inverted_pendulum.png)", ""]
-    (out / "brax_results.md").write_text("\n".join(md))
+    write_text(out / "brax_results.md", "\n".join(md))
     print("\n".join(md))
 
 
