@@ -168,7 +168,8 @@ class Method:
     turns the checked values (every option, defaults filled in) into ``(config, hparams)``;
     ``ctx`` is a :class:`BuildContext`. ``make(env, policy, config) -> Algorithm``.
     ``accepts``: keys of other methods it tolerates at any value (documented as unread), so
-    one config can hold variants of several methods.
+    one config can hold variants of several methods. ``steps(config) -> int`` (optional): the
+    most environment steps one update takes, for the run-time estimate before a long run.
     """
 
     name: str
@@ -179,6 +180,7 @@ class Method:
     make: Callable[..., Algorithm]
     doc: str = ""
     accepts: tuple[str, ...] = ()
+    steps: Callable[[Any], int] | None = None
 
 
 class BuildContext(NamedTuple):

@@ -36,8 +36,9 @@ import tomli_w
 
 from mcem_jax.config import ConfigError, load_landscape, load_runs
 from mcem_jax.experiment import plain
-from mcem_jax.files import OutputError, atomic, forget_if_empty, keep_created, output_folder
-from mcem_jax.files import write_text
+from mcem_jax.files import OutputError, atomic, forget_created, keep_created, output_folder
+from mcem_jax.files import printable, write_text
+from mcem_jax.resources import Heartbeat, ResourceError, compile_checked, time_notice
 from mcem_jax.store import StoreError
 from mcem_jax.train import TrainingError, train
 
@@ -94,7 +95,7 @@ def _title(runs, args) -> str:
     honest when --set algo.name= ran another)."""
     title = runs[0].resolved.get("title") or Path(args.config).stem
     methods = ", ".join(dict.fromkeys(r.method.name for r in runs))
-    return f"{title} [{methods}]"
+    return printable(f"{title} [{methods}]")
 
 
 def cmd_run(args) -> int:
@@ -190,8 +191,10 @@ def cmd_flights(args) -> int:
     from mcem_jax.plots import episode_trace, flight
 
     for name, value in (("--flights", args.flights), ("--steps", args.steps)):
-        if value < 1:
-            raise ConfigError(f"{name} must be >= 1, got {value}")
+        if not 1 <= value < 2 ** 31:
+            raise ConfigError(f"{name} must be in 1..{2 ** 31 - 1}, got {value}")
+    if not -2 ** 63 <= args.seed < 2 ** 63:
+        raise ConfigError(f"--seed must fit in 64 bits, got {args.seed}")
     runs = load_runs(args.config, list(args.set or []))
     metrics = Path(args.run) / "metrics.csv" if args.run else None
     if metrics is not None and not metrics.is_file():
@@ -207,8 +210,17 @@ def cmd_flights(args) -> int:
         env_params = jax.tree.map(jnp.asarray, run.hparams.env)
         fly = jax.jit(lambda th, k: flights(run.env, run.policy, th, k, env_params, n=args.flights,
                                             T=args.steps))
+        fly = compile_checked(fly, (jnp.asarray(run.theta0), jax.random.key(args.seed)),
+                              f"[{run.name}] {args.flights} flights", "--flights or --steps")
+        note = time_notice(run.env, run.policy, run.theta0, env_params,
+                           steps=args.flights * args.steps, batch=args.flights,
+                           label=f"[{run.name}]", lower="--flights or --steps",
+                           what=f"flying {args.flights} flights of {args.steps} steps",
+                           repeats=len(thetas))
         for which, theta in thetas:
-            summary = fly(jnp.asarray(theta), jax.random.key(args.seed)).summary()
+            with Heartbeat(f"[{run.name}]", note=note) as beat:
+                beat.phase(f"flying from the {which} parameters")
+                summary = fly(jnp.asarray(theta), jax.random.key(args.seed)).summary()
             report.append(dict(variant=run.name, label=run.label, which=which,
                                theta=np.asarray(theta).tolist(), **summary))
             crash = (f", mean {summary['mean_steps_to_crash']:.0f} steps to crash"
@@ -272,8 +284,15 @@ def _common(p, set_example: str, seeds_help: str, out_default: str) -> None:
                    "(default: all of jax.devices())")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's errors as one line, like every other error of the command (exit code 2)."""
+
+    def error(self, message):
+        self.exit(2, f"mcem-jax: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mcem-jax", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="mcem-jax", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="train on a config, write metrics and a learning-curve plot")
     r.add_argument("config", help="a TOML config, e.g. configs/synthetic.toml")
@@ -342,7 +361,14 @@ class _QuietPipe:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    for stream in (sys.stdout, sys.stderr):
+        # a path with undecodable bytes is printed escaped, not a UnicodeEncodeError
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:          # --help, or a usage error (printed as one line)
+        return e.code
     if not isinstance(sys.stdout, _QuietPipe):
         sys.stdout = _QuietPipe(sys.stdout)
     ok = False
@@ -363,11 +389,11 @@ def main(argv=None) -> int:
         code = args.func(args)
         ok = True
         return code
-    except (ConfigError, TrainingError, OutputError, StoreError) as e:
+    except (ConfigError, TrainingError, OutputError, StoreError, ResourceError) as e:
         print(f"mcem-jax: error: {e}", file=sys.stderr)
         return 2
     finally:
-        keep_created() if ok else forget_if_empty()
+        keep_created() if ok else forget_created()
 
 
 if __name__ == "__main__":

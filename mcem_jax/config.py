@@ -105,8 +105,12 @@ def _check_type(path: str, kind: str, value):
     if kind in ("float", "floats", "points") and not all(
             finite(v) for v in np.ravel(np.asarray(value, dtype=object))):
         raise ConfigError(f"{path} must be finite, got {value!r}")
-    if kind == "int" and not -2 ** 63 <= value < 2 ** 63:
+    if kind == "int" and path == "train.seed" and not -2 ** 63 <= value < 2 ** 63:
         raise ConfigError(f"{path} must fit in 64 bits, got {value!r}")
+    # sizes and counts become JAX's int32 (shapes, horizons, iteration numbers)
+    if kind in ("int", "ints") and path != "train.seed" and not all(
+            -2 ** 31 <= v < 2 ** 31 for v in (value if isinstance(value, list) else [value])):
+        raise ConfigError(f"{path} must fit in 32 bits (at most {2 ** 31 - 1}), got {value!r}")
     if kind == "float":
         return float(value)
     if kind == "floats":
@@ -392,6 +396,8 @@ def _read(source: str | Path | dict) -> dict:
         raw = copy.deepcopy(source)
     else:
         path = Path(source)
+        if path.is_dir():
+            raise ConfigError(f"{path} is a folder, not a config file")
         if not path.is_file():
             raise ConfigError(f"config file not found: {path}")
         try:

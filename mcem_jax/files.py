@@ -5,8 +5,8 @@
 * :func:`output_folder` makes a command's ``--out`` folder: an existing non-empty folder is an
   error unless the user passed ``--overwrite`` (or the command resumes into it, as ``sweep``
   does); a default name is made unique by exclusive creation, so two runs started in the same
-  second get two folders; :func:`forget_if_empty` removes a folder this process created and
-  left empty (a command that failed).
+  second get two folders; :func:`forget_created` removes a folder this process created for a
+  command that failed, with the files the command wrote there.
 """
 
 from __future__ import annotations
@@ -32,10 +32,18 @@ def atomic(path: str | Path, mode: str = "w", **open_kwargs):
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        if path.parent in _CREATED:
+            _WRITTEN.append(path)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def printable(text: str) -> str:
+    """``text`` with a file name's undecodable bytes (surrogate escapes) as U+FFFD, so it can
+    be drawn, stored as UTF-8 or printed."""
+    return text.encode("utf-8", "replace").decode("utf-8", "replace")
 
 
 def write_text(path: str | Path, text: str) -> None:
@@ -43,7 +51,8 @@ def write_text(path: str | Path, text: str) -> None:
         f.write(text)
 
 
-_CREATED: list[Path] = []
+_CREATED: list[Path] = []      # folders this process made
+_WRITTEN: list[Path] = []      # files it wrote into them
 
 
 def output_folder(out: str | None, default: str, *, overwrite: bool = False,
@@ -87,8 +96,13 @@ def output_folder(out: str | None, default: str, *, overwrite: bool = False,
     return folder
 
 
-def forget_if_empty() -> None:
-    """Remove the folders this process created that are still empty (a failed command's)."""
+def forget_created() -> None:
+    """A command failed: remove the folders this process created, with the files it wrote
+    into them (a ``config.toml`` of a run that never trained), unless something else is there
+    too."""
+    while _WRITTEN:
+        with contextlib.suppress(OSError):
+            _WRITTEN.pop().unlink()
     while _CREATED:
         folder = _CREATED.pop()
         with contextlib.suppress(OSError):
@@ -98,3 +112,4 @@ def forget_if_empty() -> None:
 def keep_created() -> None:
     """The command succeeded: its folders stay, whatever they hold."""
     _CREATED.clear()
+    _WRITTEN.clear()

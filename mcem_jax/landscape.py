@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mcem_jax import resources
 from mcem_jax.config import Landscape
 from mcem_jax.experiment import Run
 from mcem_jax.rollout import evaluate
@@ -40,6 +41,9 @@ def value_grid(run: Run, spec: Landscape, key, *, batch_size: int = 2048):
                                  T=spec.steps)[0]
         return jax.lax.map(one, (flat, keys), batch_size=batch_size)
 
+    grid = resources.compile_checked(
+        grid, (flat, keys, env_params), f"[{run.name}] J(theta) on the landscape grid",
+        f"landscape.rollouts ({spec.rollouts})")
     return xs, ys, np.asarray(grid(flat, keys, env_params)).reshape(X.shape)
 
 

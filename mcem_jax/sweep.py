@@ -20,6 +20,7 @@ from pathlib import Path
 
 from mcem_jax.config import ConfigError, load_runs, parse_value
 from mcem_jax.experiment import Run, plain
+from mcem_jax.files import printable
 from mcem_jax.train import group_runs
 
 
@@ -165,7 +166,7 @@ def run_sweep(config, grid: dict | None = None, overrides=(), *, out, chunk="aut
 
     axes = {**load_sweep_grid(config), **(grid or {})}
     pairs = expand(config, axes, list(overrides))
-    name = Path(config).stem if not isinstance(config, dict) else "sweep"
+    name = printable(Path(config).stem) if not isinstance(config, dict) else "sweep"
     return sweep_runs(pairs, out=out, name=name, grid=axes, chunk=chunk, devices=devices,
                       progress=progress, log=log)
 

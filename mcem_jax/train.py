@@ -9,6 +9,7 @@ no exploration; mean undiscounted return), then updates it.
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Any
 
@@ -18,7 +19,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from mcem_jax import prng
+from mcem_jax import prng, resources
 from mcem_jax.base import Metrics
 from mcem_jax.experiment import Run
 from mcem_jax.rollout import evaluate
@@ -52,7 +53,9 @@ def make_step(run: Run):
 
 
 def seed_keys(run: Run):
-    return jnp.stack([prng.key(run.seed + s, run.prng) for s in range(run.seeds)])
+    """Seed ``s``'s key is ``key(train.seed + s)``."""
+    seeds = np.arange(run.seed, run.seed + run.seeds, dtype=np.uint32)
+    return jax.vmap(lambda s: prng.key(s, run.prng))(seeds)
 
 
 def _check(run: Run, it: int, metrics: dict):
@@ -175,6 +178,12 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     devices = list(jax.devices() if devices is None else devices)
     M = P * S
     M_pad = -(-M // len(devices)) * len(devices)
+    label = run.label if not batched else f"{P} point" + ("s" if P != 1 else "")
+    sizes = resources.Sizes(run.config, run.seeds, run.method.steps,
+                            " or the points per piece (--chunk)" if batched else "")
+    leaves = jax.tree.leaves(run.hparams) + [run.theta0]
+    resources.check_host(M_pad * (32 + sum(8 * np.size(x) for x in leaves)),
+                         f"[{label}] the seeds' keys and hyperparameters", sizes)
     take = np.concatenate([np.arange(M), np.zeros(M_pad - M, np.int64)])
     key_data = np.asarray(jax.random.key_data(seed_keys(run)))          # (S, ...) uint32
     per_run = lambda xs: np.stack([np.asarray(x) for x in xs])
@@ -189,8 +198,9 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     hp = placed["hp"]
     wrap = lambda d: jax.random.wrap_key_data(d, impl=prng.impl(run.prng))
     keys = jax.jit(jax.vmap(wrap))(placed["key"])
-    state = jax.jit(jax.vmap(alg.init))(placed["theta0"])
-    step_fn = jax.jit(jax.vmap(step, in_axes=(0, 0, None, 0)))
+    state = resources.compile_checked(jax.jit(jax.vmap(alg.init)), (placed["theta0"],),
+                                      f"[{label}] the method's state", sizes,
+                                      devices)(placed["theta0"])
     eval_fn = jax.jit(jax.vmap(final_eval, in_axes=(0, 0, None, 0)))
     # (M_pad, ...) on the devices -> per run (S, ...) on the host
     split = lambda tree: [jax.tree.map(lambda x: x[p * S:(p + 1) * S], tree)
@@ -199,23 +209,50 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     rows: list[list[dict]] = []
     t0 = time.perf_counter()
     compile_s = 0.0
-    label = run.label if not batched else f"{P} points"
     bar = tqdm(range(run.iterations), desc=label, disable=None if progress else True, leave=False)
-    for it in bar:
-        t_it = time.perf_counter()
-        state, metrics = step_fn(state, keys, it, hp)
-        per = split(fetch(metrics))
-        if it == 0:
-            compile_s = time.perf_counter() - t_it
-        for r, m in zip(runs, per):
-            _check(r, it, m)
-        rows.append(per)
-        bar.set_postfix(eval_return=f"{np.mean(per[0]['eval_return']):.3g}")
-    last_return = split(fetch(eval_fn(state, keys, run.iterations, hp)))
+    with resources.Heartbeat(f"[{label}]", enabled=progress,
+                             write=lambda line: tqdm.write(line, file=sys.stderr)) as beat:
+        beat.phase("compiling the update")
+        step_fn = resources.compile_checked(jax.jit(jax.vmap(step, in_axes=(0, 0, None, 0))),
+                                            (state, keys, 0, hp), f"[{label}] the update",
+                                            sizes, devices)
+        compile_s = time.perf_counter() - t0
+        beat.note = _time_notice(run, label, M_pad, devices, progress)
+        for it in bar:
+            t_it = time.perf_counter()
+            beat.phase(f"iteration {it + 1} of {run.iterations} running")
+            state, metrics = step_fn(state, keys, it, hp)
+            per = split(fetch(metrics))
+            if it == 0:
+                compile_s += time.perf_counter() - t_it
+            for r, m in zip(runs, per):
+                _check(r, it, m)
+            rows.append(per)
+            bar.set_postfix(eval_return=f"{np.mean(per[0]['eval_return']):.3g}")
+        beat.phase("evaluating the final parameters")
+        last_return = split(fetch(eval_fn(state, keys, run.iterations, hp)))
     last_theta = split(fetch(state.theta))
     wall_s = time.perf_counter() - t0
     return [_result(r, [row[p] for row in rows], last_return[p], last_theta[p], wall_s, compile_s)
             for p, r in enumerate(runs)]
+
+
+def _time_notice(run: Run, label: str, members: int, devices, progress: bool) -> str:
+    """The run-time estimate of one iteration (:func:`resources.time_notice`), when it is
+    long; ``""`` for a method that does not declare its steps per update."""
+    per_update = run.method.steps(run.config) if run.method.steps is not None else None
+    if not progress or per_update is None:
+        return ""
+    # CPU devices share the host's cores; other devices each bring their own
+    parallel = 1 if devices[0].platform == "cpu" else len(devices)
+    return resources.time_notice(
+        run.env, run.policy, run.theta0, jax.tree.map(jnp.asarray, run.hparams.env),
+        steps=members * (per_update + run.eval_rollouts * run.eval_steps),
+        batch=members * getattr(run.config, "rollouts", 1), label=f"[{label}]",
+        what=f"an iteration ({members} seed(s) x {per_update:.3g} steps per update, plus "
+             "evaluation)", lower=resources.Sizes(run.config, run.seeds, run.method.steps),
+        repeats=run.iterations, parallel=parallel,
+        write=lambda line: tqdm.write(line, file=sys.stderr))
 
 
 def fetch(tree):

@@ -46,7 +46,8 @@ def test_an_existing_output_folder_is_never_overwritten_unasked(cfg, tmp_path, c
     assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
     before = (out / "metrics.csv").read_bytes()
     assert main(["run", str(cfg), "--out", str(out), "--quiet", "--set", "train.seed=5"]) == 2
-    assert "is not empty" in one_error_line(capsys) and "--overwrite" in "--overwrite"
+    line = one_error_line(capsys)
+    assert "is not empty" in line and "--overwrite" in line
     assert (out / "metrics.csv").read_bytes() == before
     assert main(["run", str(cfg), "--out", str(out), "--quiet", "--set", "train.seed=5",
                  "--overwrite"]) == 0
@@ -196,8 +197,11 @@ def test_flights_work_for_every_environment(config, tmp_path, capsys):
 
 
 def test_bad_flights_input_is_one_line(cfg, tmp_path, capsys):
-    for argv, msg in [(["--flights", "0"], "--flights must be >= 1"),
-                      (["--steps", "-10"], "--steps must be >= 1")]:
+    for argv, msg in [(["--flights", "0"], "--flights must be in 1..2147483647, got 0"),
+                      (["--steps", "-10"], "--steps must be in 1..2147483647, got -10"),
+                      (["--steps", "2147483648"], "--steps must be in 1..2147483647"),
+                      (["--seed", str(2**64)], "--seed must fit in 64 bits"),
+                      (["--flights", "x"], "argument --flights: invalid int value: 'x'")]:
         assert main(["flights", str(cfg), "--out", str(tmp_path / "o"), *argv]) == 2
         assert msg in one_error_line(capsys)
     run = tmp_path / "run"

@@ -454,13 +454,21 @@ def _build_power(v: dict, ctx: BuildContext):
     return config, hparams
 
 
+def update_steps(config) -> int:
+    """Most environment steps of one update: ``m`` rollouts of the horizon, and the line
+    search's ``(J + 1) n`` evaluation rollouts of ``ls_steps``."""
+    cfg = (config.em_config() if isinstance(config, PoWERConfig) else config).resolved()
+    ls_steps = 0 if cfg.line_search == "off" else (cfg.ls_max + 1) * cfg.ls_rollouts * cfg.ls_steps
+    return cfg.rollouts * cfg.T_max + ls_steps
+
+
 MCEM = register_method(Method(
     name="mcem", config_type=EMConfig, hparams_type=EMHParams, options=_mcem_options(),
-    build=_build_mcem, make=make_em, accepts=("H",),
+    build=_build_mcem, make=make_em, accepts=("H",), steps=update_steps,
     doc="Monte Carlo EM: geometric horizons a(T), reward weights b(t) (Vlassis et al. 2009); "
         "accepts PoWER's H so one config holds both, and does not read it"))
 POWER = register_method(Method(
     name="power", config_type=PoWERConfig, hparams_type=PoWERHParams, options=_power_options(),
-    build=_build_power, make=make_em, accepts=MCEM_ONLY,
+    build=_build_power, make=make_em, accepts=MCEM_ONLY, steps=update_steps,
     doc="PoWER: H-step rollouts, reward-to-go weights (Kober & Peters 2008); accepts MCEM's "
         "T_max, gamma, delta and truncation so one config holds both, and reads none of them"))

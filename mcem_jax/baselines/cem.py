@@ -125,5 +125,5 @@ CEM = register_method(Method(
              **selection_options(),
              "cem_alpha": Option("float", 1.0, "smoothing of the refit (traced)"),
              "cem_noise": Option("float", 0.0, "std added at each refit (traced)")},
-    build=_build_cem, make=make_cem,
+    build=_build_cem, make=make_cem, steps=lambda c: c.rollouts * c.T_max,
     doc="the cross-entropy method over policy parameters (Rubinstein & Kroese 2004)"))

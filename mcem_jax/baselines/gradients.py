@@ -217,4 +217,5 @@ _DOC = {"reinforce": "REINFORCE with the optimal baseline (thesis eq 1.19)",
 for _name in METHODS:
     register_method(Method(
         name=_name, config_type=PGConfig, hparams_type=PGHParams, options=pg_options(_LR[_name]),
-        build=lambda v, ctx, n=_name: build_pg(v, ctx, n), make=make_pg, doc=_DOC[_name]))
+        build=lambda v, ctx, n=_name: build_pg(v, ctx, n), make=make_pg, doc=_DOC[_name],
+        steps=lambda c: c.rollouts * c.T_max))
