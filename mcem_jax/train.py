@@ -197,8 +197,14 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
                                                                  lambda i, x=x: x[i]), host)
     hp = placed["hp"]
     wrap = lambda d: jax.random.wrap_key_data(d, impl=prng.impl(run.prng))
-    keys = jax.jit(jax.vmap(wrap))(placed["key"])
-    state = resources.compile_checked(jax.jit(jax.vmap(alg.init)), (placed["theta0"],),
+    keys = jax.jit(jax.vmap(wrap), out_shardings=sharding)(placed["key"])
+    # every leaf of the state, keys, hparams and metrics has the member axis first; the
+    # iteration number is replicated. Fixed shardings let one compiled (AOT) program take its
+    # own outputs back as inputs.
+    replicated = NamedSharding(sharding.mesh, PartitionSpec())
+    iteration = lambda k: jax.device_put(np.int32(k), replicated)
+    state = resources.compile_checked(jax.jit(jax.vmap(alg.init), in_shardings=sharding,
+                                              out_shardings=sharding), (placed["theta0"],),
                                       f"[{label}] the method's state", sizes,
                                       devices)(placed["theta0"])
     eval_fn = jax.jit(jax.vmap(final_eval, in_axes=(0, 0, None, 0)))
@@ -213,15 +219,18 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     with resources.Heartbeat(f"[{label}]", enabled=progress,
                              write=lambda line: tqdm.write(line, file=sys.stderr)) as beat:
         beat.phase("compiling the update")
-        step_fn = resources.compile_checked(jax.jit(jax.vmap(step, in_axes=(0, 0, None, 0))),
-                                            (state, keys, 0, hp), f"[{label}] the update",
+        step_jit = jax.jit(jax.vmap(step, in_axes=(0, 0, None, 0)),
+                           in_shardings=(sharding, sharding, replicated, sharding),
+                           out_shardings=sharding)
+        step_fn = resources.compile_checked(step_jit, (state, keys, iteration(0), hp),
+                                            f"[{label}] the update",
                                             sizes, devices)
         compile_s = time.perf_counter() - t0
         beat.note = _time_notice(run, label, M_pad, devices, progress)
         for it in bar:
             t_it = time.perf_counter()
             beat.phase(f"iteration {it + 1} of {run.iterations} running")
-            state, metrics = step_fn(state, keys, it, hp)
+            state, metrics = step_fn(state, keys, iteration(it), hp)
             per = split(fetch(metrics))
             if it == 0:
                 compile_s += time.perf_counter() - t_it

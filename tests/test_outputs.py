@@ -211,3 +211,14 @@ def test_bad_flights_input_is_one_line(cfg, tmp_path, capsys):
                  "--flights", "2", "--steps", "5"]) == 2
     assert "not a metrics.csv written by" in one_error_line(capsys)
     assert not (tmp_path / "o").exists()
+
+
+def test_an_out_folder_that_cannot_be_made_is_one_line(cfg, tmp_path, capsys):
+    # root may write anywhere a mode bit forbids; /sys refuses even root
+    if not os.path.isdir("/sys") or os.access("/sys", os.W_OK) and not os.path.ismount("/sys"):
+        pytest.skip("no read-only /sys here")
+    out = Path("/sys/mcem_jax_out")
+    assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 2
+    line = one_error_line(capsys)
+    assert line.startswith(f"mcem-jax: error: --out {out}: cannot create it"), line
+    assert not out.exists()
