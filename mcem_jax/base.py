@@ -209,6 +209,19 @@ def register_method(method: Method) -> Method:
     return method
 
 
+_FAMILIES: dict[str, Callable[[str], Method]] = {}
+
+
+def register_method_family(prefix: str, make: Callable[[str], Method]) -> None:
+    """Make ``algo.name = "PREFIX:NAME"`` find ``make(NAME)`` (a :class:`Method`; errors as
+    :class:`NameError_`), e.g. evosax's strategies: a family of methods too many to register
+    one by one. A family's prefix wins over an import path with the same module name."""
+    old = _FAMILIES.get(prefix)
+    if old is not None and old is not make:
+        raise ValueError(f"a different method family is already registered as {prefix!r}")
+    _FAMILIES[prefix] = make
+
+
 def _load_builtins() -> None:
     for pkg in BUILTIN_PACKAGES:
         importlib.import_module(pkg)
@@ -233,6 +246,8 @@ def method_of(config, method: "str | Method | None" = None) -> Method:
     name = getattr(config, "algo", None)
     if name in methods and isinstance(config, methods[name].config_type):
         return methods[name]
+    if isinstance(name, str) and name.partition(":")[0] in _FAMILIES:
+        return get_method(name)
     for m in methods.values():
         if type(config) is m.config_type:
             return m
@@ -266,17 +281,22 @@ def import_object(path: str, field: str):
 
 
 def get_method(name: str) -> Method:
-    """The method ``name`` names: a registered name, or an import path to a :class:`Method`."""
+    """The method ``name`` names: a registered name, ``FAMILY:NAME`` of a registered family
+    (:func:`register_method_family`), or an import path to a :class:`Method`."""
     methods = registered_methods()
     if name in methods:
         return methods[name]
+    prefix, _, rest = name.partition(":")
+    if prefix in _FAMILIES:
+        return _FAMILIES[prefix](rest)
     if ":" in name:
         obj = import_object(name, "algo.name")
         if not isinstance(obj, Method):
             raise NameError_(f"algo.name = {name!r} is a {type(obj).__name__}, not a "
                              "mcem_jax.Method")
         return obj
-    raise NameError_(f"algo.name must be one of {sorted(methods)} or an import path "
+    raise NameError_(f"algo.name must be one of {sorted(methods)}, a family's "
+                     f"{'|'.join(sorted(_FAMILIES))}:NAME, or an import path "
                      f"'package.module:METHOD', got {name!r}")
 
 

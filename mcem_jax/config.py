@@ -237,7 +237,9 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
         raise ConfigError(str(e)) from None
     policy_resolved["theta0"] = run.theta0.tolist()
     resolved = {"title": raw.get("title", ""), "env": env_resolved, "policy": policy_resolved,
-                "algo": {"name": algo_name, **values}, "train": train}
+                # an option left at None (a default only the method computes) is omitted
+                "algo": {"name": algo_name, **{k: v for k, v in values.items() if v is not None}},
+                "train": train}
     return dataclasses.replace(run, resolved=resolved)
 
 

@@ -1,4 +1,6 @@
-"""The comparison methods: likelihood-ratio policy gradients, finite differences and the
-cross-entropy method, each a ``mcem_jax.base.Method`` registered by its own module."""
+"""The comparison methods: likelihood-ratio policy gradients, finite differences, the
+cross-entropy method and evosax's evolution strategies (``evosax:NAME``), each a
+``mcem_jax.base.Method`` (or family) registered by its own module."""
 
-from mcem_jax.baselines import cem, finite_differences, gradients  # noqa: F401  (registration)
+from mcem_jax.baselines import (cem, evosax_strategies, finite_differences,  # noqa: F401
+                                gradients)

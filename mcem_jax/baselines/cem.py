@@ -69,6 +69,23 @@ def check_cem_config(config: CEMConfig) -> None:
                          f"{config.rollouts}")
 
 
+def refit(mu, s, cands, R, good, k: int, alpha, noise):
+    """The refit to the best ``k`` usable candidates (``R``: returns, ``good``: usable):
+    ``(new mu, new s, candidates best first)``; ``mu, s`` unchanged with fewer than ``k``.
+
+    The spread is the elites' around *their* mean (``var(elite)``). evosax's SimpleES with
+    the same elites, uniform weights and ``c_std = 1`` measures it around the *old* mean, so
+    its ``s^2`` is larger by ``(new mu - mu)^2`` (tests/test_evosax.py checks both)."""
+    order = jnp.argsort(jnp.where(good, -R, jnp.inf))
+    elite = cands[order[:k]]
+    alpha = jnp.asarray(alpha, mu.dtype)
+    new_mu = (1 - alpha) * mu + alpha * jnp.mean(elite, 0)
+    new_s = jnp.sqrt((1 - alpha) * s ** 2 + alpha * jnp.var(elite, 0)
+                     + jnp.asarray(noise, mu.dtype) ** 2)
+    ok = jnp.sum(good) >= k
+    return jnp.where(ok, new_mu, mu), jnp.where(ok, new_s, s), order
+
+
 def make_cem(env: Env, policy: Policy, config: CEMConfig = CEMConfig()) -> Algorithm:
     check_cem_config(config)
     K, H, k = config.rollouts, config.T_max, elite_count(config)
@@ -89,14 +106,7 @@ def make_cem(env: Env, policy: Policy, config: CEMConfig = CEMConfig()) -> Algor
         stats = jax.vmap(fly)(cands, jax.random.split(k_env, K))
         R = jnp.sum(stats.ret, -1)
         good = stats.finite & jnp.isfinite(R)
-        order = jnp.argsort(jnp.where(good, -R, jnp.inf))
-        elite = cands[order[:k]]
-        alpha = jnp.asarray(hp.alpha, mu.dtype)
-        new_mu = (1 - alpha) * mu + alpha * jnp.mean(elite, 0)
-        new_s = jnp.sqrt((1 - alpha) * s ** 2 + alpha * jnp.var(elite, 0)
-                         + jnp.asarray(hp.noise, mu.dtype) ** 2)
-        ok = jnp.sum(good) >= k
-        new_mu, new_s = jnp.where(ok, new_mu, mu), jnp.where(ok, new_s, s)
+        new_mu, new_s, order = refit(mu, s, cands, R, good, k, hp.alpha, hp.noise)
         metrics = Metrics(
             explore_return=jnp.sum(jnp.where(good, R, 0.0)) / jnp.maximum(jnp.sum(good), 1),
             rollouts=jnp.asarray(K, jnp.int32), env_steps=jnp.sum(stats.steps),
