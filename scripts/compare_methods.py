@@ -11,11 +11,15 @@ rollouts per iteration, 100 iterations:
   a learning-rate sweep over ``LR_GRID`` (one compiled program: the rate is traced), the best
   rate by final return, then that rate and 0.3x and 3x of it (one more program). The noise
   levels are traced too, so each method is two compiled programs in all;
-* CEM (population 50, the best 5, ``sigma`` 5, ``alpha`` 0.7), which has no learning rate.
+* the black-box methods: CEM (population 50, the best 5, ``alpha`` 0.7) and evosax's CMA-ES,
+  SNES and Open-ES (population 50), each with its initial std chosen from
+  ``SIGMA_FACTORS`` x the base std (1 here) by final return, as the gradient methods' rate
+  is; Open-ES's sgd rate is chosen with it from ``OPEN_ES_LR``.
 
 And on RobBa (analytic model), from the detuned LQR start, 20 rollouts per iteration of 200
 steps, 15 iterations, exploration once per rollout with half the starting gains as std: MCEM
-and PoWER with rollout reuse (20), CEM (the best 4 of 20) and the gradient methods as above.
+and PoWER with rollout reuse (20), the black-box methods (CEM: the best 4 of 20; the std
+rule from the base std [17, 1.2, 6, 0.45]) and the gradient methods as above.
 
 The return is the deterministic policy's (synthetic: 10 rollouts of 100 steps; RobBa: 5 of
 200), the learning curves are against rollouts used. The script writes ``OUT/comparison_results.md`` (one table per noise
@@ -34,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from mcem_jax.config import load_runs
-from mcem_jax.train import train_batch
+from mcem_jax.train import train_batch, train_grouped
 from provenance import git_commit, machine
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +55,16 @@ EM = {  # label -> overrides
     "PoWER": ['algo.name="power"'],
     "PoWER + line search + best 2": ['algo.name="power"', 'algo.line_search="sequential"',
                                      "algo.elite=2"],
-    "CEM": ['algo.name="cem"', "algo.sigma=5.0", "algo.elite=5", "algo.cem_alpha=0.7"],
+}
+# black-box methods: the initial std (algo.sigma, traced) from SIGMA_FACTORS x the problem's
+# base std, the best by final return, as the gradient methods' rate; Open-ES's sgd rate too
+SIGMA_FACTORS = [0.25, 0.5, 1.0, 2.0, 5.0]
+OPEN_ES_LR = [0.1, 0.3, 1.0, 3.0]
+BLACKBOX = {
+    "CEM": ['algo.name="cem"', "algo.elite=5", "algo.cem_alpha=0.7"],
+    "CMA-ES (evosax)": ['algo.name="evosax:CMA_ES"'],
+    "SNES (evosax)": ['algo.name="evosax:SNES"'],
+    "Open-ES (evosax)": ['algo.name="evosax:Open_ES"'],
 }
 
 
@@ -80,8 +93,8 @@ ROBBA_EM = {
     "MCEM + reuse": ['algo.name="mcem"', "algo.T_max=200", "algo.gamma=0.99",
                      "algo.delta=0.999", "algo.reuse=20", 'algo.exploration="episode"'],
     "PoWER + reuse": ['algo.name="power"', "algo.reuse=20", 'algo.exploration="episode"'],
-    "CEM": ['algo.name="cem"', "algo.elite=4", "algo.cem_alpha=0.7"],
 }
+ROBBA_BLACKBOX = dict(BLACKBOX, CEM=['algo.name="cem"', "algo.elite=4", "algo.cem_alpha=0.7"])
 
 
 def robba_base(iterations: int, seeds: int) -> dict:
@@ -91,18 +104,39 @@ def robba_base(iterations: int, seeds: int) -> dict:
                       "eval_steps": 200}}
 
 
-def compare(cfgs: dict, em: dict, fd_sigma: str | None, grad_extra: list[str] = ()):
+def compare(cfgs: dict, em: dict, fd_sigma: str | None, grad_extra: list[str] = (),
+            blackbox: dict | None = None, sigma0: dict | None = None):
     """Every method at every level of ``cfgs`` (``{level: base config}``; the levels differ
     only in traced values, so each method is one program per step). Returns
     ``{level: {label: entry}}``."""
     levels = list(cfgs)
     entries = {lv: {} for lv in levels}
+    blackbox = blackbox or {}
     for label, sets in em.items():
         for lv, res in zip(levels, train_batch([load_runs(cfgs[lv], sets)[0] for lv in levels],
                                                progress=False)):
             entries[lv][label] = dict(result=res, lr=None)
         print(f"{label}: " + ", ".join(f"{lv}: {final(entries[lv][label]['result']).mean():.2f}"
                                        for lv in levels), flush=True)
+    for label, sets in blackbox.items():
+        lrs = OPEN_ES_LR if "Open_ES" in sets[0] else [None]
+        scaled = lambda lv, f, lr: load_runs(cfgs[lv], sets + [
+            f"algo.sigma={json.dumps((f * np.asarray(sigma0[lv])).tolist())}"]
+            + ([f"algo.lr={lr}"] if lr else []))[0]
+        grid = [(f, lr) for lr in lrs for f in SIGMA_FACTORS]
+        runs = [scaled(lv, f, lr) for lv in levels for f, lr in grid]
+        results = iter(train_grouped(runs, progress=False)[0])
+        for lv in levels:
+            res = [next(results) for _ in grid]
+            finals = [float(final(r).mean()) for r in res]
+            b = int(np.nanargmax(finals))
+            f, lr = grid[b]
+            name = f"sigma x{f:g}" + (f", lr {lr:g}" if lr else "")
+            entries[lv][label] = dict(result=res[b], lr=None, setting=name,
+                                      sweep={(f"x{g:g}" + (f", lr {r:g}" if r else "")): v
+                                             for (g, r), v in zip(grid, finals)},
+                                      edge=f in (SIGMA_FACTORS[0], SIGMA_FACTORS[-1]))
+            print(f"{lv}: {label}: best {name} -> {finals[b]:.2f}", flush=True)
     for method in GRADIENT:
         for opt in ("sgd", "adam"):
             sets = [f'algo.name="{method}"', f'algo.optimizer="{opt}"']
@@ -143,6 +177,7 @@ def summarise(entries) -> dict:
                            median_rollouts_to_90=(float(np.nanmedian(hit))
                                                   if np.any(~np.isnan(hit)) else None),
                            low=e.get("low"), high=e.get("high"), sweep=e.get("sweep"),
+                           setting=e.get("setting"),
                            edge=e.get("edge", False))
     return dict(best_any=best_any, level=level, methods=rows)
 
@@ -179,12 +214,15 @@ def main() -> None:
     curves = {}
     if args.only in (None, "synthetic"):
         cfgs = {f"noise {n}": base(n, args.iterations, args.seeds) for n in NOISES}
-        for lv, ent in compare(cfgs, EM, "0.5").items():
+        for lv, ent in compare(cfgs, EM, "0.5", blackbox=BLACKBOX,
+                               sigma0={lv: 1.0 for lv in cfgs}).items():
             report["noise"][lv] = summarise(ent)
             curves[lv] = {label: e["result"] for label, e in ent.items()}
     if args.only in (None, "robba"):
         cfgs = {"RobBa": robba_base(args.robba_iterations, args.seeds)}
-        for lv, ent in compare(cfgs, ROBBA_EM, None, ['algo.exploration="episode"']).items():
+        sigma0 = {"RobBa": cfgs["RobBa"]["algo"]["sigma"]}
+        for lv, ent in compare(cfgs, ROBBA_EM, None, ['algo.exploration="episode"'],
+                               blackbox=ROBBA_BLACKBOX, sigma0=sigma0).items():
             report["noise"][lv] = summarise(ent)
             curves[lv] = {label: e["result"] for label, e in ent.items()}
     for lv, block in report["noise"].items():
@@ -204,33 +242,39 @@ def main() -> None:
 
 
 def write_markdown(report, args, path: Path) -> None:
-    lines = [f"# MCEM and PoWER against gradient methods and CEM (generated)", "",
+    lines = [f"# MCEM and PoWER against gradient and black-box methods (generated)", "",
              f"`{report['command']}`; commit {report['commit']}, {report['machine']}, "
              f"{report['date']}, {report['wall_s']:.0f} s. Synthetic problem from theta0 = "
              "[0, 0], 50 rollouts per iteration, deterministic return of 10 rollouts x 100 "
              f"steps, {args.seeds} seeds. Gradient methods at their best learning rate of the "
-             "sweep; 'at 0.3x / 3x' is the final return with that rate scaled.", ""]
+             "sweep; 'at 0.3x / 3x' is the final return with that rate scaled. Black-box "
+             "methods (CEM, evosax's CMA-ES, SNES, Open-ES) at their best initial std of the "
+             "sweep (a multiple of the base std: 1 on the synthetic problem, [17, 1.2, 6, 0.45] "
+             "on RobBa), Open-ES also at its best sgd rate.", ""]
     for noise, block in report["noise"].items():
         lines += [f"## {noise}", "",
                   f"Best mean return any method reached: {block['best_any']:.2f}; the 90% level: "
                   f"{block['level']:.2f}.", "",
-                  "| method | learning rate | final return (mean +- sd) | seeds reaching 90% | "
+                  "| method | learning rate / initial std | final return (mean +- sd) | seeds reaching 90% | "
                   "median rollouts to 90% | final at 0.3x / 3x the rate |",
                   "|---|---|---|---|---|---|"]
         for label, r in block["methods"].items():
-            lr = f"{r['lr']:g}" if r["lr"] is not None else "none"
+            lr = (f"{r['lr']:g}" if r["lr"] is not None else r.get("setting") or "none")
             lr += " (grid's edge)" if r.get("edge") else ""
-            to = f"{r['median_rollouts_to_90']:.0f}" if r["median_rollouts_to_90"] else "never"
+            to = (f"{r['median_rollouts_to_90']:.0f}" if r["median_rollouts_to_90"] is not None
+                  else "never")
             sens = f"{r['low']:.2f} / {r['high']:.2f}" if r["low"] is not None else ""
             lines.append(f"| {label} | {lr} | {r['final_mean']:.2f} +- {r['final_sd']:.2f} | "
                          f"{r['reached']} | {to} | {sens} |")
         lines.append("")
-        lines.append("Learning-rate sweeps (final mean return per rate):")
+        lines.append("Sweeps (final mean return per learning rate, or per initial std as a "
+                     "multiple of the base std):")
         lines.append("")
         for label, r in block["methods"].items():
             if r["sweep"]:
-                lines.append(f"- {label}: " + ", ".join(f"{lr:g}: {v:.2f}"
-                                                        for lr, v in r["sweep"].items()))
+                lines.append(f"- {label}: " + ", ".join(
+                    f"{lr if isinstance(lr, str) else format(lr, 'g')}: {v:.2f}"
+                    for lr, v in r["sweep"].items()))
         lines.append("")
     path.write_text("\n".join(lines))
 
@@ -245,7 +289,8 @@ def plot(curves, path: Path) -> None:
         for c, (label, res) in zip(colors, entries.items()):
             y = np.asarray(res["eval_return"], float)
             x = np.mean(res["rollouts"], 0)
-            style = "-" if label.startswith(("MCEM", "PoWER", "CEM")) else "--"
+            style = "-" if label.startswith(("MCEM", "PoWER")) else (
+                ":" if "CEM" in label or "evosax" in label else "--")
             ax.plot(x, y.mean(0), style, color=c, lw=1.3, label=label)
             ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), color=c, alpha=0.12,
                             lw=0)
@@ -261,7 +306,8 @@ def plot(curves, path: Path) -> None:
             seen.add(labels)
             ax.legend(fontsize=6, loc="lower right")
     _save(fig, path, "MCEM and PoWER (solid) against gradient methods at their best learning "
-                     "rate (dashed); mean and sd over seeds", tight=False)
+                     "rate (dashed) and black-box methods at their best initial std (dotted); "
+                     "mean and sd over seeds", tight=False)
 
 
 if __name__ == "__main__":

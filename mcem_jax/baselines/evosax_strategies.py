@@ -5,13 +5,17 @@ xNES, Open-ES, PGPE, ARS, SimpleES, ...; Lange 2022, *evosax: JAX-based evolutio
 strategies*) searches over the policy's parameters with the engine's rollouts as fitness:
 each generation draws ``algo.rollouts`` candidates (``ask``), flies each once for ``algo.H``
 steps without exploration (as CEM does, :mod:`mcem_jax.baselines.cem`), and hands evosax
-``-return`` to minimise (``tell``). ``theta`` is the strategy's mean. ``algo.sigma`` is its
-initial std: ``std_init``, traced, for the strategies whose ``Params`` have it (CMA-ES, SNES,
-SimpleES, ...), else a constant ``std_schedule`` (Open-ES, ...; static: one program per
-value). Every scalar of the strategy's ``Params`` is an option by its own name
-(``algo.c_std = 0.2``), traced, so a sweep over it is one program; unset, it keeps evosax's
-default for the population size (and ``config.toml`` omits it). A strategy built with an
-optimizer (Open-ES, SimpleES, ...) takes ``algo.lr``: an ``optax.sgd`` step of that rate.
+``-return`` to minimise (``tell``).
+
+``algo.sigma`` (a number, or one per parameter) is the initial std, as for CEM: the strategy
+searches over ``u = theta / sigma`` with its initial std (``std_init``, or Open-ES's
+``std_schedule``) at 1, so its first generation is ``N(theta0, diag sigma^2)`` for every
+strategy, and ``sigma`` is traced (a sweep over it is one program). ``theta`` is
+``sigma * mean(u)``; a strategy's std limits (``std_min``, ...) are in units of ``sigma``.
+Every scalar of the strategy's ``Params`` is an option by its own name (``algo.c_std = 0.2``),
+traced too; unset, it keeps evosax's default for the population size (``config.toml`` omits
+it). A strategy built with an optimizer (Open-ES, SimpleES, ...) takes ``algo.lr``, static:
+an ``optax.sgd`` step of that rate in ``u``.
 
 evosax builds part of its state with weak types; the state is cast to strong types once, at
 ``init`` and after every ``tell``, so the compiled update's input and output types agree.
@@ -19,7 +23,6 @@ evosax builds part of its state with weak types; the state is cast to strong typ
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import Any, NamedTuple
 
@@ -28,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, NameError_, Option,
-                           check_range, positive_int, register_method_family, validated)
+                           check_range, param_vector, positive_int, register_method_family,
+                           validated)
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import rollout
@@ -41,7 +45,6 @@ class EvosaxConfig(NamedTuple):
     algo: str                      # "evosax:NAME"
     rollouts: int = 50             # population size
     T_max: int = 100               # H: steps per rollout
-    std: float = 0.0               # a strategy without std_init: its constant std_schedule
     lr: float = 0.0                # a strategy with an optimizer: optax.sgd(lr) (0: evosax's)
 
 
@@ -53,7 +56,7 @@ def check_evosax_hparams(hp) -> None:
 
 @validated(check_evosax_hparams)
 class EvosaxHParams(NamedTuple):
-    sigma: Any                     # initial std of the search distribution (std_init)
+    sigma: Any                     # (d,) initial std of the search distribution: the scale of u
     env: Any
     strategy: dict = {}            # every scalar of the strategy's Params, by name
 
@@ -89,15 +92,13 @@ def takes(cls, arg: str) -> bool:
     return arg in inspect.signature(cls.__init__).parameters
 
 
-def make_strategy(name: str, population: int, d: int, std: float = 0.0, lr: float = 0.0):
-    """evosax's ``name`` for ``population`` candidates of ``d`` parameters; ``std`` (> 0) its
-    constant ``std_schedule``, ``lr`` (> 0) an ``optax.sgd(lr)`` optimizer."""
+def make_strategy(name: str, population: int, d: int, lr: float = 0.0):
+    """evosax's ``name`` for ``population`` candidates of ``d`` parameters (``lr > 0``: an
+    ``optax.sgd(lr)`` optimizer instead of its own)."""
     import optax
 
     cls = strategy_class(name)
     kwargs = {}
-    if std > 0 and takes(cls, "std_schedule"):
-        kwargs["std_schedule"] = optax.constant_schedule(std)
     if lr > 0 and takes(cls, "optimizer"):
         kwargs["optimizer"] = optax.sgd(lr)
     try:
@@ -127,28 +128,25 @@ def make_evosax(env: Env, policy: Policy, config: EvosaxConfig) -> Algorithm:
     K, H, d = config.rollouts, config.T_max, policy.n_params
     if K < 1 or H < 1:
         raise ValueError(f"algo.rollouts and algo.H must be >= 1, got {K}, {H}")
-    es = make_strategy(name, K, d, config.std, config.lr)
+    es = make_strategy(name, K, d, config.lr)
     defaults = es.default_params
-    traced_sigma = SIGMA_FIELD in defaults.__dataclass_fields__
-
-    def params_of(hp):
-        sigma = {SIGMA_FIELD: jnp.mean(jnp.asarray(hp.sigma))} if traced_sigma else {}
-        return defaults.replace(**sigma, **hp.strategy)
+    unit = {SIGMA_FIELD: 1.0} if SIGMA_FIELD in defaults.__dataclass_fields__ else {}
 
     def init(theta0) -> EvosaxState:
         theta = jnp.asarray(theta0, jnp.result_type(float))
-        es_state = es.init(jax.random.key(0), theta, defaults)
+        es_state = es.init(jax.random.key(0), theta, defaults.replace(**unit))
         return strong(EvosaxState(theta, jnp.zeros((), jnp.int32), es_state))
 
     def update(state: EvosaxState, key, hp: EvosaxHParams):
-        params = params_of(hp)
+        params = defaults.replace(**unit, **hp.strategy)
+        scale = jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype), state.theta.shape)
         k_init, k_ask, k_env, k_tell = jax.random.split(key, 4)
-        # the first generation starts from theta with this run's (traced) parameters
-        fresh = strong(es.init(k_init, state.theta, params))
+        # the first generation starts from theta (in u = theta / sigma)
+        fresh = strong(es.init(k_init, state.theta / scale, params))
         first = state.iteration == 0
         es_state = jax.tree.map(lambda a, b: jnp.where(first, a, b), fresh, state.es)
-        cands, es_state = es.ask(k_ask, es_state, params)
-        cands = cands.astype(state.theta.dtype)
+        u, es_state = es.ask(k_ask, es_state, params)
+        cands = scale * u.astype(state.theta.dtype)
         one = jnp.ones((), state.theta.dtype)
         fly = lambda th, k: rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(H - 1), k,
                                     hp.env, one, one, T_max=H, explore=False)[0]
@@ -157,17 +155,17 @@ def make_evosax(env: Env, policy: Policy, config: EvosaxConfig) -> Algorithm:
         good = stats.finite & jnp.isfinite(R)
         # evosax minimises; an unusable candidate is the worst
         fitness = jnp.where(good, -R, jnp.finfo(R.dtype).max)
-        new_es, _ = es.tell(k_tell, cands, fitness, es_state, params)
+        new_es, _ = es.tell(k_tell, u, fitness, es_state, params)
         new_es = strong(new_es)
         ok = jnp.any(good)
         new_es = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_es, strong(es_state))
-        theta = jnp.asarray(new_es.mean, state.theta.dtype)
+        theta = scale * jnp.asarray(new_es.mean, state.theta.dtype)
         std = getattr(new_es, "std", None)
         metrics = Metrics(
             explore_return=jnp.sum(jnp.where(good, R, 0.0)) / jnp.maximum(jnp.sum(good), 1),
             rollouts=jnp.asarray(K, jnp.int32), env_steps=jnp.sum(stats.steps),
             step_norm=jnp.linalg.norm(theta - state.theta),
-            sigma=jnp.mean(std) if std is not None else jnp.mean(jnp.asarray(hp.sigma)),
+            sigma=jnp.mean(scale * std) if std is not None else jnp.mean(scale),
             nonfinite_rollouts=jnp.sum(~good),
             extra=dict(best_return=jnp.max(jnp.where(good, R, -jnp.inf))))
         return EvosaxState(theta, state.iteration + 1, new_es), metrics
@@ -183,17 +181,13 @@ def evosax_method(name: str) -> Method:
     options = {"rollouts": Option("int", 50, "population size",
                                   check=positive_int("algo.rollouts")),
                "H": Option("int", 100, "steps per rollout", check=positive_int("algo.H")),
-               "sigma": Option("floats", 1.0, "initial std of the search distribution "
-                               "(evosax's std_init; a list is averaged)")}
+               "sigma": Option("floats", 1.0, "initial std of the search distribution, one "
+                               "or one per parameter (the scale of the search; traced)")}
     for field in own:
         options.setdefault(field, Option("float", None, f"evosax {name} parameter {field} "
                                          "(traced; default: evosax's for the population)"))
 
     cls = strategy_class(name)
-    sigma_traced = SIGMA_FIELD in make_strategy(name, 8, 2).default_params.__dataclass_fields__
-    if not sigma_traced and not takes(cls, "std_schedule"):
-        options["sigma"] = dataclasses.replace(options["sigma"], help="unread: this strategy "
-                                               "sets its own std")
     if takes(cls, "optimizer"):
         options["lr"] = Option("float", None, "learning rate of an optax.sgd step replacing "
                                "evosax's optimizer (static; default: evosax's)",
@@ -201,11 +195,10 @@ def evosax_method(name: str) -> Method:
                                                                         lo_open=True))
 
     def build(v: dict, ctx: BuildContext):
-        sigma = float(np.mean(np.asarray(v["sigma"], np.float64)))
         config = EvosaxConfig(algo=f"{PREFIX}:{name}", rollouts=v["rollouts"], T_max=v["H"],
-                              std=0.0 if sigma_traced else sigma, lr=float(v.get("lr") or 0.0))
-        defaults = scalar_params(make_strategy(name, v["rollouts"], ctx.n_params,
-                                               config.std, config.lr))
+                              lr=float(v.get("lr") or 0.0))
+        sigma = param_vector("algo.sigma", v["sigma"], ctx.n_params)
+        defaults = scalar_params(make_strategy(name, v["rollouts"], ctx.n_params, config.lr))
         strategy = {f: float(v[f]) if v.get(f) is not None else defaults[f] for f in defaults}
         return config, EvosaxHParams(sigma=sigma, env=ctx.env_params, strategy=strategy)
 
