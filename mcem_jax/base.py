@@ -22,6 +22,7 @@ import numbers
 from typing import Any, Callable, Generic, NamedTuple, TypeVar
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 State = TypeVar("State")
@@ -52,6 +53,12 @@ class Metrics(NamedTuple):
         if isinstance(name, str):
             return self.as_dict()[name]
         return tuple.__getitem__(self, name)
+
+
+def strong(tree):
+    """``tree`` with every leaf of a definite (not weak) type: a state that the compiled
+    update takes back as its input must come out with the types it went in with."""
+    return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
 
 
 class Algorithm(NamedTuple, Generic[State]):

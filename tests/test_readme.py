@@ -44,3 +44,21 @@ def test_readme_own_problem_section_runs_as_written(tmp_path, monkeypatch, capsy
     assert scope["result"]["eval_return"].shape == (3, 5)
     assert scope["sweep"].trained == 3 and (tmp_path / "sw" / "points.csv").exists()
     sys.modules.pop("point", None)
+
+
+def test_the_readme_comparison_summary_is_the_generated_one(monkeypatch):
+    """The README's comparison tables are compare_methods.py's block of
+    docs/comparison_results.json, not numbers typed by hand."""
+    import json
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.syspath_prepend(str(root / "scripts"))
+    sys.modules.pop("compare_methods", None)
+    import compare_methods
+
+    report = json.loads((root / "docs" / "comparison_results.json").read_text())
+    text = (root / "README.md").read_text()
+    start, end = compare_methods.README_START, compare_methods.README_END
+    block = start + text.split(start, 1)[1].split(end, 1)[0] + end
+    assert block == compare_methods.readme_block(report)

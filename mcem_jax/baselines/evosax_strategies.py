@@ -32,7 +32,7 @@ import numpy as np
 
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, NameError_, Option,
                            check_range, param_vector, positive_int, register_method_family,
-                           validated)
+                           strong, validated)
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import rollout
@@ -65,11 +65,6 @@ class EvosaxState(NamedTuple):
     theta: jax.Array               # the strategy's mean
     iteration: jax.Array
     es: Any                        # evosax's state
-
-
-def strong(tree):
-    """``tree`` with every leaf of a definite (not weak) type."""
-    return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
 
 
 def strategy_class(name: str):
