@@ -56,8 +56,8 @@ class Metrics(NamedTuple):
 
 
 def strong(tree):
-    """``tree`` with every leaf of a definite (not weak) type: a state that the compiled
-    update takes back as its input must come out with the types it went in with."""
+    """``tree`` with every leaf of a definite (not weak) type, so that ``jax.jit`` sees a state
+    returned by an update with the types of the one it took, and does not trace again."""
     return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
 
 

@@ -69,18 +69,23 @@ def host_available() -> int | None:
     return min(found) if found else None
 
 
+def host_budget() -> tuple[int | None, str]:
+    """``(bytes the host may still give, where the number came from)``."""
+    if os.environ.get("MCEM_JAX_MEMORY"):
+        return _bytes(os.environ["MCEM_JAX_MEMORY"]), "MCEM_JAX_MEMORY"
+    return host_available(), "the host's available memory"
+
+
 def budget(devices) -> tuple[int | None, str]:
     """``(bytes one device's program may use, where the number came from)``."""
-    if os.environ.get("MCEM_JAX_MEMORY"):
-        return _bytes(os.environ["MCEM_JAX_MEMORY"]) // len(devices), "MCEM_JAX_MEMORY"
     d = devices[0]
-    if d is not None and d.platform != "cpu":
+    if not os.environ.get("MCEM_JAX_MEMORY") and d.platform != "cpu":
         stats = d.memory_stats() or {}
         if "bytes_limit" in stats:
             return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)), f"{d.platform}"
-    host = host_available()
+    have, source = host_budget()
     # CPU devices (jax_num_cpu_devices) share the host's memory
-    return (None if host is None else host // len(devices)), "the host's available memory"
+    return (None if have is None else have // len(devices)), source
 
 
 def needed(compiled) -> int | None:
@@ -134,7 +139,7 @@ def _avals(jaxpr):
 
 def check_host(nbytes: int, what: str, lower) -> None:
     """Refuse ``nbytes`` of host arrays (built before anything compiles) beyond the budget."""
-    have, source = budget([None])
+    have, source = host_budget()
     if have is not None and nbytes > 0.9 * have:
         raise ResourceError(f"{what} needs {size(nbytes)} on the host, more than the "
                             f"{size(have)} available ({source}): lower {_lower(lower)}")

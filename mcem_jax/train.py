@@ -226,7 +226,7 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
                                             f"[{label}] the update",
                                             sizes, devices)
         compile_s = time.perf_counter() - t0
-        beat.note = _time_notice(run, label, M_pad, devices, progress)
+        beat.note = _time_notice(run, label, M_pad, devices, progress, sizes)
         for it in bar:
             t_it = time.perf_counter()
             beat.phase(f"iteration {it + 1} of {run.iterations} running")
@@ -246,7 +246,8 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
             for p, r in enumerate(runs)]
 
 
-def _time_notice(run: Run, label: str, members: int, devices, progress: bool) -> str:
+def _time_notice(run: Run, label: str, members: int, devices, progress: bool,
+                 sizes: resources.Sizes) -> str:
     """The run-time estimate of one iteration (:func:`resources.time_notice`), when it is
     long; ``""`` for a method that does not declare its steps per update."""
     per_update = run.method.steps(run.config) if run.method.steps is not None else None
@@ -259,7 +260,7 @@ def _time_notice(run: Run, label: str, members: int, devices, progress: bool) ->
         steps=members * (per_update + run.eval_rollouts * run.eval_steps),
         batch=members * getattr(run.config, "rollouts", 1), label=f"[{label}]",
         what=f"an iteration ({members} seed(s) x {per_update:.3g} steps per update, plus "
-             "evaluation)", lower=resources.Sizes(run.config, run.seeds, run.method.steps),
+             "evaluation)", lower=sizes,
         repeats=run.iterations, parallel=parallel,
         write=lambda line: tqdm.write(line, file=sys.stderr))
 

@@ -17,18 +17,20 @@ traced too; unset, it keeps evosax's default for the population size (``config.t
 it). A strategy built with an optimizer (Open-ES, SimpleES, ...) takes ``algo.lr``, static:
 an ``optax.sgd`` step of that rate in ``u``.
 
-evosax builds part of its state with weak types; the state is cast to strong types once, at
-``init`` and after every ``tell``, so the compiled update's input and output types agree.
+evosax builds part of its state with weak types; the state is cast to strong types at
+``init`` and after every ``tell``, so a ``jax.jit`` loop over the update traces it once.
 """
 
 from __future__ import annotations
 
 import functools
+import inspect
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, NameError_, Option,
                            check_range, param_vector, positive_int, register_method_family,
@@ -83,15 +85,12 @@ def strategy_class(name: str):
 
 
 def takes(cls, arg: str) -> bool:
-    import inspect
     return arg in inspect.signature(cls.__init__).parameters
 
 
 def make_strategy(name: str, population: int, d: int, lr: float = 0.0):
     """evosax's ``name`` for ``population`` candidates of ``d`` parameters (``lr > 0``: an
     ``optax.sgd(lr)`` optimizer instead of its own)."""
-    import optax
-
     cls = strategy_class(name)
     kwargs = {}
     if lr > 0 and takes(cls, "optimizer"):
