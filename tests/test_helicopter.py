@@ -1,8 +1,7 @@
-"""The helicopter reproduces the original simulator's recorded trajectories (shared/golden)."""
+"""The helicopter reproduces the original simulator's recorded trajectories (tests/data/golden)."""
 
 import gzip
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -13,13 +12,14 @@ import pytest
 from mcem_jax.envs.helicopter import (CRASH_COST, HELICOPTER, HeliState, HelicopterParams,
                                       step_with_gusts)
 
-GOLDEN = Path(__file__).resolve().parents[1].parent / "shared" / "golden" / "helicopter"
+GOLDEN = Path(__file__).resolve().parent / "data" / "golden" / "helicopter"
 FILES = ["calm", "windy", "crash_open_loop", "crash_kick"]
 
-if not GOLDEN.is_dir():
-    if os.environ.get("CI"):
-        raise RuntimeError(f"golden trajectories not found at {GOLDEN}")
-    pytest.skip(f"golden trajectories not found at {GOLDEN}", allow_module_level=True)
+
+def test_golden_files_present():
+    """The recorded trajectories are part of the repository: a missing file fails, never skips."""
+    missing = [n for n in FILES if not (GOLDEN / f"{n}.json.gz").is_file()]
+    assert not missing, f"golden trajectories missing from {GOLDEN}: {missing}"
 
 
 def load(name):
