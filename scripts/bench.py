@@ -13,7 +13,7 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                what XLA:CPU does with this problem without the engine's generality.
 ``synthetic``  one MCEM update on the synthetic problem at m in {64, ..., 16384}, T_max = 100,
                against (a) NumPy vectorised over rollouts, (b) a plain Python loop over rollouts
-               and steps (small m only) and (c) ``../shared/bench/synthetic_limit.c`` compiled
+               and steps (small m only) and (c) ``scripts/reference/synthetic_limit.c`` compiled
                with ``-O3 -march=native -fopenmp`` on all cores. All do m x 100 steps of per-step
                exploration with a streaming E-step (the C program's work; MCEM also samples
                horizons and discounts, a few more flops per step). The engine runs four ways:
@@ -28,10 +28,10 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                rollouts without the M-step; the whole update.
 ``helicopter`` one MCEM update of the helicopter (T_max = 600, per-step exploration), against
                the same work in NumPy and, at m = 64, in a Python loop
-               (``scripts/numpy_helicopter.py``).
+               (``scripts/reference/numpy_helicopter.py``).
 ``robba``      one MCEM update (with reuse) of RobBa, analytic and MJX, T_max = 200; the
                analytic model's work in NumPy and, at m = 64, in a Python loop
-               (``scripts/numpy_robba.py``).
+               (``scripts/reference/numpy_robba.py``).
 ``memory``     XLA's peak memory (arguments + outputs + temporaries, ``memory_analysis()``) of
                one update as T_max grows from 100 to 10,000 at m = 1024.
 ``latency``    ``mcem-jax run configs/synthetic.toml`` in a fresh process with a cold and with a
@@ -40,7 +40,7 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                subprocess per count): whether both cores help.
 
 Writes ``OUT.json`` (every measurement) and ``OUT.md`` (the tables, with machine, versions, date
-and command); BENCHMARKS.md quotes them.
+and command); docs/benchmarks.md quotes them.
 """
 
 from __future__ import annotations
@@ -66,12 +66,14 @@ import numpy as np
 from mcem_jax import prng
 from mcem_jax.algorithms.em import make_em
 from mcem_jax.config import load_runs
-import numpy_helicopter
-import numpy_robba
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "reference"))
+import numpy_helicopter  # noqa: E402
+import numpy_robba  # noqa: E402
 from provenance import git_commit, machine
 
 ROOT = Path(__file__).resolve().parents[1]
-C_SOURCE = ROOT.parent / "shared" / "bench" / "synthetic_limit.c"
+C_SOURCE = ROOT / "scripts" / "reference" / "synthetic_limit.c"
 SIZES = [64, 256, 1024, 4096, 16384]
 PY_SIZES = [64, 256]
 HELI_PY_SIZES = [64]     # the helicopter's Python loop takes about 1 s per rollout
@@ -399,7 +401,7 @@ def bench_helicopter(args, rec):
             got[blk] = jax_timing(fn, (fargs[0], prng.key(0, gen), fargs[2]), reps)
         compile_s, s, times, _ = got[0]
         both_s = got[BLOCK][1]
-        # the same work without JAX (scripts/numpy_helicopter.py), float64
+        # the same work without JAX (scripts/reference/numpy_helicopter.py), float64
         rng, sigma = np.random.default_rng(0), np.asarray(run.hparams.sigma, float)
         theta0 = np.asarray(run.theta0, float)
         np_s, _ = median_time(lambda: numpy_helicopter.numpy_iteration(theta0, sigma, m, 600, rng),
@@ -462,7 +464,7 @@ def bench_robba(args, rec):
             compile_s, s, times, _ = jax_timing(lambda st, k, h: alg.update(st, k, h),
                                                 (state, jax.random.key(0), hp), reps)
             np_s = py_s = None
-            if env_name == "robba":       # the same work without JAX (scripts/numpy_robba.py)
+            if env_name == "robba":       # the same work without JAX (scripts/reference/numpy_robba.py)
                 rng, sigma = np.random.default_rng(0), np.asarray(run.hparams.sigma, float)
                 theta0 = np.asarray(run.theta0, float)
                 np_s = median_time(lambda: numpy_robba.numpy_iteration(theta0, sigma, m, 200,
@@ -719,7 +721,7 @@ def tables(rec) -> str:
         out.append("")
     if "helicopter" in rec:
         out += ["### Helicopter, one MCEM update (T_max = 600, per-step exploration)", "",
-                "NumPy and the Python loop: `scripts/numpy_helicopter.py` (float64), the same "
+                "NumPy and the Python loop: `scripts/reference/numpy_helicopter.py` (float64), the same "
                 "rollouts, channels and E-step.", "",
                 "| m | update | steps/s | compile | both (`prng=hash`, `rng_block=50`) | NumPy | "
                 "NumPy / JAX | NumPy / both | Python loop / JAX |",
@@ -732,7 +734,7 @@ def tables(rec) -> str:
         out.append("")
     if "robba" in rec:
         out += ["### RobBa, one MCEM update with reuse (T_max = 200)", "",
-                "NumPy and the Python loop: `scripts/numpy_robba.py` (float64), the analytic "
+                "NumPy and the Python loop: `scripts/reference/numpy_robba.py` (float64), the analytic "
                 "model's rollouts and E-step without the reuse.", "",
                 "| model | m | update | steps/s | compile | NumPy | NumPy / JAX | "
                 "Python loop / JAX |", "|---|---|---|---|---|---|---|---|"]

@@ -1,4 +1,4 @@
-"""The NumPy helicopter of the benchmarks (scripts/numpy_helicopter.py) is the engine's: the same
+"""The NumPy helicopter of the benchmarks (scripts/reference/numpy_helicopter.py) is the engine's: the same
 states, observations and reward channels step by step, and an iteration that learns alike."""
 
 import sys
@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts" / "reference"))
 import numpy_helicopter as nh  # noqa: E402
 
 from mcem_jax.envs.helicopter import HeliState  # noqa: E402

@@ -1,4 +1,4 @@
-"""The NumPy RobBa of the benchmarks (scripts/numpy_robba.py) is the engine's analytic model: the
+"""The NumPy RobBa of the benchmarks (scripts/reference/numpy_robba.py) is the engine's analytic model: the
 same states, estimates and rewards step by step through the pulse and a fall."""
 
 import sys
@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts" / "reference"))
 import numpy_robba as nr  # noqa: E402
 
 from mcem_jax.envs.robba import SensorNoise  # noqa: E402
