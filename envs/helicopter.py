@@ -1,7 +1,7 @@
 """Helicopter hovering: the RL-Competition simulator of an XCell Tempest (Abbeel, Coates & Ng).
 
-A port of the original Java ``HelicopterState`` (SPEC §3.2), checked step by
-step against trajectories recorded from it (``shared/golden/helicopter``).
+A port of the original Java ``HelicopterState`` (thesis §3.2), checked step by
+step against trajectories recorded from it (``tests/data/golden/helicopter``).
 
 State: NED velocity, NED position, body angular rate ``(p, q, r)``,
 orientation quaternion ``(x, y, z, w)`` and six filtered gust noises. One step

@@ -1,4 +1,4 @@
-"""RobBa, the thesis's two-wheeled self-balancing robot (§3.3; SPEC §3.3): analytic model.
+"""RobBa, the thesis's two-wheeled self-balancing robot (thesis §3.3): analytic model.
 
 **Mechanics** (planar wheeled inverted pendulum, the NXTway-GS equations of Yamamoto, with
 both wheels driven alike). ``theta`` is the wheels' angle to the vertical, ``psi`` the body's tilt
@@ -17,7 +17,7 @@ back-EMF constant and gear friction at the output shaft), and
 The controller's voltage is saturated at +-12 V. Integration: RK4, ``substeps`` (4) per control
 period ``dt`` (20 ms, 50 Hz), in ``lax.fori_loop``; the voltage is held over the period.
 
-**Parameters** from RobBa's facts (SPEC §3.3): 2 kg in all, wheels of 12 cm diameter, body
+**Parameters** from RobBa's facts (thesis §3.3): 2 kg in all, wheels of 12 cm diameter, body
 12 x 24 x 21 cm, 12 V motors of 152 RPM.
   * ``R = 0.06`` m (12 cm wheels).
   * ``m = 0.1`` kg per wheel (assumed; plastic hub and tyre), so the body is ``M = 1.8`` kg.
@@ -51,7 +51,7 @@ with ``true_state = True``.
 of ``kick_steps`` periods (0.1 s) adds ``+-U(kick_min, kick_max)`` volts on top of the
 saturated controller. That is a current pulse from the driver, of random size and sign. Reward
 per step: ``exp(-(psi / tilt_unit)^2) + exp(-(v / vel_unit)^2)``, with ``psi`` in units of
-``tilt_unit = 0.1`` rad and ``v`` in units of ``vel_unit = 0.1`` m/s (SPEC's
+``tilt_unit = 0.1`` rad and ``v`` in units of ``vel_unit = 0.1`` m/s (thesis eq 3.14:
 ``exp(-x1^2) + exp(-x3^2)`` in those units). The episode ends (``done``) when ``|psi| >
 fall_angle`` (0.6 rad): the robot has fallen.
 """

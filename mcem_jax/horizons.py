@@ -1,4 +1,4 @@
-"""The two geometric distributions of MCEM (SPEC §2.1) and PoWER's fixed horizon.
+"""The two geometric distributions of MCEM (thesis §2.2, eqs 2.10-2.11; Vlassis et al. 2009) and PoWER's fixed horizon.
 
 * horizon prior ``a(T) = (1 - delta) delta^T``, ``T = 0, 1, ...``, truncated to
   ``T < T_max`` (a rollout of horizon ``T`` takes ``T + 1`` steps,

@@ -7,7 +7,7 @@ a Weyl sequence of counters, keyed by two 32-bit words:
     bits_i = fmix32(fmix32(i * 0x9E3779B9 ^ k0) + k1)
 
 ``split`` and ``fold_in`` derive new keys through the same hash. It costs about a twelfth of
-threefry per value (BENCHMARKS.md), and most of an update's time on a CPU is random numbers. It
+threefry per value (docs/benchmarks.md), and most of an update's time on a CPU is random numbers. It
 is not a cryptographic generator, and it has not been through a test battery such as BigCrush.
 The tests check its normal draws' moments, and that learning with it matches threefry's
 statistically. Another stream means other numbers than threefry's for the same seed.

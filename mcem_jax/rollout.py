@@ -10,7 +10,7 @@ counts, the ones after it do not). Random numbers are keyed by
 functions, vmapped step by step. ``rollout_axis`` places the batch in every array of a step:
 ``"first"`` (the default, what ``vmap`` of a whole rollout gives: ``(m, n)`` states) or
 ``"last"`` (``(n, m)``: each state component a contiguous row over the rollouts, which XLA:CPU
-vectorises better for a small state at large ``m``; BENCHMARKS.md). The layout changes no
+vectorises better for a small state at large ``m``; docs/benchmarks.md). The layout changes no
 number beyond float rounding, only speed.
 """
 

@@ -1,4 +1,5 @@
-"""Streaming per-rollout sufficient statistics of the E-step (SPEC §2.7).
+"""Streaming per-rollout sufficient statistics of the E-step (thesis eqs 2.23-2.24;
+docs/design.md, "Streaming E-step").
 
 With ``Q_t = sum_{tau=t}^{T} b(tau) r_tau`` (weighted reward-to-go) the M-step
 needs, per rollout, only
@@ -9,7 +10,7 @@ needs, per rollout, only
 which a forward pass accumulates in O(parameters) memory, independent of the
 horizon. With several reward channels, parameter ``j`` uses the channel
 ``k(j)`` that drives it: ``num_j = sum_tau b(tau) r_{tau,k(j)} E_{tau,j}``.
-PoWER-style variance adaptation (SPEC §2.6) also needs
+PoWER-style variance adaptation (:mod:`mcem_jax.accel.variance`) also needs
 ``num2 = sum_t Q_t eps_t^2 = sum_tau b(tau) r_tau sum_{t<=tau} eps_t^2``.
 """
 

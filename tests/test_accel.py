@@ -1,4 +1,4 @@
-"""Line search, rollout reuse and exploration variance (SPEC §2.4-2.6)."""
+"""Line search, rollout reuse and exploration variance (thesis §2.4; Kober & Peters 2008)."""
 
 import chex
 import jax

@@ -1,4 +1,4 @@
-"""Acceleration 2: line search along the EM step (SPEC §2.4, thesis table 2.5).
+"""Acceleration 2: line search along the EM step (thesis §2.4.2, eq 2.25, table 2.5).
 
 With ``D = theta_EM - theta_k``, evaluate ``R(j) = J_n(theta_k + j D)`` for
 ``j = 0, 1, 2, ...``, each the mean undiscounted return of ``n`` rollouts

@@ -1,4 +1,5 @@
-"""Rollout reuse ("importance sampling" in PoWER's code; SPEC §2.5).
+"""Rollout reuse ("importance sampling" in Kober's PoWER code, used on RobBa in thesis §3.3;
+docs/design.md, "Reuse").
 
 A fixed-size buffer keeps the best ``N`` rollouts of all past iterations as
 sufficient statistics, with the parameters ``theta_old`` they ran under. A

@@ -1,4 +1,4 @@
-"""Exploration variance (SPEC §2.6): constant, scheduled, or adapted as in PoWER.
+"""Exploration variance (Kober & Peters 2008; docs/design.md, "Variance adaptation"): constant, scheduled, or adapted as in PoWER.
 
 The exploration standard deviation is ``sigma_k = sigma * s_k``, with
 ``sigma`` the traced hyperparameter and the per-parameter scale ``s_k``
