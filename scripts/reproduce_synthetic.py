@@ -37,6 +37,25 @@ THRESHOLDS = {"fig3_1": 60.0, "fig3_2": 60.0, "fig3_3": 60.0, "fig3_4": 40.0, "f
 SPARSE_AT = [50, 100, 300]
 
 
+def load_optimum(path: Path) -> dict:
+    """``{(noise, sparse): J*}`` from ``scripts/optimum.py``'s ``optimum.json`` ({} if absent)."""
+    if not path.is_file():
+        return {}
+    settings = json.loads(path.read_text())["settings"]
+    return {(round(r["noise"], 6), name.startswith("sparse")): r["J"]
+            for name, r in settings.items()}
+
+
+def jstar_of(run, optimum: dict):
+    env = run.hparams.env
+    return optimum.get((round(float(env.noise), 6), bool(getattr(env, "sparse", False))))
+
+
+def fraction(y, J):
+    """``mean / J*`` of the seeds' returns (and their sd / J*), or '-' without J*."""
+    return "-" if J is None else f"{y.mean() / J:.3f} +- {y.std() / J:.3f}"
+
+
 def iterations_to(y, level):
     """Per seed, the first iteration whose return reaches ``level`` (inf if never)."""
     hit = y >= level
@@ -56,7 +75,7 @@ def median_or_never(x):
     return med, f"{reached.sum()}/{len(x)}"
 
 
-def sparse_section(stem, seeds, out, record):
+def sparse_section(stem, seeds, out, record, optimum):
     """Claim 7: the landscape, and MCEM with and without the 2 best from every start."""
     from mcem_jax.config import load_landscape
     from mcem_jax.landscape import paths, value_grid
@@ -84,21 +103,25 @@ def sparse_section(stem, seeds, out, record):
     landscape(panels, out / "img" / f"{stem}_landscape.png", title=title, params=spec.params)
     curves_by_start(by_start, out / "img" / f"{stem}_curves.png", title=title)
     labels = [r.label for r in runs]
+    J = jstar_of(runs[0], optimum)
     lines = [f"## {title}", "",
              f"`configs/{stem}.toml`; `mcem-jax landscape configs/{stem}.toml`. Plots "
              f"`img/{stem}_landscape.png` (J(theta) on a {spec.grid[0]}x{spec.grid[1]} grid, "
              f"{spec.rollouts} rollouts per point; every seed's path) and `img/{stem}_curves.png`. "
-             f"Grid maximum {max(float(p[3].max()) for p in panels):.1f}.", "",
+             f"Grid maximum {max(float(p[3].max()) for p in panels):.1f}"
+             + (f"; J* = {J:.2f} (optimum.md)." if J is not None else "."), "",
              "| start | J(start) | " + " | ".join(f"{lab}: it {k}" for lab in labels for k in SPARSE_AT)
+             + " | " + " | ".join(f"{lab}: it {SPARSE_AT[-1]} / J*" for lab in labels)
              + " | " + " | ".join(f"{lab}: iterations to {level:g}" for lab in labels) + " |",
-             "|---|---|" + "---|" * (len(labels) * (len(SPARSE_AT) + 1))]
+             "|---|---|" + "---|" * (len(labels) * (len(SPARSE_AT) + 2))]
     for start, by_label in table.items():
         y0 = next(iter(by_label.values()))[0]
         cells = [f"{by_label[lab][0][:, k].mean():.1f} +- {by_label[lab][0][:, k].std():.1f}"
                  for lab in labels for k in SPARSE_AT]
         its = ["{} ({} seeds)".format(*median_or_never(by_label[lab][1])) for lab in labels]
+        fr = [fraction(by_label[lab][0][:, SPARSE_AT[-1]], J) for lab in labels]
         lines.append(f"| {list(start)} | {y0[:, 0].mean():.1f} | " + " | ".join(cells) + " | "
-                     + " | ".join(its) + " |")
+                     + " | ".join(fr) + " | " + " | ".join(its) + " |")
     return lines + [""]
 
 
@@ -118,12 +141,15 @@ def main():
              f"{jax.device_count()} device(s)).",
              "",
              "Return = mean undiscounted reward sum of the deterministic policy over 100 steps "
-             "(10 evaluation rollouts, dynamics noise on). Cells: mean +- sd over seeds.",
+             "(10 evaluation rollouts, dynamics noise on). Cells: mean +- sd over seeds. "
+             "'/ J*': the final return as a fraction of the setting's optimum J* "
+             "(`scripts/optimum.py`, [optimum.md](optimum.md)).",
              ""]
     record = {}
+    optimum = load_optimum(out / "optimum.json")
     for stem in args.only:
         if stem == "fig3_10":
-            lines += sparse_section(stem, args.seeds, out, record)
+            lines += sparse_section(stem, args.seeds, out, record, optimum)
             continue
         runs = load_runs(ROOT / "configs" / f"{stem}.toml", [f"train.seeds={args.seeds}"])
         curves, rows = [], []
@@ -144,23 +170,27 @@ def main():
                 ls_cell = (f"mean {j.mean():.2f}; 0 in {100 * (j == 0).mean():.0f}%, "
                            f">1 in {100 * (j > 1).mean():.0f}%")
                 record_ls = dict(ls_mean=float(j.mean()), ls_zero=float((j == 0).mean()))
-            rows.append(f"| {run.label} | " + " | ".join(cells)
+            J = jstar_of(run, optimum)
+            rows.append(f"| {run.label} | " + " | ".join(cells) + f" | {fraction(y[:, -1], J)}"
                         + f" | {med} ({frac} seeds) | {rmed} | {per_it:.0f} | {ls_cell} |")
             record[f"{stem}/{run.name}"] = dict(mean=y.mean(0).tolist(), sd=y.std(0).tolist(),
                                                 iterations_to_threshold=its.tolist(),
                                                 rollouts_to_threshold=ros.tolist(),
                                                 rollouts_per_iteration=float(per_it),
+                                                final=y[:, -1].tolist(), jstar=J,
                                                 **(record_ls if "ls_multiple" in res else {}))
             print(f"{stem:8s} {run.label:22s} " + "  ".join(cells)
                   + f"  it->{THRESHOLDS[stem]}: {med}  rollouts: {rmed} ({per_it:.0f}/it)  "
                   f"({time.perf_counter() - t0:.1f} s)", flush=True)
         title = runs[0].resolved["title"]
         learning_curves(curves, out / "img" / f"{stem}.png", title=title)
-        lines += [f"## {title}", "", f"`configs/{stem}.toml`, plot `img/{stem}.png`", "",
-                  "| variant | " + " | ".join(f"it {k}" for k in AT)
+        J = jstar_of(runs[0], optimum)
+        lines += [f"## {title}", "", f"`configs/{stem}.toml`, plot `img/{stem}.png`"
+                  + (f"; J* = {J:.2f} ([optimum.md](optimum.md))" if J is not None else ""), "",
+                  "| variant | " + " | ".join(f"it {k}" for k in AT) + f" | it {AT[-1]} / J*"
                   + f" | iterations to return >= {THRESHOLDS[stem]:g} (median) | rollouts to it "
                   "(median) | rollouts per iteration | line-search multiple j* |",
-                  "|---|" + "---|" * (len(AT) + 4), *rows, ""]
+                  "|---|" + "---|" * (len(AT) + 5), *rows, ""]
     (out / "synthetic_results.md").write_text("\n".join(lines))
     (out / "synthetic_results.json").write_text(json.dumps(record))
     print(f"wrote {out / 'synthetic_results.md'}")
