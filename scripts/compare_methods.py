@@ -32,12 +32,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import time
 from pathlib import Path
 
 import numpy as np
 
 from mcem_jax.config import load_runs
+from mcem_jax.files import atomic
 from mcem_jax.train import train_batch, train_grouped
 from provenance import git_commit, machine
 
@@ -191,17 +193,18 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "docs"))
     ap.add_argument("--plot-only", action="store_true",
                     help="redraw the figure from OUT/comparison_curves.npz, no training")
-    ap.add_argument("--readme", default=str(ROOT / "README.md"),
-                    help="the README whose generated summary block is rewritten (with the "
+    ap.add_argument("--page", default=str(ROOT / "docs" / "comparison.md"),
+                    help="the docs page whose generated summary block is rewritten (with the "
                     "default --out; 'none': leave it)")
-    ap.add_argument("--readme-only", action="store_true",
-                    help="rewrite the README's block from OUT/comparison_results.json, no "
-                    "training")
+    ap.add_argument("--page-only", action="store_true",
+                    help="rewrite the page's block (and comparison_results.md) from "
+                    "OUT/comparison_results.json and OUT/optimum.json, no training")
     args = ap.parse_args()
     out = Path(args.out)
-    if args.readme_only:
-        update_readme(Path(args.readme),
-                      json.loads((out / "comparison_results.json").read_text()))
+    if args.page_only:
+        report = json.loads((out / "comparison_results.json").read_text())
+        write_markdown(report, out / "comparison_results.md", optimum(out))
+        update_page(Path(args.page), report, optimum(out))
         return
     (out / "img").mkdir(parents=True, exist_ok=True)
     if args.plot_only:
@@ -245,31 +248,46 @@ def main() -> None:
         f"{lv}|{label}|{key}": np.asarray(res[key])
         for lv, ent in curves.items() for label, res in ent.items()
         for key in ("eval_return", "rollouts")})
-    write_markdown(report, args, out / "comparison_results.md")
+    write_markdown(report, out / "comparison_results.md", optimum(out))
     plot(curves, out / "img" / "compare_methods.png")
-    if args.readme != "none" and out.resolve() == (ROOT / "docs").resolve():
-        update_readme(Path(args.readme), report)
+    if args.page != "none" and out.resolve() == (ROOT / "docs").resolve():
+        update_page(Path(args.page), report, optimum(out))
     print(f"wrote {out / 'comparison_results.md'}, .json, img/compare_methods.png "
           f"in {report['wall_s']:.0f} s")
 
 
-def write_markdown(report, args, path: Path) -> None:
+def optimum(out: Path) -> dict:
+    """``{"noise 0.003": J*, ...}`` from ``scripts/optimum.py``'s ``optimum.json`` ({} if absent)."""
+    path = out / "optimum.json"
+    if not path.is_file():
+        return {}
+    return {name: r["J"] for name, r in json.loads(path.read_text())["settings"].items()}
+
+
+def of_jstar(r, J) -> str:
+    return "-" if J is None else f"{r['final_mean'] / J:.3f}"
+
+
+def write_markdown(report, path: Path, jstar: dict) -> None:
+    seeds = re.search(r"--seeds (\d+)", report["command"]).group(1)
     lines = [f"# MCEM and PoWER against gradient and black-box methods (generated)", "",
              f"`{report['command']}`; commit {report['commit']}, {report['machine']}, "
              f"{report['date']}, {report['wall_s']:.0f} s. Synthetic problem from theta0 = "
              "[0, 0], 50 rollouts per iteration, deterministic return of 10 rollouts x 100 "
-             f"steps, {args.seeds} seeds. Gradient methods at their best learning rate of the "
+             f"steps, {seeds} seeds. Gradient methods at their best learning rate of the "
              "sweep; 'at 0.3x / 3x' is the final return with that rate scaled. Black-box "
              "methods (CEM, evosax's CMA-ES, SNES, Open-ES) at their best initial std of the "
              "sweep (a multiple of the base std: 1 on the synthetic problem, [17, 1.2, 6, 0.45] "
-             "on RobBa), Open-ES also at its best sgd rate.", ""]
+             "on RobBa), Open-ES also at its best sgd rate. '/ J*': the final mean return as a "
+             "fraction of the setting's optimum (`scripts/optimum.py`, optimum.md).", ""]
     for noise, block in report["noise"].items():
+        J = jstar.get(noise)
         lines += [f"## {noise}", "",
                   f"Best mean return any method reached: {block['best_any']:.2f}; the 90% level: "
-                  f"{block['level']:.2f}.", "",
-                  "| method | learning rate / initial std | final return (mean +- sd) | seeds reaching 90% | "
-                  "median rollouts to 90% | final at 0.3x / 3x the rate |",
-                  "|---|---|---|---|---|---|"]
+                  f"{block['level']:.2f}" + (f"; J* = {J:.2f}." if J is not None else "."), "",
+                  "| method | learning rate / initial std | final return (mean +- sd) | / J* | "
+                  "seeds reaching 90% | median rollouts to 90% | final at 0.3x / 3x the rate |",
+                  "|---|---|---|---|---|---|---|"]
         for label, r in block["methods"].items():
             lr = (f"{r['lr']:g}" if r["lr"] is not None else r.get("setting") or "none")
             lr += " (grid's edge)" if r.get("edge") else ""
@@ -277,7 +295,7 @@ def write_markdown(report, args, path: Path) -> None:
                   else "never")
             sens = f"{r['low']:.2f} / {r['high']:.2f}" if r["low"] is not None else ""
             lines.append(f"| {label} | {lr} | {r['final_mean']:.2f} +- {r['final_sd']:.2f} | "
-                         f"{r['reached']} | {to} | {sens} |")
+                         f"{of_jstar(r, J)} | {r['reached']} | {to} | {sens} |")
         lines.append("")
         lines.append("Sweeps (final mean return per learning rate, or per initial std as a "
                      "multiple of the base std):")
@@ -288,35 +306,38 @@ def write_markdown(report, args, path: Path) -> None:
                     f"{lr if isinstance(lr, str) else format(lr, 'g')}: {v:.2f}"
                     for lr, v in r["sweep"].items()))
         lines.append("")
-    path.write_text("\n".join(lines))
+    with atomic(path) as f:
+        f.write("\n".join(lines))
 
 
-README_START, README_END = "<!-- compare_methods:start -->", "<!-- compare_methods:end -->"
+PAGE_START, PAGE_END = "<!-- compare_methods:start -->", "<!-- compare_methods:end -->"
 
 
-def readme_block(report) -> str:
-    """The README's summary: final return (mean over seeds) and rollouts to 90% of the best,
-    per method and problem, from the report (so no number there is typed by hand)."""
+def page_block(report, jstar: dict) -> str:
+    """docs/comparison.md's summary: final return (mean over seeds), its fraction of J* and
+    rollouts to 90% of the best, per method and problem, from the report (so no number there
+    is typed by hand)."""
     blocks = report["noise"]
     synthetic = [lv for lv in blocks if lv.startswith("noise")]
-    lines = [README_START,
+    lines = [PAGE_START,
              f"<!-- generated by `{report['command']}` (commit {report['commit']}, "
-             f"{report['date']}); rerun `python scripts/compare_methods.py --readme-only` to "
-             "rewrite it from docs/comparison_results.json -->", ""]
+             f"{report['date']}); rerun `python scripts/compare_methods.py --page-only` to "
+             "rewrite it from docs/comparison_results.json and docs/optimum.json -->", ""]
     fmt = lambda r: (f"{r['final_mean']:.1f}", "never" if r["median_rollouts_to_90"] is None
                      else f"{r['median_rollouts_to_90']:.0f}")
     def setting(r):
         return f"lr {r['lr']:g}" if r["lr"] is not None else (r.get("setting") or "")
     if synthetic:
         names = " / ".join(lv.replace("noise ", "") for lv in synthetic)
-        lines += [f"| method (noise {names}) | final return | rollouts to 90% | chosen setting |",
-                  "|---|---|---|---|"]
+        lines += [f"| method (noise {names}) | final return | fraction of J* | rollouts to 90% | "
+                  "chosen setting |", "|---|---|---|---|---|"]
         for label in blocks[synthetic[0]]["methods"]:
             rows = [blocks[lv]["methods"][label] for lv in synthetic]
             finals = " / ".join(fmt(r)[0] for r in rows)
+            fracs = " / ".join(of_jstar(r, jstar.get(lv)) for r, lv in zip(rows, synthetic))
             to = " / ".join(fmt(r)[1] for r in rows)
             chosen = [setting(r) for r in rows]
-            lines.append(f"| {label} | {finals} | {to} | "
+            lines.append(f"| {label} | {finals} | {fracs} | {to} | "
                          f"{' / '.join(chosen) if any(chosen) else 'none to choose'} |")
         lines.append("")
     for lv in [lv for lv in blocks if lv not in synthetic]:
@@ -326,17 +347,18 @@ def readme_block(report) -> str:
             lines.append(f"| {label} | {r['final_mean']:.1f} +- {r['final_sd']:.1f} | "
                          f"{fmt(r)[1]} | {setting(r) or 'none to choose'} |")
         lines.append("")
-    lines.append(README_END)
+    lines.append(PAGE_END)
     return "\n".join(lines)
 
 
-def update_readme(path: Path, report) -> None:
+def update_page(path: Path, report, jstar: dict) -> None:
     text = path.read_text()
-    if README_START not in text or README_END not in text:
-        raise SystemExit(f"{path}: no {README_START} ... {README_END} block to rewrite")
-    head, rest = text.split(README_START, 1)
-    tail = rest.split(README_END, 1)[1]
-    path.write_text(head + readme_block(report) + tail)
+    if PAGE_START not in text or PAGE_END not in text:
+        raise SystemExit(f"{path}: no {PAGE_START} ... {PAGE_END} block to rewrite")
+    head, rest = text.split(PAGE_START, 1)
+    tail = rest.split(PAGE_END, 1)[1]
+    with atomic(path) as f:
+        f.write(head + page_block(report, jstar) + tail)
 
 
 def plot(curves, path: Path) -> None:

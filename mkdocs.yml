@@ -1,0 +1,43 @@
+# The documentation site: `pip install -e '.[docs]' && mkdocs serve` (or `mkdocs build --strict`,
+# as CI does: a broken link, a missing page or a missing anchor fails the build).
+site_name: mcem-jax
+site_description: Monte Carlo EM and PoWER policy search for robot control, in JAX
+docs_dir: docs
+site_dir: site
+strict: true
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+markdown_extensions:
+  - tables
+  - toc:
+      permalink: true
+  - admonition
+  - pymdownx.superfences
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+nav:
+  - Home: index.md
+  - User guide: guide.md
+  - Python API: api.md
+  - Your own problem: own_problem.md
+  - Design decisions: design.md
+  - Results:
+      - Reproduction of the thesis: REPRODUCTION.md
+      - "J*, the synthetic optimum": optimum.md
+      - Synthetic tables: synthetic_results.md
+      - Helicopter: helicopter.md
+      - Helicopter tables: helicopter_results.md
+      - RobBa: robba.md
+      - RobBa tables: robba_results.md
+      - brax inverted pendulum: brax_results.md
+      - Comparison: comparison.md
+      - Comparison tables: comparison_results.md
+  - Benchmarks:
+      - Benchmarks: benchmarks.md
+      - Benchmark tables: bench_results.md
