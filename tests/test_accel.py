@@ -39,6 +39,7 @@ def table_value(R):
 
 # --------------------------------------------------------------------------- line search
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["sequential", "batch"])
 def test_line_search_finds_the_known_best_multiple_of_a_quadratic(mode):
     """Return along the step is H / (1 + (j - 3.3)^2): the best multiple is 3."""
@@ -86,6 +87,7 @@ def test_line_search_forms_agree_with_the_sequential_algorithm_on_random_returns
     assert len(seen) >= 4                                      # the cases were varied
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["sequential", "batch"])
 def test_line_search_never_returns_a_point_worse_than_its_start(mode):
     """Noisy synthetic problem: R(j*) >= R(0) by its own evaluation, and R(j*) is that evaluation."""
@@ -107,6 +109,7 @@ def test_line_search_never_returns_a_point_worse_than_its_start(mode):
     assert len(set(np.asarray(res.multiple).tolist())) > 1
 
 
+@pytest.mark.slow
 def test_update_with_line_search_both_forms_pick_the_same_point_and_count_rollouts():
     hp = EMHParams(0.95, 0.99, jnp.ones(2), SYN.make_params(noise=0.01))
     out = {}
@@ -142,6 +145,7 @@ def _recorded(theta, key, m=6, T=30, noise=0.01, gamma=0.9, delta=0.99):
     return stats, traj, horizons, b
 
 
+@pytest.mark.slow
 def test_a_stored_rollout_contributes_theta_old_plus_eps_minus_theta_now():
     with jax.enable_x64(True):
         theta_old, theta_now = jnp.array([-3.0, 1.5]), jnp.array([-4.0, 2.5])
@@ -176,6 +180,7 @@ def test_buffer_holding_the_current_rollouts_gives_the_plain_update():
         assert int(info["nonfinite_rollouts"]) == 0     # empty slots are not "bad rollouts"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra", [{}, {"elite": 3}, {"elite": 3, "line_search": "batch"}])
 def test_first_update_with_reuse_equals_the_update_without(extra):
     hp = EMHParams(0.95, 0.99, jnp.ones(2), SYN.make_params(noise=0.01))
@@ -188,6 +193,7 @@ def test_first_update_with_reuse_equals_the_update_without(extra):
     assert int(mb["buffer_fill"]) == 5
 
 
+@pytest.mark.slow
 def test_buffer_keeps_the_best_rollouts_of_all_iterations():
     """PoWER (fixed horizon, so the scores are returns): after each update the buffer holds
     the N best of every rollout run so far, stored with the theta they ran under."""
@@ -235,6 +241,7 @@ def test_adapted_sigma_is_the_weighted_second_moment_clipped_to_its_band():
         np.testing.assert_allclose(np.asarray(sched), [0.2, 0.2])        # 0.5^3 = 0.125 -> 0.2
 
 
+@pytest.mark.slow
 def test_variance_adaptation_stays_in_band_in_one_compiled_update():
     """Adaptation, reuse, elite and line search: one trace for every traced value, scale in band."""
     cfg = EMConfig(rollouts=16, T_max=30, elite=4, reuse=4, variance="adapt",

@@ -140,6 +140,7 @@ def test_one_trace_across_learning_rates(config):
     assert not np.allclose(np.asarray(a.theta), np.asarray(b.theta))
 
 
+@pytest.mark.slow
 def test_configs_choose_the_method_and_refuse_keys_of_another_family():
     base = {"env": {"name": "synthetic"}, "algo": {"rollouts": 10, "H": 20},
             "train": {"iterations": 3, "seeds": 2, "eval_steps": 20}}

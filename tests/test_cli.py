@@ -1,6 +1,7 @@
 """The command line end to end: files written, errors reported without a traceback."""
 
 import csv
+import pytest
 import tomllib
 
 from mcem_jax.cli import main
@@ -25,6 +26,7 @@ H = 30
 """
 
 
+@pytest.mark.slow
 def test_run_writes_config_metrics_and_plot(tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY)
@@ -64,6 +66,7 @@ starts = [[0.0, 0.0], [-2.0, 2.0]]
 """
 
 
+@pytest.mark.slow
 def test_landscape_writes_the_grid_paths_and_plots(tmp_path, capsys):
     import numpy as np
 
@@ -124,6 +127,7 @@ def test_landscape_errors_name_the_problem(tmp_path, capsys):
         assert err.startswith("mcem-jax: error:") and field in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_flights_from_the_start_and_from_a_run(tmp_path, capsys):
     import json
 

@@ -96,6 +96,7 @@ def test_malformed_toml_is_a_clear_error(tmp_path):
         load_runs(tmp_path / "missing.toml")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_shipped_configs_are_valid(path):
     runs = load_runs(path)

@@ -52,6 +52,7 @@ def test_the_config_reader_holds_no_method_specific_key():
     assert keys and not keys & strings, keys & strings
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(registered_methods()))
 def test_every_method_runs_on_the_default_config_and_emits_metrics(name):
     run = load_runs("configs/synthetic.toml" if Path("configs").exists() else

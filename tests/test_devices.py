@@ -60,6 +60,7 @@ def reference(tmp_path_factory):
     return tmp, results(tmp / "one")
 
 
+@pytest.mark.slow
 def test_four_cpu_devices_give_the_same_sweep(reference):
     tmp, ref = reference
     # 6 (point, seed) members over 4 devices: padded to 8, the padding dropped
@@ -71,6 +72,7 @@ def test_four_cpu_devices_give_the_same_sweep(reference):
     assert_same(ref, results(tmp / "four"))
 
 
+@pytest.mark.slow
 def test_two_processes_with_jax_distributed_give_the_same_sweep(reference):
     tmp, ref = reference
     with socket.socket() as s:
@@ -96,6 +98,7 @@ def test_multi_process_flags_are_checked_before_anything_starts(reference, capsy
         assert msg in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_sweep_in_pieces_equals_it_whole(reference, capsys):
     tmp, ref = reference
     assert main(["sweep", str(tmp / "tiny.toml"), "--out", str(tmp / "pieces"), "--quiet",
@@ -108,6 +111,7 @@ def test_a_sweep_in_pieces_equals_it_whole(reference, capsys):
             chunk_size(bad, None, 3)
 
 
+@pytest.mark.slow
 def test_the_compilation_cache_is_filled_once_and_then_read(tmp_path):
     from mcem_jax.cache import cache_dir
 
@@ -153,6 +157,7 @@ print("OK", out[1:])
 """
 
 
+@pytest.mark.slow
 def test_one_update_sharded_over_four_devices_equals_it_unsharded():
     p = subprocess.run([sys.executable, "-c", SHARDED_UPDATE], capture_output=True, text=True,
                        env={**os.environ, "JAX_NUM_CPU_DEVICES": "4"}, timeout=300)

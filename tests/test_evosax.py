@@ -28,6 +28,7 @@ def quad(name, iterations=25, **algo):
                       "eval_steps": 5}}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, opts", [("evosax:CMA_ES", {}), ("evosax:SNES", {}),
                                         ("evosax:Open_ES", {"lr": 2.0}),
                                         ("cem", {"cem_alpha": 0.7})])
@@ -38,6 +39,7 @@ def test_strategies_find_the_known_optimum(name, opts):
     assert np.all(res["eval_return"][:, -1] > 0.95 * 5)
 
 
+@pytest.mark.slow
 def test_run_from_the_default_config(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["run", "configs/synthetic.toml", "--set", 'algo.name="evosax:CMA_ES"',
@@ -74,6 +76,7 @@ def test_a_sweep_over_a_strategy_parameter_is_one_program(monkeypatch):
     assert len(thetas) == 4
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["CMA_ES", "SNES", "Open_ES", "SimpleES", "xNES"])
 def test_the_state_keeps_its_types_through_an_update(name):
     run = load_runs(quad(f"evosax:{name}"))[0]

@@ -12,6 +12,7 @@ size is a long run, which the resource checks announce (tests/test_resources.py)
 """
 
 import contextlib
+import pytest
 import io
 import os
 import tempfile
@@ -219,6 +220,7 @@ def _call(argv) -> tuple[int, str, str]:
     return code, text(out), text(err)
 
 
+@pytest.mark.slow
 @given(invocation())
 def test_every_input_runs_or_is_one_error_line(case):
     cwd = os.getcwd()

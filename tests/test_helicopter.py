@@ -150,6 +150,7 @@ def test_block_policy_is_the_controller_that_flew_the_golden_episodes():
     assert pol.num_channels == 4
 
 
+@pytest.mark.slow
 def test_reward_channels_score_and_crash_masking():
     """Channels are the thesis's non-negative rewards, 0 on the crash step; evaluation scores
     with the competition reward; nothing after the crash is counted."""
@@ -198,6 +199,7 @@ def test_reward_channels_score_and_crash_masking():
         assert rew.shape == (1,) and 0 < float(rew[0]) <= 1
 
 
+@pytest.mark.slow
 def test_helicopter_configs_start_at_the_baseline_and_refuse_negative_rewards():
     from mcem_jax.config import load_runs
     from mcem_jax.policies import HELICOPTER_BASELINE

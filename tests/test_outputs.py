@@ -41,6 +41,7 @@ def one_error_line(capsys) -> str:
     return err[0]
 
 
+@pytest.mark.slow
 def test_an_existing_output_folder_is_never_overwritten_unasked(cfg, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
@@ -91,6 +92,7 @@ def test_an_interrupted_write_leaves_the_old_file_whole(tmp_path):
     assert os.listdir(tmp_path) == ["points.csv"]
 
 
+@pytest.mark.slow
 def test_a_closed_stdout_is_quiet_and_the_sweep_writes_every_file(cfg, tmp_path):
     out = tmp_path / "sw"
     cmd = (f"{sys.executable} -m mcem_jax.cli sweep {cfg} --grid algo.gamma=0.8,0.85,0.9 "
@@ -101,6 +103,7 @@ def test_a_closed_stdout_is_quiet_and_the_sweep_writes_every_file(cfg, tmp_path)
     assert (out / "metrics.csv").is_file() and (out / "heatmap.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_the_store_file_alone_holds_every_point_and_a_corrupt_one_is_one_line(cfg, tmp_path,
                                                                              capsys):
     out = tmp_path / "sw"
@@ -187,6 +190,7 @@ def test_plot_titles_name_the_method_that_ran(cfg):
     assert _title(runs, Namespace(config=str(cfg))) == "MCEM on the synthetic problem [reinforce]"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", ["synthetic.toml", "robba.toml"])
 def test_flights_work_for_every_environment(config, tmp_path, capsys):
     cfg = Path(__file__).resolve().parents[1] / "configs" / config

@@ -53,6 +53,7 @@ def rows(path):
     return list(csv.DictReader(path.open()))
 
 
+@pytest.mark.slow
 def test_a_users_environment_runs_sweeps_and_draws_a_landscape_from_any_folder(user_folder,
                                                                                  capsys):
     cfg = str(user_folder / "my.toml")
@@ -85,6 +86,7 @@ def user_module(folder, name):
     return module
 
 
+@pytest.mark.slow
 def test_the_same_experiment_from_python_objects(user_folder):
     ENV = user_module(user_folder, "point_mass").ENV
     policy = get_policy(ENV)
@@ -110,6 +112,7 @@ def test_the_same_experiment_from_python_objects(user_folder):
     assert again.trained == 0 and len(again.points()) == 2
 
 
+@pytest.mark.slow
 def test_a_method_added_in_one_file_runs_from_a_config_and_in_a_sweep(user_folder, capsys):
     cfg = user_folder / "rs.toml"
     cfg.write_text(CONFIG.replace('name = "power"', 'name = "random_search:METHOD"')
@@ -224,6 +227,7 @@ def test_power_needs_no_gamma_and_counts_its_horizon_in_H(user_folder):
     assert not bool(metrics.no_reward) and not bool(metrics.negative_reward)
 
 
+@pytest.mark.slow
 def test_brax_inverted_pendulum_trains_from_a_config(tmp_path):
     """A brax environment by name (sizes read from brax); a smoke run of its config."""
     cfg = Path(__file__).resolve().parents[1] / "configs" / "brax_inverted_pendulum.toml"

@@ -40,6 +40,7 @@ def test_hash_keys_split_and_fold_apart_and_are_deterministic():
     assert abs(np.corrcoef(x, y)[0, 1]) < 5 / np.sqrt(len(x))
 
 
+@pytest.mark.slow
 def test_learning_with_the_hash_matches_threefry_statistically():
     finals = {}
     for name in prng.PRNGS:

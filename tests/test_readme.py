@@ -23,6 +23,7 @@ def test_readme_example_runs(capsys, page):
     assert not np.allclose(np.asarray(scope["state"].theta), 0.0)   # it learned something
 
 
+@pytest.mark.slow
 def test_own_problem_example_runs_as_written(tmp_path, monkeypatch, capsys):
     """The module, config and Python of docs/own_problem.md's worked example, written into a
     folder outside the repository: the commands and the Python both run."""

@@ -86,6 +86,7 @@ def test_huge_flights_are_refused(cfg, tmp_path, capsys):
     assert not (tmp_path / "f").exists()
 
 
+@pytest.mark.slow
 def test_a_long_iteration_is_announced_with_an_estimate(cfg, monkeypatch, capsys):
     run = load_runs(str(cfg), [])[0]
     monkeypatch.setattr(resources, "PROBE_STEPS", 0)

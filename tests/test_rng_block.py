@@ -25,6 +25,7 @@ def update(block, params, exploration="episode", m=16, key=0):
     return jax.jit(alg.update)(alg.init(jnp.array([-10.0, 3.0])), jax.random.key(key), hp)
 
 
+@pytest.mark.slow
 def test_without_per_step_randomness_blocks_change_nothing():
     # no dynamics noise and exploration once per rollout: no random number is drawn per step,
     # so blocks of 8 (padded from 30 to 32 steps) must give the per-step rollouts exactly
@@ -75,6 +76,7 @@ def test_rng_block_is_validated():
 NOISY_ENVS = ["synthetic", "helicopter", "helicopter_channels", "helicopter_expcost", "robba"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NOISY_ENVS)
 def test_step_is_its_noise_then_step_noise(name):
     env = get_env(name)

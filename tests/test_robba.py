@@ -39,6 +39,7 @@ def test_with_zero_voltage_it_falls_forward_at_the_linearised_rate():
     np.testing.assert_allclose(back[:, 1], -qs[:11, 1], rtol=1e-9)   # mirror symmetry
 
 
+@pytest.mark.slow
 def test_energy_is_conserved_without_motor_losses_and_friction():
     lossless = P._replace(K_t=0.0, f_m=0.0, f_w=0.0)
     drift = {}
@@ -62,6 +63,7 @@ def episodes(theta, n, params=P, T=200):
     return [np.asarray(rec[k]) for k in ("tilt", "tilt_hat", "accel_angle", "reward", "fallen")]
 
 
+@pytest.mark.slow
 def test_kalman_filter_tilt_is_accurate_and_beats_the_raw_accelerometer():
     tilt, kf, raw, _, fallen = episodes(lqr_gains(P), 20)
     assert not fallen.any()
@@ -71,6 +73,7 @@ def test_kalman_filter_tilt_is_accurate_and_beats_the_raw_accelerometer():
     assert kf_rmse < 0.5 * raw_rmse, (kf_rmse, raw_rmse)
 
 
+@pytest.mark.slow
 def test_lqr_balances_through_the_pulse_and_the_detuned_start_does_not_always():
     tilt, _, _, reward, fallen = episodes(lqr_gains(P), 40)
     assert not fallen[:, -1].any()

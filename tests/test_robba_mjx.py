@@ -2,6 +2,7 @@
 through the brax adapter."""
 
 import jax
+import pytest
 import jax.numpy as jnp
 import numpy as np
 
@@ -11,6 +12,7 @@ from mcem_jax.evaluation import flights
 from mcem_jax.registry import get_env, get_policy
 
 
+@pytest.mark.slow
 def test_open_loop_trajectories_agree_with_the_analytic_model():
     """From a tilt of 0.05 rad: 0.2 s at 0 V (it falls), then 0.2 s at +3 V (the wheels catch
     it). Tolerance: 0.01 rad of tilt and 2 mm of position over those 0.4 s (20 periods). The
@@ -42,6 +44,7 @@ def test_open_loop_trajectories_agree_with_the_analytic_model():
     assert b[9, 1] > 1.8 * tilt0 and b[-1, 1] < b[9, 1]       # it fell, then was caught
 
 
+@pytest.mark.slow
 def test_lqr_balances_the_mjx_robot_through_the_engine():
     env = get_env("robba_mjx")
     policy = get_policy(env)

@@ -41,6 +41,7 @@ def assert_same(a, b, rtol):
                                    atol=rtol * max(1.0, float(np.max(np.abs(np.asarray(y, float))))))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["synthetic", "helicopter_channels", "robba"])
 @pytest.mark.parametrize("block", [0, 16])
 def test_both_layouts_give_the_single_rollouts(name, block):
@@ -56,6 +57,7 @@ def test_both_layouts_give_the_single_rollouts(name, block):
     assert np.all(steps <= counted) and (name != "synthetic" or np.all(steps == counted))
 
 
+@pytest.mark.slow
 def test_layouts_agree_on_episode_exploration_and_early_termination():
     # a 1-D walker that ends its episode once it passes 1: rollouts stop at different steps
     def reset(key, params):
@@ -75,6 +77,7 @@ def test_layouts_agree_on_episode_exploration_and_early_termination():
     assert steps.min() < steps.max() <= T and steps[0] == 1     # stopped early, and differently
 
 
+@pytest.mark.slow
 def test_update_is_the_same_in_either_layout():
     env = get_env("synthetic")
     policy = get_policy(env)

@@ -50,6 +50,7 @@ def test_grid_parsing_and_errors_before_any_compilation():
         expand(cfg, parse_grid(["algo.gamma=0.995"]))
 
 
+@pytest.mark.slow
 def test_sweep_points_equal_single_runs_and_a_rerun_resumes(tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY)
@@ -86,6 +87,7 @@ def test_sweep_points_equal_single_runs_and_a_rerun_resumes(tmp_path, capsys):
         assert len(store.rows()) == 12
 
 
+@pytest.mark.slow
 def test_sweep_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY.replace("iterations = 3", "iterations = 40"))
@@ -120,6 +122,7 @@ def test_sweep_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path)
         np.testing.assert_array_equal(ra[k]["result"]["theta"], rb[k]["result"]["theta"])
 
 
+@pytest.mark.slow
 def test_one_trace_per_compiled_program_however_many_points(monkeypatch):
     import importlib
     train_mod = importlib.import_module("mcem_jax.train")
@@ -146,6 +149,7 @@ def test_one_trace_per_compiled_program_however_many_points(monkeypatch):
     assert sorted(traces) == ["mcem", "power"]
 
 
+@pytest.mark.slow
 def test_a_config_sweep_table_gives_the_axes_and_the_command_line_adds_to_them(tmp_path, capsys):
     from mcem_jax.config import load_sweep_grid
 

@@ -21,6 +21,7 @@ def small(**algo):
             "train": {"iterations": 12, "seeds": 3, "eval_rollouts": 5, "eval_steps": 60}}
 
 
+@pytest.mark.slow
 def test_seeded_runs_are_bitwise_reproducible():
     run = load_runs(small())[0]
     a, b = train(run, progress=False), train(run, progress=False)
@@ -34,6 +35,7 @@ def test_seeded_runs_are_bitwise_reproducible():
     assert not np.array_equal(a["theta"][0], a["theta"][1])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mcem", "power"])
 def test_learning_improves_the_deterministic_policy(algo):
     res = train(load_runs(small(name=algo, H=60))[0], progress=False)
@@ -50,11 +52,13 @@ def make_count_run(params, on_nonfinite="error"):
                                hparams=run.hparams._replace(env=params), iterations=3)
 
 
+@pytest.mark.slow
 def test_negative_rewards_are_a_clear_error():
     with pytest.raises(TrainingError, match="negative reward.*needs them >= 0"):
         train(make_count_run(CountParams(offset=-5.0)), progress=False)
 
 
+@pytest.mark.slow
 def test_negative_rewards_leave_theta_unchanged_in_the_bare_update():
     alg = make_em(COUNT_ENV, linear(2), EMConfig(rollouts=8, T_max=10))
     state, metrics = alg.update(alg.init(jnp.ones(2)), jax.random.key(0),
@@ -77,6 +81,7 @@ def test_nan_from_the_environment_is_an_error_or_dropped():
                              on_nonfinite="drop"), progress=False)
 
 
+@pytest.mark.slow
 def test_train_batch_equals_each_run_alone_and_refuses_static_differences():
     """Runs that differ only in traced values share one compiled program (a vmap over runs)."""
     import pytest
@@ -103,6 +108,7 @@ def test_train_batch_equals_each_run_alone_and_refuses_static_differences():
         train_batch([runs[0], other], progress=False)
 
 
+@pytest.mark.slow
 def test_train_grouped_makes_the_fewest_programs():
     from mcem_jax.config import load_runs
     from mcem_jax.train import train_grouped

@@ -33,6 +33,7 @@ def one_update(env=ENV, sigma=1.0, key=0, **cfg):
     return np.asarray(state.theta), metrics
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mcem", "power"])
 def test_scaling_rewards_leaves_update_unchanged(algo):
     base, _ = one_update(algo=algo)
@@ -49,6 +50,7 @@ def test_zero_exploration_leaves_theta_unchanged(algo):
     assert float(metrics["explore_return"]) > 0      # there was reward, the step was zero
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mcem", "power"])
 def test_best_m_of_m_equals_no_selection(algo):
     plain, _ = one_update(algo=algo, elite=0)
@@ -95,6 +97,7 @@ def test_horizons_follow_truncated_geometric_prior(truncation, delta):
     np.testing.assert_allclose(freq, p, atol=5.5e-3)
 
 
+@pytest.mark.slow
 def test_one_trace_for_many_traced_hyperparameters():
     alg = make_em(ENV, POLICY, EMConfig(rollouts=16, T_max=20, elite=3))
 
