@@ -2,7 +2,9 @@
 
 Variable horizons are masks: step ``t`` of rollout ``i`` counts while
 ``t <= T_i`` and the episode has not ended (a step that reports ``done``
-counts, the ones after it do not). Random numbers are keyed by
+counts, the ones after it do not). Without a per-step trajectory the loop stops once no
+rollout of the batch is live (checked every ``STOP_CHECK`` steps or every block), so a batch
+costs about its longest live rollout, not ``T_max``; the numbers are the same. Random numbers are keyed by
 ``fold_in(key, t)``, so the first steps of a rollout do not depend on
 ``T_max``.
 
@@ -24,6 +26,11 @@ import jax.numpy as jnp
 from mcem_jax.envs.base import Env, as_reward_vector
 from .policies import Policy
 from .statistics import RolloutStats, accumulate, init_stats
+
+
+# without a trajectory, the loop over steps checks every STOP_CHECK steps (or every block of
+# rng_block steps) whether any rollout is still live, and stops when none is
+STOP_CHECK = 10
 
 
 class Trajectory(NamedTuple):
@@ -48,9 +55,53 @@ def _mapper(axis: int | None):
     return bmap
 
 
+# The random numbers of a rollout, derived from its key; the rollout loop and :func:`exploration`
+# (ask/tell's plan) both use these, so a plan's exploration is the one the loop draws.
+def _rollout_keys(key):
+    """``(k_reset, k_eps, k_steps)``: the start, a per-episode draw, and the steps' keys."""
+    return jax.random.split(key, 3)
+
+
+def _step_keys(k_steps, t):
+    """``(k_explore, k_env)`` of step ``t`` (``rng_block = 0``)."""
+    return jax.random.split(jax.random.fold_in(k_steps, t))
+
+
+def _block_keys(k_steps, j):
+    """``(k_explore, k_env)`` of block ``j`` (``rng_block > 0``)."""
+    return tuple(jax.random.split(jax.random.fold_in(k_steps, j)))
+
+
+def _eps(k, sigma, shape, d, dtype):
+    return sigma * jax.random.normal(k, shape + (d,), dtype)
+
+
+def exploration(keys, sigma, *, T_max: int, per_episode: bool = False, rng_block: int = 0):
+    """The exploration ``eps`` that :func:`rollouts` with these ``keys`` (one per rollout)
+    draws: ``(m, T_max, d)``, ``eps[i, t]`` added to ``theta`` at step ``t``, or ``(m, 1, d)``
+    with ``per_episode`` (one draw per rollout). O(m T_max d) memory: the rollout loop itself
+    never holds it."""
+    d = sigma.shape[-1]
+    dtype = sigma.dtype
+    B = min(rng_block, T_max) if rng_block else 0
+
+    def one(key):
+        _, k_eps, k_steps = _rollout_keys(key)
+        if per_episode:
+            return _eps(k_eps, sigma, (1,), d, dtype)
+        if not B:
+            return jax.vmap(lambda t: _eps(_step_keys(k_steps, t)[0], sigma, (), d, dtype))(
+                jnp.arange(T_max))
+        n_blocks = -(-T_max // B)
+        blocks = jax.vmap(lambda j: _eps(_block_keys(k_steps, j)[0], sigma, (B,), d, dtype))(
+            jnp.arange(n_blocks))
+        return blocks.reshape(n_blocks * B, d)[:T_max]
+    return jax.vmap(one)(keys)
+
+
 def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, axis, *,
          T_max: int, per_episode: bool = False, explore: bool = True, trajectory: bool = False,
-         second_moment: bool = False, rng_block: int = 0):
+         second_moment: bool = False, rng_block: int = 0, stop_early: bool = True):
     """The rollout program. Its per-rollout functions run as they are for one rollout
     (``axis=None``) or vmapped over a batch on ``axis`` (``horizon`` and ``key`` carry it)."""
     bmap = _mapper(axis)
@@ -59,27 +110,24 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
     B = min(rng_block, T_max) if rng_block else 0
 
     def start(key):
-        k_reset, k_eps, k_steps = jax.random.split(key, 3)
+        k_reset, k_eps, k_steps = _rollout_keys(key)
         state, obs = env.reset(k_reset, env_params)
-        eps_episode = sigma * jax.random.normal(k_eps, (d,), dtype)
+        eps_episode = _eps(k_eps, sigma, (), d, dtype)
         zeros = jnp.zeros((d,), dtype)
         carry = (state, obs, jnp.ones((), bool), zeros, zeros if second_moment else None,
                  init_stats(d, K, dtype))
         return carry, k_steps, eps_episode
 
-    def exploration(k_explore, eps_episode, shape=()):
+    def explore_eps(k_explore, eps_episode, shape=()):
         if not explore:
             return jnp.zeros(shape + (d,), dtype)
         if per_episode:
             return jnp.broadcast_to(eps_episode, shape + (d,))
-        return sigma * jax.random.normal(k_explore, shape + (d,), dtype)
-
-    def block_keys(k_steps, j):
-        return tuple(jax.random.split(jax.random.fold_in(k_steps, j)))
+        return _eps(k_explore, sigma, shape, d, dtype)
 
     def block_draws(keys, eps_episode):
         k_e, k_s = keys
-        eps, noise = exploration(k_e, eps_episode, (B,)), jax.random.split(k_s, B)
+        eps, noise = explore_eps(k_e, eps_episode, (B,)), jax.random.split(k_s, B)
         if env.noise is not None:       # the block's noise in one batch: no draw left in a step
             noise = jax.vmap(env.noise, (0, None))(noise, env_params)
         return eps, noise
@@ -87,8 +135,8 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
     def body(carry, t, horizon, k_steps, eps_episode, drawn):
         state, obs, alive, cum_eps, cum_eps2, stats = carry
         if drawn is None:
-            k_explore, k_env = jax.random.split(jax.random.fold_in(k_steps, t))
-            eps = exploration(k_explore, eps_episode)
+            k_explore, k_env = _step_keys(k_steps, t)
+            eps = explore_eps(k_explore, eps_episode)
         else:
             eps, k_env = drawn          # a key, or with env.noise that key's draws
         action = policy.apply(theta + eps, obs)
@@ -116,12 +164,23 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
         inner, out = step_fn(inner, t, horizon, k_steps, eps_episode, drawn)
         return (inner, t + 1), out
 
+    def live(carry, t):
+        """Whether any rollout still has a step to take at ``t`` or later."""
+        return (t < T_max) & jnp.any(carry[2] & (t <= horizon))
+
     t0 = jnp.zeros((), jnp.int32)
     if not B:
-        ((*_, stats), _), traj = jax.lax.scan(counted, (carry, t0), None, length=T_max)
-        return stats, traj
+        if trajectory or not stop_early:
+            ((*_, stats), _), traj = jax.lax.scan(counted, (carry, t0), None, length=T_max)
+            return stats, traj
+        # no steps once every rollout has ended: chunks of C steps while any is live (the
+        # keys of step t are fold_in(k, t), so the numbers are those of the full scan)
+        C = min(STOP_CHECK, T_max)
+        chunk = lambda c: jax.lax.scan(counted, c, None, length=C)[0]
+        (*_, stats), _ = jax.lax.while_loop(lambda c: live(*c), chunk, (carry, t0))
+        return stats, None
     n_blocks = -(-T_max // B)
-    next_keys = bmap(block_keys, (True, False))
+    next_keys = bmap(_block_keys, (True, False))
     # a block's draws have its B steps first, for the inner scan to slice them
     draws = bmap(block_draws, (True, True), out_axis=1 if axis == 0 else -1)
 
@@ -132,8 +191,12 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
         (carry, _), out = jax.lax.scan(counted, (carry, j * B), draws(keys, eps_episode))
         return ((carry, next_keys(k_steps, j + 1)), j + 1), out
 
-    (((*_, stats), _), _), traj = jax.lax.scan(
-        block, ((carry, next_keys(k_steps, t0)), t0), None, length=n_blocks)
+    start_c = ((carry, next_keys(k_steps, t0)), t0)
+    if stop_early and not trajectory:   # blocks while any rollout is live: same numbers
+        (((*_, stats), _), _) = jax.lax.while_loop(
+            lambda c: live(c[0][0], c[1] * B), lambda c: block(c, None)[0], start_c)
+        return stats, None
+    (((*_, stats), _), _), traj = jax.lax.scan(block, start_c, None, length=n_blocks)
     if traj is not None:
         traj = jax.tree.map(lambda x: x.reshape((n_blocks * B,) + x.shape[2:])[:T_max], traj)
     return stats, traj
@@ -141,7 +204,8 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
 
 def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, *,
             T_max: int, per_episode: bool = False, explore: bool = True,
-            trajectory: bool = False, second_moment: bool = False, rng_block: int = 0):
+            trajectory: bool = False, second_moment: bool = False, rng_block: int = 0,
+            stop_early: bool = True):
     """One rollout of horizon ``horizon`` (``horizon + 1`` steps) under ``theta + eps_t``.
 
     Returns ``(RolloutStats, Trajectory | None)``. ``b(t) = b0 * rho^t``.
@@ -154,10 +218,13 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
     hashes a step), and an environment with ``noise`` (see :mod:`mcem_jax.envs.base`) has its
     ``B`` steps' noise drawn from those keys in the same batch; memory ``O(B)``, still flat in
     ``T_max``. Same distribution, another stream, so other numbers than ``rng_block = 0``.
+
+    ``stop_early`` (default) ends the loop once the rollout has ended (without a trajectory);
+    ``False`` always runs ``T_max`` steps, for comparison: the numbers are the same.
     """
     return _run(env, policy, theta, sigma, horizon, key, env_params, b0, rho, None,
                 T_max=T_max, per_episode=per_episode, explore=explore, trajectory=trajectory,
-                second_moment=second_moment, rng_block=rng_block)
+                second_moment=second_moment, rng_block=rng_block, stop_early=stop_early)
 
 
 ROLLOUT_AXES = {"first": 0, "last": -1}
