@@ -4,7 +4,10 @@ Seeds are a ``vmap`` axis of one compiled program (seed ``s`` uses
 ``jax.random.key(train.seed + s)``, so its numbers do not depend on how
 many seeds run beside it). Each iteration first evaluates the current
 deterministic policy (``eval_rollouts`` rollouts of ``eval_steps`` steps,
-no exploration; mean undiscounted return), then updates it.
+no exploration; mean undiscounted return), then updates it. Iterations run on the
+device several per dispatch (a ``lax.fori_loop``), as many as take about a second; the
+iteration's key is ``fold_in(seed_key, iteration)``, so the numbers are those of one
+iteration at a time, and errors still name the iteration and seed.
 """
 
 from __future__ import annotations
@@ -50,6 +53,28 @@ def make_step(run: Run):
                         n=run.eval_rollouts, T=run.eval_steps)[0]
 
     return alg, step, final_eval
+
+
+# Iterations run on the device in chunks of up to MAX_ITERATIONS_PER_DISPATCH per host round
+# trip, as many as take about DISPATCH_SECONDS (the first dispatch is one iteration, timed).
+MAX_ITERATIONS_PER_DISPATCH = 64
+DISPATCH_SECONDS = 1.0
+
+
+def _iterations(step, K: int):
+    """``f(state, seed_key, it0, k, hp) -> (state, metrics)``: iterations ``it0 .. it0 + k - 1``
+    of ``step`` in one ``lax.fori_loop`` (``k <= K`` traced, so one program serves every
+    chunk), each iteration's metrics at its index of a ``(K, ...)`` buffer."""
+    def run(state, seed_key, it0, k, hp):
+        shapes = jax.eval_shape(step, state, seed_key, it0, hp)[1]
+        buf = jax.tree.map(lambda a: jnp.zeros((K,) + a.shape, a.dtype), shapes)
+
+        def body(j, carry):
+            state, buf = carry
+            state, metrics = step(state, seed_key, it0 + j, hp)
+            return state, jax.tree.map(lambda b, x: b.at[j].set(x), buf, metrics)
+        return jax.lax.fori_loop(0, k, body, (state, buf))
+    return run
 
 
 def seed_keys(run: Run):
@@ -215,29 +240,42 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     rows: list[list[dict]] = []
     t0 = time.perf_counter()
     compile_s = 0.0
-    bar = tqdm(range(run.iterations), desc=label, disable=None if progress else True, leave=False)
+    N = run.iterations
+    K = max(1, min(N, MAX_ITERATIONS_PER_DISPATCH))
+    bar = tqdm(total=N, desc=label, disable=None if progress else True, leave=False)
     with resources.Heartbeat(f"[{label}]", enabled=progress,
                              write=lambda line: tqdm.write(line, file=sys.stderr)) as beat:
         beat.phase("compiling the update")
-        step_jit = jax.jit(jax.vmap(step, in_axes=(0, 0, None, 0)),
-                           in_shardings=(sharding, sharding, replicated, sharding),
-                           out_shardings=sharding)
-        step_fn = resources.compile_checked(step_jit, (state, keys, iteration(0), hp),
-                                            f"[{label}] the update",
-                                            sizes, devices)
+        chunk_jit = jax.jit(jax.vmap(_iterations(step, K), in_axes=(0, 0, None, None, 0)),
+                            in_shardings=(sharding, sharding, replicated, replicated, sharding),
+                            out_shardings=sharding)
+        chunk_fn = resources.compile_checked(chunk_jit,
+                                             (state, keys, iteration(0), iteration(1), hp),
+                                             f"[{label}] the update", sizes, devices)
         compile_s = time.perf_counter() - t0
         beat.note = _time_notice(run, label, M_pad, devices, progress, sizes)
-        for it in bar:
+        it, k = 0, 1                    # one iteration first: it times an iteration
+        while it < N:
+            k = min(k, N - it)
             t_it = time.perf_counter()
-            beat.phase(f"iteration {it + 1} of {run.iterations} running")
-            state, metrics = step_fn(state, keys, iteration(it), hp)
-            per = split(fetch(metrics))
+            beat.phase(f"iteration {it + 1} of {N} running" if k == 1 else
+                       f"iterations {it + 1}-{it + k} of {N} running")
+            state, metrics = chunk_fn(state, keys, iteration(it), iteration(k), hp)
+            chunk = fetch(metrics)                                   # (M_pad, K, ...)
+            elapsed = time.perf_counter() - t_it
             if it == 0:
-                compile_s += time.perf_counter() - t_it
-            for r, m in zip(runs, per):
-                _check(r, it, m)
-            rows.append(per)
-            bar.set_postfix(eval_return=f"{np.mean(per[0]['eval_return']):.3g}")
+                compile_s += elapsed
+            for j in range(k):
+                per = split(jax.tree.map(lambda x: x[:, j], chunk))
+                for r, m in zip(runs, per):
+                    _check(r, it + j, m)
+                rows.append(per)
+            it += k
+            bar.update(k)
+            bar.set_postfix(eval_return=f"{np.mean(rows[-1][0]['eval_return']):.3g}")
+            # as many iterations per dispatch as fit in DISPATCH_SECONDS (the bar moves)
+            k = int(max(1, min(K, DISPATCH_SECONDS * k / max(elapsed, 1e-9))))
+        bar.close()
         beat.phase("evaluating the final parameters")
         last_return = split(fetch(eval_fn(state, keys, run.iterations, hp)))
     last_theta = split(fetch(state.theta))

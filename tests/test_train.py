@@ -67,6 +67,7 @@ def test_negative_rewards_leave_theta_unchanged_in_the_bare_update():
     np.testing.assert_array_equal(np.asarray(state.theta), np.ones(2))
 
 
+@pytest.mark.slow
 def test_nan_from_the_environment_is_an_error_or_dropped():
     nan_env = CountParams(bad_after=3, bad_value=float("nan"))
     with pytest.raises(TrainingError, match="NaN or inf"):
@@ -121,3 +122,52 @@ def test_train_grouped_makes_the_fewest_programs():
     assert programs == 2
     for run, res in zip(runs, results):
         np.testing.assert_allclose(res["theta"], train(run, progress=False)["theta"], rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_iterations_in_chunks_on_the_device_give_the_numbers_of_one_at_a_time(monkeypatch):
+    """Several iterations per dispatch (a fori_loop on the device) are the same numbers as one
+    per dispatch, with line search, reuse and elite; each iteration's metrics are checked in
+    order, with their own iteration number (so an error names the iteration it happened in)."""
+    import sys
+
+    T = sys.modules["mcem_jax.train"]
+    cfg = small(line_search="sequential", ls_rollouts=4, reuse=3, elite=5, rollouts=16,
+                T_max=30)
+    cfg["train"].update(iterations=9, seeds=2, eval_steps=30)
+    run = load_runs(cfg)[0]
+    checked = []
+    real_check = T._check
+    monkeypatch.setattr(T, "_check",
+                        lambda r, it, m: (checked.append((it, m)), real_check(r, it, m)))
+
+    monkeypatch.setattr(T, "DISPATCH_SECONDS", 1e9)          # every chunk as long as it can be
+    monkeypatch.setattr(T, "MAX_ITERATIONS_PER_DISPATCH", 4)  # 1, then 4, 4
+    chunked, chunked_checks = train(run, progress=False), list(checked)
+    checked.clear()
+    monkeypatch.setattr(T, "MAX_ITERATIONS_PER_DISPATCH", 1)
+    single = train(run, progress=False)
+    assert [it for it, _ in chunked_checks] == list(range(9)) == [it for it, _ in checked]
+    for (_, a), (_, b) in zip(chunked_checks, checked):
+        np.testing.assert_array_equal(a["theta"], b["theta"])
+    for k, v in single.items():
+        if isinstance(v, np.ndarray):
+            np.testing.assert_array_equal(chunked[k], v, err_msg=k)
+
+
+@pytest.mark.slow
+def test_a_chunk_of_iterations_is_one_iteration_repeated(monkeypatch):
+    """The fast tier's version: plain MCEM, chunks of 3 against one at a time."""
+    import sys
+
+    T = sys.modules["mcem_jax.train"]
+    cfg = small(rollouts=8, T_max=20)
+    cfg["train"].update(iterations=7, seeds=2, eval_steps=20, eval_rollouts=2)
+    run = load_runs(cfg)[0]
+    monkeypatch.setattr(T, "DISPATCH_SECONDS", 1e9)
+    monkeypatch.setattr(T, "MAX_ITERATIONS_PER_DISPATCH", 3)
+    chunked = train(run, progress=False)
+    monkeypatch.setattr(T, "MAX_ITERATIONS_PER_DISPATCH", 1)
+    single = train(run, progress=False)
+    for k in ("theta", "eval_return", "explore_return", "env_steps", "rollouts"):
+        np.testing.assert_array_equal(chunked[k], single[k], err_msg=k)
