@@ -15,7 +15,7 @@ For whole experiments: ``load_runs`` (configs) or ``make_run`` (objects), then `
 
 from mcem_jax.algorithms.em import (EMConfig, EMHParams, EMState, PoWERConfig, PoWERHParams,
                                     make_em)
-from mcem_jax.base import Algorithm, Method, Metrics, Option, register_method
+from mcem_jax.base import Algorithm, Method, Metrics, Option, Plan, Results, register_method
 from mcem_jax.config import ConfigError, load_runs
 from mcem_jax.envs.base import Env, register_env
 from mcem_jax.experiment import Run, make_run
@@ -24,7 +24,8 @@ from mcem_jax.registry import get_env, get_policy
 from mcem_jax.train import TrainingError, train, train_batch
 
 __all__ = ["EMConfig", "EMHParams", "EMState", "PoWERConfig", "PoWERHParams", "make_em",
-           "Algorithm", "Method", "Metrics", "Option", "register_method", "ConfigError",
+           "Algorithm", "Method", "Metrics", "Option", "Plan", "Results", "register_method",
+           "ConfigError",
            "load_runs", "Env", "register_env", "Run", "make_run", "Policy", "get_env",
            "get_policy", "TrainingError", "train", "train_batch"]
 __version__ = "0.1.0"

@@ -61,13 +61,50 @@ def strong(tree):
     return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype), tree)
 
 
+class Plan(NamedTuple):
+    """The rollouts of one iteration, for a program outside JAX to fly (``ask``'s result).
+
+    Rollout ``i`` takes steps ``t = 0 .. horizons[i]`` (``horizons[i] + 1`` steps, fewer if the
+    episode ends) with parameters ``theta + eps[i, t]`` (``eps`` is ``(m, T, d)``, or
+    ``(m, 1, d)`` for exploration once per rollout: the same ``eps[i, 0]`` at every step).
+    ``keys`` are the rollouts' keys, for a JAX environment to fly the same rollouts as the
+    compiled update; ``iteration`` is the state's iteration the plan was made for."""
+
+    iteration: jax.Array     # ()
+    theta: jax.Array         # (d,)
+    horizons: jax.Array      # (m,) int32
+    eps: jax.Array           # (m, T, d) or (m, 1, d)
+    keys: jax.Array          # (m,) typed keys
+
+
+class Results(NamedTuple):
+    """What the rollouts of a :class:`Plan` earned (``tell``'s input).
+
+    ``rewards[i, t]`` is step ``t``'s reward vector ``(K,)`` (``(m, T, K)``; entries past a
+    rollout's end are ignored). ``mask[i, t]`` says which steps were taken (``None``: every
+    step up to the horizon): a rollout that ended early has ``False`` after its last step.
+    ``failed[i]`` marks a rollout to leave out (``None``: none); it is counted in
+    ``nonfinite_rollouts``, like one with a NaN reward."""
+
+    rewards: jax.Array
+    mask: jax.Array | None = None
+    failed: jax.Array | None = None
+
+
 class Algorithm(NamedTuple, Generic[State]):
     """``init(theta0) -> state``, ``update(state, key, hparams) -> (state, Metrics)`` and the
-    static config they were made from."""
+    static config they were made from.
+
+    Methods that can learn from rollouts flown elsewhere also give ``ask(state, key, hparams)
+    -> Plan`` and ``tell(state, plan, results, hparams) -> (state, Metrics)``: ``update`` split
+    at its rollouts, so ``tell(state, ask(state, key, hp), <those rollouts' rewards>, hp)``
+    equals ``update(state, key, hp)``."""
 
     init: Callable[[Any], State]
     update: Callable[[State, jax.Array, Any], tuple[State, Metrics]]
     config: Any
+    ask: Callable[[State, jax.Array, Any], Plan] | None = None
+    tell: Callable[[State, Plan, Results, Any], tuple[State, Metrics]] | None = None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -64,3 +64,40 @@ def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_pa
         min_reward=jnp.minimum(stats.min_reward, jnp.where(mask, jnp.min(reward), jnp.inf)),
         finite=stats.finite & jnp.where(mask, finite, True),
     )
+
+
+def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, *,
+                     second_moment: bool = False) -> RolloutStats:
+    """Per-rollout statistics of rollouts flown elsewhere (``mcem_jax.base.Results``), by the
+    same :func:`accumulate` the rollout loop runs, step by step: ``eps`` ``(m, T, d)`` (or
+    ``(m, 1, d)``: one draw per rollout), ``horizons`` ``(m,)``. A step counts where
+    ``results.mask`` (default: all) and ``t <= horizons[i]``; a rollout marked
+    ``results.failed`` is left out (``finite`` false, its rewards zeroed)."""
+    rewards = jnp.asarray(results.rewards)
+    m, T = rewards.shape[:2]
+    rewards = rewards.reshape(m, T, -1)
+    if rewards.shape[-1] != K:
+        raise ValueError(f"results.rewards must have {K} reward channel(s) per step, got "
+                         f"shape {rewards.shape}")
+    dtype = eps.dtype
+    mask = jnp.ones((m, T), bool) if results.mask is None else jnp.asarray(results.mask, bool)
+    failed = jnp.zeros((m,), bool) if results.failed is None else jnp.asarray(results.failed, bool)
+    eps = jnp.broadcast_to(eps, (m, T, eps.shape[-1])) if eps.shape[1] == 1 else eps[:, :T]
+    d = eps.shape[-1]
+
+    def one(eps_i, r_i, mask_i, horizon, bad):
+        def step(carry, x):
+            stats, cum, cum2, t = carry
+            e, r, mk = x
+            cum = cum + e
+            cum2 = cum2 + e * e if second_moment else None
+            live = mk & (t <= horizon) & ~bad
+            stats = accumulate(stats, t, jnp.where(bad, 0.0, r.astype(dtype)), cum,
+                               b0 * rho ** t.astype(dtype), live, channel_of_param, True, cum2)
+            return (stats, cum, cum2, t + 1), None
+        zeros = jnp.zeros((d,), dtype)
+        carry = (init_stats(d, K, dtype), zeros, zeros if second_moment else None,
+                 jnp.zeros((), jnp.int32))
+        stats = jax.lax.scan(step, carry, (eps_i, r_i, mask_i))[0][0]
+        return stats._replace(finite=stats.finite & ~bad)
+    return jax.vmap(one)(eps, rewards, mask, horizons, failed)

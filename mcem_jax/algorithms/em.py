@@ -47,8 +47,9 @@ from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, che
                            concrete, param_vector, positive_int, register_method, validated)
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import ROLLOUT_AXES, evaluate, rollouts
-from mcem_jax.statistics import RolloutStats
+from mcem_jax.base import Plan, Results
+from mcem_jax.rollout import ROLLOUT_AXES, evaluate, exploration, rollouts
+from mcem_jax.statistics import RolloutStats, stats_from_steps
 
 ALGORITHMS = ("mcem", "power")
 EXPLORATIONS = ("step", "episode")
@@ -287,30 +288,35 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         return EMState(theta, jnp.zeros((), jnp.int32), jnp.ones((d,), theta.dtype),
                        reuse.empty(N, d, K, theta.dtype))
 
-    def update(state: EMState, key, hp: EMHParams):
+    def prepare(state: EMState, key, hp: EMHParams):
+        """The iteration's horizons, reward weights, exploration std and rollout keys."""
         k_h, k_r = jax.random.split(key)
         if cfg.horizon == "fixed":
             horizons = jnp.full((m,), T_max - 1, jnp.int32)
         else:
             horizons = sample_horizons(k_h, m, hp.delta, T_max, cfg.truncation)
-        if cfg.weights == "uniform":
-            b0, rho = uniform_weights(T_max)
-        else:
-            b0, rho = geometric_weights(hp.gamma, hp.delta)
-        theta = state.theta
-        dtype = theta.dtype
-        sigma0 = jnp.broadcast_to(jnp.asarray(hp.sigma, dtype), theta.shape)
-        sigma = sigma0 * state.sigma_scale
+        dtype = state.theta.dtype
+        sigma0 = jnp.broadcast_to(jnp.asarray(hp.sigma, dtype), state.theta.shape)
         keys = jax.random.split(k_r, m)
         if rollout_sharding is not None:
             keys = jax.lax.with_sharding_constraint(keys, rollout_sharding)
             horizons = jax.lax.with_sharding_constraint(horizons, rollout_sharding)
-        stats, _ = rollouts(env, policy, theta, sigma, horizons, keys,
-                            hp.env, jnp.asarray(b0, dtype), jnp.asarray(rho, dtype),
-                            T_max=T_max, per_episode=cfg.exploration == "episode",
-                            second_moment=cfg.variance == "adapt", rng_block=cfg.rng_block,
-                            rollout_axis=cfg.rollout_axis)
+        return horizons, reward_weights(hp, dtype), sigma0, keys
 
+    def reward_weights(hp, dtype):
+        """``b(t) = b0 * rho^t``: geometric (thesis eq 2.11) or uniform."""
+        if cfg.weights == "uniform":
+            b0, rho = uniform_weights(T_max)
+        else:
+            b0, rho = geometric_weights(hp.gamma, hp.delta)
+        return jnp.asarray(b0, dtype), jnp.asarray(rho, dtype)
+
+    def finish(state: EMState, stats, horizons, sigma0, hp: EMHParams, ls_key):
+        """From the rollouts' statistics to the next state: the pool with the reuse buffer,
+        selection, the M-step, the buffer's refill, the exploration scale, the line search
+        (when ``ls_key`` is given) and the metrics."""
+        theta = state.theta
+        sigma = sigma0 * state.sigma_scale
         # The M-step's pool: this iteration's rollouts, plus the re-centred buffer.
         if N:
             pool_stats, pooled = reuse.pool(stats, horizons, theta, state.buffer, ch)
@@ -337,12 +343,12 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         used_rollouts = jnp.asarray(m, jnp.int32)
         env_steps = jnp.sum(stats.steps)
         extra = {}
-        if cfg.line_search != "off":
+        if cfg.line_search != "off" and ls_key is not None:
             def value(th, k):
                 v, st = evaluate(env, policy, th, k, hp.env, n=cfg.ls_rollouts, T=cfg.ls_steps,
                                  rollout_axis=cfg.rollout_axis)
                 return v, jnp.sum(st.steps)
-            res = ls.line_search(value, theta, theta_em - theta, jax.random.fold_in(key, 1),
+            res = ls.line_search(value, theta, theta_em - theta, ls_key,
                                  max_multiple=cfg.ls_max, mode=cfg.line_search)
             theta_new = res.theta
             used_rollouts = used_rollouts + res.evaluations * cfg.ls_rollouts
@@ -366,7 +372,36 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
                           extra=dict(extra, em_step_norm=info["step_norm"]))
         return EMState(theta_new, state.iteration + 1, scale, buffer), metrics
 
-    return Algorithm(init, update, given)
+    def update(state: EMState, key, hp: EMHParams):
+        horizons, (b0, rho), sigma0, keys = prepare(state, key, hp)
+        stats, _ = rollouts(env, policy, state.theta, sigma0 * state.sigma_scale, horizons, keys,
+                            hp.env, b0, rho, T_max=T_max,
+                            per_episode=cfg.exploration == "episode",
+                            second_moment=cfg.variance == "adapt", rng_block=cfg.rng_block,
+                            rollout_axis=cfg.rollout_axis)
+        return finish(state, stats, horizons, sigma0, hp, jax.random.fold_in(key, 1))
+
+    def ask(state: EMState, key, hp: EMHParams) -> Plan:
+        """The rollouts ``update(state, key, hp)`` would fly, as arrays (:class:`Plan`)."""
+        horizons, _, sigma0, keys = prepare(state, key, hp)
+        eps = exploration(keys, sigma0 * state.sigma_scale, T_max=T_max,
+                          per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block)
+        return Plan(iteration=state.iteration, theta=state.theta, horizons=horizons, eps=eps,
+                    keys=keys)
+
+    def tell(state: EMState, plan: Plan, results: Results, hp: EMHParams):
+        """``update``'s second half on rollouts flown elsewhere: ``(state, Metrics)``."""
+        if cfg.line_search != "off":
+            raise NotImplementedError("line search through ask/tell is not built yet: use "
+                                      "algo.line_search = \"off\" with ask/tell")
+        dtype = state.theta.dtype
+        b0, rho = reward_weights(hp, dtype)
+        sigma0 = jnp.broadcast_to(jnp.asarray(hp.sigma, dtype), state.theta.shape)
+        stats = stats_from_steps(plan.eps, plan.horizons, results, b0, rho, ch, K,
+                                 second_moment=cfg.variance == "adapt")
+        return finish(state, stats, plan.horizons, sigma0, hp, None)
+
+    return Algorithm(init, update, given, ask=ask, tell=tell)
 
 
 # ---------------------------------------------------------------------------------------------
