@@ -162,6 +162,7 @@ def test_a_stored_rollout_contributes_theta_old_plus_eps_minus_theta_now():
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_buffer_holding_the_current_rollouts_gives_the_plain_update():
     with jax.enable_x64(True):
         theta = jnp.array([-3.0, 1.5])
@@ -221,6 +222,7 @@ def test_buffer_keeps_the_best_rollouts_of_all_iterations():
 
 # --------------------------------------------------------------------------- variance
 
+@pytest.mark.slow
 def test_adapted_sigma_is_the_weighted_second_moment_clipped_to_its_band():
     with jax.enable_x64(True):
         theta = jnp.array([-3.0, 1.5])

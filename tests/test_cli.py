@@ -92,6 +92,7 @@ def test_landscape_writes_the_grid_paths_and_plots(tmp_path, capsys):
     assert not (tmp_path / "g" / "metrics.csv").exists()
 
 
+@pytest.mark.slow
 def test_landscape_grid_agrees_with_a_direct_evaluation(tmp_path):
     import jax
     import numpy as np

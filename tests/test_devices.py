@@ -88,8 +88,9 @@ def test_two_processes_with_jax_distributed_give_the_same_sweep(reference):
     assert_same(ref, results(tmp / "proc0"))
 
 
-def test_multi_process_flags_are_checked_before_anything_starts(reference, capsys):
-    tmp, _ = reference
+def test_multi_process_flags_are_checked_before_anything_starts(tmp_path, capsys):
+    tmp = tmp_path
+    (tmp / "tiny.toml").write_text(TINY)          # no sweep needed: the flags fail first
     for flags, msg in [(["--coordinator", "localhost:1"], "needs --num-processes"),
                        (["--coordinator", "localhost:1", "--num-processes", "2",
                          "--process-id", "2"], "--process-id must be in 0..1"),

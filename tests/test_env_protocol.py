@@ -12,7 +12,9 @@ from mcem_jax.envs import registered_envs
 from mcem_jax.experiment import check_policy
 from mcem_jax.registry import get_policy
 
-SLOW = {"robba_mjx"}      # an MJX compile takes minutes on a CPU; its own tests cover it
+# an MJX compile takes minutes on a CPU (its own tests cover it); the others run in the slow
+# tier to keep the fast one short (the helicopter's variants share its dynamics)
+SLOW = {"robba_mjx", "robba", "helicopter_channels", "helicopter_expcost"}
 ENVS = [pytest.param(name, marks=pytest.mark.slow) if name in SLOW else name
         for name in sorted(registered_envs())]
 T = 6

@@ -54,6 +54,7 @@ def test_run_from_the_default_config(tmp_path, capsys):
         'name = "evosax:CMA_ES"' in (out / "config.toml").read_text()
 
 
+@pytest.mark.slow
 def test_a_sweep_over_a_strategy_parameter_is_one_program(monkeypatch):
     train_mod = importlib.import_module("mcem_jax.train")
     traces, real = [], train_mod.make_step

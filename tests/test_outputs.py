@@ -121,6 +121,7 @@ def test_the_store_file_alone_holds_every_point_and_a_corrupt_one_is_one_line(cf
     assert "sweep.sqlite is not a readable sweep store" in line and "move it away" in line
 
 
+@pytest.mark.slow
 def test_two_sweeps_into_one_folder_train_each_point_once(cfg, tmp_path):
     out = tmp_path / "sw"
     cmd = [sys.executable, "-m", "mcem_jax.cli", "sweep", str(cfg), "--grid",

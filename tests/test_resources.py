@@ -65,6 +65,7 @@ def test_a_billion_rollouts_is_refused_before_running(cfg, tmp_path, capsys):
     assert not out.exists()                # the failed run leaves no folder (nor its config)
 
 
+@pytest.mark.slow
 def test_the_memory_budget_can_be_set_and_is_checked(cfg, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("MCEM_JAX_MEMORY", "1K")
     assert main(["run", str(cfg), "--out", str(tmp_path / "a"), "--quiet"]) == 2
