@@ -3,7 +3,7 @@
 Variable horizons are masks: step ``t`` of rollout ``i`` counts while
 ``t <= T_i`` and the episode has not ended (a step that reports ``done``
 counts, the ones after it do not). Without a per-step trajectory the loop stops once no
-rollout of the batch is live (checked every ``STOP_CHECK`` steps or every block), so a batch
+rollout of the batch is live (checked every ``STOP_CHECK`` (25) steps or every block), so a batch
 costs about its longest live rollout, not ``T_max``; the numbers are the same. Random numbers are keyed by
 ``fold_in(key, t)``, so the first steps of a rollout do not depend on
 ``T_max``.
@@ -30,7 +30,7 @@ from .statistics import RolloutStats, accumulate, init_stats
 
 # without a trajectory, the loop over steps checks every STOP_CHECK steps (or every block of
 # rng_block steps) whether any rollout is still live, and stops when none is
-STOP_CHECK = 10
+STOP_CHECK = 25
 
 
 class Trajectory(NamedTuple):

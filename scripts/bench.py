@@ -7,7 +7,7 @@ Every figure is the median of ``--repeats`` timed calls after a warm-up call, ea
 implementations run side by side in this one process (the C program as a subprocess between
 them), so their ratios are measured under the same load. Sections (``--only``):
 
-``targets``    the issue's speed targets at m = 4096: the default and the opt-in updates, the C
+``targets``    the project's speed targets at m = 4096: the default and the opt-in updates, the C
                program and NumPy, back to back in 7 rounds (median and range of the ratios),
                beside a hand-fused JAX program of the C program's work (``floor_update``):
                what XLA:CPU does with this problem without the engine's generality.
@@ -46,6 +46,8 @@ and command); docs/benchmarks.md quotes them.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import json
 import math
 import os
@@ -66,6 +68,7 @@ import numpy as np
 from mcem_jax import prng
 from mcem_jax.algorithms.em import make_em
 from mcem_jax.config import load_runs
+from mcem_jax.files import atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "reference"))
 import numpy_helicopter  # noqa: E402
@@ -276,7 +279,7 @@ def floor_update(M: int, T_max: int = T):
 
 
 def bench_targets(args, rec):
-    """The issue's two speed targets at m = 4096, in rounds: each round times the default update,
+    """The project's two speed targets at m = 4096, in rounds: each round times the default update,
     the opt-in ones ("both": ``prng=hash``, ``rng_block=50``; "fast": both and
     ``rollout_axis="last"``), the C program (all cores) and NumPy back to back, so every round's
     ratios share one load; the spread over rounds shows how far one measurement can be trusted
@@ -599,11 +602,69 @@ def bench_cores(args, rec):
     rec["sharded"] = rows
 
 
+@contextlib.contextmanager
+def full_length_rollouts():
+    """Inside: rollouts built by the engine run all ``T_max`` steps (``stop_early=False``), the
+    engine before it stopped finished batches; for side-by-side timing only."""
+    import mcem_jax.algorithms.em as em_module
+    import mcem_jax.rollout as rollout_module
+    saved = em_module.rollouts, rollout_module.rollouts
+    full = functools.partial(saved[1], stop_early=False)
+    em_module.rollouts = rollout_module.rollouts = full
+    try:
+        yield
+    finally:
+        em_module.rollouts, rollout_module.rollouts = saved
+
+
+def bench_early(args, rec):
+    """An update that stops once its batch has ended against the same update run for all
+    ``T_max`` steps, side by side in rounds: MCEM with ``delta = 0.99`` at ``T_max = 1000``
+    (geometric horizons, mean about 100 steps) and PoWER's first iteration on brax's
+    ``inverted_pendulum`` from the zero policy (every episode falls within a few steps)."""
+    cases = []
+    # a fresh function object for each program: jit caches traces by function, and the two
+    # must be traced apart (one inside full_length_rollouts)
+    fresh = lambda f: lambda *a: f(*a)
+    fn, fargs, _ = synthetic_update(50, T_max=1000)
+    with full_length_rollouts():
+        full = jax.jit(fresh(fn)).lower(*fargs).compile()
+    cases.append(("MCEM, delta 0.99, T_max 1000, m 50",
+                  jax.jit(fresh(fn)).lower(*fargs).compile(), full, fargs, 0.5))
+    try:
+        run = load_runs(ROOT / "configs" / "brax_inverted_pendulum.toml")[0]
+        alg = make_em(run.env, run.policy, run.config)
+        bargs = (alg.init(jnp.asarray(run.theta0, jnp.float32)), jax.random.key(0),
+                 jax.tree.map(jnp.asarray, run.hparams))
+        with full_length_rollouts():
+            bfull = jax.jit(fresh(alg.update)).lower(*bargs).compile()
+        cases.append((f"PoWER on brax inverted_pendulum from theta0, H {run.config.H}, "
+                      f"m {run.config.rollouts}",
+                      jax.jit(fresh(alg.update)).lower(*bargs).compile(), bfull, bargs, 0.2))
+    except Exception as e:                    # brax missing or broken: say so, measure the rest
+        print(f"early: brax inverted_pendulum skipped ({type(e).__name__}: {e})", flush=True)
+    rows = []
+    for label, early, full, fargs, target in cases:
+        steps = int(early(*fargs)[1].env_steps)
+        times = {"early": [], "full": []}
+        for _ in range(args.repeats):
+            for name, f in (("early", early), ("full", full)):
+                t = time.perf_counter()
+                jax.block_until_ready(f(*fargs))
+                times[name].append(time.perf_counter() - t)
+        e, f_ = float(np.median(times["early"])), float(np.median(times["full"]))
+        rows.append(dict(case=label, early_s=e, full_s=f_, ratio=e / f_, target=target,
+                         live_steps=steps))
+        print(f"early: {label}: {e * 1e3:.2f} ms vs {f_ * 1e3:.2f} ms all steps "
+              f"({e / f_:.2f}x; target <= {target}x)", flush=True)
+    rec["early"] = rows
+
+
 SECTIONS = {"targets": bench_targets, "synthetic": bench_synthetic, "sharded": bench_cores,
             "profile": bench_profile, "layout": bench_layout,
             "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
             "latency": bench_latency,
-            "devices": bench_devices}
+            "devices": bench_devices, "early": bench_early}
 
 
 def cpu_name() -> str:
@@ -630,6 +691,15 @@ def without_jax_cells(r, both_s=False) -> str:
         cells.append(ratio_or_na(np_s, both_s))
     cells.append(f"{py_s / r['jax_s']:.0f}x" if py_s else "not run")
     return " | ".join(cells)
+
+
+def section_stamp(rec, name) -> str:
+    """Where a section measured with ``--only`` came from, when it differs from the header's."""
+    meta = rec.get("sections", {}).get(name)
+    if not meta or meta["commit"] == rec["commit"]:
+        return ""
+    return (f"Measured separately: `{meta['command']}`, commit {meta['commit']}, "
+            f"{meta['date']}.\n")
 
 
 def tables(rec) -> str:
@@ -764,6 +834,15 @@ def tables(rec) -> str:
         for label, r in rec["latency"].items():
             out.append(f"| {label} | {r['wall_s']:.2f} s | {r['first_iteration_s']:.2f} s |")
         out.append("")
+    if "early" in rec:
+        out += ["### No steps for finished episodes (an update against the same update run for "
+                "all T_max steps)", "", section_stamp(rec, "early"),
+                "| update | stopping early | all steps | ratio (target) | live steps |",
+                "|---|---|---|---|---|"]
+        for r in rec["early"]:
+            out.append(f"| {r['case']} | {r['early_s'] * 1e3:.2f} ms | {r['full_s'] * 1e3:.2f} ms "
+                       f"| {r['ratio']:.2f}x (<= {r['target']}x) | {r['live_steps']} |")
+        out.append("")
     if "devices" in rec:
         one = rec["devices"][0]["iteration_s"]
         out += ["### Seeds sharded over CPU devices (2 seeds x 2048 rollouts per iteration)", "",
@@ -786,10 +865,19 @@ def main() -> None:
     rec = dict(commit=git_commit(), machine=machine(), cpu=cpu_name(), cores=os.cpu_count(),
                gcc=gcc or "absent", date=time.strftime("%Y-%m-%d"), repeats=args.repeats,
                command="python scripts/bench.py " + " ".join(sys.argv[1:]))
+    if args.only and Path(args.out + ".json").is_file():
+        # some sections only: keep the others' measurements, and stamp these with their own
+        # commit and command (nothing measured before is lost)
+        old = json.loads(Path(args.out + ".json").read_text())
+        stamp = {k: rec[k] for k in ("commit", "date", "command")}
+        rec = {**old, "sections": {**old.get("sections", {}),
+                                   **{name: stamp for name in args.only}}}
     for name in args.only or SECTIONS:
         SECTIONS[name](args, rec)
-    Path(args.out + ".json").write_text(json.dumps(rec, indent=1))
-    Path(args.out + ".md").write_text(tables(rec) + "\n")
+    with atomic(args.out + ".json") as f:
+        json.dump(rec, f, indent=1)
+    with atomic(args.out + ".md") as f:
+        f.write(tables(rec) + "\n")
     print(tables(rec))
     print(f"wrote {args.out}.json, {args.out}.md")
 
