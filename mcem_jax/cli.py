@@ -4,6 +4,8 @@
     mcem-jax landscape CONFIG [--set ...] [--seeds N] [--out DIR] [--quiet] [--no-paths]
     mcem-jax flights CONFIG [--run DIR] [--flights F] [--steps T] [--set ...] [--out DIR]
     mcem-jax sweep CONFIG --grid section.key=v1,v2 [--grid ...] [--seeds N] [--set ...] [--out DIR]
+    mcem-jax ask SESSION [--config CONFIG] [--set ...]
+    mcem-jax tell SESSION RESULTS
 
 ``run`` writes ``config.toml`` (the resolved config of every variant),
 ``metrics.csv`` (one row per variant, seed and iteration) and
@@ -20,6 +22,8 @@ crash, and writes ``flights.json`` and ``flight.png`` (one flight of each).
 programs, storing each finished point in ``OUT/sweep.sqlite`` (default
 ``runs/sweep-<config>``: rerunning the same command resumes), and exports
 ``points.csv`` (one row per point) and ``metrics.csv`` (every iteration).
+``ask`` and ``tell`` drive a learning session from outside (:mod:`mcem_jax.session`): ``ask``
+writes the next plan to ``SESSION/plan.json``, ``tell`` reads a results file and saves.
 """
 
 from __future__ import annotations
@@ -260,6 +264,26 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def cmd_ask(args) -> int:
+    from mcem_jax.session import open_session
+
+    session = open_session(args.session, args.config, args.set or [])
+    plan = session.ask()
+    print(f"iteration {int(plan.iteration)}: {plan.eps.shape[0]} rollouts of at most "
+          f"{session.steps} steps; wrote {Path(args.session) / 'plan.json'}")
+    return 0
+
+
+def cmd_tell(args) -> int:
+    from mcem_jax.session import open_session, read_results
+
+    session = open_session(args.session)
+    row = session.tell(read_results(args.results))
+    print(f"iteration {row['iteration']} told: explore_return {row['explore_return']:.4g}, "
+          f"theta {row['theta']}; saved {Path(args.session) / 'state.npz'}")
+    return 0
+
+
 def _devices(args):
     import jax
 
@@ -317,6 +341,18 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--overwrite", action="store_true",
                     help="write into a non-empty --out, replacing the files this command writes")
     fl.set_defaults(func=cmd_flights)
+    ak = sub.add_parser("ask", help="a session's next plan of rollouts, as SESSION/plan.json "
+                        "(the first ask with --config starts the session)")
+    ak.add_argument("session", help="the session folder")
+    ak.add_argument("--config", help="the TOML config that starts a new session")
+    ak.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config value when starting (TOML syntax)")
+    ak.set_defaults(func=cmd_ask)
+    tl = sub.add_parser("tell", help="the rewards of the pending plan's rollouts (a .json or "
+                        ".npz results file); updates and saves the session")
+    tl.add_argument("session", help="the session folder")
+    tl.add_argument("results", help="the results file")
+    tl.set_defaults(func=cmd_tell)
     sw = sub.add_parser("sweep", help="every variant at every grid point, as the fewest compiled "
                         "programs; resumable (SQLite store)")
     sw.add_argument("config", help="a TOML config, e.g. configs/synthetic.toml")

@@ -1,0 +1,265 @@
+"""A learning session that outlives the process: ``ask`` and ``tell`` through files.
+
+A robot's own program, in any language, drives the learner: ``mcem-jax ask`` writes the next
+iteration's plan, the robot flies it, ``mcem-jax tell`` reads the rewards back. The session
+folder holds everything; after every ``tell`` it is saved whole (:func:`mcem_jax.files.atomic`),
+so a crash at any point loses nothing, and a restarted session goes on with the same numbers as
+one that never stopped.
+
+``config.toml``  the resolved config: one run, one seed (``train.seed``).
+``state.npz``    the learner's state after the last ``tell``: every leaf of the method's state
+                 by name (``state/theta``, ``state/buffer/...``), the pending plan
+                 (``plan/...``) if an ``ask`` has not been told yet, and ``meta`` (JSON: the
+                 config's fingerprint, the format version).
+``plan.json``    the pending plan for the robot: ``iteration``, ``rollouts`` (m), ``steps`` (T),
+                 ``exploration`` (``"step"`` or ``"episode"``), ``theta``, ``horizons`` (m: rollout
+                 ``i`` takes steps ``0 .. horizons[i]``) and ``params`` (m x T x d, or m x 1 x d
+                 with exploration per episode: the parameters to fly at each step).
+``metrics.csv``  one row per ``tell``.
+
+A results file (JSON, or NPZ with the same keys) has ``iteration`` (the plan's), ``rewards``
+(per rollout, a list of its steps' rewards: a number, or a list of one per reward channel; a
+rollout that ended early has fewer steps; steps past its horizon are ignored) and optionally
+``failed`` (m booleans: rollouts to leave out). The iteration's key is
+``fold_in(key(train.seed), iteration)`` split as :func:`mcem_jax.train.make_step` splits it, so
+a session fed the rollouts of the plan's keys learns what ``mcem-jax run`` learns.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcem_jax.base import Plan, Results
+from mcem_jax.config import ConfigError, load_runs
+from mcem_jax.experiment import Run
+from mcem_jax.files import atomic
+from mcem_jax.train import seed_keys
+
+FORMAT = 1
+
+
+class SessionError(ConfigError):
+    """A session file or a results file that cannot be used; the session is unchanged."""
+
+
+def fingerprint(run: Run) -> str:
+    """The resolved config's hash: a state file from another config is refused."""
+    text = json.dumps(run.resolved, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _named(tree, prefix: str) -> dict[str, np.ndarray]:
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {prefix + jax.tree_util.keystr(path, simple=True, separator="/"): np.asarray(leaf)
+            for path, leaf in leaves}
+
+
+class Session:
+    """One run's learner between ``ask`` and ``tell``; :func:`open_session` makes one."""
+
+    def __init__(self, folder: Path, run: Run):
+        self.folder, self.run = folder, run
+        if run.method.name not in ("mcem", "power"):
+            raise SessionError(f"algo.name = {run.method.name!r} has no ask/tell yet: a session "
+                               "needs \"mcem\" or \"power\"")
+        self.alg = run.method.make(run.env, run.policy, run.config)
+        if getattr(run.config, "line_search", "off") != "off":
+            raise SessionError("algo.line_search must be \"off\" in a session: line search "
+                               "through ask/tell is not built yet")
+        cfg = self.alg.config
+        self.steps = (cfg.em_config() if hasattr(cfg, "em_config") else cfg).resolved().T_max
+        self.hp = jax.tree.map(jnp.asarray, run.hparams)
+        self.key = seed_keys(run)[0]
+        self.state = self.alg.init(jnp.asarray(run.theta0, jnp.result_type(float)))
+        self.pending: Plan | None = None
+        self._ask = jax.jit(self.alg.ask)
+        self._tell = jax.jit(self.alg.tell)
+
+    # -- the state file ---------------------------------------------------------------------
+    def save(self) -> None:
+        arrays = _named(self.state, "state/")
+        if self.pending is not None:
+            p = self.pending
+            arrays.update({"plan/iteration": np.asarray(p.iteration), "plan/theta": np.asarray(p.theta),
+                           "plan/horizons": np.asarray(p.horizons), "plan/eps": np.asarray(p.eps),
+                           "plan/keys": np.asarray(jax.random.key_data(p.keys))})
+        arrays["meta"] = np.asarray(json.dumps(dict(format=FORMAT,
+                                                    fingerprint=fingerprint(self.run))))
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        with atomic(self.folder / "state.npz", "wb") as f:
+            f.write(buf.getvalue())
+
+    def load(self) -> None:
+        path = self.folder / "state.npz"
+        try:
+            with np.load(path) as z:
+                data = {k: z[k] for k in z.files}
+            meta = json.loads(str(data.pop("meta")))
+        except Exception as e:          # a truncated or foreign file: one line, not a traceback
+            raise SessionError(f"{path}: not a session state file ({type(e).__name__})") from None
+        if meta.get("fingerprint") != fingerprint(self.run):
+            raise SessionError(f"{path} is from another config than {self.folder / 'config.toml'}")
+        template = _named(self.state, "state/")
+        for name, leaf in template.items():
+            if name not in data or data[name].shape != leaf.shape:
+                raise SessionError(f"{path}: {name} is missing or has another shape")
+        leaves = [jnp.asarray(data[name], template[name].dtype) for name in template]
+        self.state = jax.tree.unflatten(jax.tree.structure(self.state), leaves)
+        if "plan/iteration" in data:
+            impl = jax.random.key_impl(self.key)
+            self.pending = Plan(iteration=jnp.asarray(data["plan/iteration"]),
+                                theta=jnp.asarray(data["plan/theta"]),
+                                horizons=jnp.asarray(data["plan/horizons"]),
+                                eps=jnp.asarray(data["plan/eps"]),
+                                keys=jax.random.wrap_key_data(jnp.asarray(data["plan/keys"]),
+                                                              impl=impl))
+
+    # -- ask and tell -------------------------------------------------------------------------
+    def iteration_key(self, iteration: int):
+        """The key ``update`` gets at this iteration in :func:`mcem_jax.train.make_step`."""
+        return jax.random.split(jax.random.fold_in(self.key, iteration))[1]
+
+    def ask(self) -> Plan:
+        """The pending plan, or a new one (saved before it is returned)."""
+        if self.pending is None:
+            it = int(self.state.iteration)
+            self.pending = self._ask(self.state, self.iteration_key(it), self.hp)
+            self.save()
+        self._write_plan()
+        return self.pending
+
+    def tell(self, results: dict) -> dict:
+        """Check ``results`` against the pending plan, update, save; the iteration's metrics."""
+        if self.pending is None:
+            raise SessionError("no plan is pending: run ask first")
+        res = self.check(results)
+        self.state, metrics = self._tell(self.state, self.pending, res, self.hp)
+        row = {"iteration": int(self.pending.iteration), **{
+            k: float(np.asarray(v)) for k, v in metrics.as_dict().items() if np.size(v) == 1}}
+        row["theta"] = " ".join(f"{v:.9g}" for v in np.asarray(self.state.theta))
+        self.pending = None
+        self.save()
+        path = self.folder / "metrics.csv"
+        fresh = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if fresh:
+                w.writeheader()
+            w.writerow(row)
+        return row
+
+    def check(self, results: dict) -> Results:
+        """``results`` (a results file's content) as :class:`Results`, or one clear error."""
+        plan = self.pending
+        m, T = plan.eps.shape[0], self.steps
+        K = self.run.env.num_rewards
+        it = results.get("iteration")
+        if it is None or int(np.asarray(it)) != int(plan.iteration):
+            raise SessionError(f"results.iteration = {it!r}: the pending plan is iteration "
+                               f"{int(plan.iteration)} (results must answer the last ask)")
+        rewards = results.get("rewards")
+        if rewards is None:
+            raise SessionError("results.rewards is missing")
+        if isinstance(rewards, np.ndarray) and rewards.dtype != object:
+            rows = list(rewards.reshape(rewards.shape[0], rewards.shape[1], -1)) \
+                if rewards.ndim >= 2 else None
+        else:
+            rows = list(rewards) if isinstance(rewards, (list, tuple)) else None
+        if rows is None or len(rows) != m:
+            raise SessionError(f"results.rewards must hold {m} rollouts (one list of step "
+                               "rewards each)")
+        out = np.zeros((m, T, K))
+        mask = np.zeros((m, T), bool)
+        failed = np.zeros(m, bool)
+        if results.get("failed") is not None:
+            f = np.asarray(results["failed"])
+            if f.shape != (m,) or f.dtype.kind not in "bi":
+                raise SessionError(f"results.failed must be {m} booleans")
+            failed = f.astype(bool)
+        for i, row in enumerate(rows):
+            try:
+                r = np.asarray(row, np.float64)
+            except (TypeError, ValueError):
+                raise SessionError(f"results.rewards[{i}] is not a list of numbers") from None
+            if r.ndim == 1 and K == 1:
+                r = r[:, None]
+            if r.ndim != 2 or r.shape[1] != K or r.shape[0] > T:
+                raise SessionError(f"results.rewards[{i}] must be at most {T} steps of {K} "
+                                   f"reward(s) each, got shape {r.shape}")
+            n = r.shape[0]
+            if failed[i]:
+                continue
+            used = min(n, int(plan.horizons[i]) + 1)     # steps past the horizon are ignored
+            bad = ~np.isfinite(r[:used])
+            if bad.any():
+                raise SessionError(f"results.rewards[{i}] has a NaN or inf at step "
+                                   f"{int(np.argwhere(bad)[0][0])}: mark the rollout failed")
+            if (r[:used] < 0).any():
+                raise SessionError(f"results.rewards[{i}] has a negative reward at step "
+                                   f"{int(np.argwhere(r[:used] < 0)[0][0])}: EM needs rewards "
+                                   ">= 0 (shift or transform them, e.g. exp(-cost))")
+            out[i, :n], mask[i, :n] = r, True
+        dtype = jnp.result_type(float)
+        return Results(jnp.asarray(out, dtype), jnp.asarray(mask), jnp.asarray(failed))
+
+    def _write_plan(self) -> None:
+        p = self.pending
+        params = np.asarray(p.theta)[None, None, :] + np.asarray(p.eps)
+        plan = dict(iteration=int(p.iteration), rollouts=int(params.shape[0]),
+                    steps=self.steps,
+                    exploration="episode" if params.shape[1] == 1 else "step",
+                    theta=np.asarray(p.theta).tolist(),
+                    horizons=np.asarray(p.horizons).tolist(), params=params.tolist())
+        with atomic(self.folder / "plan.json") as f:
+            json.dump(plan, f)
+
+
+def open_session(folder, config=None, overrides=()) -> Session:
+    """The session in ``folder``: made from ``config`` (a TOML path) the first time, then
+    loaded from ``folder/config.toml`` and ``state.npz``."""
+    folder = Path(folder)
+    saved = folder / "config.toml"
+    if saved.is_file():
+        if config is not None:
+            raise SessionError(f"{folder} already holds a session: leave out --config")
+        runs = load_runs(saved)
+        session = Session(folder, runs[0])
+        session.load()
+        return session
+    if config is None:
+        raise SessionError(f"{folder} holds no session yet: give --config CONFIG to start one")
+    runs = load_runs(config, list(overrides) + ["train.seeds=1"])
+    if len(runs) != 1:
+        raise SessionError(f"a session learns one run: {config} has {len(runs)} variants")
+    import tomli_w
+
+    from mcem_jax.experiment import plain
+    session = Session(folder, runs[0])
+    folder.mkdir(parents=True, exist_ok=True)
+    with atomic(saved) as f:
+        f.write(tomli_w.dumps(plain(runs[0].resolved)))
+    session.save()
+    return session
+
+
+def read_results(path) -> dict:
+    """A results file (``.json`` or ``.npz``) as a dict."""
+    path = Path(path)
+    if not path.is_file():
+        raise SessionError(f"results file {path} not found")
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        return json.loads(path.read_text())
+    except Exception as e:
+        raise SessionError(f"{path}: not a results file ({type(e).__name__}: {e})") from None

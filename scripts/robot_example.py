@@ -1,0 +1,72 @@
+"""A robot's own program driving the learner through files, as a real robot would.
+
+    python scripts/robot_example.py [--session runs/robot-session] [--iterations 20]
+
+The "robot" here is the 2-D synthetic problem (thesis §3.1) simulated in plain NumPy, with no
+JAX in its loop; a real robot's program replaces :func:`fly`. Each iteration it runs
+``mcem-jax ask SESSION`` in a separate process, reads ``SESSION/plan.json``, flies every rollout
+(``params[i][t]`` at step ``t``, for ``horizons[i] + 1`` steps), writes a results file and runs
+``mcem-jax tell SESSION results.json``. Kill it at any point and run it again: the session
+goes on where it stopped (a pending plan is handed out again, unchanged).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "synthetic.toml"
+
+
+def fly(plan: dict, rng: np.random.Generator, noise: float = 0.003) -> list[list[float]]:
+    """Every rollout of the plan on the NumPy robot: its rewards, step by step (a rollout
+    ends after ``horizons[i] + 1`` steps)."""
+    rewards = []
+    for i, horizon in enumerate(plan["horizons"]):
+        params = np.asarray(plan["params"][i])
+        x1, x2, out = 1.0 + 0.01 * rng.standard_normal(), 0.0, []
+        for t in range(horizon + 1):
+            w = params[min(t, len(params) - 1)]                    # per step, or per episode
+            u = 1.0 / (1.0 + np.exp(-(w[0] * x1 + w[1] * x2))) - 0.5
+            x2 = x2 - u + noise * rng.standard_normal()
+            x1 = x1 - 0.1 * x2 + noise * rng.standard_normal()
+            out.append(float(np.exp(-0.5 * (x1 * x1 + x2 * x2) / 0.03 ** 2)))
+        rewards.append(out)
+    return rewards
+
+
+def mcem_jax(*args: str) -> str:
+    done = subprocess.run([sys.executable, "-m", "mcem_jax.cli", *args], capture_output=True,
+                          text=True)
+    if done.returncode != 0:
+        raise SystemExit(done.stderr.strip() or f"mcem-jax {args[0]} failed")
+    return done.stdout.strip()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--session", type=Path, default=Path("runs") / "robot-session")
+    ap.add_argument("--iterations", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0, help="the robot's own noise")
+    args = ap.parse_args(argv)
+    start = [] if (args.session / "config.toml").is_file() else ["--config", str(CONFIG)]
+    rng = np.random.default_rng(args.seed)
+    for _ in range(args.iterations):
+        print(mcem_jax("ask", str(args.session), *start), flush=True)
+        start = []
+        plan = json.loads((args.session / "plan.json").read_text())
+        results = dict(iteration=plan["iteration"], rewards=fly(plan, rng))
+        path = args.session / "results.json"
+        path.write_text(json.dumps(results))
+        print(mcem_jax("tell", str(args.session), str(path)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

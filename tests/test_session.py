@@ -1,0 +1,168 @@
+"""A learning session that outlives the process: ask/tell through files, restarts, refusals."""
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcem_jax.cli import main
+from mcem_jax.config import load_runs
+from mcem_jax.rollout import rollouts
+from mcem_jax.session import open_session
+from mcem_jax.train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+from robot_example import fly  # noqa: E402  (the example's NumPy robot)
+
+SMALL = """
+[env]
+name = "synthetic"
+noise = 0.003
+[algo]
+name = "mcem"
+rollouts = 10
+T_max = 30
+elite = 4
+reuse = 5
+[train]
+iterations = 4
+seeds = 1
+seed = 3
+eval_steps = 30
+"""
+
+
+def results_of(run, session, plan):
+    """The plan's rollouts flown in JAX from its keys, reported as a robot would (ragged)."""
+    sigma = session.hp.sigma * session.state.sigma_scale
+    _, traj = rollouts(run.env, run.policy, plan.theta, jnp.broadcast_to(sigma, plan.theta.shape),
+                       plan.horizons, plan.keys, session.hp.env, jnp.float32(1), jnp.float32(1),
+                       T_max=session.steps, trajectory=True)
+    r = np.asarray(traj.reward)[..., 0]
+    return dict(iteration=int(plan.iteration),
+                rewards=[r[i, :h + 1].tolist() for i, h in enumerate(np.asarray(plan.horizons))])
+
+
+def test_a_session_fed_the_rollouts_of_its_plans_learns_what_run_learns(tmp_path):
+    (tmp_path / "small.toml").write_text(SMALL)
+    run = load_runs(tmp_path / "small.toml")[0]
+    session = open_session(tmp_path / "s", tmp_path / "small.toml")
+    for _ in range(4):
+        plan = session.ask()
+        again = session.ask()                                 # asking twice: the same plan
+        np.testing.assert_array_equal(np.asarray(plan.eps), np.asarray(again.eps))
+        session.tell(results_of(run, session, plan))
+    want = train(run, progress=False)["theta"][0, 4]
+    np.testing.assert_allclose(np.asarray(session.state.theta), want, rtol=1e-5, atol=1e-6)
+    assert len((tmp_path / "s" / "metrics.csv").read_text().splitlines()) == 5
+
+
+def _drive(folder, config, iterations, kill_after_ask=None):
+    """The command line as a robot's program drives it; each call loads the session anew."""
+    for it in range(iterations):
+        assert main(["ask", str(folder)] + (["--config", str(config)] if it == 0 else [])) == 0
+        if it == kill_after_ask:
+            # the program dies here; its restart asks again and gets the pending plan back
+            before = (folder / "plan.json").read_text()
+            assert main(["ask", str(folder)]) == 0
+            assert (folder / "plan.json").read_text() == before
+        plan = json.loads((folder / "plan.json").read_text())
+        res = dict(iteration=plan["iteration"], rewards=fly(plan, np.random.default_rng(it)))
+        (folder / "results.json").write_text(json.dumps(res))
+        assert main(["tell", str(folder), str(folder / "results.json")]) == 0
+    return (folder / "metrics.csv").read_text()
+
+
+def test_killed_between_ask_and_tell_it_resumes_with_the_same_numbers(tmp_path, capsys):
+    (tmp_path / "small.toml").write_text(SMALL)
+    whole = _drive(tmp_path / "a", tmp_path / "small.toml", 3)
+    resumed = _drive(tmp_path / "b", tmp_path / "small.toml", 3, kill_after_ask=1)
+    assert whole == resumed and len(whole.splitlines()) == 4
+
+
+@pytest.fixture()
+def asked(tmp_path, capsys):
+    (tmp_path / "small.toml").write_text(SMALL)
+    folder = tmp_path / "s"
+    assert main(["ask", str(folder), "--config", str(tmp_path / "small.toml")]) == 0
+    plan = json.loads((folder / "plan.json").read_text())
+    capsys.readouterr()
+    return tmp_path, folder, plan
+
+
+def _one_line_error(capsys, fragment):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mcem-jax: error:") and fragment in err[0], err
+
+
+def test_bad_results_are_one_line_and_leave_the_session_unchanged(asked, capsys):
+    tmp, folder, plan = asked
+    good = fly(plan, np.random.default_rng(0))
+    nan = [list(r) for r in good]
+    nan[2][0] = float("nan")
+    neg = [list(r) for r in good]
+    neg[4][1] = -0.5
+    long = [list(r) for r in good]
+    long[0] = [0.1] * 31
+    cases = [
+        (dict(iteration=7, rewards=good), "pending plan is iteration 0"),
+        (dict(rewards=good), "results.iteration"),
+        (dict(iteration=0), "results.rewards is missing"),
+        (dict(iteration=0, rewards=good[:9]), "must hold 10 rollouts"),
+        (dict(iteration=0, rewards=nan), "rewards[2] has a NaN or inf at step 0"),
+        (dict(iteration=0, rewards=neg), "rewards[4] has a negative reward at step 1"),
+        (dict(iteration=0, rewards=long), "at most 30 steps"),
+        (dict(iteration=0, rewards=[["a"]] * 10), "rewards[0] is not a list of numbers"),
+        (dict(iteration=0, rewards=good, failed=[True] * 3), "failed must be 10 booleans"),
+    ]
+    state = (folder / "state.npz").read_bytes()
+    for results, fragment in cases:
+        (tmp / "r.json").write_text(json.dumps(results))
+        assert main(["tell", str(folder), str(tmp / "r.json")]) == 2, fragment
+        _one_line_error(capsys, fragment)
+        assert (folder / "state.npz").read_bytes() == state, fragment
+    (tmp / "r.json").write_text("{not json")
+    assert main(["tell", str(folder), str(tmp / "r.json")]) == 2
+    _one_line_error(capsys, "not a results file")
+    assert main(["tell", str(folder), str(tmp / "missing.json")]) == 2
+    _one_line_error(capsys, "not found")
+    # a NaN rollout marked failed is left out; then a second tell has no plan to answer
+    failed = [False] * 10
+    failed[2] = True
+    (tmp / "r.json").write_text(json.dumps(dict(iteration=0, rewards=nan, failed=failed)))
+    assert main(["tell", str(folder), str(tmp / "r.json")]) == 0
+    capsys.readouterr()
+    assert main(["tell", str(folder), str(tmp / "r.json")]) == 2
+    _one_line_error(capsys, "no plan is pending")
+
+
+def test_a_session_refuses_foreign_state_and_configs_it_cannot_serve(asked, capsys):
+    tmp, folder, _ = asked
+    other = tmp / "other.toml"
+    other.write_text(SMALL.replace("rollouts = 10", "rollouts = 12"))
+    assert main(["ask", str(tmp / "o"), "--config", str(other)]) == 0
+    capsys.readouterr()
+    shutil.copy(tmp / "o" / "state.npz", folder / "state.npz")
+    assert main(["ask", str(folder)]) == 2
+    _one_line_error(capsys, "from another config")
+    (folder / "state.npz").write_bytes(b"garbage")
+    assert main(["ask", str(folder)]) == 2
+    _one_line_error(capsys, "not a session state file")
+    assert main(["ask", str(tmp / "new")]) == 2
+    _one_line_error(capsys, "give --config")
+    assert main(["ask", str(tmp / "o"), "--config", str(other)]) == 2
+    _one_line_error(capsys, "leave out --config")
+    for text, fragment in [('[env]\nname = "synthetic"\n[algo]\nname = "reinforce"\n',
+                            "has no ask/tell"),
+                           (SMALL.replace("reuse = 5", 'reuse = 5\nline_search = "batch"'),
+                            "line_search")]:
+        bad = tmp / "bad.toml"
+        bad.write_text(text)
+        assert main(["ask", str(tmp / "bad"), "--config", str(bad)]) == 2
+        _one_line_error(capsys, fragment)
