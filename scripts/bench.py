@@ -38,6 +38,10 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                warm compilation cache: wall time and the first iteration (compile) it reports.
 ``devices``    the same iteration with its seeds sharded over 1 and over 2 CPU devices (a
                subprocess per count): whether both cores help.
+``early``      an update that stops once its batch has ended against the same update run for
+               all ``T_max`` steps.
+``compile``    the first iteration of every config in ``configs/`` and of every method, cold
+               (empty compilation cache) and warm, each in a fresh process.
 
 Writes ``OUT.json`` (every measurement) and ``OUT.md`` (the tables, with machine, versions, date
 and command); docs/benchmarks.md quotes them.
@@ -526,6 +530,47 @@ def bench_latency(args, rec):
     rec["latency"] = rows
 
 
+COMPILE_METHODS = ["mcem", "power", "reinforce", "gpomdp", "enac", "fd", "cem", "evosax:CMA_ES"]
+
+
+def bench_compile(args, rec):
+    """The first iteration (compile and one iteration) of every config in configs/ and of
+    every method on the synthetic problem, in a fresh process with an empty compilation cache
+    (cold) and again with the cache that run filled (warm); each run is one iteration of one
+    seed (``--seeds 1 --set train.iterations=1``), its variants all trained."""
+    jobs = [(p.stem, str(p), []) for p in sorted((ROOT / "configs").glob("*.toml"))]
+    jobs += [(f"synthetic, algo.name = {m}", str(ROOT / "configs" / "synthetic.toml"),
+              ["--set", f'algo.name="{m}"'])
+             for m in COMPILE_METHODS]
+    if args.quick:
+        jobs = jobs[:2] + jobs[-2:]
+    rows = []
+    for label, config, extra in jobs:
+        with tempfile.TemporaryDirectory() as tmp:
+            env = {**os.environ, "MCEM_JAX_CACHE_DIR": str(Path(tmp) / "cache")}
+            row = dict(config=label)
+            for kind in ("cold", "warm"):
+                t = time.perf_counter()
+                done = subprocess.run([sys.executable, "-m", "mcem_jax.cli", "run", config,
+                                       "--seeds", "1", "--set", "train.iterations=1", *extra,
+                                       "--quiet", "--out", str(Path(tmp) / kind)],
+                                      capture_output=True, text=True, env=env, cwd=ROOT)
+                wall = time.perf_counter() - t
+                firsts = [float(x) for x in re.findall(r"first iteration \(compile\) ([\d.]+) s",
+                                                       done.stdout)]
+                if done.returncode != 0 or not firsts:
+                    row[kind] = None
+                    row["error"] = (done.stderr.strip().splitlines() or ["?"])[-1][:200]
+                    break
+                row[kind] = dict(first_iteration_s=max(firsts), variants=len(firsts),
+                                 wall_s=wall)
+            rows.append(row)
+            print(f"compile {label}: " + ", ".join(
+                f"{k} {row[k]['first_iteration_s']:.2f} s" for k in ("cold", "warm")
+                if row.get(k)) + (f" ({row['error']})" if "error" in row else ""), flush=True)
+    rec["compile"] = rows
+
+
 DEVICE_PROBE = """
 import sys, time, jax, numpy as np
 from mcem_jax.config import load_runs
@@ -664,7 +709,7 @@ SECTIONS = {"targets": bench_targets, "synthetic": bench_synthetic, "sharded": b
             "profile": bench_profile, "layout": bench_layout,
             "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
             "latency": bench_latency,
-            "devices": bench_devices, "early": bench_early}
+            "devices": bench_devices, "early": bench_early, "compile": bench_compile}
 
 
 def cpu_name() -> str:
@@ -842,6 +887,21 @@ def tables(rec) -> str:
         for r in rec["early"]:
             out.append(f"| {r['case']} | {r['early_s'] * 1e3:.2f} ms | {r['full_s'] * 1e3:.2f} ms "
                        f"| {r['ratio']:.2f}x (<= {r['target']}x) | {r['live_steps']} |")
+        out.append("")
+    if "compile" in rec:
+        out += ["### First iteration of every config and method (compile + one iteration, a "
+                "fresh process)", "", section_stamp(rec, "compile"),
+                "Cold: an empty compilation cache; warm: the cache the cold run filled. The "
+                "slowest variant of a config is shown.", "",
+                "| config | variants | cold | warm | cold wall (process) |", "|---|---|---|---|---|"]
+        for r in rec["compile"]:
+            if not r.get("cold"):
+                out.append(f"| {r['config']} | | failed: {r.get('error', '')} | | |")
+                continue
+            warm = f"{r['warm']['first_iteration_s']:.2f} s" if r.get("warm") else "-"
+            out.append(f"| {r['config']} | {r['cold']['variants']} | "
+                       f"{r['cold']['first_iteration_s']:.2f} s | {warm} | "
+                       f"{r['cold']['wall_s']:.1f} s |")
         out.append("")
     if "devices" in rec:
         one = rec["devices"][0]["iteration_s"]
