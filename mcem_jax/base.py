@@ -91,6 +91,19 @@ class Results(NamedTuple):
     failed: jax.Array | None = None
 
 
+class LinePlan(NamedTuple):
+    """The line search's points to evaluate (``ask_line``'s result): ``points[j] = theta_k +
+    j D``, ``j = 0..J``, each to be flown ``rollouts`` times for ``steps`` steps without
+    exploration, its mean undiscounted return ``R(j)`` told back; ``keys[j]`` is the key the
+    compiled update evaluates point ``j`` with."""
+
+    iteration: jax.Array     # ()
+    points: jax.Array        # (J + 1, d)
+    keys: jax.Array          # (J + 1,) typed keys
+    rollouts: int
+    steps: int
+
+
 class Algorithm(NamedTuple, Generic[State]):
     """``init(theta0) -> state``, ``update(state, key, hparams) -> (state, Metrics)`` and the
     static config they were made from.
@@ -98,13 +111,18 @@ class Algorithm(NamedTuple, Generic[State]):
     Methods that can learn from rollouts flown elsewhere also give ``ask(state, key, hparams)
     -> Plan`` and ``tell(state, plan, results, hparams) -> (state, Metrics)``: ``update`` split
     at its rollouts, so ``tell(state, ask(state, key, hp), <those rollouts' rewards>, hp)``
-    equals ``update(state, key, hp)``."""
+    equals ``update(state, key, hp)``. With a line search, ``tell``'s state holds the EM step's
+    point; ``ask_line(state, told, key, hp) -> LinePlan`` gives the multiples of that step to
+    evaluate and ``tell_line(state, told, line_plan, returns, hp) -> (state, metrics)`` takes
+    their returns and the multiple the update would take."""
 
     init: Callable[[Any], State]
     update: Callable[[State, jax.Array, Any], tuple[State, Metrics]]
     config: Any
     ask: Callable[[State, jax.Array, Any], Plan] | None = None
     tell: Callable[[State, Plan, Results, Any], tuple[State, Metrics]] | None = None
+    ask_line: Callable[..., LinePlan] | None = None
+    tell_line: Callable[..., tuple[State, dict]] | None = None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -269,8 +269,12 @@ def cmd_ask(args) -> int:
 
     session = open_session(args.session, args.config, args.set or [])
     plan = session.ask()
-    print(f"iteration {int(plan.iteration)}: {plan.eps.shape[0]} rollouts of at most "
-          f"{session.steps} steps; wrote {Path(args.session) / 'plan.json'}")
+    if hasattr(plan, "points"):
+        what = (f"line search: {plan.points.shape[0]} points, {int(plan.rollouts)} rollouts of "
+                f"{int(plan.steps)} steps each")
+    else:
+        what = f"{plan.eps.shape[0]} rollouts of at most {session.steps} steps"
+    print(f"iteration {int(plan.iteration)}: {what}; wrote {Path(args.session) / 'plan.json'}")
     return 0
 
 
@@ -279,6 +283,10 @@ def cmd_tell(args) -> int:
 
     session = open_session(args.session)
     row = session.tell(read_results(args.results))
+    if row.get("line_search") == "pending":
+        print(f"iteration {row['iteration']}: rollouts told (explore_return "
+              f"{row['explore_return']:.4g}); the line search's points are next (ask)")
+        return 0
     print(f"iteration {row['iteration']} told: explore_return {row['explore_return']:.4g}, "
           f"theta {row['theta']}; saved {Path(args.session) / 'state.npz'}")
     return 0

@@ -15,7 +15,14 @@ one that never stopped.
                  ``exploration`` (``"step"`` or ``"episode"``), ``theta``, ``horizons`` (m: rollout
                  ``i`` takes steps ``0 .. horizons[i]``) and ``params`` (m x T x d, or m x 1 x d
                  with exploration per episode: the parameters to fly at each step).
-``metrics.csv``  one row per ``tell``.
+``metrics.csv``  one row per iteration.
+
+With a line search (``algo.line_search`` on) an iteration is two asks and two tells: after the
+rollouts' ``tell``, the next ``ask`` writes ``plan.json`` with ``kind = "line_search"``:
+``points`` (J + 1 parameter vectors ``theta_k + j D``), each to be flown ``rollouts`` times for
+``steps`` steps without exploration, and its results file has ``returns`` (the mean
+undiscounted return of each point) instead of ``rewards``. The rollouts' plan has
+``kind = "rollouts"``.
 
 A results file (JSON, or NPZ with the same keys) has ``iteration`` (the plan's), ``rewards``
 (per rollout, a list of its steps' rewards: a number, or a list of one per reward channel; a
@@ -37,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax.base import Plan, Results
+from mcem_jax.base import LinePlan, Plan, Results
 from mcem_jax.config import ConfigError, load_runs
 from mcem_jax.experiment import Run
 from mcem_jax.files import atomic
@@ -71,27 +78,35 @@ class Session:
             raise SessionError(f"algo.name = {run.method.name!r} has no ask/tell yet: a session "
                                "needs \"mcem\" or \"power\"")
         self.alg = run.method.make(run.env, run.policy, run.config)
-        if getattr(run.config, "line_search", "off") != "off":
-            raise SessionError("algo.line_search must be \"off\" in a session: line search "
-                               "through ask/tell is not built yet")
         cfg = self.alg.config
         self.steps = (cfg.em_config() if hasattr(cfg, "em_config") else cfg).resolved().T_max
         self.hp = jax.tree.map(jnp.asarray, run.hparams)
         self.key = seed_keys(run)[0]
         self.state = self.alg.init(jnp.asarray(run.theta0, jnp.result_type(float)))
-        self.pending: Plan | None = None
+        self.pending: Plan | LinePlan | None = None
+        self.told = None                  # with a line search: tell's state, until tell_line
+        self.told_row: dict = {}
         self._ask = jax.jit(self.alg.ask)
         self._tell = jax.jit(self.alg.tell)
+        if self.alg.ask_line is not None:
+            self._ask_line = jax.jit(self.alg.ask_line)
+            self._tell_line = jax.jit(self.alg.tell_line)
 
     # -- the state file ---------------------------------------------------------------------
     def save(self) -> None:
         arrays = _named(self.state, "state/")
-        if self.pending is not None:
+        if isinstance(self.pending, LinePlan):
+            p = self.pending
+            arrays.update(_named(self.told, "told/"))
+            arrays.update({"line/iteration": np.asarray(p.iteration),
+                           "line/points": np.asarray(p.points),
+                           "line/keys": np.asarray(jax.random.key_data(p.keys))})
+        elif self.pending is not None:
             p = self.pending
             arrays.update({"plan/iteration": np.asarray(p.iteration), "plan/theta": np.asarray(p.theta),
                            "plan/horizons": np.asarray(p.horizons), "plan/eps": np.asarray(p.eps),
                            "plan/keys": np.asarray(jax.random.key_data(p.keys))})
-        arrays["meta"] = np.asarray(json.dumps(dict(format=FORMAT,
+        arrays["meta"] = np.asarray(json.dumps(dict(format=FORMAT, told_row=self.told_row,
                                                     fingerprint=fingerprint(self.run))))
         buf = io.BytesIO()
         np.savez(buf, **arrays)
@@ -114,8 +129,20 @@ class Session:
                 raise SessionError(f"{path}: {name} is missing or has another shape")
         leaves = [jnp.asarray(data[name], template[name].dtype) for name in template]
         self.state = jax.tree.unflatten(jax.tree.structure(self.state), leaves)
+        impl = jax.random.key_impl(self.key)
+        if "line/iteration" in data:
+            told = [jnp.asarray(data["told/" + name[len("state/"):]], template[name].dtype)
+                    for name in template]
+            self.told = jax.tree.unflatten(jax.tree.structure(self.state), told)
+            self.told_row = meta.get("told_row", {})
+            cfg = self.alg.config
+            cfg = (cfg.em_config() if hasattr(cfg, "em_config") else cfg).resolved()
+            self.pending = LinePlan(iteration=jnp.asarray(data["line/iteration"]),
+                                    points=jnp.asarray(data["line/points"]),
+                                    keys=jax.random.wrap_key_data(
+                                        jnp.asarray(data["line/keys"]), impl=impl),
+                                    rollouts=cfg.ls_rollouts, steps=cfg.ls_steps)
         if "plan/iteration" in data:
-            impl = jax.random.key_impl(self.key)
             self.pending = Plan(iteration=jnp.asarray(data["plan/iteration"]),
                                 theta=jnp.asarray(data["plan/theta"]),
                                 horizons=jnp.asarray(data["plan/horizons"]),
@@ -138,13 +165,30 @@ class Session:
         return self.pending
 
     def tell(self, results: dict) -> dict:
-        """Check ``results`` against the pending plan, update, save; the iteration's metrics."""
+        """Check ``results`` against the pending plan, update, save; the iteration's metrics
+        (with a line search, after the rollouts: ``line_search = "pending"``, and the next ask
+        hands out the points to evaluate)."""
         if self.pending is None:
             raise SessionError("no plan is pending: run ask first")
-        res = self.check(results)
-        self.state, metrics = self._tell(self.state, self.pending, res, self.hp)
-        row = {"iteration": int(self.pending.iteration), **{
-            k: float(np.asarray(v)) for k, v in metrics.as_dict().items() if np.size(v) == 1}}
+        it = int(self.pending.iteration)
+        if isinstance(self.pending, LinePlan):
+            returns = self.check_returns(results)
+            self.state, extra = self._tell_line(self.state, self.told, self.pending, returns,
+                                                self.hp)
+            row = dict(self.told_row, **{k: float(np.asarray(v)) for k, v in extra.items()})
+            row["rollouts"] = row.get("rollouts", 0.0) + row["ls_rollouts"]
+            self.told, self.told_row = None, {}
+        else:
+            res = self.check(results)
+            told, metrics = self._tell(self.state, self.pending, res, self.hp)
+            row = {"iteration": it, **{k: float(np.asarray(v))
+                                       for k, v in metrics.as_dict().items() if np.size(v) == 1}}
+            if self.alg.ask_line is not None:
+                self.told, self.told_row = told, row
+                self.pending = self._ask_line(self.state, told, self.iteration_key(it), self.hp)
+                self.save()
+                return dict(row, line_search="pending")
+            self.state = told
         row["theta"] = " ".join(f"{v:.9g}" for v in np.asarray(self.state.theta))
         self.pending = None
         self.save()
@@ -156,6 +200,25 @@ class Session:
                 w.writeheader()
             w.writerow(row)
         return row
+
+    def check_returns(self, results: dict):
+        """A line search's results: ``iteration`` and ``returns`` (one mean return per point)."""
+        line = self.pending
+        n = int(line.points.shape[0])
+        it = results.get("iteration")
+        if it is None or int(np.asarray(it)) != int(line.iteration):
+            raise SessionError(f"results.iteration = {it!r}: the pending line search is for "
+                               f"iteration {int(line.iteration)}")
+        try:
+            r = np.asarray(results.get("returns"), np.float64)
+        except (TypeError, ValueError):
+            r = None
+        if r is None or r.shape != (n,):
+            raise SessionError(f"results.returns must be {n} numbers, the mean return of each "
+                               "line-search point")
+        if not np.all(np.isfinite(r)):
+            raise SessionError(f"results.returns[{int(np.argmin(np.isfinite(r)))}] is NaN or inf")
+        return jnp.asarray(r, jnp.result_type(float))
 
     def check(self, results: dict) -> Results:
         """``results`` (a results file's content) as :class:`Results`, or one clear error."""
@@ -213,8 +276,15 @@ class Session:
 
     def _write_plan(self) -> None:
         p = self.pending
+        if isinstance(p, LinePlan):
+            plan = dict(iteration=int(p.iteration), kind="line_search",
+                        points=np.asarray(p.points).tolist(), rollouts=int(p.rollouts),
+                        steps=int(p.steps))
+            with atomic(self.folder / "plan.json") as f:
+                json.dump(plan, f)
+            return
         params = np.asarray(p.theta)[None, None, :] + np.asarray(p.eps)
-        plan = dict(iteration=int(p.iteration), rollouts=int(params.shape[0]),
+        plan = dict(iteration=int(p.iteration), kind="rollouts", rollouts=int(params.shape[0]),
                     steps=self.steps,
                     exploration="episode" if params.shape[1] == 1 else "step",
                     theta=np.asarray(p.theta).tolist(),

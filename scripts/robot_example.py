@@ -41,6 +41,17 @@ def fly(plan: dict, rng: np.random.Generator, noise: float = 0.003) -> list[list
     return rewards
 
 
+def evaluate(plan: dict, rng: np.random.Generator) -> list[float]:
+    """A line search's points: each flown ``rollouts`` times for ``steps`` steps without
+    exploration; their mean returns."""
+    returns = []
+    for point in plan["points"]:
+        one = dict(horizons=[plan["steps"] - 1] * plan["rollouts"],
+                   params=[[point]] * plan["rollouts"])
+        returns.append(float(np.mean([sum(r) for r in fly(one, rng)])))
+    return returns
+
+
 def mcem_jax(*args: str) -> str:
     done = subprocess.run([sys.executable, "-m", "mcem_jax.cli", *args], capture_output=True,
                           text=True)
@@ -54,8 +65,12 @@ def main(argv=None) -> int:
     ap.add_argument("--session", type=Path, default=Path("runs") / "robot-session")
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0, help="the robot's own noise")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config overrides when the session starts, e.g. "
+                    "'algo.line_search=\"sequential\"'")
     args = ap.parse_args(argv)
-    start = [] if (args.session / "config.toml").is_file() else ["--config", str(CONFIG)]
+    start = [] if (args.session / "config.toml").is_file() else (
+        ["--config", str(CONFIG)] + [a for kv in args.set for a in ("--set", kv)])
     rng = np.random.default_rng(args.seed)
     for _ in range(args.iterations):
         print(mcem_jax("ask", str(args.session), *start), flush=True)
@@ -64,7 +79,14 @@ def main(argv=None) -> int:
         results = dict(iteration=plan["iteration"], rewards=fly(plan, rng))
         path = args.session / "results.json"
         path.write_text(json.dumps(results))
-        print(mcem_jax("tell", str(args.session), str(path)), flush=True)
+        told = mcem_jax("tell", str(args.session), str(path))
+        print(told, flush=True)
+        if "line search" in told:               # algo.line_search on: evaluate its points
+            print(mcem_jax("ask", str(args.session)), flush=True)
+            plan = json.loads((args.session / "plan.json").read_text())
+            path.write_text(json.dumps(dict(iteration=plan["iteration"],
+                                            returns=evaluate(plan, rng))))
+            print(mcem_jax("tell", str(args.session), str(path)), flush=True)
     return 0
 
 

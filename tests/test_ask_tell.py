@@ -88,10 +88,32 @@ def test_failed_rollouts_are_left_out_and_early_ends_are_masks():
     assert int(mc.env_steps) == 80
 
 
-def test_line_search_through_tell_is_refused_until_it_is_built():
-    alg = make_em(SYN, SYN_POLICY, EMConfig(algo="mcem", rollouts=8, T_max=20,
-                                            line_search="batch"))
-    state = alg.init(jnp.zeros(2))
-    plan = alg.ask(state, jax.random.key(0), HP)
-    with pytest.raises(NotImplementedError, match="line search"):
-        alg.tell(state, plan, Results(jnp.ones((8, 20, 1))), HP)
+@pytest.mark.parametrize("form", ["batch", pytest.param("sequential", marks=pytest.mark.slow)])
+def test_line_search_through_ask_line_and_tell_line_is_the_updates(form):
+    """The line search's points and their returns through the same interface: the update's
+    own evaluations of them, told back, give the update's theta and multiple."""
+    from mcem_jax.rollout import evaluate
+
+    cfg = EMConfig(algo="mcem", rollouts=16, T_max=30, line_search=form, ls_rollouts=4,
+                   ls_max=5, elite=4)
+    alg = make_em(SYN, SYN_POLICY, cfg)
+    update, ask, tell = jax.jit(alg.update), jax.jit(alg.ask), jax.jit(alg.tell)
+    ask_line, tell_line = jax.jit(alg.ask_line), jax.jit(alg.tell_line)
+    value = jax.jit(lambda th, k: evaluate(SYN, SYN_POLICY, th, k, HP.env, n=4, T=30)[0])
+    state = alg.init(jnp.array([-4.0, 2.0]))
+    multiples = []
+    for i in range(4):
+        key = jax.random.fold_in(jax.random.key(3), i)
+        want, want_metrics = update(state, key, HP)
+        plan = ask(state, key, HP)
+        told, _ = tell(state, plan, Results(*fly(alg, cfg, state, plan, HP)[3:5]), HP)
+        line = ask_line(state, told, key, HP)
+        assert line.points.shape == (6, 2) and line.rollouts == 4 and line.steps == 30
+        returns = jnp.stack([value(p, k) for p, k in zip(line.points, line.keys)])
+        got, extra = tell_line(state, told, line, returns, HP)
+        np.testing.assert_allclose(np.asarray(got.theta), np.asarray(want.theta), rtol=1e-6,
+                                   atol=1e-6)
+        assert int(extra["ls_multiple"]) == int(want_metrics.extra["ls_multiple"])
+        multiples.append(int(extra["ls_multiple"]))
+        state = want
+    assert max(multiples) > 0            # the search moved somewhere: not a no-op equality

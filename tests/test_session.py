@@ -18,7 +18,7 @@ from mcem_jax.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
-from robot_example import fly  # noqa: E402  (the example's NumPy robot)
+from robot_example import evaluate, fly  # noqa: E402  (the example's NumPy robot)
 
 SMALL = """
 [env]
@@ -49,40 +49,61 @@ def results_of(run, session, plan):
                 rewards=[r[i, :h + 1].tolist() for i, h in enumerate(np.asarray(plan.horizons))])
 
 
-def test_a_session_fed_the_rollouts_of_its_plans_learns_what_run_learns(tmp_path):
-    (tmp_path / "small.toml").write_text(SMALL)
+LINE = SMALL.replace("reuse = 5", 'reuse = 5\nline_search = "batch"\nls_rollouts = 3\nls_max = 4')
+
+
+@pytest.mark.parametrize("text", [SMALL, pytest.param(LINE, marks=pytest.mark.slow)],
+                         ids=["plain", "line search"])
+def test_a_session_fed_the_rollouts_of_its_plans_learns_what_run_learns(tmp_path, text):
+    from mcem_jax.rollout import evaluate as jax_evaluate
+
+    (tmp_path / "small.toml").write_text(text)
     run = load_runs(tmp_path / "small.toml")[0]
     session = open_session(tmp_path / "s", tmp_path / "small.toml")
     for _ in range(4):
         plan = session.ask()
         again = session.ask()                                 # asking twice: the same plan
         np.testing.assert_array_equal(np.asarray(plan.eps), np.asarray(again.eps))
-        session.tell(results_of(run, session, plan))
+        row = session.tell(results_of(run, session, plan))
+        if row.get("line_search") == "pending":
+            line = session.ask()
+            returns = [float(jax_evaluate(run.env, run.policy, p, k, session.hp.env,
+                                          n=int(line.rollouts), T=int(line.steps))[0])
+                       for p, k in zip(line.points, line.keys)]
+            session = open_session(tmp_path / "s")            # a restart in the middle
+            session.tell(dict(iteration=int(line.iteration), returns=returns))
     want = train(run, progress=False)["theta"][0, 4]
     np.testing.assert_allclose(np.asarray(session.state.theta), want, rtol=1e-5, atol=1e-6)
     assert len((tmp_path / "s" / "metrics.csv").read_text().splitlines()) == 5
 
 
-def _drive(folder, config, iterations, kill_after_ask=None):
+def _drive(folder, config, asks, kill_after_ask=None):
     """The command line as a robot's program drives it; each call loads the session anew."""
-    for it in range(iterations):
-        assert main(["ask", str(folder)] + (["--config", str(config)] if it == 0 else [])) == 0
-        if it == kill_after_ask:
+    for a in range(asks):
+        assert main(["ask", str(folder)] + (["--config", str(config)] if a == 0 else [])) == 0
+        if a == kill_after_ask:
             # the program dies here; its restart asks again and gets the pending plan back
             before = (folder / "plan.json").read_text()
             assert main(["ask", str(folder)]) == 0
             assert (folder / "plan.json").read_text() == before
         plan = json.loads((folder / "plan.json").read_text())
-        res = dict(iteration=plan["iteration"], rewards=fly(plan, np.random.default_rng(it)))
+        rng = np.random.default_rng(a)
+        res = (dict(iteration=plan["iteration"], rewards=fly(plan, rng))
+               if plan["kind"] == "rollouts" else
+               dict(iteration=plan["iteration"], returns=evaluate(plan, rng)))
         (folder / "results.json").write_text(json.dumps(res))
         assert main(["tell", str(folder), str(folder / "results.json")]) == 0
     return (folder / "metrics.csv").read_text()
 
 
-def test_killed_between_ask_and_tell_it_resumes_with_the_same_numbers(tmp_path, capsys):
-    (tmp_path / "small.toml").write_text(SMALL)
-    whole = _drive(tmp_path / "a", tmp_path / "small.toml", 3)
-    resumed = _drive(tmp_path / "b", tmp_path / "small.toml", 3, kill_after_ask=1)
+@pytest.mark.parametrize("text, asks, kill", [(SMALL, 3, 1),
+                                              pytest.param(LINE, 6, 3, marks=pytest.mark.slow)],
+                         ids=["plain", "line search"])
+def test_killed_between_ask_and_tell_it_resumes_with_the_same_numbers(tmp_path, capsys, text,
+                                                                      asks, kill):
+    (tmp_path / "small.toml").write_text(text)
+    whole = _drive(tmp_path / "a", tmp_path / "small.toml", asks)
+    resumed = _drive(tmp_path / "b", tmp_path / "small.toml", asks, kill_after_ask=kill)
     assert whole == resumed and len(whole.splitlines()) == 4
 
 
@@ -160,8 +181,8 @@ def test_a_session_refuses_foreign_state_and_configs_it_cannot_serve(asked, caps
     _one_line_error(capsys, "leave out --config")
     for text, fragment in [('[env]\nname = "synthetic"\n[algo]\nname = "reinforce"\n',
                             "has no ask/tell"),
-                           (SMALL.replace("reuse = 5", 'reuse = 5\nline_search = "batch"'),
-                            "line_search")]:
+                           (SMALL.replace('"mcem"', '"mcem"\nrng_block = 0\nrollouts2 = 1'),
+                            "rollouts2")]:
         bad = tmp / "bad.toml"
         bad.write_text(text)
         assert main(["ask", str(tmp / "bad"), "--config", str(bad)]) == 2

@@ -40,6 +40,13 @@ class LineSearchResult(NamedTuple):
     steps: jax.Array        # environment steps used
 
 
+def first_local_max(values):
+    """``j*``: the end of the leading run of improvements ``R(j) > R(j-1)`` in ``values``
+    (``R(0) .. R(J)``), the multiple both forms take."""
+    improved = values[1:] > values[:-1]                            # R(j) > R(j-1), j = 1..J
+    return jnp.sum(jnp.cumprod(improved.astype(jnp.int32)))
+
+
 def line_search(evaluate: Callable, theta, direction, key, *, max_multiple: int,
                 mode: str = "sequential") -> LineSearchResult:
     """Search ``theta + j * direction``, ``j = 0..max_multiple``.
@@ -58,8 +65,7 @@ def line_search(evaluate: Callable, theta, direction, key, *, max_multiple: int,
     if mode == "batch":
         js = jnp.arange(J + 1)
         values, steps = jax.vmap(lambda j: evaluate(point(j), key_of(j)))(js)
-        improved = values[1:] > values[:-1]                        # R(j) > R(j-1), j = 1..J
-        best = jnp.sum(jnp.cumprod(improved.astype(jnp.int32)))     # leading run of improvements
+        best = first_local_max(values)
         return LineSearchResult(point(best), best, values[best], values[0],
                                 jnp.asarray(J + 1, jnp.int32), jnp.sum(steps))
 

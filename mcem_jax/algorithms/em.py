@@ -47,7 +47,7 @@ from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, che
                            concrete, param_vector, positive_int, register_method, validated)
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.policies import Policy
-from mcem_jax.base import Plan, Results
+from mcem_jax.base import LinePlan, Plan, Results
 from mcem_jax.rollout import ROLLOUT_AXES, evaluate, exploration, rollouts
 from mcem_jax.statistics import RolloutStats, stats_from_steps
 
@@ -390,10 +390,8 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
                     keys=keys)
 
     def tell(state: EMState, plan: Plan, results: Results, hp: EMHParams):
-        """``update``'s second half on rollouts flown elsewhere: ``(state, Metrics)``."""
-        if cfg.line_search != "off":
-            raise NotImplementedError("line search through ask/tell is not built yet: use "
-                                      "algo.line_search = \"off\" with ask/tell")
+        """``update``'s second half on rollouts flown elsewhere: ``(state, Metrics)``; with a
+        line search, the state's ``theta`` is the EM step's point, for ``ask_line``."""
         dtype = state.theta.dtype
         b0, rho = reward_weights(hp, dtype)
         sigma0 = jnp.broadcast_to(jnp.asarray(hp.sigma, dtype), state.theta.shape)
@@ -401,7 +399,30 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
                                  second_moment=cfg.variance == "adapt")
         return finish(state, stats, plan.horizons, sigma0, hp, None)
 
-    return Algorithm(init, update, given, ask=ask, tell=tell)
+    def ask_line(state: EMState, told: EMState, key, hp: EMHParams) -> LinePlan:
+        """The multiples ``theta_k + j D``, ``j = 0..ls_max``, of the EM step ``D`` that
+        ``told`` (``tell``'s state) proposes, with the keys ``update(state, key, hp)``
+        evaluates them with."""
+        js = jnp.arange(cfg.ls_max + 1)
+        direction = told.theta - state.theta
+        ls_key = jax.random.fold_in(key, 1)
+        return LinePlan(iteration=state.iteration,
+                        points=state.theta + js[:, None].astype(state.theta.dtype) * direction,
+                        keys=jax.vmap(lambda j: jax.random.fold_in(ls_key, j))(js),
+                        rollouts=cfg.ls_rollouts, steps=cfg.ls_steps)
+
+    def tell_line(state: EMState, told: EMState, line: LinePlan, returns, hp: EMHParams):
+        """``told`` with ``theta`` at the multiple the update takes (the first local maximum
+        of ``returns``, ``R(0) .. R(J)``), and the line search's metrics."""
+        returns = jnp.asarray(returns, state.theta.dtype)
+        best = ls.first_local_max(returns)
+        return told._replace(theta=line.points[best]), dict(
+            ls_multiple=best, ls_rollouts=jnp.asarray(line.points.shape[0] * line.rollouts),
+            ls_gain=returns[best] - returns[0])
+
+    return Algorithm(init, update, given, ask=ask, tell=tell,
+                     ask_line=ask_line if cfg.line_search != "off" else None,
+                     tell_line=tell_line if cfg.line_search != "off" else None)
 
 
 # ---------------------------------------------------------------------------------------------
