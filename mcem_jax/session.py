@@ -38,6 +38,7 @@ import csv
 import hashlib
 import io
 import json
+import sys
 from pathlib import Path
 
 import jax
@@ -72,8 +73,8 @@ def _named(tree, prefix: str) -> dict[str, np.ndarray]:
 class Session:
     """One run's learner between ``ask`` and ``tell``; :func:`open_session` makes one."""
 
-    def __init__(self, folder: Path, run: Run):
-        self.folder, self.run = folder, run
+    def __init__(self, folder: Path, run: Run, source: str = ""):
+        self.folder, self.run, self.source = folder, run, source
         if run.method.name not in ("mcem", "power"):
             raise SessionError(f"algo.name = {run.method.name!r} has no ask/tell yet: a session "
                                "needs \"mcem\" or \"power\"")
@@ -107,7 +108,8 @@ class Session:
                            "plan/horizons": np.asarray(p.horizons), "plan/eps": np.asarray(p.eps),
                            "plan/keys": np.asarray(jax.random.key_data(p.keys))})
         arrays["meta"] = np.asarray(json.dumps(dict(format=FORMAT, told_row=self.told_row,
-                                                    fingerprint=fingerprint(self.run))))
+                                                    fingerprint=fingerprint(self.run),
+                                                    source=self.source)))
         buf = io.BytesIO()
         np.savez(buf, **arrays)
         with atomic(self.folder / "state.npz", "wb") as f:
@@ -301,8 +303,11 @@ def open_session(folder, config=None, overrides=()) -> Session:
     if saved.is_file():
         if config is not None:
             raise SessionError(f"{folder} already holds a session: leave out --config")
+        source = _source(folder)
+        if source and source not in sys.path:
+            sys.path.insert(0, source)      # a module beside the original config is found
         runs = load_runs(saved)
-        session = Session(folder, runs[0])
+        session = Session(folder, runs[0], source)
         session.load()
         return session
     if config is None:
@@ -313,12 +318,21 @@ def open_session(folder, config=None, overrides=()) -> Session:
     import tomli_w
 
     from mcem_jax.experiment import plain
-    session = Session(folder, runs[0])
+    session = Session(folder, runs[0], str(Path(config).resolve().parent))
     folder.mkdir(parents=True, exist_ok=True)
     with atomic(saved) as f:
         f.write(tomli_w.dumps(plain(runs[0].resolved)))
     session.save()
     return session
+
+
+def _source(folder: Path) -> str:
+    """The folder of the config the session was started from ('' if unknown)."""
+    try:
+        with np.load(folder / "state.npz") as z:
+            return json.loads(str(z["meta"])).get("source", "")
+    except Exception:
+        return ""                         # load() reports a bad state file with its own line
 
 
 def read_results(path) -> dict:

@@ -187,3 +187,37 @@ def test_a_session_refuses_foreign_state_and_configs_it_cannot_serve(asked, caps
         bad.write_text(text)
         assert main(["ask", str(tmp / "bad"), "--config", str(bad)]) == 2
         _one_line_error(capsys, fragment)
+
+
+def test_a_session_of_your_own_environment_finds_its_module_when_reopened(tmp_path, monkeypatch,
+                                                                          capsys):
+    """The module beside the starting config is found again by later asks and tells, from
+    another working directory and a fresh module cache."""
+    project = tmp_path / "proj"
+    project.mkdir()
+    (project / "mine_env.py").write_text(
+        "import jax.numpy as jnp\n"
+        "from typing import NamedTuple\n"
+        "from mcem_jax import Env\n"
+        "class P(NamedTuple):\n    target: float = 1.0\n"
+        "def reset(key, p):\n    return jnp.zeros(1), jnp.ones(2)\n"
+        "def step(s, a, key, p):\n"
+        "    x = s + 0.1 * a\n"
+        "    return x, jnp.concatenate([x, jnp.ones(1)]), jnp.exp(-(x - p.target) ** 2), False\n"
+        "ENV = Env(name='mine', reset=reset, step=step, params_type=P, obs_size=2, "
+        "action_size=1)\n")
+    (project / "mine.toml").write_text('[env]\nname = "mine_env:ENV"\n[algo]\nname = "power"\n'
+                                       'rollouts = 4\nH = 10\n')
+    monkeypatch.chdir(tmp_path)
+    folder = tmp_path / "sess"
+    assert main(["ask", str(folder), "--config", str(project / "mine.toml")]) == 0
+    sys.modules.pop("mine_env", None)
+    monkeypatch.syspath_prepend(str(tmp_path))           # anything but the project folder
+    while str(project) in sys.path:
+        sys.path.remove(str(project))
+    plan = json.loads((folder / "plan.json").read_text())
+    (tmp_path / "r.json").write_text(json.dumps(dict(
+        iteration=0, rewards=[[0.5] * (h + 1) for h in plan["horizons"]])))
+    assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 0, capsys.readouterr().err
+    assert "mine_env" in sys.modules
+    sys.modules.pop("mine_env", None)
