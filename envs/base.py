@@ -66,6 +66,9 @@ class Env:
       noise, step_noise: optional, together: ``(key, params) -> noise`` and
         ``(state, action, noise, params) -> (state, obs, reward, done)``, the step as a
         draw and a deterministic transition (``step`` must equal their composition).
+      external: for an environment that runs outside JAX (``gymnasium:ID``), the object
+        that flies batches of rollouts on the host (``fly``, ``evaluate``); ``reset`` and
+        ``step`` are then placeholders, and training goes through ``ask``/``tell``.
     """
 
     name: str
@@ -81,6 +84,7 @@ class Env:
     step_noise: Callable[..., Any] | None = None
     policy: Callable[["Env"], Any] | None = None
     nonnegative: bool = True
+    external: Any = None
 
     def __post_init__(self):
         if (self.noise is None) != (self.step_noise is None):

@@ -102,6 +102,13 @@ def _title(runs, args) -> str:
     return printable(f"{title} [{methods}]")
 
 
+def _jax_environments_only(runs, command: str) -> None:
+    for r in runs:
+        if r.env.external is not None:
+            raise ConfigError(f"[{r.name}] mcem-jax {command} needs a JAX environment; "
+                              f"'{r.env.name}' runs outside JAX (use run or sweep)")
+
+
 def cmd_run(args) -> int:
     from mcem_jax.plots import learning_curves
 
@@ -129,6 +136,7 @@ def cmd_landscape(args) -> int:
     from mcem_jax.plots import curves_by_start, landscape
 
     runs, spec = load_landscape(args.config, _overrides(args))
+    _jax_environments_only(runs, "landscape")
     out = _out_dir(args, "-landscape")
     _write_config(out, runs, {"landscape": dc.asdict(spec)})
     panels, by_start, results, grids = [], [], [], {}
@@ -200,6 +208,7 @@ def cmd_flights(args) -> int:
     if not -2 ** 63 <= args.seed < 2 ** 63:
         raise ConfigError(f"--seed must fit in 64 bits, got {args.seed}")
     runs = load_runs(args.config, list(args.set or []))
+    _jax_environments_only(runs, "flights")
     metrics = Path(args.run) / "metrics.csv" if args.run else None
     if metrics is not None and not metrics.is_file():
         raise ConfigError(f"--run {args.run}: no metrics.csv there")

@@ -1,8 +1,9 @@
 """Environments and policies by name: registered names, ``brax:NAME``, or import paths.
 
 * ``env.name``: a registered environment (:func:`mcem_jax.envs.register_env`), ``"brax:NAME"``
-  (any brax environment, with ``env.backend``), or ``"package.module:ATTR"`` (an ``Env``, or a
-  callable returning one);
+  (any brax environment, with ``env.backend``), ``"gymnasium:ID"`` (any gymnasium id, flown
+  outside JAX: :mod:`mcem_jax.envs.gymnasium_adapter`) or ``"package.module:ATTR"`` (an
+  ``Env``, or a callable returning one);
 * ``policy.name``: ``"default"`` (the environment's own, ``Env.policy``), a policy family
   (:data:`POLICY_FAMILIES`: ``"linear"``, ``"sigmoid_linear"``) or ``"package.module:ATTR"``
   (a ``Policy``, or a callable ``(env, **options) -> Policy``); the other ``[policy]`` keys
@@ -50,6 +51,13 @@ def get_env(name: str, backend: str | None = None) -> Env:
             return brax_env(name[5:], backend or "generalized")
         except ParamError as e:
             raise NameError_(str(e)) from None
+    if name.startswith("gymnasium:"):
+        from mcem_jax.envs.gymnasium_adapter import gymnasium_env
+
+        try:
+            return gymnasium_env(name[len("gymnasium:"):])
+        except ParamError as e:
+            raise NameError_(str(e)) from None
     if ":" in name:
         obj = import_object(name, "env.name")
         if callable(obj) and not isinstance(obj, Env):
@@ -62,7 +70,8 @@ def get_env(name: str, backend: str | None = None) -> Env:
             raise NameError_(f"env.name = {name!r} gives a {type(obj).__name__}, not a "
                              "mcem_jax.envs.Env (or a callable returning one)")
         return obj
-    raise NameError_(f"env.name must be one of {sorted(known)}, 'brax:NAME' or an import path "
+    raise NameError_(f"env.name must be one of {sorted(known)}, 'brax:NAME', 'gymnasium:ID' or "
+                     f"an import path "
                      f"'package.module:ENV', got {name!r}")
 
 

@@ -198,6 +198,8 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     the program has no communication until the host reads the metrics.
     """
     run = runs[0]
+    if run.env.external is not None:
+        return _train_external(runs, progress)
     alg, step, final_eval = make_step(run)
     P, S = len(runs), run.seeds
     devices = list(jax.devices() if devices is None else devices)
@@ -282,6 +284,86 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     wall_s = time.perf_counter() - t0
     return [_result(r, [row[p] for row in rows], last_return[p], last_theta[p], wall_s, compile_s)
             for p, r in enumerate(runs)]
+
+
+def _host_seed(key) -> int:
+    """A gymnasium seed from a key."""
+    return int(jax.random.randint(key, (), 0, 2 ** 31 - 1))
+
+
+def _train_external(runs: list[Run], progress: bool):
+    """Training on an environment flown outside JAX (``Env.external``): every (run, seed)
+    member through the method's compiled ``ask``/``tell`` (and ``ask_line``/``tell_line``),
+    its rollouts and evaluations flown on the host. The keys are those of the compiled loop:
+    iteration ``k``'s ``fold_in(seed_key, k)`` split into an evaluation and an update key."""
+    from mcem_jax.base import Results
+
+    run = runs[0]
+    alg = run.method.make(run.env, run.policy, run.config)
+    if alg.ask is None:
+        raise TrainingError(f"[{run.name}] environment '{run.env.name}' runs outside JAX, which "
+                            f"needs a method with ask/tell (mcem, power); '{run.method.name}' "
+                            "has none")
+    ext = run.env.external
+    ask, tell = jax.jit(alg.ask), jax.jit(alg.tell)
+    ask_line = jax.jit(alg.ask_line) if alg.ask_line is not None else None
+    tell_line = jax.jit(alg.tell_line) if alg.tell_line is not None else None
+    act = jax.jit(jax.vmap(run.policy.apply))
+    cfg = run.config.em_config() if hasattr(run.config, "em_config") else run.config
+    steps = cfg.resolved().T_max
+    t0 = time.perf_counter()
+    members = []
+    for r in runs:
+        keys = seed_keys(r)
+        hp = jax.tree.map(jnp.asarray, r.hparams)
+        members.append([(keys[s], hp, alg.init(jnp.asarray(r.theta0, jnp.result_type(float))))
+                        for s in range(r.seeds)])
+    rows, compile_s = [], 0.0
+    evaluate = lambda theta, n, T, key, hp: ext.evaluate(act, theta, n, T, _host_seed(key), hp.env)
+    bar = tqdm(range(run.iterations), desc=run.label, disable=None if progress else True,
+               leave=False)
+    for it in bar:
+        t_it = time.perf_counter()
+        per = []
+        for p, r in enumerate(runs):
+            out = []
+            for s, (key, hp, state) in enumerate(members[p]):
+                k_eval, k_update = jax.random.split(jax.random.fold_in(key, it))
+                eval_return = evaluate(state.theta, r.eval_rollouts, r.eval_steps, k_eval, hp)
+                plan = ask(state, k_update, hp)
+                params = np.asarray(plan.theta)[None, None] + np.asarray(plan.eps)
+                rewards, mask, _ = ext.fly(act, params, plan.horizons, steps,
+                                           _host_seed(plan.keys[0]), hp.env)
+                told, metrics = tell(state, plan, Results(jnp.asarray(rewards, state.theta.dtype),
+                                                          jnp.asarray(mask)), hp)
+                m = metrics.as_dict()
+                if ask_line is not None:
+                    line = ask_line(state, told, k_update, hp)
+                    returns = [evaluate(pt, int(line.rollouts), int(line.steps), k, hp)
+                               for pt, k in zip(line.points, line.keys)]
+                    told, extra = tell_line(state, told, line, jnp.asarray(returns), hp)
+                    m.update(extra)
+                    m["rollouts"] = m["rollouts"] + extra["ls_rollouts"]
+                out.append(dict(jax.device_get(m), eval_return=np.float32(eval_return),
+                                theta=np.asarray(state.theta)))
+                members[p][s] = (key, hp, told)
+            stacked = {k: np.stack([np.asarray(o[k]) for o in out]) for k in out[0]}
+            _check(r, it, stacked)
+            per.append(stacked)
+        rows.append(per)
+        if it == 0:
+            compile_s = time.perf_counter() - t_it
+        bar.set_postfix(eval_return=f"{np.mean(per[0]['eval_return']):.3g}")
+    results = []
+    for p, r in enumerate(runs):
+        last = np.array([evaluate(st.theta, r.eval_rollouts, r.eval_steps,
+                                  jax.random.split(jax.random.fold_in(key, r.iterations))[0], hp)
+                         for key, hp, st in members[p]], np.float32)
+        theta = np.stack([np.asarray(st.theta) for _, _, st in members[p]])
+        results.append((r, last, theta))
+    wall_s = time.perf_counter() - t0
+    return [_result(r, [row[p] for row in rows], last, theta, wall_s, compile_s)
+            for p, (r, last, theta) in enumerate(results)]
 
 
 def _time_notice(run: Run, label: str, members: int, devices, progress: bool,

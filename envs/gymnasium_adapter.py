@@ -1,0 +1,138 @@
+"""gymnasium environments by name (``env.name = "gymnasium:CartPole-v1"``), flown outside JAX.
+
+A gymnasium environment cannot be traced, so it has no ``reset``/``step`` for the compiled
+rollouts: its :class:`Env` carries an ``external`` object instead, and the training loop
+(:mod:`mcem_jax.train`) drives the method through ``ask``/``tell``. Each iteration's ``m``
+rollouts run in one of gymnasium's synchronous vector environments of ``m`` copies, the
+policy applied to every copy's observation at once; a copy that terminates or is truncated
+stops counting (its later steps are masked).
+
+Actions: a ``Discrete(2)`` space takes one output, ``u > 0`` (a threshold, e.g. CartPole's push
+right); ``Discrete(n)`` takes ``n`` outputs and their argmax; a ``Box`` space takes its shape's
+outputs, clipped to its bounds.
+
+Rewards are transformed, explicitly, by two ``[env]`` keys, because EM reads rewards as
+probabilities and needs them ``>= 0``:
+
+* ``reward_shift`` (default 0): ``r' = r + shift``;
+* ``reward_exp`` (default 0: off): with ``s > 0``, ``r' = exp((r + shift) / s)``, e.g. for a
+  cost ``-c``: ``exp(-c / s)``.
+
+Evaluation (learning curves, line search) sums the raw reward. Nothing is transformed unless
+asked: a negative reward reaching MCEM or PoWER is the usual one-line error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from mcem_jax.envs.base import Env, ParamError
+
+
+class GymParams(NamedTuple):
+    reward_shift: float = 0.0
+    reward_exp: float = 0.0
+
+
+def _check(params: GymParams) -> None:
+    if float(params.reward_exp) < 0:
+        raise ParamError(f"env.reward_exp must be >= 0 (0: off), got {params.reward_exp}")
+
+
+def _not_in_jax(*_):
+    raise ParamError("a gymnasium environment runs outside JAX: it trains with mcem or power "
+                      "through ask/tell (mcem-jax run, sweep); landscape and flights need a "
+                      "JAX environment")
+
+
+@dataclasses.dataclass
+class GymnasiumRollouts:
+    """Flies batches of rollouts of ``env_id`` in gymnasium vector environments."""
+
+    env_id: str
+    kind: str                      # "threshold", "argmax" or "box"
+    low: Any = None
+    high: Any = None
+    _vectors: dict = dataclasses.field(default_factory=dict)
+
+    def _vector(self, n: int):
+        if n not in self._vectors:
+            import gymnasium as gym
+            self._vectors[n] = gym.make_vec(self.env_id, num_envs=n, vectorization_mode="sync")
+        return self._vectors[n]
+
+    def _actions(self, u: np.ndarray):
+        if self.kind == "threshold":
+            return (u[:, 0] > 0).astype(np.int64)
+        if self.kind == "argmax":
+            return np.argmax(u, axis=1)
+        return np.clip(u, self.low, self.high).astype(np.float32)
+
+    def fly(self, act, params, horizons, T: int, seed: int, env_params):
+        """Rollout ``i`` for steps ``t <= horizons[i]`` (at most ``T``) with parameters
+        ``params[i, t]`` (``params`` is ``(m, S, d)``, ``S`` is ``T`` or 1) and
+        ``act(params_t (m, d), obs (m, n)) -> u (m, a)``: ``(rewards (m, T, 1), mask (m, T),
+        raw returns (m,))``, rewards transformed."""
+        params = np.asarray(params)
+        m = params.shape[0]
+        vec = self._vector(m)
+        obs, _ = vec.reset(seed=seed)
+        rewards, mask = np.zeros((m, T, 1)), np.zeros((m, T), bool)
+        raw = np.zeros(m)
+        alive = np.ones(m, bool)
+        horizons = np.asarray(horizons)
+        shift, scale = float(env_params.reward_shift), float(env_params.reward_exp)
+        for t in range(T):
+            live = alive & (t <= horizons)
+            if not live.any():
+                break
+            u = np.asarray(act(params[:, min(t, params.shape[1] - 1)], obs.astype(np.float32)))
+            obs, r, terminated, truncated, _ = vec.step(self._actions(u))
+            r = np.asarray(r, np.float64)
+            raw += np.where(live, r, 0.0)
+            r = r + shift
+            rewards[:, t, 0] = np.exp(r / scale) if scale > 0 else r
+            mask[:, t] = live
+            alive &= ~(np.asarray(terminated) | np.asarray(truncated))
+        return rewards, mask, raw
+
+    def evaluate(self, act, theta, n: int, T: int, seed: int, env_params) -> float:
+        """The mean raw return of ``n`` rollouts of ``T`` steps of ``theta`` (no exploration)."""
+        params = np.broadcast_to(np.asarray(theta), (n, 1, np.size(theta)))
+        return float(np.mean(self.fly(act, params, np.full(n, T - 1), T, seed, env_params)[2]))
+
+
+def gymnasium_env(env_id: str) -> Env:
+    """The :class:`Env` of gymnasium's ``env_id`` (its sizes from a probe instance)."""
+    try:
+        import gymnasium as gym
+    except ImportError:
+        raise ParamError("env.name = 'gymnasium:...' needs gymnasium: pip install "
+                         "gymnasium") from None
+    try:
+        probe = gym.make(env_id)
+    except Exception as e:   # noqa: BLE001 - gymnasium's own errors for unknown or broken ids
+        raise ParamError(f"env.name = 'gymnasium:{env_id}': gymnasium cannot make it "
+                         f"({type(e).__name__}: {str(e).splitlines()[0][:160]})") from None
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise ParamError(f"env.name = 'gymnasium:{env_id}': a linear policy needs a flat Box "
+                         f"observation, got {obs_space}")
+    if isinstance(act_space, gym.spaces.Discrete):
+        n = int(act_space.n)
+        kind, size, low, high = ("threshold", 1, None, None) if n == 2 else ("argmax", n, None,
+                                                                             None)
+    elif isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1:
+        kind, size, low, high = "box", int(act_space.shape[0]), act_space.low, act_space.high
+    else:
+        raise ParamError(f"env.name = 'gymnasium:{env_id}': unsupported action space "
+                         f"{act_space}")
+    return Env(name=f"gymnasium:{env_id}", reset=_not_in_jax, step=_not_in_jax,
+               params_type=GymParams, obs_size=int(math.prod(obs_space.shape)),
+               action_size=size, check_params=_check, nonnegative=False,
+               external=GymnasiumRollouts(env_id, kind, low, high))

@@ -1,0 +1,100 @@
+"""gymnasium environments by name, flown outside JAX through ask/tell: run, sweep, errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gymnasium")
+
+from mcem_jax.cli import main  # noqa: E402
+from mcem_jax.config import load_runs  # noqa: E402
+from mcem_jax.train import train  # noqa: E402
+
+CARTPOLE = """
+title = "CartPole"
+[env]
+name = "gymnasium:CartPole-v1"
+[policy]
+name = "linear"
+[algo]
+name = "power"
+rollouts = 8
+H = 200
+sigma = 0.5
+exploration = "episode"
+[train]
+iterations = 6
+seeds = 2
+eval_rollouts = 3
+eval_steps = 200
+"""
+
+
+@pytest.mark.slow
+def test_power_learns_cartpole_and_seeded_runs_repeat(tmp_path):
+    (tmp_path / "cp.toml").write_text(CARTPOLE)
+    run = load_runs(tmp_path / "cp.toml")[0]
+    a, b = train(run, progress=False), train(run, progress=False)
+    np.testing.assert_array_equal(a["theta"], b["theta"])
+    np.testing.assert_array_equal(a["eval_return"], b["eval_return"])
+    y = a["eval_return"]
+    assert y.shape == (2, 7) and np.all(y[:, -1] > 3 * y[:, 0])    # learned to balance longer
+    assert np.all(np.diff(a["env_steps"], axis=1) > 0) and a["rollouts"][0, -1] == 48
+
+
+def test_run_and_sweep_commands_write_what_they_write_for_jax_environments(tmp_path, capsys):
+    (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 2"))
+    assert main(["run", str(tmp_path / "cp.toml"), "--out", str(tmp_path / "run"),
+                 "--quiet"]) == 0
+    assert {"config.toml", "metrics.csv", "learning_curve.png"} <= {
+        p.name for p in (tmp_path / "run").iterdir()}
+    assert main(["sweep", str(tmp_path / "cp.toml"), "--grid", "algo.sigma=0.3,1.0",
+                 "--out", str(tmp_path / "sw"), "--quiet"]) == 0
+    points = (tmp_path / "sw" / "points.csv").read_text().splitlines()
+    assert len(points) == 3
+    # rerun: both points come from the store
+    assert main(["sweep", str(tmp_path / "cp.toml"), "--grid", "algo.sigma=0.3,1.0",
+                 "--out", str(tmp_path / "sw"), "--quiet"]) == 0
+    assert "2 already in" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("sets, fragment", [
+    (['env.name="gymnasium:NoSuchEnv-v0"'], "gymnasium cannot make it"),
+    (['algo.name="reinforce"', "algo.sigma=0.5"], "needs a method with ask/tell"),
+    (['env.name="gymnasium:Pendulum-v1"'], "negative reward"),
+    (['env.name="gymnasium:Pendulum-v1"', "env.reward_exp=-1.0"], "env.reward_exp must be >= 0"),
+    (["env.reward_scale=2.0"], "reward_scale"),
+])
+def test_bad_gymnasium_configs_are_one_line(tmp_path, capsys, sets, fragment):
+    (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 1"))
+    argv = ["run", str(tmp_path / "cp.toml"), "--out", str(tmp_path / "o"), "--quiet"]
+    for s in sets:
+        argv += ["--set", s]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mcem-jax: error:") and fragment in err[0], err
+
+
+@pytest.mark.slow
+def test_a_pendulum_learns_from_an_explicit_reward_transform(tmp_path):
+    """Pendulum's reward is a cost (<= 0): with env.reward_exp, EM learns from exp(r / s),
+    and the learning curve still reports the raw return."""
+    text = (CARTPOLE.replace("CartPole-v1", "Pendulum-v1").replace("H = 200", "H = 50")
+            .replace("eval_steps = 200", "eval_steps = 50").replace("iterations = 6",
+                                                                    "iterations = 2"))
+    (tmp_path / "p.toml").write_text(text.replace('name = "gymnasium:Pendulum-v1"',
+                                                  'name = "gymnasium:Pendulum-v1"\n'
+                                                  'reward_exp = 2.0'))
+    res = train(load_runs(tmp_path / "p.toml")[0], progress=False)
+    assert np.all(res["eval_return"] < 0) and np.all(np.isfinite(res["theta"]))
+    assert json.dumps(res["eval_return"].tolist())
+
+
+def test_landscape_and_flights_say_they_need_a_jax_environment(tmp_path, capsys):
+    text = CARTPOLE + "\n[landscape]\nparams = [0, 1]\nx = [-1.0, 1.0]\ny = [-1.0, 1.0]\n"
+    (tmp_path / "cp.toml").write_text(text)
+    for command in ("landscape", "flights"):
+        assert main([command, str(tmp_path / "cp.toml"), "--out", str(tmp_path / command)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "needs a JAX environment" in err[0], err
