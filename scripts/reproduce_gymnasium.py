@@ -1,0 +1,138 @@
+"""MCEM and PoWER on gymnasium environments, flown outside JAX through ask/tell.
+
+    python scripts/reproduce_gymnasium.py [--seeds 5] [--iterations 20] [--out docs]
+
+CartPole-v1 (the 500-step cap is the best return) and Pendulum-v1 (a cost: learned from
+``exp(r / 2)`` with ``env.reward_exp = 2``, reported as the raw return), each with a linear
+policy from zero gains, exploration drawn once per rollout, 10 rollouts per iteration. MCEM
+runs with long reward horizons (``gamma`` 0.99, ``delta`` 0.999) and with the thesis's (0.95,
+0.99). Beside them, the wall time of one iteration of the same size on a JAX environment (the
+synthetic problem's MCEM update, 10 rollouts of 500 steps, one seed), measured in this run.
+Writes ``OUT/gymnasium_results.{md,json}`` and ``OUT/img/gymnasium.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mcem_jax.config import load_runs
+from mcem_jax.files import atomic
+from mcem_jax.plots import learning_curves
+from mcem_jax.train import train
+from provenance import git_commit, machine
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE = """
+[env]
+name = "gymnasium:{env}"
+{extra}
+[policy]
+name = "linear"
+[algo]
+rollouts = 10
+H = {T}
+T_max = {T}
+sigma = 0.5
+exploration = "episode"
+[train]
+eval_rollouts = 5
+eval_steps = {T}
+[variants.power]
+label = "PoWER"
+algo.name = "power"
+[variants.mcem_long]
+label = "MCEM, gamma 0.99, delta 0.999"
+algo.name = "mcem"
+algo.gamma = 0.99
+algo.delta = 0.999
+[variants.mcem_thesis]
+label = "MCEM, gamma 0.95, delta 0.99 (thesis)"
+algo.name = "mcem"
+algo.gamma = 0.95
+algo.delta = 0.99
+"""
+ENVS = {"CartPole-v1": dict(T=500, extra="", best=500.0),
+        "Pendulum-v1": dict(T=200, extra="reward_exp = 2.0", best=None)}
+
+
+def jax_iteration_s(T: int) -> float:
+    """One MCEM update plus evaluation of the same size on the synthetic problem (JAX)."""
+    run = load_runs(ROOT / "configs" / "synthetic.toml",
+                    ["algo.rollouts=10", f"algo.T_max={T}", "train.seeds=1",
+                     "train.iterations=6", "train.eval_rollouts=5", f"train.eval_steps={T}"])[0]
+    res = train(run, progress=False)
+    return (res["wall_s"] - res["first_iteration_s"]) / (run.iterations - 1)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--iterations", type=int, default=20)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs")
+    args = ap.parse_args()
+    (args.out / "img").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    report = dict(commit=git_commit(), machine=machine(), date=time.strftime("%Y-%m-%d"),
+                  command=f"python scripts/reproduce_gymnasium.py --seeds {args.seeds} "
+                          f"--iterations {args.iterations}", envs={})
+    panels = []
+    for env_id, spec in ENVS.items():
+        path = args.out / f".gymnasium_{env_id}.toml"
+        path.write_text(BASE.format(env=env_id, T=spec["T"], extra=spec["extra"]))
+        runs = load_runs(path, [f"train.seeds={args.seeds}",
+                                f"train.iterations={args.iterations}"])
+        path.unlink()
+        rows = {}
+        for run in runs:
+            res = train(run, progress=False)
+            y = res["eval_return"]
+            per_it = (res["wall_s"] - res["first_iteration_s"]) / max(run.iterations - 1, 1)
+            rows[run.label] = dict(start=float(y[:, 0].mean()), final_mean=float(y[:, -1].mean()),
+                                   final_sd=float(y[:, -1].std()),
+                                   best_seed=float(y[:, -1].max()), iteration_s=per_it / run.seeds,
+                                   reached_best=(int(np.sum(y[:, -1] >= spec["best"]))
+                                                 if spec["best"] else None))
+            panels.append((f"{env_id}: {run.label}", res))
+            print(f"{env_id} {run.label}: {y[:, 0].mean():.1f} -> {y[:, -1].mean():.1f} +- "
+                  f"{y[:, -1].std():.1f}; {per_it / run.seeds * 1e3:.0f} ms per seed-iteration",
+                  flush=True)
+        report["envs"][env_id] = dict(rows=rows, steps=spec["T"], best=spec["best"],
+                                      jax_iteration_s=jax_iteration_s(spec["T"]))
+        learning_curves([(lab, res) for lab, res in panels if lab.startswith(env_id)],
+                        args.out / "img" / f"gymnasium_{env_id.split('-')[0].lower()}.png",
+                        title=f"{env_id}, linear policy, 10 rollouts per iteration")
+    report["wall_s"] = time.perf_counter() - t0
+    with atomic(args.out / "gymnasium_results.json") as f:
+        json.dump(report, f, indent=1)
+    lines = ["# gymnasium environments through ask/tell (generated)", "",
+             f"`{report['command']}`; commit {report['commit']}, {report['machine']}, "
+             f"{report['date']}, {report['wall_s']:.0f} s. A linear policy from zero gains, "
+             "exploration once per rollout (std 0.5 per gain), 10 rollouts per iteration, "
+             f"{args.seeds} seeds; the return is the mean raw return of 5 deterministic "
+             "episodes. Pendulum learns from exp(r / 2). 'JAX' is one iteration of the same "
+             "size (10 rollouts, 5 evaluation episodes, the same steps) of MCEM on the "
+             "synthetic problem, measured in the same run.", ""]
+    for env_id, block in report["envs"].items():
+        img = f"img/gymnasium_{env_id.split('-')[0].lower()}.png"
+        lines += [f"## {env_id}", "", f"![{env_id}]({img})", "",
+                  "| method | start | final (mean +- sd) | best seed | seeds at the cap | "
+                  "wall per iteration and seed |", "|---|---|---|---|---|---|"]
+        for label, r in block["rows"].items():
+            cap = "" if r["reached_best"] is None else f"{r['reached_best']}/{args.seeds}"
+            lines.append(f"| {label} | {r['start']:.1f} | {r['final_mean']:.1f} +- "
+                         f"{r['final_sd']:.1f} | {r['best_seed']:.1f} | {cap} | "
+                         f"{r['iteration_s'] * 1e3:.0f} ms |")
+        lines += ["", f"JAX environment, same size: {block['jax_iteration_s'] * 1e3:.1f} ms per "
+                  "iteration.", ""]
+    with atomic(args.out / "gymnasium_results.md") as f:
+        f.write("\n".join(lines))
+    print(f"wrote {args.out / 'gymnasium_results.md'}, .json in {report['wall_s']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
