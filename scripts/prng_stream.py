@@ -10,13 +10,18 @@
             counter hash.
 ``block``   one key per block of 2^20 words (``fold_in(key, j)``), its counters 0..2^20-1.
 
-It writes until the reader closes the pipe.
+It writes until the reader closes the pipe. ``--report RAW`` instead turns a saved dieharder
+output into ``docs/prng_battery.md`` (every test's line, and the counts of each assessment):
+
+    python scripts/prng_stream.py --mode steps | dieharder -a -g 200 > RAW
+    python scripts/prng_stream.py --report RAW --mode steps
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +29,42 @@ import numpy as np
 
 from mcem_jax import prng
 
+ROOT = Path(__file__).resolve().parents[1]
 STEPS = 1 << 18          # steps per JAX call (``steps``); 8 words each
+
+
+def report(raw: Path, args) -> int:
+    """The battery's result as a page: one row per test, and the assessments counted."""
+    import re
+    import time
+
+    from provenance import git_commit
+
+    rows = [line for line in raw.read_text().splitlines()
+            if re.match(r"\s*\w+\|\s*\d+\|", line)]
+    counts = {k: sum(k in r for r in rows) for k in ("PASSED", "WEAK", "FAILED")}
+    lines = ["# The counter hash through dieharder (generated)", "",
+             f"`python scripts/prng_stream.py --prng {args.prng} --mode {args.mode} | "
+             f"dieharder -a -g 200`, written up by `python scripts/prng_stream.py --report` at "
+             f"commit {git_commit()} on {time.strftime('%Y-%m-%d')}. The stream is "
+             f"`{args.mode}` (see the script). dieharder's own rule: a p-value below 0.000001 or "
+             "above 0.999999 FAILS, one below 0.005 or above 0.995 is WEAK (one in a hundred "
+             "tests is WEAK by chance).", "",
+             f"Tests run: {len(rows)}; PASSED {counts['PASSED']}, WEAK {counts['WEAK']}, "
+             f"FAILED {counts['FAILED']}. "
+             + ("The battery ran to its last test (dab_monobit2)." if any(
+                 "dab_monobit2" in r for r in rows) else
+                "**Not complete**: these are the tests that had run when this page was "
+                "written; the battery's last test (dab_monobit2) had not."), "",
+             "| test | ntup | tsamples | psamples | p-value | assessment |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        cells = [c.strip() for c in r.split("|")]
+        lines.append("| " + " | ".join(cells[:6]) + " |")
+    out = ROOT / "docs" / "prng_battery.md"
+    out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}: {len(rows)} tests, {counts}")
+    return 0
 
 
 def main(argv=None) -> int:
@@ -32,7 +72,11 @@ def main(argv=None) -> int:
     ap.add_argument("--prng", choices=prng.PRNGS, default="hash")
     ap.add_argument("--mode", choices=("steps", "block"), default="steps")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--report", type=Path, metavar="RAW",
+                    help="write docs/prng_battery.md from this saved dieharder output")
     args = ap.parse_args(argv)
+    if args.report:
+        return report(args.report, args)
     key = prng.key(args.seed, args.prng)
 
     @jax.jit

@@ -61,12 +61,27 @@ ENVS = {"CartPole-v1": dict(T=500, extra="", best=500.0),
 
 
 def jax_iteration_s(T: int) -> float:
-    """One MCEM update plus evaluation of the same size on the synthetic problem (JAX)."""
+    """One training iteration (evaluation + MCEM update) of the same size on the synthetic
+    problem (JAX), compiled: the median of 7 calls, each ended by block_until_ready."""
+    import jax
+    import jax.numpy as jnp
+
+    from mcem_jax.train import make_step, seed_keys
+
     run = load_runs(ROOT / "configs" / "synthetic.toml",
                     ["algo.rollouts=10", f"algo.T_max={T}", "train.seeds=1",
-                     "train.iterations=6", "train.eval_rollouts=5", f"train.eval_steps={T}"])[0]
-    res = train(run, progress=False)
-    return (res["wall_s"] - res["first_iteration_s"]) / (run.iterations - 1)
+                     "train.eval_rollouts=5", f"train.eval_steps={T}"])[0]
+    alg, step, _ = make_step(run)
+    state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+    args = (state, seed_keys(run)[0], jnp.int32(0), jax.tree.map(jnp.asarray, run.hparams))
+    f = jax.jit(step).lower(*args).compile()
+    jax.block_until_ready(f(*args))
+    times = []
+    for _ in range(7):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
 
 
 def main() -> None:
@@ -116,7 +131,9 @@ def main() -> None:
              f"{args.seeds} seeds; the return is the mean raw return of 5 deterministic "
              "episodes. Pendulum learns from exp(r / 2). 'JAX' is one iteration of the same "
              "size (10 rollouts, 5 evaluation episodes, the same steps) of MCEM on the "
-             "synthetic problem, measured in the same run.", ""]
+             "synthetic problem, measured in the same run. A linear policy cannot swing "
+             "the pendulum up from hanging: on Pendulum neither method improves the raw return "
+             "(it is reported as measured).", ""]
     for env_id, block in report["envs"].items():
         img = f"img/gymnasium_{env_id.split('-')[0].lower()}.png"
         lines += [f"## {env_id}", "", f"![{env_id}]({img})", "",
@@ -127,8 +144,8 @@ def main() -> None:
             lines.append(f"| {label} | {r['start']:.1f} | {r['final_mean']:.1f} +- "
                          f"{r['final_sd']:.1f} | {r['best_seed']:.1f} | {cap} | "
                          f"{r['iteration_s'] * 1e3:.0f} ms |")
-        lines += ["", f"JAX environment, same size: {block['jax_iteration_s'] * 1e3:.1f} ms per "
-                  "iteration.", ""]
+        lines += ["", f"JAX environment, same size: {block['jax_iteration_s'] * 1e3:.2f} ms per "
+                  "iteration and seed (compiled, median of 7 calls).", ""]
     with atomic(args.out / "gymnasium_results.md") as f:
         f.write("\n".join(lines))
     print(f"wrote {args.out / 'gymnasium_results.md'}, .json in {report['wall_s']:.0f} s")
