@@ -36,8 +36,10 @@ nav:
       - RobBa: robba.md
       - RobBa tables: robba_results.md
       - brax inverted pendulum: brax_results.md
+      - gymnasium environments: gymnasium_results.md
       - Comparison: comparison.md
       - Comparison tables: comparison_results.md
   - Benchmarks:
       - Benchmarks: benchmarks.md
       - Benchmark tables: bench_results.md
+      - The counter hash through dieharder: prng_battery.md

@@ -5,7 +5,8 @@
 
 Every number in the block comes from a file another script wrote: ``comparison_results.json``
 (``compare_methods.py``), ``optimum.json`` (``optimum.py``), ``helicopter_results.json``
-(``reproduce_helicopter.py``) and ``bench_results.json`` (``bench.py``). Each of those pages
+(``reproduce_helicopter.py``), ``gymnasium_results.json`` (``reproduce_gymnasium.py``) and
+``bench_results.json`` (``bench.py``). Each of those pages
 names its command and commit.
 """
 
@@ -66,6 +67,11 @@ def block(docs: Path = ROOT / "docs") -> str:
     lines.append(f"| helicopter, score per 6000-step flight (baseline {base:.0f}), tuned set-up | "
                  f"{score('helicopter/mcem'):.0f} +- {sd('helicopter/mcem'):.0f} | "
                  f"{score('helicopter/power'):.0f} +- {sd('helicopter/power'):.0f} | not run |")
+    gym = _load(docs, "gymnasium_results.json")["envs"]["CartPole-v1"]
+    pw = gym["rows"]["PoWER"]
+    mc = next(r for k, r in gym["rows"].items() if k.startswith("MCEM, gamma 0.99"))
+    lines.append(f"| gymnasium CartPole-v1 (at most 500), flown outside JAX | {pm(mc)} "
+                 f"(long horizons) | {pm(pw)} | not run |")
     med = lambda key: statistics.median(r[key] for r in bench["rounds"])
     c = med("c_s")
     lines += ["", f"Speed, one update of m = {bench['m']} rollouts x 100 steps of the synthetic "
@@ -73,7 +79,10 @@ def block(docs: Path = ROOT / "docs") -> str:
               f"side by side): default settings {1e3 * med('default'):.1f} ms, "
               f"{med('default') / c:.1f}x the C reference; fast settings "
               f"{1e3 * med('fast'):.1f} ms, {med('fast') / c:.2f}x the C reference and "
-              f"{med('numpy_s') / med('fast'):.1f}x faster than NumPy.", END]
+              f"{med('numpy_s') / med('fast'):.1f}x faster than NumPy. A CartPole iteration "
+              f"flown in gymnasium takes {pw['iteration_s'] * 1e3:.0f} ms per seed (PoWER), "
+              f"{pw['iteration_s'] / gym['jax_iteration_s']:.0f}x a JAX environment's iteration "
+              "of the same size.", END]
     return "\n".join(lines)
 
 
