@@ -17,6 +17,7 @@ import time
 from typing import Any
 
 import jax
+import jax.extend.core as jax_core
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -64,15 +65,19 @@ DISPATCH_SECONDS = 1.0
 def _iterations(step, K: int):
     """``f(state, seed_key, it0, k, hp) -> (state, metrics)``: iterations ``it0 .. it0 + k - 1``
     of ``step`` in one ``lax.fori_loop`` (``k <= K`` traced, so one program serves every
-    chunk), each iteration's metrics at its index of a ``(K, ...)`` buffer."""
+    chunk), each iteration's metrics at its index of a ``(K, ...)`` buffer. ``step`` is traced
+    once (its jaxpr gives the buffer's shapes and is the loop's body)."""
     def run(state, seed_key, it0, k, hp):
-        shapes = jax.eval_shape(step, state, seed_key, it0, hp)[1]
-        buf = jax.tree.map(lambda a: jnp.zeros((K,) + a.shape, a.dtype), shapes)
+        closed, shapes = jax.make_jaxpr(step, return_shape=True)(state, seed_key, it0, hp)
+        body_fn = jax_core.jaxpr_as_fun(closed)
+        out_tree = jax.tree.structure(shapes)
+        buf = jax.tree.map(lambda a: jnp.zeros((K,) + a.shape, a.dtype), shapes[1])
 
         def body(j, carry):
             state, buf = carry
-            state, metrics = step(state, seed_key, it0 + j, hp)
-            return state, jax.tree.map(lambda b, x: b.at[j].set(x), buf, metrics)
+            new_state, metrics = jax.tree.unflatten(
+                out_tree, body_fn(*jax.tree.leaves((state, seed_key, it0 + j, hp))))
+            return new_state, jax.tree.map(lambda b, x: b.at[j].set(x), buf, metrics)
         return jax.lax.fori_loop(0, k, body, (state, buf))
     return run
 
