@@ -67,7 +67,7 @@ def _iterations(step, K: int):
     of ``step`` in one ``lax.fori_loop`` (``k <= K`` traced, so one program serves every
     chunk), each iteration's metrics at its index of a ``(K, ...)`` buffer. ``step`` is traced
     once (its jaxpr gives the buffer's shapes and is the loop's body)."""
-    def run(state, seed_key, it0, k, hp):
+    def steps(state, seed_key, it0, k, hp):
         closed, shapes = jax.make_jaxpr(step, return_shape=True)(state, seed_key, it0, hp)
         body_fn = jax_core.jaxpr_as_fun(closed)
         out_tree = jax.tree.structure(shapes)
@@ -79,7 +79,16 @@ def _iterations(step, K: int):
                 out_tree, body_fn(*jax.tree.leaves((state, seed_key, it0 + j, hp))))
             return new_state, jax.tree.map(lambda b, x: b.at[j].set(x), buf, metrics)
         return jax.lax.fori_loop(0, k, body, (state, buf))
-    return run
+    return steps
+
+
+def _same_on_every_process(k: int) -> int:
+    """Process 0's ``k`` on every process of a ``jax.distributed`` run (each times its own
+    iterations, and all must run the same program with the same arguments)."""
+    if jax.process_count() == 1:
+        return k
+    from jax.experimental import multihost_utils
+    return int(multihost_utils.broadcast_one_to_all(np.int32(k)))
 
 
 def seed_keys(run: Run):
@@ -280,8 +289,10 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
             it += k
             bar.update(k)
             bar.set_postfix(eval_return=f"{np.mean(rows[-1][0]['eval_return']):.3g}")
-            # as many iterations per dispatch as fit in DISPATCH_SECONDS (the bar moves)
-            k = int(max(1, min(K, DISPATCH_SECONDS * k / max(elapsed, 1e-9))))
+            # as many iterations per dispatch as fit in DISPATCH_SECONDS (the bar moves);
+            # every process dispatches process 0's choice
+            k = _same_on_every_process(int(max(1, min(K, DISPATCH_SECONDS * k
+                                                      / max(elapsed, 1e-9)))))
         bar.close()
         beat.phase("evaluating the final parameters")
         last_return = split(fetch(eval_fn(state, keys, run.iterations, hp)))

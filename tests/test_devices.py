@@ -123,7 +123,7 @@ def test_the_compilation_cache_is_filled_once_and_then_read(tmp_path):
     first = cli(["run", str(cfg), "--out", str(tmp_path / "a"), "--quiet"], env=env)
     assert first.wait(timeout=300) == 0
     entries = sorted(p.name for p in cache.iterdir())
-    assert any(name.startswith("jit_step") for name in entries), entries
+    assert any(name.startswith("jit_steps") for name in entries), entries   # the update
     second = cli(["run", str(cfg), "--out", str(tmp_path / "b"), "--quiet"], env=env)
     assert second.wait(timeout=300) == 0
     assert sorted(p.name for p in cache.iterdir()) == entries   # every program was a cache hit
