@@ -2,8 +2,10 @@
 
     python scripts/robot_example.py [--session runs/robot-session] [--iterations 20]
 
-The "robot" here is the 2-D synthetic problem (thesis §3.1) simulated in plain NumPy, with no
-JAX in its loop; a real robot's program replaces :func:`fly`. Each iteration it runs
+The "robot" is the 2-D synthetic problem (thesis §3.1) simulated in plain NumPy, or with
+``--robot cartpole`` gymnasium's CartPole-v1 (``configs/cartpole.toml``), each with no JAX in its
+loop: the program applies the linear policy itself. A real robot's program replaces
+:func:`fly`. Each iteration it runs
 ``mcem-jax ask SESSION`` in a separate process, reads ``SESSION/plan.json``, flies every rollout
 (``params[i][t]`` at step ``t``, for ``horizons[i] + 1`` steps), writes a results file and runs
 ``mcem-jax tell SESSION results.json``. Kill it at any point and run it again: the session
@@ -21,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "configs" / "synthetic.toml"
 
 
 def fly(plan: dict, rng: np.random.Generator, noise: float = 0.003) -> list[list[float]]:
@@ -41,14 +42,40 @@ def fly(plan: dict, rng: np.random.Generator, noise: float = 0.003) -> list[list
     return rewards
 
 
-def evaluate(plan: dict, rng: np.random.Generator) -> list[float]:
+def fly_cartpole(plan: dict, rng: np.random.Generator, noise: float = 0.0):
+    """The plan's rollouts on gymnasium's CartPole-v1: push right when ``params . obs > 0``;
+    an episode that ends early reports fewer steps."""
+    import gymnasium as gym
+
+    env = gym.make("CartPole-v1")
+    rewards = []
+    for i, horizon in enumerate(plan["horizons"]):
+        params = np.asarray(plan["params"][i])
+        obs, _ = env.reset(seed=int(rng.integers(2 ** 31)))
+        out = []
+        for t in range(horizon + 1):
+            w = params[min(t, len(params) - 1)]
+            obs, r, terminated, truncated, _ = env.step(int(w @ obs > 0))
+            out.append(float(r))
+            if terminated or truncated:
+                break
+        rewards.append(out)
+    env.close()
+    return rewards
+
+
+ROBOTS = {"synthetic": (fly, ROOT / "configs" / "synthetic.toml"),
+          "cartpole": (fly_cartpole, ROOT / "configs" / "cartpole.toml")}
+
+
+def evaluate(plan: dict, rng: np.random.Generator, robot=fly) -> list[float]:
     """A line search's points: each flown ``rollouts`` times for ``steps`` steps without
     exploration; their mean returns."""
     returns = []
     for point in plan["points"]:
         one = dict(horizons=[plan["steps"] - 1] * plan["rollouts"],
                    params=[[point]] * plan["rollouts"])
-        returns.append(float(np.mean([sum(r) for r in fly(one, rng)])))
+        returns.append(float(np.mean([sum(r) for r in robot(one, rng)])))
     return returns
 
 
@@ -65,18 +92,20 @@ def main(argv=None) -> int:
     ap.add_argument("--session", type=Path, default=Path("runs") / "robot-session")
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0, help="the robot's own noise")
+    ap.add_argument("--robot", choices=list(ROBOTS), default="synthetic")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config overrides when the session starts, e.g. "
                     "'algo.line_search=\"sequential\"'")
     args = ap.parse_args(argv)
+    robot, config = ROBOTS[args.robot]
     start = [] if (args.session / "config.toml").is_file() else (
-        ["--config", str(CONFIG)] + [a for kv in args.set for a in ("--set", kv)])
+        ["--config", str(config)] + [a for kv in args.set for a in ("--set", kv)])
     rng = np.random.default_rng(args.seed)
     for _ in range(args.iterations):
         print(mcem_jax("ask", str(args.session), *start), flush=True)
         start = []
         plan = json.loads((args.session / "plan.json").read_text())
-        results = dict(iteration=plan["iteration"], rewards=fly(plan, rng))
+        results = dict(iteration=plan["iteration"], rewards=robot(plan, rng))
         path = args.session / "results.json"
         path.write_text(json.dumps(results))
         told = mcem_jax("tell", str(args.session), str(path))
@@ -85,7 +114,7 @@ def main(argv=None) -> int:
             print(mcem_jax("ask", str(args.session)), flush=True)
             plan = json.loads((args.session / "plan.json").read_text())
             path.write_text(json.dumps(dict(iteration=plan["iteration"],
-                                            returns=evaluate(plan, rng))))
+                                            returns=evaluate(plan, rng, robot))))
             print(mcem_jax("tell", str(args.session), str(path)), flush=True)
     return 0
 

@@ -221,3 +221,20 @@ def test_a_session_of_your_own_environment_finds_its_module_when_reopened(tmp_pa
     assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 0, capsys.readouterr().err
     assert "mine_env" in sys.modules
     sys.modules.pop("mine_env", None)
+
+
+@pytest.mark.slow
+def test_the_example_robot_program_learns_cartpole_through_the_files(tmp_path):
+    """scripts/robot_example.py --robot cartpole: gymnasium's CartPole as the robot, in a
+    separate program that runs mcem-jax ask/tell as subprocesses."""
+    import subprocess
+
+    pytest.importorskip("gymnasium")
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "robot_example.py"), "--robot",
+                           "cartpole", "--session", str(tmp_path / "s"), "--iterations", "4"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    rows = (tmp_path / "s" / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 5
+    returns = [float(r.split(",")[1]) for r in rows[1:]]
+    assert returns[-1] > returns[0]                    # longer balancing after 4 iterations
