@@ -88,7 +88,8 @@ def test_failed_rollouts_are_left_out_and_early_ends_are_masks():
     assert int(mc.env_steps) == 80
 
 
-@pytest.mark.parametrize("form", ["batch", pytest.param("sequential", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("form", ["batch", "sequential"])
 def test_line_search_through_ask_line_and_tell_line_is_the_updates(form):
     """The line search's points and their returns through the same interface: the update's
     own evaluations of them, told back, give the update's theta and multiple."""

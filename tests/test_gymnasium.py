@@ -43,6 +43,7 @@ def test_power_learns_cartpole_and_seeded_runs_repeat(tmp_path):
     assert np.all(np.diff(a["env_steps"], axis=1) > 0) and a["rollouts"][0, -1] == 48
 
 
+@pytest.mark.slow
 def test_run_and_sweep_commands_write_what_they_write_for_jax_environments(tmp_path, capsys):
     (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 2"))
     assert main(["run", str(tmp_path / "cp.toml"), "--out", str(tmp_path / "run"),
