@@ -68,13 +68,19 @@ class Plan(NamedTuple):
     episode ends) with parameters ``theta + eps[i, t]`` (``eps`` is ``(m, T, d)``, or
     ``(m, 1, d)`` for exploration once per rollout: the same ``eps[i, 0]`` at every step).
     ``keys`` are the rollouts' keys, for a JAX environment to fly the same rollouts as the
-    compiled update; ``iteration`` is the state's iteration the plan was made for."""
+    compiled update; ``iteration`` is the state's iteration the plan was made for; ``steps``
+    is ``T``, the most steps a rollout takes."""
 
     iteration: jax.Array     # ()
     theta: jax.Array         # (d,)
     horizons: jax.Array      # (m,) int32
     eps: jax.Array           # (m, T, d) or (m, 1, d)
     keys: jax.Array          # (m,) typed keys
+    steps: int
+
+    def parameters(self):
+        """``theta + eps``: the parameters to fly, ``(m, T, d)`` or ``(m, 1, d)``."""
+        return np.asarray(self.theta)[None, None] + np.asarray(self.eps)
 
 
 class Results(NamedTuple):

@@ -282,7 +282,7 @@ def cmd_ask(args) -> int:
         what = (f"line search: {plan.points.shape[0]} points, {int(plan.rollouts)} rollouts of "
                 f"{int(plan.steps)} steps each")
     else:
-        what = f"{plan.eps.shape[0]} rollouts of at most {session.steps} steps"
+        what = f"{plan.eps.shape[0]} rollouts of at most {int(plan.steps)} steps"
     print(f"iteration {int(plan.iteration)}: {what}; wrote {Path(args.session) / 'plan.json'}")
     return 0
 

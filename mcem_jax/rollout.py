@@ -3,9 +3,9 @@
 Variable horizons are masks: step ``t`` of rollout ``i`` counts while
 ``t <= T_i`` and the episode has not ended (a step that reports ``done``
 counts, the ones after it do not). Without a per-step trajectory the loop stops once no
-rollout of the batch is live (checked every ``STOP_CHECK`` (25) steps or every block), so a batch
-costs about its longest live rollout, not ``T_max``; the numbers are the same. Random numbers are keyed by
-``fold_in(key, t)``, so the first steps of a rollout do not depend on
+rollout of the batch is live (checked every ``STOP_CHECK`` (25) steps or every block), so a
+batch costs about its longest live rollout, not ``T_max``; the numbers are the same. Random
+numbers are keyed by ``fold_in(key, t)``, so the first steps of a rollout do not depend on
 ``T_max``.
 
 :func:`rollout` runs one episode; :func:`rollouts` runs ``m`` with the same per-rollout

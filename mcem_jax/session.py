@@ -75,12 +75,10 @@ class Session:
 
     def __init__(self, folder: Path, run: Run, source: str = ""):
         self.folder, self.run, self.source = folder, run, source
-        if run.method.name not in ("mcem", "power"):
-            raise SessionError(f"algo.name = {run.method.name!r} has no ask/tell yet: a session "
-                               "needs \"mcem\" or \"power\"")
         self.alg = run.method.make(run.env, run.policy, run.config)
-        cfg = self.alg.config
-        self.steps = (cfg.em_config() if hasattr(cfg, "em_config") else cfg).resolved().T_max
+        if self.alg.ask is None:
+            raise SessionError(f"algo.name = {run.method.name!r} has no ask/tell yet: a session "
+                               "needs a method that has (\"mcem\", \"power\")")
         self.hp = jax.tree.map(jnp.asarray, run.hparams)
         self.key = seed_keys(run)[0]
         self.state = self.alg.init(jnp.asarray(run.theta0, jnp.result_type(float)))
@@ -101,12 +99,16 @@ class Session:
             arrays.update(_named(self.told, "told/"))
             arrays.update({"line/iteration": np.asarray(p.iteration),
                            "line/points": np.asarray(p.points),
-                           "line/keys": np.asarray(jax.random.key_data(p.keys))})
+                           "line/keys": np.asarray(jax.random.key_data(p.keys)),
+                           "line/rollouts": np.asarray(p.rollouts),
+                           "line/steps": np.asarray(p.steps)})
         elif self.pending is not None:
             p = self.pending
-            arrays.update({"plan/iteration": np.asarray(p.iteration), "plan/theta": np.asarray(p.theta),
+            arrays.update({"plan/iteration": np.asarray(p.iteration),
+                           "plan/theta": np.asarray(p.theta),
                            "plan/horizons": np.asarray(p.horizons), "plan/eps": np.asarray(p.eps),
-                           "plan/keys": np.asarray(jax.random.key_data(p.keys))})
+                           "plan/keys": np.asarray(jax.random.key_data(p.keys)),
+                           "plan/steps": np.asarray(p.steps)})
         arrays["meta"] = np.asarray(json.dumps(dict(format=FORMAT, told_row=self.told_row,
                                                     fingerprint=fingerprint(self.run),
                                                     source=self.source)))
@@ -137,20 +139,20 @@ class Session:
                     for name in template]
             self.told = jax.tree.unflatten(jax.tree.structure(self.state), told)
             self.told_row = meta.get("told_row", {})
-            cfg = self.alg.config
-            cfg = (cfg.em_config() if hasattr(cfg, "em_config") else cfg).resolved()
             self.pending = LinePlan(iteration=jnp.asarray(data["line/iteration"]),
                                     points=jnp.asarray(data["line/points"]),
                                     keys=jax.random.wrap_key_data(
                                         jnp.asarray(data["line/keys"]), impl=impl),
-                                    rollouts=cfg.ls_rollouts, steps=cfg.ls_steps)
+                                    rollouts=int(data["line/rollouts"]),
+                                    steps=int(data["line/steps"]))
         if "plan/iteration" in data:
             self.pending = Plan(iteration=jnp.asarray(data["plan/iteration"]),
                                 theta=jnp.asarray(data["plan/theta"]),
                                 horizons=jnp.asarray(data["plan/horizons"]),
                                 eps=jnp.asarray(data["plan/eps"]),
                                 keys=jax.random.wrap_key_data(jnp.asarray(data["plan/keys"]),
-                                                              impl=impl))
+                                                              impl=impl),
+                                steps=int(data["plan/steps"]))
 
     # -- ask and tell -------------------------------------------------------------------------
     def iteration_key(self, iteration: int):
@@ -225,7 +227,7 @@ class Session:
     def check(self, results: dict) -> Results:
         """``results`` (a results file's content) as :class:`Results`, or one clear error."""
         plan = self.pending
-        m, T = plan.eps.shape[0], self.steps
+        m, T = plan.eps.shape[0], int(plan.steps)
         K = self.run.env.num_rewards
         it = results.get("iteration")
         if it is None or int(np.asarray(it)) != int(plan.iteration):
@@ -285,9 +287,9 @@ class Session:
             with atomic(self.folder / "plan.json") as f:
                 json.dump(plan, f)
             return
-        params = np.asarray(p.theta)[None, None, :] + np.asarray(p.eps)
+        params = p.parameters()
         plan = dict(iteration=int(p.iteration), kind="rollouts", rollouts=int(params.shape[0]),
-                    steps=self.steps,
+                    steps=int(p.steps),
                     exploration="episode" if params.shape[1] == 1 else "step",
                     theta=np.asarray(p.theta).tolist(),
                     horizons=np.asarray(p.horizons).tolist(), params=params.tolist())

@@ -325,8 +325,6 @@ def _train_external(runs: list[Run], progress: bool):
     ask_line = jax.jit(alg.ask_line) if alg.ask_line is not None else None
     tell_line = jax.jit(alg.tell_line) if alg.tell_line is not None else None
     act = jax.jit(jax.vmap(run.policy.apply))
-    cfg = run.config.em_config() if hasattr(run.config, "em_config") else run.config
-    steps = cfg.resolved().T_max
     t0 = time.perf_counter()
     members = []
     for r in runs:
@@ -335,7 +333,8 @@ def _train_external(runs: list[Run], progress: bool):
         members.append([(keys[s], hp, alg.init(jnp.asarray(r.theta0, jnp.result_type(float))))
                         for s in range(r.seeds)])
     rows, compile_s = [], 0.0
-    evaluate = lambda theta, n, T, key, hp: ext.evaluate(act, theta, n, T, _host_seed(key), hp.env)
+    host_evaluate = lambda theta, n, T, key, hp: ext.evaluate(act, theta, n, T, _host_seed(key),
+                                                              hp.env)
     bar = tqdm(range(run.iterations), desc=run.label, disable=None if progress else True,
                leave=False)
     for it in bar:
@@ -345,17 +344,17 @@ def _train_external(runs: list[Run], progress: bool):
             out = []
             for s, (key, hp, state) in enumerate(members[p]):
                 k_eval, k_update = jax.random.split(jax.random.fold_in(key, it))
-                eval_return = evaluate(state.theta, r.eval_rollouts, r.eval_steps, k_eval, hp)
+                eval_return = host_evaluate(state.theta, r.eval_rollouts, r.eval_steps, k_eval,
+                                            hp)
                 plan = ask(state, k_update, hp)
-                params = np.asarray(plan.theta)[None, None] + np.asarray(plan.eps)
-                rewards, mask, _ = ext.fly(act, params, plan.horizons, steps,
+                rewards, mask, _ = ext.fly(act, plan.parameters(), plan.horizons, int(plan.steps),
                                            _host_seed(plan.keys[0]), hp.env)
                 told, metrics = tell(state, plan, Results(jnp.asarray(rewards, state.theta.dtype),
                                                           jnp.asarray(mask)), hp)
                 m = metrics.as_dict()
                 if ask_line is not None:
                     line = ask_line(state, told, k_update, hp)
-                    returns = [evaluate(pt, int(line.rollouts), int(line.steps), k, hp)
+                    returns = [host_evaluate(pt, int(line.rollouts), int(line.steps), k, hp)
                                for pt, k in zip(line.points, line.keys)]
                     told, extra = tell_line(state, told, line, jnp.asarray(returns), hp)
                     m.update(extra)
@@ -372,7 +371,7 @@ def _train_external(runs: list[Run], progress: bool):
         bar.set_postfix(eval_return=f"{np.mean(per[0]['eval_return']):.3g}")
     results = []
     for p, r in enumerate(runs):
-        last = np.array([evaluate(st.theta, r.eval_rollouts, r.eval_steps,
+        last = np.array([host_evaluate(st.theta, r.eval_rollouts, r.eval_steps,
                                   jax.random.split(jax.random.fold_in(key, r.iterations))[0], hp)
                          for key, hp, st in members[p]], np.float32)
         theta = np.stack([np.asarray(st.theta) for _, _, st in members[p]])

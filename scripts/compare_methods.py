@@ -39,8 +39,9 @@ from pathlib import Path
 import numpy as np
 
 from mcem_jax.config import load_runs
-from mcem_jax.files import atomic
+from mcem_jax.files import atomic, write_text
 from mcem_jax.train import train_batch, train_grouped
+from optimum import load as load_optimum
 from provenance import git_commit, machine
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -243,7 +244,7 @@ def main() -> None:
             print(f"{lv}: {label:<32s} final {r['final_mean']:7.2f} +- {r['final_sd']:5.2f}; "
                   f"{r['reached']} seeds reach {block['level']:.1f}", flush=True)
     report["wall_s"] = time.perf_counter() - t0
-    (out / "comparison_results.json").write_text(json.dumps(report, indent=1))
+    write_text(out / "comparison_results.json", json.dumps(report, indent=1))
     np.savez_compressed(out / "comparison_curves.npz", **{
         f"{lv}|{label}|{key}": np.asarray(res[key])
         for lv, ent in curves.items() for label, res in ent.items()
@@ -258,10 +259,7 @@ def main() -> None:
 
 def optimum(out: Path) -> dict:
     """``{"noise 0.003": J*, ...}`` from ``scripts/optimum.py``'s ``optimum.json`` ({} if absent)."""
-    path = out / "optimum.json"
-    if not path.is_file():
-        return {}
-    return {name: r["J"] for name, r in json.loads(path.read_text())["settings"].items()}
+    return {name: r["J"] for name, r in load_optimum(out).items()}
 
 
 def of_jstar(r, J) -> str:

@@ -44,6 +44,13 @@ BOX = ((-60.0, 20.0), (-20.0, 40.0))     # the coarse box: theta_1, theta_2
 CANDIDATES = 5
 
 
+def load(docs: Path) -> dict[str, dict]:
+    """The settings of ``docs/optimum.json`` by name (J*, its standard error, theta*, ...);
+    ``{}`` if this script has not written it."""
+    path = Path(docs) / "optimum.json"
+    return json.loads(path.read_text())["settings"] if path.is_file() else {}
+
+
 def scorer(run, steps):
     """``f(thetas (P, 2), keys (P,), n) -> (mean, sd)`` of ``n`` rollouts per point, one program."""
     env_params = jax.tree.map(jnp.asarray, run.hparams.env)

@@ -24,8 +24,10 @@ import jax
 import numpy as np
 
 from mcem_jax.config import load_runs
+from mcem_jax.files import write_text
 from mcem_jax.plots import learning_curves
 from mcem_jax.train import train
+from optimum import load as load_optimum
 from provenance import git_commit, machine
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,13 +39,10 @@ THRESHOLDS = {"fig3_1": 60.0, "fig3_2": 60.0, "fig3_3": 60.0, "fig3_4": 40.0, "f
 SPARSE_AT = [50, 100, 300]
 
 
-def load_optimum(path: Path) -> dict:
+def optimum_by_setting(docs: Path) -> dict:
     """``{(noise, sparse): J*}`` from ``scripts/optimum.py``'s ``optimum.json`` ({} if absent)."""
-    if not path.is_file():
-        return {}
-    settings = json.loads(path.read_text())["settings"]
     return {(round(r["noise"], 6), name.startswith("sparse")): r["J"]
-            for name, r in settings.items()}
+            for name, r in load_optimum(docs).items()}
 
 
 def jstar_of(run, optimum: dict):
@@ -146,7 +145,7 @@ def main():
              "(`scripts/optimum.py`, [optimum.md](optimum.md)).",
              ""]
     record = {}
-    optimum = load_optimum(out / "optimum.json")
+    optimum = optimum_by_setting(out)
     for stem in args.only:
         if stem == "fig3_10":
             lines += sparse_section(stem, args.seeds, out, record, optimum)
@@ -191,8 +190,8 @@ def main():
                   + f" | iterations to return >= {THRESHOLDS[stem]:g} (median) | rollouts to it "
                   "(median) | rollouts per iteration | line-search multiple j* |",
                   "|---|" + "---|" * (len(AT) + 5), *rows, ""]
-    (out / "synthetic_results.md").write_text("\n".join(lines))
-    (out / "synthetic_results.json").write_text(json.dumps(record))
+    write_text(out / "synthetic_results.md", "\n".join(lines))
+    write_text(out / "synthetic_results.json", json.dumps(record))
     print(f"wrote {out / 'synthetic_results.md'}")
 
 

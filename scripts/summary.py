@@ -18,6 +18,8 @@ import statistics
 import sys
 from pathlib import Path
 
+from optimum import load as load_optimum
+
 ROOT = Path(__file__).resolve().parents[1]
 START, END = "<!-- summary:start -->", "<!-- summary:end -->"
 SYNTHETIC = ("noise 0.003", "noise 0.01", "noise 0.03")
@@ -30,7 +32,7 @@ def _load(docs: Path, name: str) -> dict:
 
 def block(docs: Path = ROOT / "docs") -> str:
     comp = _load(docs, "comparison_results.json")
-    jstar = {k: v["J"] for k, v in _load(docs, "optimum.json")["settings"].items()}
+    jstar = {k: v["J"] for k, v in load_optimum(docs).items()}
     heli = _load(docs, "helicopter_results.json")["runs"]
     bench = _load(docs, "bench_results.json")["targets"]
     noise = comp["noise"]

@@ -43,11 +43,11 @@ from mcem_jax.envs.base import Env
 from mcem_jax.accel import line_search as ls
 from mcem_jax.accel import reuse, variance
 from mcem_jax.accel.elite import selection_options, elite_mask, resolve_elite, scores
-from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, check_range,
-                           concrete, param_vector, positive_int, register_method, validated)
+from mcem_jax.base import (Algorithm, BuildContext, LinePlan, Method, Metrics, Option, Plan,
+                           Results, check_range, concrete, param_vector, positive_int,
+                           register_method, validated)
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.policies import Policy
-from mcem_jax.base import LinePlan, Plan, Results
 from mcem_jax.rollout import ROLLOUT_AXES, evaluate, exploration, rollouts
 from mcem_jax.statistics import RolloutStats, stats_from_steps
 
@@ -295,13 +295,15 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
             horizons = jnp.full((m,), T_max - 1, jnp.int32)
         else:
             horizons = sample_horizons(k_h, m, hp.delta, T_max, cfg.truncation)
-        dtype = state.theta.dtype
-        sigma0 = jnp.broadcast_to(jnp.asarray(hp.sigma, dtype), state.theta.shape)
         keys = jax.random.split(k_r, m)
         if rollout_sharding is not None:
             keys = jax.lax.with_sharding_constraint(keys, rollout_sharding)
             horizons = jax.lax.with_sharding_constraint(horizons, rollout_sharding)
-        return horizons, reward_weights(hp, dtype), sigma0, keys
+        return horizons, reward_weights(hp, state.theta.dtype), base_sigma(state, hp), keys
+
+    def base_sigma(state: EMState, hp: EMHParams):
+        """``hparams.sigma`` as one std per parameter (the scale ``sigma_scale`` multiplies)."""
+        return jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype), state.theta.shape)
 
     def reward_weights(hp, dtype):
         """``b(t) = b0 * rho^t``: geometric (thesis eq 2.11) or uniform."""
@@ -387,17 +389,15 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         eps = exploration(keys, sigma0 * state.sigma_scale, T_max=T_max,
                           per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block)
         return Plan(iteration=state.iteration, theta=state.theta, horizons=horizons, eps=eps,
-                    keys=keys)
+                    keys=keys, steps=T_max)
 
     def tell(state: EMState, plan: Plan, results: Results, hp: EMHParams):
         """``update``'s second half on rollouts flown elsewhere: ``(state, Metrics)``; with a
         line search, the state's ``theta`` is the EM step's point, for ``ask_line``."""
-        dtype = state.theta.dtype
-        b0, rho = reward_weights(hp, dtype)
-        sigma0 = jnp.broadcast_to(jnp.asarray(hp.sigma, dtype), state.theta.shape)
+        b0, rho = reward_weights(hp, state.theta.dtype)
         stats = stats_from_steps(plan.eps, plan.horizons, results, b0, rho, ch, K,
                                  second_moment=cfg.variance == "adapt")
-        return finish(state, stats, plan.horizons, sigma0, hp, None)
+        return finish(state, stats, plan.horizons, base_sigma(state, hp), hp, None)
 
     def ask_line(state: EMState, told: EMState, key, hp: EMHParams) -> LinePlan:
         """The multiples ``theta_k + j D``, ``j = 0..ls_max``, of the EM step ``D`` that
