@@ -195,15 +195,24 @@ class Session:
             self.state = told
         row["theta"] = " ".join(f"{v:.9g}" for v in np.asarray(self.state.theta))
         self.pending = None
+        self._write_row(row)      # first: a crash before save() re-tells and replaces the row
         self.save()
-        path = self.folder / "metrics.csv"
-        fresh = not path.exists()
-        with open(path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if fresh:
-                w.writeheader()
-            w.writerow(row)
         return row
+
+    def _write_row(self, row: dict) -> None:
+        """``metrics.csv`` with ``row`` in place of any earlier row of its iteration, written
+        whole (a tell repeated after a crash does not add a second row)."""
+        path = self.folder / "metrics.csv"
+        rows = []
+        if path.exists():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if r["iteration"] != str(row["iteration"])]
+        out = io.StringIO()
+        w = csv.DictWriter(out, fieldnames=list(row), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows + [row])
+        with atomic(path) as f:
+            f.write(out.getvalue())
 
     def check_returns(self, results: dict):
         """A line search's results: ``iteration`` and ``returns`` (one mean return per point)."""

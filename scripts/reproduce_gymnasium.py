@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -97,11 +98,11 @@ def main() -> None:
                           f"--iterations {args.iterations}", envs={})
     panels = []
     for env_id, spec in ENVS.items():
-        path = args.out / f".gymnasium_{env_id}.toml"
-        path.write_text(BASE.format(env=env_id, T=spec["T"], extra=spec["extra"]))
-        runs = load_runs(path, [f"train.seeds={args.seeds}",
-                                f"train.iterations={args.iterations}"])
-        path.unlink()
+        with tempfile.TemporaryDirectory() as tmp:         # the config, never left in OUT
+            path = Path(tmp) / f"gymnasium_{env_id}.toml"
+            path.write_text(BASE.format(env=env_id, T=spec["T"], extra=spec["extra"]))
+            runs = load_runs(path, [f"train.seeds={args.seeds}",
+                                    f"train.iterations={args.iterations}"])
         rows = {}
         for run in runs:
             res = train(run, progress=False)

@@ -96,6 +96,24 @@ def _drive(folder, config, asks, kill_after_ask=None):
     return (folder / "metrics.csv").read_text()
 
 
+def test_a_tell_repeated_after_a_crash_before_the_save_replaces_its_metrics_row(tmp_path,
+                                                                              capsys):
+    """A program killed after metrics.csv was written but before state.npz: the restarted
+    program tells the same results again, and the iteration keeps one row."""
+    (tmp_path / "small.toml").write_text(SMALL)
+    folder = tmp_path / "s"
+    assert main(["ask", str(folder), "--config", str(tmp_path / "small.toml")]) == 0
+    plan = json.loads((folder / "plan.json").read_text())
+    res = dict(iteration=0, rewards=fly(plan, np.random.default_rng(0)))
+    (tmp_path / "r.json").write_text(json.dumps(res))
+    before = (folder / "state.npz").read_bytes()
+    assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 0
+    once = (folder / "metrics.csv").read_text()
+    (folder / "state.npz").write_bytes(before)              # the save never happened
+    assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 0
+    assert (folder / "metrics.csv").read_text() == once and len(once.splitlines()) == 2
+
+
 @pytest.mark.parametrize("text, asks, kill", [(SMALL, 3, 1),
                                               pytest.param(LINE, 6, 3, marks=pytest.mark.slow)],
                          ids=["plain", "line search"])
