@@ -44,8 +44,8 @@ def _check(params: GymParams) -> None:
 
 
 def _not_in_jax(*_):
-    raise ParamError("a gymnasium environment runs outside JAX: it trains with mcem or power "
-                      "through ask/tell (mcem-jax run, sweep); landscape and flights need a "
+    raise ParamError("a gymnasium environment runs outside JAX: it trains through the "
+                      "methods' ask/tell (mcem-jax run, sweep); landscape and flights need a "
                       "JAX environment")
 
 

@@ -69,7 +69,12 @@ class Plan(NamedTuple):
     ``(m, 1, d)`` for exploration once per rollout: the same ``eps[i, 0]`` at every step).
     ``keys`` are the rollouts' keys, for a JAX environment to fly the same rollouts as the
     compiled update; ``iteration`` is the state's iteration the plan was made for; ``steps``
-    is ``T``, the most steps a rollout takes."""
+    is ``T``, the most steps a rollout takes; ``key`` is the key ``ask`` was given, from which
+    ``tell`` redraws what it needs and the plan does not carry (evosax's internal draws).
+
+    The black-box methods (CEM, evosax, finite differences) fly each candidate once without
+    exploration: their plans have ``eps`` ``(m, 1, d)``, ``theta + eps[i, 0]`` candidate
+    ``i``, and every horizon ``T - 1``."""
 
     iteration: jax.Array     # ()
     theta: jax.Array         # (d,)
@@ -77,6 +82,7 @@ class Plan(NamedTuple):
     eps: jax.Array           # (m, T, d) or (m, 1, d)
     keys: jax.Array          # (m,) typed keys
     steps: int
+    key: jax.Array | None = None   # () typed key: ask's
 
     def parameters(self):
         """``theta + eps``: the parameters to fly, ``(m, T, d)`` or ``(m, 1, d)``."""
@@ -238,6 +244,8 @@ class Method:
     ``accepts``: keys of other methods it tolerates at any value (documented as unread), so
     one config can hold variants of several methods. ``steps(config) -> int`` (optional): the
     most environment steps one update takes, for the run-time estimate before a long run.
+    ``nonnegative_rewards``: the method reads rewards as probabilities (EM), so results told
+    from outside with a negative reward are refused.
     """
 
     name: str
@@ -249,6 +257,7 @@ class Method:
     doc: str = ""
     accepts: tuple[str, ...] = ()
     steps: Callable[[Any], int] | None = None
+    nonnegative_rewards: bool = False   # EM: rewards are probabilities (a session refuses r < 0)
 
 
 class BuildContext(NamedTuple):

@@ -248,6 +248,16 @@ def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, *,
             jax.tree.map(first(1 if axis == 0 else -1), traj))
 
 
+def candidates(env: Env, policy: Policy, params, keys, env_params, *, T: int):
+    """Candidate ``k``'s parameters ``params[k]`` flown once for ``T`` steps without
+    exploration, with ``keys[k]`` (the black-box methods' fitness): ``RolloutStats``
+    ``(K, ...)``."""
+    one = jnp.ones((), jnp.result_type(params))
+    fly = lambda th, k: rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(T - 1), k,
+                                env_params, one, one, T_max=T, explore=False)[0]
+    return jax.vmap(fly)(params, keys)
+
+
 def evaluate(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int,
              rollout_axis: str = "first"):
     """Mean undiscounted score of ``n`` rollouts of ``T`` steps without exploration.

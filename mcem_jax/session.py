@@ -77,8 +77,8 @@ class Session:
         self.folder, self.run, self.source = folder, run, source
         self.alg = run.method.make(run.env, run.policy, run.config)
         if self.alg.ask is None:
-            raise SessionError(f"algo.name = {run.method.name!r} has no ask/tell yet: a session "
-                               "needs a method that has (\"mcem\", \"power\")")
+            raise SessionError(f"algo.name = {run.method.name!r} has no ask/tell: a session needs "
+                               "a method that learns from rollouts flown elsewhere")
         self.hp = jax.tree.map(jnp.asarray, run.hparams)
         self.key = seed_keys(run)[0]
         self.state = self.alg.init(jnp.asarray(run.theta0, jnp.result_type(float)))
@@ -108,6 +108,7 @@ class Session:
                            "plan/theta": np.asarray(p.theta),
                            "plan/horizons": np.asarray(p.horizons), "plan/eps": np.asarray(p.eps),
                            "plan/keys": np.asarray(jax.random.key_data(p.keys)),
+                           "plan/key": np.asarray(jax.random.key_data(p.key)),
                            "plan/steps": np.asarray(p.steps)})
         arrays["meta"] = np.asarray(json.dumps(dict(format=FORMAT, told_row=self.told_row,
                                                     fingerprint=fingerprint(self.run),
@@ -152,7 +153,9 @@ class Session:
                                 eps=jnp.asarray(data["plan/eps"]),
                                 keys=jax.random.wrap_key_data(jnp.asarray(data["plan/keys"]),
                                                               impl=impl),
-                                steps=int(data["plan/steps"]))
+                                steps=int(data["plan/steps"]),
+                                key=jax.random.wrap_key_data(jnp.asarray(data["plan/key"]),
+                                                             impl=impl))
 
     # -- ask and tell -------------------------------------------------------------------------
     def iteration_key(self, iteration: int):
@@ -279,7 +282,7 @@ class Session:
             if bad.any():
                 raise SessionError(f"results.rewards[{i}] has a NaN or inf at step "
                                    f"{int(np.argwhere(bad)[0][0])}: mark the rollout failed")
-            if (r[:used] < 0).any():
+            if self.run.method.nonnegative_rewards and (r[:used] < 0).any():
                 raise SessionError(f"results.rewards[{i}] has a negative reward at step "
                                    f"{int(np.argwhere(r[:used] < 0)[0][0])}: EM needs rewards "
                                    ">= 0 (shift or transform them, e.g. exp(-cost))")

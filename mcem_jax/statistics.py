@@ -101,3 +101,38 @@ def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, 
         stats = jax.lax.scan(step, carry, (eps_i, r_i, mask_i))[0][0]
         return stats._replace(finite=stats.finite & ~bad)
     return jax.vmap(one)(eps, rewards, mask, horizons, failed)
+
+
+class StepReturns(NamedTuple):
+    """Rollouts flown elsewhere reduced to what the gradient and black-box methods read."""
+
+    rewards: jax.Array    # (m, T) the reward channels summed, 0 where a step does not count
+    live: jax.Array       # (m, T) the step counts (taken, within the horizon, rollout usable)
+    ret: jax.Array        # (m,)   undiscounted return (0 for an unusable rollout)
+    steps: jax.Array      # (m,)   steps taken
+    good: jax.Array       # (m,)   not failed, every counted reward finite
+
+
+def returns_from_steps(results, horizons) -> StepReturns:
+    """``results`` (``mcem_jax.base.Results``, rewards ``(m, T)`` or ``(m, T, K)``) of rollouts
+    with these ``horizons``: a step counts where ``results.mask`` (default: all) and
+    ``t <= horizons[i]``; a rollout marked ``results.failed`` or with a NaN or inf among its
+    counted rewards is unusable (``good`` false, its rewards zeroed)."""
+    rewards = jnp.asarray(results.rewards)
+    m, T = rewards.shape[:2]
+    rewards = jnp.sum(rewards.reshape(m, T, -1), -1)
+    taken = jnp.ones((m, T), bool) if results.mask is None else jnp.asarray(results.mask, bool)
+    failed = jnp.zeros((m,), bool) if results.failed is None else jnp.asarray(results.failed, bool)
+    live = taken & (jnp.arange(T)[None] <= jnp.asarray(horizons)[:, None])
+    good = ~failed & jnp.all(jnp.where(live, jnp.isfinite(rewards), True), -1)
+    counted = live & good[:, None]
+    rewards = jnp.where(counted, rewards, 0.0)
+    return StepReturns(rewards, live, jnp.sum(rewards, -1), jnp.sum(live, -1, dtype=jnp.int32),
+                       good)
+
+
+def returns_of(stats: RolloutStats) -> StepReturns:
+    """The :class:`StepReturns` of rollouts flown here (no per-step rewards: ``None``)."""
+    ret = jnp.sum(stats.ret, -1)
+    good = stats.finite & jnp.isfinite(ret)
+    return StepReturns(None, None, jnp.where(good, ret, 0.0), stats.steps, good)

@@ -318,7 +318,7 @@ def _train_external(runs: list[Run], progress: bool):
     alg = run.method.make(run.env, run.policy, run.config)
     if alg.ask is None:
         raise TrainingError(f"[{run.name}] environment '{run.env.name}' runs outside JAX, which "
-                            f"needs a method with ask/tell (mcem, power); '{run.method.name}' "
+                            f"needs a method with ask/tell; '{run.method.name}' "
                             "has none")
     ext = run.env.external
     ask, tell = jax.jit(alg.ask), jax.jit(alg.tell)

@@ -118,3 +118,107 @@ def test_line_search_through_ask_line_and_tell_line_is_the_updates(form):
         multiples.append(int(extra["ls_multiple"]))
         state = want
     assert max(multiples) > 0            # the search moved somewhere: not a no-op equality
+
+
+# ---------------------------------------------------------------------------------------------
+# every method: the gradient methods, finite differences, CEM and evosax's strategies
+
+def _make(name, **algo):
+    """A method by its config name on the synthetic problem, with its hyperparameters."""
+    from mcem_jax.config import load_runs
+
+    run = load_runs({"env": {"name": "synthetic", "noise": 0.01},
+                               "algo": {"name": name, **algo}})[0]
+    return run.method.make(run.env, run.policy, run.config), run.hparams, run.config
+
+
+def _fly_exploring(plan, hp, per_episode):
+    """A gradient method's plan flown as its update flies it (exploration from the keys)."""
+    one = jnp.float32(1.0)
+    sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, jnp.float32), plan.theta.shape)
+    _, traj = rollouts(SYN, SYN_POLICY, plan.theta, sigma, plan.horizons, plan.keys, hp.env,
+                       one, one, T_max=int(plan.steps), per_episode=per_episode,
+                       trajectory=True)
+    np.testing.assert_array_equal(np.asarray(traj.eps),
+                                  np.broadcast_to(np.asarray(plan.eps), traj.eps.shape))
+    return Results(traj.reward, traj.mask)
+
+
+def _fly_candidates(plan, hp):
+    """A black-box plan flown as a robot would: candidate ``i`` is ``theta + eps[i, 0]``,
+    once, without exploration, step by step."""
+    from mcem_jax.rollout import rollout
+
+    one, T = jnp.float32(1.0), int(plan.steps)
+    fly = lambda th, k: rollout(SYN, SYN_POLICY, th, jnp.zeros_like(th), jnp.int32(T - 1), k,
+                                hp.env, one, one, T_max=T, explore=False, trajectory=True)[1]
+    traj = jax.vmap(fly)(jnp.asarray(plan.parameters()[:, 0]), plan.keys)
+    return Results(traj.reward, traj.mask)
+
+
+OTHER_METHODS = {
+    "reinforce": dict(rollouts=20, H=30, sigma=0.5, lr=0.01),
+    "gpomdp episode": dict(name="gpomdp", rollouts=20, H=30, sigma=0.5, lr=0.01,
+                           exploration="episode"),
+    "enac": dict(rollouts=20, H=30, sigma=0.5, lr=0.3, optimizer="adam"),
+    "fd": dict(rollouts=8, H=30, sigma=0.3, lr=0.01),
+    "cem": dict(rollouts=20, H=30, sigma=1.0, elite=5, cem_alpha=0.7, cem_noise=0.05),
+    "evosax:SimpleES": dict(rollouts=20, H=30, sigma=1.0),
+    "evosax:CMA_ES": dict(rollouts=20, H=30, sigma=1.0),
+}
+
+
+@pytest.mark.parametrize("label", [pytest.param(n, marks=[] if n in ("gpomdp episode", "cem")
+                                                else [pytest.mark.slow])
+                                   for n in OTHER_METHODS])
+def test_every_method_tell_on_its_updates_rollouts_is_its_update(label):
+    algo = dict(OTHER_METHODS[label])
+    name = algo.pop("name", label)
+    if name.startswith("evosax:"):
+        pytest.importorskip("evosax")
+    alg, hp, cfg = _make(name, **algo)
+    assert alg.ask is not None and alg.tell is not None
+    update, ask, tell = jax.jit(alg.update), jax.jit(alg.ask), jax.jit(alg.tell)
+    state = alg.init(jnp.array([-4.0, 2.0]))
+    black_box = not hasattr(cfg, "exploration") or name == "fd"
+    moved = []
+    for i in range(3):                     # the optimiser's / strategy's state carries over
+        key = jax.random.fold_in(jax.random.key(11), i)
+        want, want_metrics = update(state, key, hp)
+        plan = ask(state, key, hp)
+        assert int(plan.iteration) == i and plan.eps.shape[0] == plan.horizons.shape[0]
+        if black_box:
+            assert plan.eps.shape[1] == 1 and np.all(np.asarray(plan.horizons) == cfg.T_max - 1)
+            results = _fly_candidates(plan, hp)
+        else:
+            results = _fly_exploring(plan, hp, cfg.exploration == "episode")
+        got, got_metrics = tell(state, plan, results, hp)
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-5)
+            else:
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert int(got_metrics.env_steps) == int(want_metrics.env_steps)
+        np.testing.assert_allclose(float(got_metrics.explore_return),
+                                   float(want_metrics.explore_return), rtol=1e-5)
+        moved.append(not np.allclose(np.asarray(want.theta), np.asarray(state.theta)))
+        state = want
+    assert all(moved)
+
+
+def test_a_black_box_tell_leaves_out_failed_candidates():
+    """CEM told that its best candidate failed refits to the others."""
+    alg, hp, _ = _make("cem", rollouts=10, H=20, sigma=1.0, elite=3)
+    state = alg.init(jnp.array([-4.0, 2.0]))
+    plan = alg.ask(state, jax.random.key(4), hp)
+    rewards = jnp.broadcast_to(jnp.arange(10.0)[:, None, None], (10, 20, 1))
+    got, metrics = alg.tell(state, plan, Results(rewards), hp)
+    cands = np.asarray(plan.parameters()[:, 0])
+    np.testing.assert_allclose(np.asarray(got.theta), cands[7:].mean(0), rtol=1e-5)
+    failed = jnp.zeros(10, bool).at[9].set(True)
+    got, metrics = alg.tell(state, plan, Results(rewards.at[9].set(jnp.nan), failed=failed), hp)
+    np.testing.assert_allclose(np.asarray(got.theta), cands[6:9].mean(0), rtol=1e-5)
+    assert int(metrics.nonfinite_rollouts) == 1
+    # negative rewards are fine for CEM: only the ranking matters
+    got, _ = alg.tell(state, plan, Results(rewards - 100.0), hp)
+    np.testing.assert_allclose(np.asarray(got.theta), cands[7:].mean(0), rtol=1e-5)

@@ -12,11 +12,26 @@ import pytest
 
 from mcem_jax.algorithms import make_algorithm
 from mcem_jax.baselines.cem import CEMConfig, CEMHParams
-from mcem_jax.baselines.gradients import PGConfig, PGHParams, estimate, explore
+from mcem_jax.base import Results
+from mcem_jax.baselines.gradients import PGConfig, PGHParams, estimate
+from mcem_jax.rollout import rollouts
+from mcem_jax.statistics import returns_from_steps
 from mcem_jax.config import ConfigError, load_runs
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import linear
 from mcem_jax.train import train
+
+def explore(env, policy, theta, sigma, key, env_params, m, H, per_episode):
+    """``m`` exploring rollouts of ``H`` steps, as the gradient methods' update flies them:
+    ``(stats, trajectory, live, rewards, good)``."""
+    one = jnp.ones((), theta.dtype)
+    horizons = jnp.full((m,), H - 1, jnp.int32)
+    stats, traj = rollouts(env, policy, theta, sigma, horizons, jax.random.split(key, m),
+                           env_params, one, one, T_max=H, per_episode=per_episode,
+                           trajectory=True)
+    got = returns_from_steps(Results(traj.reward, traj.mask, ~stats.finite), horizons)
+    return stats, traj, got.live.astype(theta.dtype), got.rewards, got.good
+
 
 C = np.array([1.0, 0.5])     # the constant observation
 H = 5

@@ -1,6 +1,8 @@
 """gymnasium environments by name, flown outside JAX through ask/tell: run, sweep, errors."""
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -62,7 +64,6 @@ def test_run_and_sweep_commands_write_what_they_write_for_jax_environments(tmp_p
 
 @pytest.mark.parametrize("sets, fragment", [
     (['env.name="gymnasium:NoSuchEnv-v0"'], "gymnasium cannot make it"),
-    (['algo.name="reinforce"', "algo.sigma=0.5"], "needs a method with ask/tell"),
     (['env.name="gymnasium:Pendulum-v1"'], "negative reward"),
     (['env.name="gymnasium:Pendulum-v1"', "env.reward_exp=-1.0"], "env.reward_exp must be >= 0"),
     (["env.reward_scale=2.0"], "reward_scale"),
@@ -99,3 +100,14 @@ def test_landscape_and_flights_say_they_need_a_jax_environment(tmp_path, capsys)
         assert main([command, str(tmp_path / "cp.toml"), "--out", str(tmp_path / command)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "needs a JAX environment" in err[0], err
+
+
+def test_a_method_without_ask_tell_is_refused_on_a_gymnasium_environment(tmp_path, capsys):
+    # a user's method without ask/tell (tests/user_problem/random_search.py)
+    shutil.copy(Path(__file__).parent / "user_problem" / "random_search.py", tmp_path)
+    (tmp_path / "rs.toml").write_text('[env]\nname = "gymnasium:CartPole-v1"\n[algo]\n'
+                                      'name = "random_search:METHOD"\n[train]\niterations = 1\n')
+    assert main(["run", str(tmp_path / "rs.toml"), "--out", str(tmp_path / "o"),
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "needs a method with ask/tell" in err[0], err

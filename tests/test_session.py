@@ -77,8 +77,9 @@ def test_a_session_fed_the_rollouts_of_its_plans_learns_what_run_learns(tmp_path
     assert len((tmp_path / "s" / "metrics.csv").read_text().splitlines()) == 5
 
 
-def _drive(folder, config, asks, kill_after_ask=None):
-    """The command line as a robot's program drives it; each call loads the session anew."""
+def _drive(folder, config, asks, kill_after_ask=None, shift=0.0):
+    """The command line as a robot's program drives it; each call loads the session anew
+    (``shift``: added to every reward)."""
     for a in range(asks):
         assert main(["ask", str(folder)] + (["--config", str(config)] if a == 0 else [])) == 0
         if a == kill_after_ask:
@@ -88,7 +89,8 @@ def _drive(folder, config, asks, kill_after_ask=None):
             assert (folder / "plan.json").read_text() == before
         plan = json.loads((folder / "plan.json").read_text())
         rng = np.random.default_rng(a)
-        res = (dict(iteration=plan["iteration"], rewards=fly(plan, rng))
+        res = (dict(iteration=plan["iteration"],
+                    rewards=[[r + shift for r in row] for row in fly(plan, rng)])
                if plan["kind"] == "rollouts" else
                dict(iteration=plan["iteration"], returns=evaluate(plan, rng)))
         (folder / "results.json").write_text(json.dumps(res))
@@ -197,7 +199,9 @@ def test_a_session_refuses_foreign_state_and_configs_it_cannot_serve(asked, caps
     _one_line_error(capsys, "give --config")
     assert main(["ask", str(tmp / "o"), "--config", str(other)]) == 2
     _one_line_error(capsys, "leave out --config")
-    for text, fragment in [('[env]\nname = "synthetic"\n[algo]\nname = "reinforce"\n',
+    # a user's method without ask/tell (tests/user_problem/random_search.py)
+    shutil.copy(Path(__file__).parent / "user_problem" / "random_search.py", tmp)
+    for text, fragment in [('[env]\nname = "synthetic"\n[algo]\nname = "random_search:METHOD"\n',
                             "has no ask/tell"),
                            (SMALL.replace('"mcem"', '"mcem"\nrng_block = 0\nrollouts2 = 1'),
                             "rollouts2")]:
@@ -256,3 +260,38 @@ def test_the_example_robot_program_learns_cartpole_through_the_files(tmp_path):
     assert len(rows) == 5
     returns = [float(r.split(",")[1]) for r in rows[1:]]
     assert returns[-1] > returns[0]                    # longer balancing after 4 iterations
+
+
+OTHER = """
+[env]
+name = "synthetic"
+noise = 0.003
+[algo]
+name = "NAME"
+rollouts = 10
+H = 30
+sigma = 0.5
+[train]
+iterations = 4
+seeds = 1
+seed = 3
+eval_steps = 30
+"""
+
+
+@pytest.mark.parametrize("name", ["reinforce", "cem", pytest.param("evosax:CMA_ES",
+                                                                   marks=pytest.mark.slow)])
+def test_other_methods_sessions_resume_exactly_and_take_negative_rewards(tmp_path, name):
+    """Every method has a session: killed between ask and tell it resumes with the same
+    numbers (evosax redraws its generation from the plan's saved key), and only EM refuses a
+    negative reward."""
+    if name.startswith("evosax"):
+        pytest.importorskip("evosax")
+    # CEM with one elite and no noise would collapse s to 0 at once: three elites
+    extra = "\nelite = 3" if name == "cem" else ""
+    (tmp_path / "o.toml").write_text(OTHER.replace('name = "NAME"', f'name = "{name}"{extra}'))
+    whole = _drive(tmp_path / "a", tmp_path / "o.toml", 3, shift=-0.5)
+    resumed = _drive(tmp_path / "b", tmp_path / "o.toml", 3, kill_after_ask=1, shift=-0.5)
+    assert whole == resumed and len(whole.splitlines()) == 4
+    thetas = [row.split(",")[-1] for row in whole.splitlines()[1:]]
+    assert len(set(thetas)) == 3                 # it moved every iteration

@@ -389,7 +389,7 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         eps = exploration(keys, sigma0 * state.sigma_scale, T_max=T_max,
                           per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block)
         return Plan(iteration=state.iteration, theta=state.theta, horizons=horizons, eps=eps,
-                    keys=keys, steps=T_max)
+                    keys=keys, steps=T_max, key=key)
 
     def tell(state: EMState, plan: Plan, results: Results, hp: EMHParams):
         """``update``'s second half on rollouts flown elsewhere: ``(state, Metrics)``; with a
@@ -521,10 +521,12 @@ def update_steps(config) -> int:
 MCEM = register_method(Method(
     name="mcem", config_type=EMConfig, hparams_type=EMHParams, options=_mcem_options(),
     build=_build_mcem, make=make_em, accepts=("H",), steps=update_steps,
+    nonnegative_rewards=True,
     doc="Monte Carlo EM: geometric horizons a(T), reward weights b(t) (Vlassis et al. 2009); "
         "accepts PoWER's H so one config holds both, and does not read it"))
 POWER = register_method(Method(
     name="power", config_type=PoWERConfig, hparams_type=PoWERHParams, options=_power_options(),
     build=_build_power, make=make_em, accepts=MCEM_ONLY, steps=update_steps,
+    nonnegative_rewards=True,
     doc="PoWER: H-step rollouts, reward-to-go weights (Kober & Peters 2008); accepts MCEM's "
         "T_max, gamma, delta and truncation so one config holds both, and reads none of them"))

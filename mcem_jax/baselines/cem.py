@@ -22,11 +22,12 @@ import jax
 import jax.numpy as jnp
 
 from mcem_jax.accel.elite import selection_options, resolve_elite
-from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, check_range,
-                           param_vector, positive_int, register_method, validated)
+from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, Plan, Results,
+                           check_range, param_vector, positive_int, register_method, validated)
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import rollout
+from mcem_jax.rollout import candidates
+from mcem_jax.statistics import returns_from_steps, returns_of
 
 
 class CEMConfig(NamedTuple):
@@ -94,29 +95,44 @@ def make_cem(env: Env, policy: Policy, config: CEMConfig = CEMConfig()) -> Algor
         theta = jnp.asarray(theta0, jnp.result_type(float))
         return CEMState(theta, jnp.zeros((), jnp.int32), jnp.full_like(theta, jnp.nan))
 
-    def update(state: CEMState, key, hp: CEMHParams):
+    def start(state: CEMState, hp: CEMHParams):
+        """``s``: ``algo.sigma`` before the first refit."""
+        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype), state.theta.shape)
+        return jnp.where(jnp.isnan(state.std), sigma, state.std)
+
+    def ask(state: CEMState, key, hp: CEMHParams) -> Plan:
+        """The ``K`` candidates ``mu + s z_k`` (``eps = s z``), each flown once."""
         mu = state.theta
-        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, mu.dtype), mu.shape)
-        s = jnp.where(jnp.isnan(state.std), sigma, state.std)
         k_cand, k_env = jax.random.split(key)
-        cands = mu + s * jax.random.normal(k_cand, (K,) + mu.shape, mu.dtype)
-        one = jnp.ones((), mu.dtype)
-        fly = lambda th, kk: rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(H - 1), kk,
-                                     hp.env, one, one, T_max=H, explore=False)[0]
-        stats = jax.vmap(fly)(cands, jax.random.split(k_env, K))
-        R = jnp.sum(stats.ret, -1)
-        good = stats.finite & jnp.isfinite(R)
-        new_mu, new_s, order = refit(mu, s, cands, R, good, k, hp.alpha, hp.noise)
+        eps = start(state, hp) * jax.random.normal(k_cand, (K,) + mu.shape, mu.dtype)
+        return Plan(iteration=state.iteration, theta=mu,
+                    horizons=jnp.full((K,), H - 1, jnp.int32), eps=eps[:, None],
+                    keys=jax.random.split(k_env, K), steps=H, key=key)
+
+    def told(state: CEMState, plan: Plan, got, hp: CEMHParams):
+        mu, R, good = state.theta, got.ret, got.good
+        cands = plan.theta + plan.eps[:, 0]
+        new_mu, new_s, order = refit(mu, start(state, hp), cands, R, good, k, hp.alpha,
+                                     hp.noise)
         metrics = Metrics(
             explore_return=jnp.sum(jnp.where(good, R, 0.0)) / jnp.maximum(jnp.sum(good), 1),
-            rollouts=jnp.asarray(K, jnp.int32), env_steps=jnp.sum(stats.steps),
+            rollouts=jnp.asarray(K, jnp.int32), env_steps=jnp.sum(got.steps),
             step_norm=jnp.linalg.norm(new_mu - mu), sigma=jnp.mean(new_s),
             negative_reward=jnp.zeros((), bool), no_reward=jnp.zeros((), bool),
             nonfinite_rollouts=jnp.sum(~good),
             extra=dict(elite_return=jnp.mean(R[order[:k]]), usable_rollouts=jnp.sum(good)))
         return CEMState(new_mu, state.iteration + 1, new_s), metrics
 
-    return Algorithm(init, update, config)
+    def tell(state: CEMState, plan: Plan, results: Results, hp: CEMHParams):
+        """The refit from the candidates' per-step rewards."""
+        return told(state, plan, returns_from_steps(results, plan.horizons), hp)
+
+    def update(state: CEMState, key, hp: CEMHParams):
+        plan = ask(state, key, hp)
+        stats = candidates(env, policy, plan.theta + plan.eps[:, 0], plan.keys, hp.env, T=H)
+        return told(state, plan, returns_of(stats), hp)
+
+    return Algorithm(init, update, config, ask=ask, tell=tell)
 
 
 def _build_cem(v: dict, ctx: BuildContext):

@@ -32,12 +32,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, NameError_, Option,
-                           check_range, param_vector, positive_int, register_method_family,
-                           strong, validated)
+from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, NameError_, Option, Plan,
+                           Results, check_range, param_vector, positive_int,
+                           register_method_family, strong, validated)
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import rollout
+from mcem_jax.rollout import candidates
+from mcem_jax.statistics import returns_from_steps, returns_of
 
 PREFIX = "evosax"
 SIGMA_FIELD = "std_init"
@@ -131,7 +132,9 @@ def make_evosax(env: Env, policy: Policy, config: EvosaxConfig) -> Algorithm:
         es_state = es.init(jax.random.key(0), theta, defaults.replace(**unit))
         return strong(EvosaxState(theta, jnp.zeros((), jnp.int32), es_state))
 
-    def update(state: EvosaxState, key, hp: EvosaxHParams):
+    def draw(state: EvosaxState, key, hp: EvosaxHParams):
+        """The generation's candidates ``sigma u`` and what ``es.tell`` needs; the same for the
+        same key (``tell`` redraws them from the plan's key)."""
         params = defaults.replace(**unit, **hp.strategy)
         scale = jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype), state.theta.shape)
         k_init, k_ask, k_env, k_tell = jax.random.split(key, 4)
@@ -140,31 +143,49 @@ def make_evosax(env: Env, policy: Policy, config: EvosaxConfig) -> Algorithm:
         first = state.iteration == 0
         es_state = jax.tree.map(lambda a, b: jnp.where(first, a, b), fresh, state.es)
         u, es_state = es.ask(k_ask, es_state, params)
-        cands = scale * u.astype(state.theta.dtype)
-        one = jnp.ones((), state.theta.dtype)
-        fly = lambda th, k: rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(H - 1), k,
-                                    hp.env, one, one, T_max=H, explore=False)[0]
-        stats = jax.vmap(fly)(cands, jax.random.split(k_env, K))
-        R = jnp.sum(stats.ret, -1)
-        good = stats.finite & jnp.isfinite(R)
+        return dict(params=params, scale=scale, u=u, es_state=es_state, k_env=k_env,
+                    k_tell=k_tell, cands=scale * u.astype(state.theta.dtype))
+
+    def ask(state: EvosaxState, key, hp: EvosaxHParams) -> Plan:
+        """The generation's ``K`` candidates, each flown once (``eps = candidate - theta``)."""
+        g = draw(state, key, hp)
+        return Plan(iteration=state.iteration, theta=state.theta,
+                    horizons=jnp.full((K,), H - 1, jnp.int32),
+                    eps=(g["cands"] - state.theta)[:, None], keys=jax.random.split(g["k_env"], K),
+                    steps=H, key=key)
+
+    def told(state: EvosaxState, g: dict, got):
+        R, good = got.ret, got.good
         # evosax minimises; an unusable candidate is the worst
         fitness = jnp.where(good, -R, jnp.finfo(R.dtype).max)
-        new_es, _ = es.tell(k_tell, u, fitness, es_state, params)
+        new_es, _ = es.tell(g["k_tell"], g["u"], fitness, g["es_state"], g["params"])
         new_es = strong(new_es)
         ok = jnp.any(good)
-        new_es = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_es, strong(es_state))
+        new_es = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_es, strong(g["es_state"]))
+        scale = g["scale"]
         theta = scale * jnp.asarray(new_es.mean, state.theta.dtype)
         std = getattr(new_es, "std", None)
         metrics = Metrics(
             explore_return=jnp.sum(jnp.where(good, R, 0.0)) / jnp.maximum(jnp.sum(good), 1),
-            rollouts=jnp.asarray(K, jnp.int32), env_steps=jnp.sum(stats.steps),
+            rollouts=jnp.asarray(K, jnp.int32), env_steps=jnp.sum(got.steps),
             step_norm=jnp.linalg.norm(theta - state.theta),
             sigma=jnp.mean(scale * std) if std is not None else jnp.mean(scale),
             nonfinite_rollouts=jnp.sum(~good),
             extra=dict(best_return=jnp.max(jnp.where(good, R, -jnp.inf))))
         return EvosaxState(theta, state.iteration + 1, new_es), metrics
 
-    return Algorithm(init, update, config)
+    def tell(state: EvosaxState, plan: Plan, results: Results, hp: EvosaxHParams):
+        """evosax's ``tell`` with ``-return`` of each candidate (redrawn from ``plan.key``:
+        the candidates evosax is told about are its own, not their rounded copies)."""
+        return told(state, draw(state, plan.key, hp), returns_from_steps(results, plan.horizons))
+
+    def update(state: EvosaxState, key, hp: EvosaxHParams):
+        g = draw(state, key, hp)
+        stats = candidates(env, policy, g["cands"], jax.random.split(g["k_env"], K), hp.env,
+                           T=H)
+        return told(state, g, returns_of(stats))
+
+    return Algorithm(init, update, config, ask=ask, tell=tell)
 
 
 @functools.lru_cache(maxsize=None)

@@ -18,8 +18,9 @@ import jax.numpy as jnp
 
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import rollout
-from mcem_jax.base import Algorithm, Method, register_method
+from mcem_jax.rollout import candidates
+from mcem_jax.statistics import returns_from_steps, returns_of
+from mcem_jax.base import Algorithm, Method, Plan, Results, register_method
 from mcem_jax.baselines.gradients import (PGConfig, PGHParams, PGState, build_pg,
                                           check_pg_config, finish, pg_init, pg_options)
 from mcem_jax.baselines.optim import make_optimizer
@@ -37,26 +38,32 @@ def make_fd(env: Env, policy: Policy, config: PGConfig = PGConfig(algo="fd")) ->
     K, H = config.rollouts, config.T_max
     opt, init = make_optimizer(config.optimizer), pg_init(config)
 
-    def update(state: PGState, key, hp: PGHParams):
+    def ask(state: PGState, key, hp: PGHParams) -> Plan:
+        """``theta`` (candidate 0) and ``theta + dtheta_k``, all with the same key."""
         theta = state.theta
         sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, theta.dtype), theta.shape)
         k_dir, k_env = jax.random.split(key)
-        one = jnp.ones((), theta.dtype)
-
-        def fly(th):
-            stats, _ = rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(H - 1), k_env,
-                               hp.env, one, one, T_max=H, explore=False)
-            return stats
-
         d_theta = sigma * jax.random.normal(k_dir, (K,) + theta.shape, theta.dtype)
-        stats = jax.vmap(fly)(jnp.concatenate([theta[None], theta[None] + d_theta]))
-        J = jnp.sum(stats.ret, -1)
-        good = stats.finite & jnp.isfinite(J)
-        # a NaN anywhere poisons the regression: skip the step (counted in nonfinite_rollouts)
-        g = jnp.where(jnp.all(good), fd_gradient(d_theta, J), 0.0)
-        return finish(opt, state, g, hp, stats, good, dict(fd_return=J[0]), K + 1)
+        eps = jnp.concatenate([jnp.zeros_like(theta)[None], d_theta])[:, None]
+        return Plan(iteration=state.iteration, theta=theta,
+                    horizons=jnp.full((K + 1,), H - 1, jnp.int32), eps=eps,
+                    keys=jnp.broadcast_to(k_env, (K + 1,)), steps=H, key=key)
 
-    return Algorithm(init, update, config)
+    def tell(state: PGState, plan: Plan, results: Results, hp: PGHParams):
+        return told(state, plan, returns_from_steps(results, plan.horizons), hp)
+
+    def told(state: PGState, plan: Plan, got, hp: PGHParams):
+        # a NaN anywhere poisons the regression: skip the step (counted in nonfinite_rollouts)
+        g = jnp.where(jnp.all(got.good), fd_gradient(plan.eps[1:, 0], got.ret), 0.0)
+        return finish(opt, state, g, hp, got.ret, got.good, dict(fd_return=got.ret[0]), K + 1,
+                      jnp.sum(got.steps))
+
+    def update(state: PGState, key, hp: PGHParams):
+        plan = ask(state, key, hp)
+        stats = candidates(env, policy, plan.theta + plan.eps[:, 0], plan.keys, hp.env, T=H)
+        return told(state, plan, returns_of(stats), hp)
+
+    return Algorithm(init, update, config, ask=ask, tell=tell)
 
 
 FD = register_method(Method(

@@ -31,11 +31,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, check_range,
-                           param_vector, positive_int, register_method, validated)
+from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, Plan, Results,
+                           check_range, param_vector, positive_int, register_method, validated)
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import rollouts
+from mcem_jax.rollout import exploration, rollouts
+from mcem_jax.statistics import returns_from_steps
 from mcem_jax.baselines.optim import OPTIMIZERS, ascend, make_optimizer
 
 METHODS = ("reinforce", "gpomdp", "enac")
@@ -88,20 +89,6 @@ def check_pg_config(cfg: PGConfig) -> None:
         raise ValueError(f"algo.optimizer must be one of {OPTIMIZERS}, got {cfg.optimizer!r}")
 
 
-def explore(env: Env, policy: Policy, theta, sigma, key, env_params, m: int, H: int,
-            per_episode: bool):
-    """``m`` exploring rollouts of ``H`` steps with their trajectories (O(m H d) memory)."""
-    one = jnp.ones((), theta.dtype)
-    stats, traj = rollouts(env, policy, theta, sigma, jnp.full((m,), H - 1, jnp.int32),
-                           jax.random.split(key, m), env_params, one, one, T_max=H,
-                           per_episode=per_episode, trajectory=True)
-    live = traj.mask.astype(theta.dtype)                               # (m, H)
-    rewards = jnp.sum(traj.reward, -1) * live                          # (m, H)
-    good = stats.finite & jnp.all(jnp.isfinite(rewards), -1)
-    rewards = jnp.where(good[:, None], rewards, 0.0)
-    return stats, traj, live, rewards, good
-
-
 def estimate(method: str, eps, live, rewards, good, sigma, per_episode: bool):
     """The ascent direction of ``method`` from one batch (see the module docstring).
 
@@ -136,17 +123,36 @@ def make_pg(env: Env, policy: Policy, config: PGConfig = PGConfig()) -> Algorith
     m, H = config.rollouts, config.T_max
     per_episode = config.exploration == "episode"
     opt, init = make_optimizer(config.optimizer), pg_init(config)
+    sigma_of = lambda state, hp: jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype),
+                                                  state.theta.shape)
+
+    def ask(state: PGState, key, hp: PGHParams) -> Plan:
+        """The ``m`` exploring rollouts of ``H`` steps the update flies (:class:`Plan`)."""
+        keys = jax.random.split(key, m)
+        eps = exploration(keys, sigma_of(state, hp), T_max=H, per_episode=per_episode)
+        return Plan(iteration=state.iteration, theta=state.theta,
+                    horizons=jnp.full((m,), H - 1, jnp.int32), eps=eps, keys=keys, steps=H,
+                    key=key)
+
+    def tell(state: PGState, plan: Plan, results: Results, hp: PGHParams):
+        """The gradient step from the rewards the plan's rollouts earned."""
+        got = returns_from_steps(results, plan.horizons)
+        eps = jnp.broadcast_to(plan.eps, (m, H, plan.eps.shape[-1]))
+        direction, info = estimate(config.algo, eps, got.live.astype(eps.dtype), got.rewards,
+                                   got.good, sigma_of(state, hp), per_episode)
+        return finish(opt, state, direction, hp, got.ret, got.good, info, m, jnp.sum(got.steps))
 
     def update(state: PGState, key, hp: PGHParams):
-        theta = state.theta
-        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, theta.dtype), theta.shape)
-        stats, traj, live, rewards, good = explore(env, policy, theta, sigma, key, hp.env, m, H,
-                                                   per_episode)
-        direction, info = estimate(config.algo, traj.eps, live, rewards, good, sigma,
-                                   per_episode)
-        return finish(opt, state, direction, hp, stats, good, info, m)
+        """``tell(ask(...))`` on the plan's rollouts flown here (with their trajectories:
+        O(m H d) memory)."""
+        plan = ask(state, key, hp)
+        one = jnp.ones((), state.theta.dtype)
+        stats, traj = rollouts(env, policy, state.theta, sigma_of(state, hp), plan.horizons,
+                               plan.keys, hp.env, one, one, T_max=H, per_episode=per_episode,
+                               trajectory=True)
+        return tell(state, plan, Results(traj.reward, traj.mask, ~stats.finite), hp)
 
-    return Algorithm(init, update, config)
+    return Algorithm(init, update, config, ask=ask, tell=tell)
 
 
 def pg_init(config: PGConfig):
@@ -160,18 +166,17 @@ def pg_init(config: PGConfig):
     return init
 
 
-def finish(opt, state: PGState, direction, hp, stats, good, info, rollouts_used,
-           env_steps=None):
-    """The optax step and the metrics every method reports (the training loop reads them)."""
+def finish(opt, state: PGState, direction, hp, ret, good, info, rollouts_used, env_steps):
+    """The optax step and the metrics every method reports (the training loop reads them);
+    ``ret`` ``(m,)`` the rollouts' returns, ``good`` the usable ones."""
     lr = hp.lr * jnp.asarray(hp.lr_decay, state.theta.dtype) ** state.iteration
     direction = jnp.where(jnp.all(jnp.isfinite(direction)), direction, 0.0)
     theta, opt_state = ascend(opt, state.opt_state, state.theta, direction, lr, hp.max_norm)
-    ret = jnp.sum(stats.ret, -1)
     sigma = jnp.mean(jnp.broadcast_to(jnp.asarray(hp.sigma, theta.dtype), theta.shape))
     metrics = Metrics(
         explore_return=jnp.sum(jnp.where(good, ret, 0.0)) / jnp.maximum(jnp.sum(good), 1),
         rollouts=jnp.asarray(rollouts_used, jnp.int32),
-        env_steps=jnp.sum(stats.steps) if env_steps is None else env_steps,
+        env_steps=env_steps,
         step_norm=jnp.linalg.norm(theta - state.theta), sigma=sigma,
         negative_reward=jnp.zeros((), bool), no_reward=jnp.zeros((), bool),
         nonfinite_rollouts=jnp.sum(~good),
