@@ -2,11 +2,12 @@
 
     python scripts/reproduce_gymnasium.py [--seeds 5] [--iterations 20] [--out docs]
 
-CartPole-v1 (the 500-step cap is the best return) and Pendulum-v1 (a cost: learned from
-``exp(r / 2)`` with ``env.reward_exp = 2``, reported as the raw return), each with a linear
-policy from zero gains, exploration drawn once per rollout, 10 rollouts per iteration. MCEM
-runs with long reward horizons (``gamma`` 0.99, ``delta`` 0.999) and with the thesis's (0.95,
-0.99). Beside them, the wall time of one iteration of the same size on a JAX environment (the
+CartPole-v1 (the 500-step cap is the best return), MuJoCo's InvertedPendulum-v5 (1 a step
+alive, 1000 steps at most) and Pendulum-v1 (a cost: learned from ``exp(r / 2)`` with
+``env.reward_exp = 2``, reported as the raw return), each with a linear policy from zero
+gains, 10 rollouts per iteration. PoWER and MCEM draw their exploration once per rollout;
+MCEM runs with long reward horizons (``gamma`` 0.99, ``delta`` 0.999) and with the thesis's
+(0.95, 0.99); CEM (3 elites of 10 candidates) beside them. Beside them, the wall time of one iteration of the same size on a JAX environment (the
 synthetic problem's MCEM update, 10 rollouts of 500 steps, one seed), measured in this run.
 Writes ``OUT/gymnasium_results.{md,json}`` and ``OUT/img/gymnasium.png``.
 """
@@ -36,28 +37,37 @@ name = "gymnasium:{env}"
 name = "linear"
 [algo]
 rollouts = 10
-H = {T}
-T_max = {T}
 sigma = 0.5
-exploration = "episode"
 [train]
 eval_rollouts = 5
 eval_steps = {T}
 [variants.power]
 label = "PoWER"
 algo.name = "power"
+algo.H = {T}
+algo.exploration = "episode"
 [variants.mcem_long]
 label = "MCEM, gamma 0.99, delta 0.999"
 algo.name = "mcem"
+algo.T_max = {T}
+algo.exploration = "episode"
 algo.gamma = 0.99
 algo.delta = 0.999
 [variants.mcem_thesis]
 label = "MCEM, gamma 0.95, delta 0.99 (thesis)"
 algo.name = "mcem"
+algo.T_max = {T}
+algo.exploration = "episode"
 algo.gamma = 0.95
 algo.delta = 0.99
+[variants.cem]
+label = "CEM, 3 elites"
+algo.name = "cem"
+algo.H = {T}
+algo.elite = 3
 """
 ENVS = {"CartPole-v1": dict(T=500, extra="", best=500.0),
+        "InvertedPendulum-v5": dict(T=1000, extra="", best=1000.0),
         "Pendulum-v1": dict(T=200, extra="reward_exp = 2.0", best=None)}
 
 
@@ -132,9 +142,8 @@ def main() -> None:
              f"{args.seeds} seeds; the return is the mean raw return of 5 deterministic "
              "episodes. Pendulum learns from exp(r / 2). 'JAX' is one iteration of the same "
              "size (10 rollouts, 5 evaluation episodes, the same steps) of MCEM on the "
-             "synthetic problem, measured in the same run. A linear policy cannot swing "
-             "the pendulum up from hanging: on Pendulum neither method improves the raw return "
-             "(it is reported as measured).", ""]
+             "synthetic problem, measured in the same run. 'Improved' means a final mean "
+             "above the start by more than two standard errors over the seeds.", ""]
     for env_id, block in report["envs"].items():
         img = f"img/gymnasium_{env_id.split('-')[0].lower()}.png"
         lines += [f"## {env_id}", "", f"![{env_id}]({img})", "",
@@ -145,6 +154,11 @@ def main() -> None:
             lines.append(f"| {label} | {r['start']:.1f} | {r['final_mean']:.1f} +- "
                          f"{r['final_sd']:.1f} | {r['best_seed']:.1f} | {cap} | "
                          f"{r['iteration_s'] * 1e3:.0f} ms |")
+        better = [lab for lab, r in block["rows"].items()
+                  if r["final_mean"] - r["start"] > 2 * r["final_sd"] / np.sqrt(args.seeds)]
+        worse = [lab for lab in block["rows"] if lab not in better]
+        lines += ["", f"Improved: {', '.join(better) or 'none'}; not improved: "
+                  f"{', '.join(worse) or 'none'}."]
         lines += ["", f"JAX environment, same size: {block['jax_iteration_s'] * 1e3:.2f} ms per "
                   "iteration and seed (compiled, median of 7 calls).", ""]
     with atomic(args.out / "gymnasium_results.md") as f:

@@ -111,3 +111,18 @@ def test_a_method_without_ask_tell_is_refused_on_a_gymnasium_environment(tmp_pat
                  "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "needs a method with ask/tell" in err[0], err
+
+
+@pytest.mark.parametrize("algo", [["algo.name=\"cem\"", "algo.elite=3"],
+                                  ["algo.name=\"reinforce\"", "algo.lr=0.001"]])
+def test_cem_and_gradient_methods_take_a_gymnasiums_raw_negative_rewards(tmp_path, algo):
+    """Pendulum's rewards are costs (< 0): refused by EM, fine for CEM and REINFORCE, which
+    run on it through the same ask/tell loop untransformed."""
+    (tmp_path / "cp.toml").write_text(CARTPOLE.replace("gymnasium:CartPole-v1",
+                                                       "gymnasium:Pendulum-v1")
+                                      .replace('exploration = "episode"\n', "")
+                                      .replace("iterations = 6", "iterations = 2"))
+    runs = load_runs(tmp_path / "cp.toml", algo)
+    out = train(runs[0], progress=False)
+    assert np.all(out["eval_return"] < 0) and np.all(np.isfinite(out["eval_return"]))
+    assert np.all(out["theta"][:, -1] != out["theta"][:, 0])        # it took steps
