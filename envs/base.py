@@ -69,6 +69,9 @@ class Env:
       external: for an environment that runs outside JAX (``gymnasium:ID``), the object
         that flies batches of rollouts on the host (``fly``, ``evaluate``); ``reset`` and
         ``step`` are then placeholders, and training goes through ``ask``/``tell``.
+      rollouts_last: from this many rollouts in a batch on, its steps run faster with the
+        rollouts last in the arrays (``algo.rollout_axis = "auto"`` then takes ``"last"``);
+        0: never. Declared from ``scripts/bench.py``'s layout table.
     """
 
     name: str
@@ -85,6 +88,7 @@ class Env:
     policy: Callable[["Env"], Any] | None = None
     nonnegative: bool = True
     external: Any = None
+    rollouts_last: int = 0
 
     def __post_init__(self):
         if (self.noise is None) != (self.step_noise is None):

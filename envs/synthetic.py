@@ -94,4 +94,7 @@ SYNTHETIC = register_env(Env(
     noise=noise,
     step_noise=step_noise,
     policy=lambda env: sigmoid_linear(env.obs_size),
+    # with blocked hash draws, rollouts last took 1.05x the time at m = 256, 0.96x at 1024,
+    # 0.82x at 4096 (docs/bench_results.md, "Rollouts first or last")
+    rollouts_last=1024,
 ))

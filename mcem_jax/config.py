@@ -52,7 +52,7 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "eval_rollouts": ("int", 10),
         "eval_steps": ("int", 100),
         "on_nonfinite": ("str", "error"),
-        "prng": ("str", "threefry"),     # or "hash": a cheaper generator (mcem_jax/prng.py)
+        "prng": ("str", "hash"),     # or "threefry": JAX's default (mcem_jax/prng.py)
     },
 }
 TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants", "landscape",

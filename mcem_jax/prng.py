@@ -1,6 +1,6 @@
-"""Random-number generators: JAX's threefry (the default) and a cheap counter hash (opt-in).
+"""Random-number generators: a cheap counter hash (the default) and JAX's threefry.
 
-``train.prng = "hash"`` keys every seed with :data:`HASH`, a JAX PRNG implementation
+``train.prng = "hash"`` (the default; ``"threefry"`` names JAX's own) keys every seed with :data:`HASH`, a JAX PRNG implementation
 (``jax.extend.random.define_prng_impl``) whose bits are two rounds of the murmur3 finaliser over
 a Weyl sequence of counters, keyed by two 32-bit words:
 
@@ -8,9 +8,9 @@ a Weyl sequence of counters, keyed by two 32-bit words:
 
 ``split`` and ``fold_in`` derive new keys through the same hash. It costs about a twelfth of
 threefry per value (docs/benchmarks.md), and most of an update's time on a CPU is random numbers. It
-is not a cryptographic generator, and it has not been through a test battery such as BigCrush.
-The tests check its normal draws' moments, and that learning with it matches threefry's
-statistically. Another stream means other numbers than threefry's for the same seed.
+is not a cryptographic generator. Its stream as the engine draws it (a key per step) passed
+dieharder's whole battery (docs/prng_battery.md, ``scripts/prng_stream.py``); the tests check
+its normal draws' moments, and that learning with it matches threefry's statistically. Another stream means other numbers than threefry's for the same seed.
 """
 
 from __future__ import annotations

@@ -229,6 +229,20 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
 
 ROLLOUT_AXES = {"first": 0, "last": -1}
 
+BLOCK = 50                 # the engine's block of random draws, in steps (docs/benchmarks.md)
+BLOCK_VALUES = 1 << 21     # ... at most this many rollout-steps in one block
+
+
+def auto_block(T_max: int, m: int) -> int:
+    """The engine's ``rng_block``: ``min(T_max, 50)`` steps, fewer when ``m`` rollouts of that
+    many steps would exceed ``2^21`` rollout-steps (the block's draws are held at once)."""
+    return max(1, min(T_max, BLOCK, BLOCK_VALUES // max(m, 1)))
+
+
+def auto_axis(env: Env, m: int) -> str:
+    """The engine's ``rollout_axis`` for ``m`` rollouts of ``env`` (``Env.rollouts_last``)."""
+    return "last" if env.rollouts_last and m >= env.rollouts_last else "first"
+
 
 def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, *,
              rollout_axis: str = "first", **static):

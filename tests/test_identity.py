@@ -96,7 +96,7 @@ def test_mcem_with_fixed_horizon_and_constant_b_is_power_real_rollouts(explorati
         _, k_r = jax.random.split(key)
         _, traj = rollouts(env, policy, theta, hp.sigma, jnp.full((m,), H - 1), jax.random.split(k_r, m),
                            hp.env, 1.0, 1.0, T_max=H, per_episode=exploration == "episode",
-                           trajectory=True)
+                           rng_block=cfg.resolved().rng_block, trajectory=True)
         want = power_update(theta, traj.eps, traj.reward[..., 0])
         assert np.all(np.asarray(traj.mask))
         np.testing.assert_allclose(np.asarray(new.theta), want, rtol=1e-10)

@@ -43,7 +43,8 @@ def results_of(run, session, plan):
     sigma = session.hp.sigma * session.state.sigma_scale
     _, traj = rollouts(run.env, run.policy, plan.theta, jnp.broadcast_to(sigma, plan.theta.shape),
                        plan.horizons, plan.keys, session.hp.env, jnp.float32(1), jnp.float32(1),
-                       T_max=int(plan.steps), trajectory=True)
+                       T_max=int(plan.steps), rng_block=run.config.resolved().rng_block,
+                       trajectory=True)
     r = np.asarray(traj.reward)[..., 0]
     return dict(iteration=int(plan.iteration),
                 rewards=[r[i, :h + 1].tolist() for i, h in enumerate(np.asarray(plan.horizons))])

@@ -48,7 +48,8 @@ from mcem_jax.base import (Algorithm, BuildContext, LinePlan, Method, Metrics, O
                            register_method, validated)
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import ROLLOUT_AXES, evaluate, exploration, rollouts
+from mcem_jax.rollout import (ROLLOUT_AXES, auto_axis, auto_block, evaluate, exploration,
+                              rollouts)
 from mcem_jax.statistics import RolloutStats, stats_from_steps
 
 ALGORITHMS = ("mcem", "power")
@@ -73,10 +74,10 @@ class EMConfig(NamedTuple):
     ls_steps: int = 0               # H: steps per evaluation rollout (0: T_max)
     reuse: int = 0                  # N: best past rollouts kept and reused (0: none)
     variance: str = "constant"      # "constant" | "schedule" | "adapt" (see accel/variance.py)
-    rng_block: int = 0              # exploring rollouts draw random numbers B steps at a time
-                                    # (0: per step, the default stream; see rollout.rollout)
-    rollout_axis: str = "first"     # where the rollouts sit in a step's arrays: "first" | "last"
-                                    # (speed only; see rollout.rollouts)
+    rng_block: int | None = None    # exploring rollouts draw random numbers B steps at a time
+                                    # (None: the engine's, rollout.auto_block; 0: per step)
+    rollout_axis: str = "auto"      # where the rollouts sit in a step's arrays: "first" | "last"
+                                    # | "auto" (the env's, rollout.auto_axis; speed only)
 
     def resolved(self) -> "EMConfig":
         mcem = self.algo == "mcem"
@@ -84,7 +85,9 @@ class EMConfig(NamedTuple):
             horizon=self.horizon or ("geometric" if mcem else "fixed"),
             weights=self.weights or ("geometric" if mcem else "uniform"),
             elite_rule=self.elite_rule or ("per_step" if mcem else "return"),
-            ls_steps=self.ls_steps or self.T_max)
+            ls_steps=self.ls_steps or self.T_max,
+            rng_block=(auto_block(self.T_max, self.rollouts) if self.rng_block is None
+                       else self.rng_block))
 
 
 def check_exploration_hparams(hp) -> None:
@@ -159,8 +162,8 @@ class PoWERConfig(NamedTuple):
     ls_steps: int = 0
     reuse: int = 0
     variance: str = "constant"
-    rng_block: int = 0
-    rollout_axis: str = "first"
+    rng_block: int | None = None
+    rollout_axis: str = "auto"
 
     def em_config(self) -> EMConfig:
         fields = self._asdict()
@@ -194,10 +197,11 @@ def check_config(cfg: EMConfig | PoWERConfig) -> None:
         bad(f"algo.ls_steps must be >= 0 (0: T_max), got {cfg.ls_steps}")
     if cfg.reuse < 0:
         bad(f"algo.reuse must be >= 0, got {cfg.reuse}")
-    if cfg.rng_block < 0:
+    if cfg.rng_block is not None and cfg.rng_block < 0:
         bad(f"algo.rng_block must be >= 0 (0: random numbers per step), got {cfg.rng_block}")
-    if cfg.rollout_axis not in ROLLOUT_AXES:
-        bad(f"algo.rollout_axis must be one of {tuple(ROLLOUT_AXES)}, got {cfg.rollout_axis!r}")
+    if cfg.rollout_axis != "auto" and cfg.rollout_axis not in ROLLOUT_AXES:
+        bad(f"algo.rollout_axis must be one of {('auto',) + tuple(ROLLOUT_AXES)}, got "
+            f"{cfg.rollout_axis!r}")
     if cfg.variance not in variance.MODES:
         bad(f"algo.variance must be one of {variance.MODES}, got {cfg.variance!r}")
     if cfg.exploration not in EXPLORATIONS:
@@ -278,6 +282,8 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         raise ValueError(f"policy '{policy.name}' has {policy.num_channels} reward channel(s), "
                          f"environment '{env.name}' gives {env.num_rewards}")
     cfg = config.resolved()
+    if cfg.rollout_axis == "auto":
+        cfg = cfg._replace(rollout_axis=auto_axis(env, cfg.rollouts))
     m, T_max, N = cfg.rollouts, cfg.T_max, cfg.reuse
     d, K, ch = policy.n_params, env.num_rewards, policy.channel_of_param
 
@@ -453,10 +459,12 @@ def _shared_options() -> dict[str, Option]:
         "variance": _choice("variance", "constant", variance.MODES, "exploration variance"),
         "sigma_decay": Option("float", 1.0, "variance = schedule: s_k = decay^k"),
         "sigma_band": Option("floats", [0.1, 10.0], "[lo, hi] clip of the scale s_k"),
-        "rng_block": Option("int", 0, "draw random numbers this many steps at a time (0: per "
-                            "step)", check=positive_int("algo.rng_block", 0)),
-        "rollout_axis": _choice("rollout_axis", "first", ROLLOUT_AXES,
-                                "where the rollouts sit in a step's arrays (speed only)"),
+        "rng_block": Option("int", None, "draw random numbers this many steps at a time (0: "
+                            "per step; unset: the engine's, min(T_max, 50))",
+                            check=lambda v: v is None or positive_int("algo.rng_block", 0)(v)),
+        "rollout_axis": _choice("rollout_axis", "auto", ("auto",) + tuple(ROLLOUT_AXES),
+                                "where the rollouts sit in a step's arrays (speed only; auto: "
+                                "the environment's)"),
     }
 
 
