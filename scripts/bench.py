@@ -7,23 +7,30 @@ Every figure is the median of ``--repeats`` timed calls after a warm-up call, ea
 implementations run side by side in this one process (the C program as a subprocess between
 them), so their ratios are measured under the same load. Sections (``--only``):
 
-``targets``    the project's speed targets at m = 4096: the default and the opt-in updates, the C
-               program and NumPy, back to back in 7 rounds (median and range of the ratios),
-               beside a hand-fused JAX program of the C program's work (``floor_update``):
-               what XLA:CPU does with this problem without the engine's generality.
+``targets``    the project's speed targets: the default update and the old default at m = 4096,
+               the C program on all cores and NumPy, and at m = 64 the default update and the
+               C program on one thread, back to back in 7 rounds (median and range of the
+               ratios), beside a hand-fused JAX program of the C program's work
+               (``floor_update``): what XLA:CPU does with this problem without the engine's
+               generality.
+``evosax``     one generation of evosax's SimpleES (CEM's settings, a 100-step rollout per
+               candidate), the project's CEM and the default MCEM update, at m = 50 and 4096.
+``steady``     ``mcem-jax run configs/synthetic.toml`` and ``mcem-jax sweep
+               configs/noise_study.toml`` after their first iteration: environment steps per
+               second (exploring, evaluation, line search) against the C reference's.
 ``synthetic``  one MCEM update on the synthetic problem at m in {64, ..., 16384}, T_max = 100,
                against (a) NumPy vectorised over rollouts, (b) a plain Python loop over rollouts
                and steps (small m only) and (c) ``scripts/reference/synthetic_limit.c`` compiled
                with ``-O3 -march=native -fopenmp`` on all cores. All do m x 100 steps of per-step
                exploration with a streaming E-step (the C program's work; MCEM also samples
-               horizons and discounts, a few more flops per step). The engine runs four ways:
-               by default, with ``algo.rng_block=50``, with ``train.prng="hash"``, with
-               both ("both"), and with both and ``algo.rollout_axis="last"`` ("fast").
+               horizons and discounts, a few more flops per step). The engine runs with its
+               defaults and with the old ones (threefry, per-step draws, rollouts first).
 ``sharded``    one update's rollouts sharded over one CPU device per core
                (``make_em(..., rollout_sharding=...)`` in a subprocess with
-               ``JAX_NUM_CPU_DEVICES`` = cores), per-step and blocked random numbers, beside C.
-``layout``     ``algo.rollout_axis`` "first" (default) against "last", side by side: the
-               synthetic problem at m = 256 ... 16384 and the helicopter at m = 256, 1024.
+               ``JAX_NUM_CPU_DEVICES`` = cores), the default and the old default, beside C.
+``layout``     ``algo.rollout_axis`` "first" against "last", side by side: the synthetic
+               problem at m = 256 ... 16384 and the helicopter at m = 256, 1024 (the evidence
+               for ``Env.rollouts_last``).
 ``profile``    where the synthetic update's time goes: the random numbers it draws, alone; the
                rollouts without the M-step; the whole update.
 ``helicopter`` one MCEM update of the helicopter (T_max = 600, per-step exploration), against
@@ -88,15 +95,16 @@ ROBBA_PY_SIZES = [64]
 T = 100
 # the C reference's constants: theta, per-step exploration std, dynamics noise
 THETA0, SIG, NOISE = (-1.0, -1.0), 0.1, 0.003
-BLOCK = 50          # algo.rng_block of the optimised rows
-FAST_LABEL = '`train.prng="hash"`, `algo.rng_block=50`, `algo.rollout_axis="last"`'
+BLOCK = 50          # the engine's block (mcem_jax.rollout.BLOCK), for the explicit rows
+OLD = dict(rng_block=0, rollout_axis="first", gen="threefry")   # the defaults before 2026-12-16
+OLD_LABEL = '`train.prng="threefry"`, `algo.rng_block=0`, `algo.rollout_axis="first"` (the old default)'
 
 
-def fast_update(m: int, **kw):
-    """The fastest opt-in update on a CPU ("fast"): hash generator, blocked random numbers,
-    rollouts on the arrays' last axis. ``(fn, args)``."""
-    fn, fargs, _ = synthetic_update(m, rng_block=BLOCK, rollout_axis="last", **kw)
-    return fn, (fargs[0], prng.key(0, "hash"), fargs[2])
+def old_update(m: int, **kw):
+    """The update with the settings that were the default until 2026-12-16 (threefry, per-step
+    draws, rollouts first). ``(fn, args)``."""
+    fn, fargs, _ = synthetic_update(m, **OLD, **kw)
+    return fn, fargs
 
 
 def median_time(fn, repeats: int) -> tuple[float, list[float]]:
@@ -129,18 +137,25 @@ def jax_timing(fn, args, repeats: int):
     return compile_s, med, times, compiled
 
 
-def synthetic_update(m: int, T_max: int = T, algo: str = "mcem", rng_block: int = 0,
-                     rollout_sharding=None, rollout_axis: str = "first"):
-    """The engine's compiled update and its arguments, at the C reference's settings."""
-    run = load_runs(ROOT / "configs" / "synthetic.toml",
-                    [f"algo.name=\"{algo}\"", f"algo.rollouts={m}", f"algo.T_max={T_max}",
-                     f"algo.H={T_max}", f"algo.sigma={SIG}", f"env.noise={NOISE}",
-                     f"policy.theta0={list(THETA0)}", f"algo.rng_block={rng_block}",
-                     f"algo.rollout_axis=\"{rollout_axis}\""])[0]
+def synthetic_update(m: int, T_max: int = T, algo: str = "mcem", rng_block: int | None = None,
+                     rollout_sharding=None, rollout_axis: str | None = None,
+                     gen: str | None = None):
+    """The engine's compiled update and its arguments, at the C reference's settings; the
+    random numbers, block and layout are the defaults unless given."""
+    sets = [f"algo.name=\"{algo}\"", f"algo.rollouts={m}", f"algo.T_max={T_max}",
+            f"algo.H={T_max}", f"algo.sigma={SIG}", f"env.noise={NOISE}",
+            f"policy.theta0={list(THETA0)}"]
+    if rng_block is not None:
+        sets.append(f"algo.rng_block={rng_block}")
+    if rollout_axis is not None:
+        sets.append(f"algo.rollout_axis=\"{rollout_axis}\"")
+    if gen is not None:
+        sets.append(f"train.prng=\"{gen}\"")
+    run = load_runs(ROOT / "configs" / "synthetic.toml", sets)[0]
     alg = make_em(run.env, run.policy, run.config, rollout_sharding=rollout_sharding)
     state = alg.init(jnp.asarray(run.theta0, jnp.float32))
     hp = jax.tree.map(jnp.asarray, run.hparams)
-    return (lambda s, k, h: alg.update(s, k, h)), (state, jax.random.key(0), hp), run
+    return (lambda s, k, h: alg.update(s, k, h)), (state, prng.key(0, run.prng), hp), run
 
 
 # --- what a user writes without JAX ------------------------------------------------------------
@@ -207,14 +222,7 @@ def bench_synthetic(args, rec):
     for m in SIZES if not args.quick else SIZES[:4]:
         fn, fargs, _ = synthetic_update(m)
         compile_s, jax_s, jax_times, _ = jax_timing(fn, fargs, args.repeats)
-        fn, fargs, _ = synthetic_update(m, rng_block=BLOCK)
-        _, block_s, _, _ = jax_timing(fn, fargs, args.repeats)
-        fn, fargs, _ = synthetic_update(m)
-        _, hash_s, _, _ = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]), args.repeats)
-        fn, fargs, _ = synthetic_update(m, rng_block=BLOCK)
-        _, hash_block_s, _, _ = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]),
-                                           args.repeats)
-        _, fast_s, _, _ = jax_timing(*fast_update(m), args.repeats)
+        _, old_s, _, _ = jax_timing(*old_update(m), args.repeats)
         rng = np.random.default_rng(0)
         reps = args.repeats if m <= 4096 else max(3, args.repeats // 2)
         np_s, np_times = median_time(lambda: numpy_iteration(THETA0, m, T, rng), reps)
@@ -228,16 +236,13 @@ def bench_synthetic(args, rec):
             c_s = float(np.median([c_iteration_s(exe, m, iters, threads) for _ in range(5)]))
             c1_s = float(np.median([c_iteration_s(exe, m, iters, 1) for _ in range(3)]))
         row = dict(m=m, T=T, compile_s=compile_s, jax_s=jax_s, jax_times=jax_times,
-                   jax_block_s=block_s, jax_hash_s=hash_s, jax_hash_block_s=hash_block_s,
-                   jax_fast_s=fast_s, numpy_s=np_s,
-                   python_s=py_s, c_s=c_s, c_threads=threads, c1_s=c1_s,
-                   jax_steps_per_s=m * T / jax_s)
+                   jax_old_s=old_s, numpy_s=np_s, python_s=py_s, c_s=c_s, c_threads=threads,
+                   c1_s=c1_s, jax_steps_per_s=m * T / jax_s)
         rows.append(row)
-        print(f"synthetic m={m}: jax {jax_s * 1e3:.2f} ms (compile {compile_s:.2f} s), "
-              f"rng_block={BLOCK} {block_s * 1e3:.2f} ms, prng=hash {hash_s * 1e3:.2f} ms, both "
-              f"{hash_block_s * 1e3:.2f} ms, fast {fast_s * 1e3:.2f} ms, numpy "
-              f"{np_s * 1e3:.2f} ms, python {py_s and py_s * 1e3}, C {c_s and c_s * 1e3} ms "
-              f"({threads} threads), C 1 thread {c1_s and c1_s * 1e3}", flush=True)
+        print(f"synthetic m={m}: default {jax_s * 1e3:.2f} ms (compile {compile_s:.2f} s), old "
+              f"default {old_s * 1e3:.2f} ms, numpy {np_s * 1e3:.2f} ms, python "
+              f"{py_s and py_s * 1e3}, C {c_s and c_s * 1e3} ms ({threads} threads), C 1 "
+              f"thread {c1_s and c1_s * 1e3}", flush=True)
     rec["synthetic"] = rows
 
 
@@ -282,24 +287,28 @@ def floor_update(M: int, T_max: int = T):
     return update, (jnp.asarray(THETA0, jnp.float32), jnp.uint32(7))
 
 
+SMALL_M = 64
+
+
 def bench_targets(args, rec):
-    """The project's two speed targets at m = 4096, in rounds: each round times the default update,
-    the opt-in ones ("both": ``prng=hash``, ``rng_block=50``; "fast": both and
-    ``rollout_axis="last"``), the C program (all cores) and NumPy back to back, so every round's
-    ratios share one load; the spread over rounds shows how far one measurement can be trusted
-    on a shared machine."""
+    """The project's speed targets, in rounds: each round times the default update and the old
+    default at m = 4096, the C program (all cores), NumPy, and at m = 64 the default update
+    against the C program on one thread, back to back, so every round's ratios share one load;
+    beside them a hand-fused JAX program of the C program's work (``floor_update``): what
+    XLA:CPU does with this problem without the engine's generality. The spread over rounds
+    shows how far one measurement can be trusted on a shared machine."""
     exe = build_c()
     threads = os.cpu_count() or 1
     m = TARGET_M
     progs = {}
-    for name, blk, gen in (("default", 0, "threefry"), ("both", BLOCK, "hash")):
-        fn, fargs, _ = synthetic_update(m, rng_block=blk)
-        _, _, _, compiled = jax_timing(fn, (fargs[0], prng.key(0, gen), fargs[2]), 1)
-        progs[name] = (compiled, (fargs[0], prng.key(0, gen), fargs[2]))
-    fn, fargs = fast_update(m)
-    progs["fast"] = (jax_timing(fn, fargs, 1)[3], fargs)
+    fn, fargs, _ = synthetic_update(m)
+    progs["default"] = (jax_timing(fn, fargs, 1)[3], fargs)
+    fn, fargs = old_update(m)
+    progs["old"] = (jax_timing(fn, fargs, 1)[3], fargs)
     fn, fargs = floor_update(m)
     progs["floor"] = (jax_timing(fn, fargs, 1)[3], fargs)
+    fn, fargs, _ = synthetic_update(SMALL_M)
+    progs["default_small"] = (jax_timing(fn, fargs, 1)[3], fargs)
     rng = np.random.default_rng(0)
     rounds = []
     for _ in range(TARGET_ROUNDS if not args.quick else 2):
@@ -307,13 +316,106 @@ def bench_targets(args, rec):
              for name, (c, a) in progs.items()}
         r["c_s"] = (float(np.median([c_iteration_s(exe, m, 20, threads) for _ in range(3)]))
                     if exe else None)
+        r["c1_small_s"] = (float(np.median([c_iteration_s(exe, SMALL_M, 200, 1)
+                                            for _ in range(3)])) if exe else None)
         r["numpy_s"] = median_time(lambda: numpy_iteration(THETA0, m, T, rng), 3)[0]
         rounds.append(r)
-        print(f"targets m={m}: fast {r['fast'] * 1e3:.2f} ms, both {r['both'] * 1e3:.2f} ms, "
-              f"default {r['default'] * 1e3:.2f} "
-              f"ms, hand-fused floor {r['floor'] * 1e3:.2f} ms, C {r['c_s'] and r['c_s'] * 1e3} ms, numpy {r['numpy_s'] * 1e3:.2f} ms",
-              flush=True)
-    rec["targets"] = dict(m=m, threads=threads, rounds=rounds)
+        print(f"targets m={m}: default {r['default'] * 1e3:.2f} ms, old default "
+              f"{r['old'] * 1e3:.2f} ms, hand-fused floor {r['floor'] * 1e3:.2f} ms, C "
+              f"{r['c_s'] and r['c_s'] * 1e3} ms, numpy {r['numpy_s'] * 1e3:.2f} ms; m={SMALL_M}: "
+              f"default {r['default_small'] * 1e3:.3f} ms, C 1 thread "
+              f"{r['c1_small_s'] and r['c1_small_s'] * 1e3} ms", flush=True)
+    rec["targets"] = dict(m=m, small_m=SMALL_M, threads=threads, rounds=rounds)
+
+
+EVOSAX_SIZES = (50, 4096)
+
+
+def bench_evosax(args, rec):
+    """Against the JAX library a user would pick instead: one evosax generation (its SimpleES
+    with CEM's settings, ``algo.name = "evosax:SimpleES"``: ask, fitness = one 100-step rollout
+    per candidate without exploration, tell), the project's CEM on the same rollouts, and the
+    default MCEM update (per-step exploration, m rollouts), side by side in rounds."""
+    try:
+        import evosax  # noqa: F401
+    except ImportError:
+        print("evosax: not installed (pip install evosax==0.3.2); section skipped", flush=True)
+        return
+    rows = []
+    for m in EVOSAX_SIZES:
+        progs = {}
+        for name in ("mcem", "cem", "evosax:SimpleES"):
+            fn, fargs, _ = synthetic_update(m, algo=name) if name == "mcem" else (None, None, None)
+            if name != "mcem":
+                run = load_runs(ROOT / "configs" / "synthetic.toml",
+                                [f'algo.name="{name}"', f"algo.rollouts={m}", f"algo.H={T}",
+                                 f"algo.sigma={SIG}", f"env.noise={NOISE}",
+                                 f"policy.theta0={list(THETA0)}"]
+                                + (["algo.elite=0"] if name == "cem" else []))[0]
+                alg = run.method.make(run.env, run.policy, run.config)
+                st = alg.init(jnp.asarray(run.theta0, jnp.float32))
+                fn = (lambda a: lambda s_, k, h: a.update(s_, k, h))(alg)
+                fargs = (st, prng.key(0, run.prng), jax.tree.map(jnp.asarray, run.hparams))
+            progs[name] = (jax_timing(fn, fargs, 1)[3], fargs)
+        rounds = [{name: median_time(lambda: jax.block_until_ready(c(*a)), args.repeats)[0]
+                   for name, (c, a) in progs.items()} for _ in range(3 if not args.quick else 1)]
+        row = dict(m=m, T=T, rounds=rounds,
+                   **{f"{k}_s": float(np.median([r[k] for r in rounds])) for k in progs},
+                   mcem_over_evosax=float(np.median([r["mcem"] / r["evosax:SimpleES"]
+                                                     for r in rounds])))
+        rows.append(row)
+        print(f"evosax m={m}: SimpleES generation {row['evosax:SimpleES_s'] * 1e3:.2f} ms, CEM "
+              f"{row['cem_s'] * 1e3:.2f} ms, MCEM update {row['mcem_s'] * 1e3:.2f} ms "
+              f"({row['mcem_over_evosax']:.2f}x the generation)", flush=True)
+    rec["evosax"] = rows
+
+
+def bench_steady(args, rec):
+    """The two commands' steady state: ``mcem-jax run configs/synthetic.toml`` and ``mcem-jax
+    sweep configs/noise_study.toml`` (its points grouped into programs as the sweep groups
+    them), environment steps per second counting the exploring, evaluation and line-search
+    steps; against the C reference's steps per second on the same batch of rollouts (all
+    cores). Steady state by difference: the same training for ``N`` and for ``4 N``
+    iterations, ``(steps_4N - steps_N) / (wall_4N - wall_N)``, so compilation, the final
+    evaluation and every other fixed cost cancel; after a warm-up training (the compilation
+    cache filled), each timed twice, medians."""
+    from mcem_jax.config import load_sweep_grid
+    from mcem_jax.sweep import expand
+    from mcem_jax.train import train_grouped
+
+    exe = build_c()
+    threads = os.cpu_count() or 1
+    rows = []
+    short = 25 if not args.quick else 5
+    for label, config in (("mcem-jax run configs/synthetic.toml", "synthetic.toml"),
+                          ("mcem-jax sweep configs/noise_study.toml", "noise_study.toml")):
+        got = {}
+        for iters in (short, short, 4 * short, short, 4 * short):     # the first: warm-up
+            grid = load_sweep_grid(ROOT / "configs" / config)
+            runs = [run for _, run in expand(ROOT / "configs" / config, grid,
+                                             [f"train.iterations={iters}"])]
+            t = time.perf_counter()
+            results, programs = train_grouped(runs, progress=False)
+            wall = time.perf_counter() - t
+            steps = 0
+            for run, res in zip(runs, results):
+                ev = run.eval_rollouts * run.eval_steps * run.seeds * (run.iterations + 1)
+                steps += int(res["env_steps"][:, -1].sum()) + ev
+            got.setdefault(iters, []).append((steps, wall))
+        got = {k: (v[-1][0], float(np.median([w for _, w in v[-2:]]))) for k, v in got.items()}
+        batch = sum(run.seeds * getattr(run.config, "rollouts", 0) for run in runs)
+        (s1, w1), (s4, w4) = got[short], got[4 * short]
+        per_s = (s4 - s1) / max(w4 - w1, 1e-9)
+        c_s = (float(np.median([c_iteration_s(exe, batch, 20, threads) for _ in range(3)]))
+               if exe else None)
+        c_per_s = batch * T / c_s if c_s else None
+        rows.append(dict(case=label, runs=len(runs), programs=programs,
+                         iterations=[short, 4 * short], steps=[s1, s4], wall_s=[w1, w4],
+                         steps_per_s=per_s, c_batch=batch, c_steps_per_s=c_per_s))
+        print(f"steady {label}: {per_s:.3g} steps/s ({len(runs)} runs in {programs} "
+              f"program(s); {short} and {4 * short} iterations: {w1:.2f} s, {w4:.2f} s); C on a "
+              f"batch of {batch}: {c_per_s and f'{c_per_s:.3g}'} steps/s", flush=True)
+    rec["steady"] = rows
 
 
 def bench_profile(args, rec):
@@ -386,28 +488,29 @@ def bench_profile(args, rec):
           f"{dyn_s * 1e3:.2f} ms", flush=True)
 
 
-def helicopter_update(m: int, rng_block: int = 0, rollout_axis: str = "first"):
-    """The helicopter's compiled-update function and its arguments (threefry key)."""
-    run = load_runs(ROOT / "configs" / "fig3_11.toml",
-                    [f"algo.rollouts={m}", "algo.T_max=600", "algo.elite=0",
-                     "algo.line_search=\"off\"", f"algo.rng_block={rng_block}",
-                     f"algo.rollout_axis=\"{rollout_axis}\""])[0]
+def helicopter_update(m: int, rng_block: int | None = None, rollout_axis: str | None = None,
+                      gen: str | None = None):
+    """The helicopter's compiled-update function and its arguments (the defaults unless
+    given)."""
+    sets = [f"algo.rollouts={m}", "algo.T_max=600", "algo.elite=0", "algo.line_search=\"off\""]
+    sets += [f"algo.rng_block={rng_block}"] if rng_block is not None else []
+    sets += [f"algo.rollout_axis=\"{rollout_axis}\""] if rollout_axis is not None else []
+    sets += [f"train.prng=\"{gen}\""] if gen is not None else []
+    run = load_runs(ROOT / "configs" / "fig3_11.toml", sets)[0]
     alg = make_em(run.env, run.policy, run.config)
     state = alg.init(jnp.asarray(run.theta0, jnp.float32))
     hp = jax.tree.map(jnp.asarray, run.hparams)
-    return (lambda st, k, h: alg.update(st, k, h)), (state, jax.random.key(0), hp), run
+    return (lambda st, k, h: alg.update(st, k, h)), (state, prng.key(0, run.prng), hp), run
 
 
 def bench_helicopter(args, rec):
     rows = []
     for m in ([64, 256, 1024, 4096] if not args.quick else [64, 256]):
         reps = max(3, args.repeats // 2) if m >= 1024 else args.repeats
-        got = {}
-        for blk, gen in ((0, "threefry"), (BLOCK, "hash")):
-            fn, fargs, run = helicopter_update(m, blk)
-            got[blk] = jax_timing(fn, (fargs[0], prng.key(0, gen), fargs[2]), reps)
-        compile_s, s, times, _ = got[0]
-        both_s = got[BLOCK][1]
+        fn, fargs, run = helicopter_update(m)
+        compile_s, s, times, _ = jax_timing(fn, fargs, reps)
+        fn, fargs, _ = helicopter_update(m, **OLD)
+        old_s = jax_timing(fn, fargs, reps)[1]
         # the same work without JAX (scripts/reference/numpy_helicopter.py), float64
         rng, sigma = np.random.default_rng(0), np.asarray(run.hparams.sigma, float)
         theta0 = np.asarray(run.theta0, float)
@@ -416,10 +519,10 @@ def bench_helicopter(args, rec):
         py_s = (median_time(lambda: numpy_helicopter.python_iteration(theta0, sigma, m, 600, rng),
                             1)[0] if m in HELI_PY_SIZES and not args.quick else None)
         rows.append(dict(m=m, T=600, compile_s=compile_s, jax_s=s, jax_times=times,
-                         jax_steps_per_s=m * 600 / s, jax_hash_block_s=both_s, numpy_s=np_s,
+                         jax_steps_per_s=m * 600 / s, jax_old_s=old_s, numpy_s=np_s,
                          python_s=py_s))
         print(f"helicopter m={m}: {s * 1e3:.1f} ms per update, {m * 600 / s:.3g} steps/s "
-              f"(compile {compile_s:.2f} s); hash + rng_block={BLOCK} {both_s * 1e3:.1f} ms; "
+              f"(compile {compile_s:.2f} s); old default {old_s * 1e3:.1f} ms; "
               f"numpy {np_s * 1e3:.0f} ms, python loop {py_s and py_s * 1e3} ms", flush=True)
     rec["helicopter"] = rows
 
@@ -432,16 +535,16 @@ def bench_layout(args, rec):
              + [("helicopter", m) for m in (256, 1024)])
     if args.quick:
         cases = [("synthetic", 256), ("helicopter", 64)]
-    build = {"synthetic": lambda m, blk, ax: synthetic_update(m, rng_block=blk, rollout_axis=ax),
-             "helicopter": lambda m, blk, ax: helicopter_update(m, blk, ax)}
+    build = {"synthetic": lambda m, blk, ax, gen: synthetic_update(m, rng_block=blk,
+                                                                   rollout_axis=ax, gen=gen),
+             "helicopter": lambda m, blk, ax, gen: helicopter_update(m, blk, ax, gen)}
     rows = []
     for env, m in cases:
         reps = 3 if env == "helicopter" or m >= 16384 else args.repeats
         for label, blk, gen in (("default", 0, "threefry"), ("both", BLOCK, "hash")):
             progs = {}
             for axis in ("first", "last"):
-                fn, fargs, _ = build[env](m, blk, axis)
-                fargs = (fargs[0], prng.key(0, gen), fargs[2])
+                fn, fargs, _ = build[env](m, blk, axis, gen)
                 progs[axis] = (jax_timing(fn, fargs, 1)[3], fargs)
             rounds = [{axis: median_time(lambda: jax.block_until_ready(c(*a)), reps)[0]
                        for axis, (c, a) in progs.items()} for _ in range(3)]
@@ -469,7 +572,7 @@ def bench_robba(args, rec):
             hp = jax.tree.map(jnp.asarray, run.hparams)
             reps = args.repeats if m <= 256 and env_name == "robba" else 3
             compile_s, s, times, _ = jax_timing(lambda st, k, h: alg.update(st, k, h),
-                                                (state, jax.random.key(0), hp), reps)
+                                                (state, prng.key(0, run.prng), hp), reps)
             np_s = py_s = None
             if env_name == "robba":       # the same work without JAX (scripts/reference/numpy_robba.py)
                 rng, sigma = np.random.default_rng(0), np.asarray(run.hparams.sigma, float)
@@ -498,16 +601,16 @@ def peak_bytes(fn, fargs) -> tuple[int, object]:
 def bench_memory(args, rec):
     rows = []
     for T_max in [100, 1000, 10000]:
-        fn, fargs, _ = synthetic_update(1024, T_max)
+        fn, fargs, _ = synthetic_update(1024, T_max)          # the default: blocked draws
         total, mem = peak_bytes(fn, fargs)
-        fn, fargs, _ = synthetic_update(1024, T_max, rng_block=BLOCK)
+        fn, fargs, _ = synthetic_update(1024, T_max, rng_block=0)
         blocked, _ = peak_bytes(fn, fargs)
         rows.append(dict(m=1024, T_max=T_max, temp_bytes=mem.temp_size_in_bytes,
                          argument_bytes=mem.argument_size_in_bytes,
                          output_bytes=mem.output_size_in_bytes, peak_bytes=total,
                          block_peak_bytes=blocked))
         print(f"memory m=1024 T_max={T_max}: peak {total / 2 ** 20:.3f} MiB "
-              f"(temporaries {mem.temp_size_in_bytes / 2 ** 20:.3f} MiB); rng_block={BLOCK} "
+              f"(temporaries {mem.temp_size_in_bytes / 2 ** 20:.3f} MiB); rng_block=0 "
               f"{blocked / 2 ** 20:.3f} MiB", flush=True)
     rec["memory"] = rows
 
@@ -602,21 +705,14 @@ def bench_devices(args, rec):
 CORES_PROBE = """
 import sys, json, numpy as np, jax
 sys.path.insert(0, sys.argv[1])
-from bench import synthetic_update, fast_update, jax_timing, BLOCK
-from mcem_jax import prng
+from bench import synthetic_update, old_update, jax_timing
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 sh = NamedSharding(Mesh(np.array(jax.devices()), ("rollouts",)), PartitionSpec("rollouts"))
 out = {}
 for m in json.loads(sys.argv[2]):
-    for blk in (0, BLOCK):
-        fn, fargs, _ = synthetic_update(m, rng_block=blk, rollout_sharding=sh)
-        out[f"{m}/{blk}"] = jax_timing(fn, fargs, int(sys.argv[3]))[1]
     fn, fargs, _ = synthetic_update(m, rollout_sharding=sh)
-    out[f"{m}/hash"] = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]), int(sys.argv[3]))[1]
-    fn, fargs, _ = synthetic_update(m, rng_block=BLOCK, rollout_sharding=sh)
-    out[f"{m}/hash{BLOCK}"] = jax_timing(fn, (fargs[0], prng.key(0, "hash"), fargs[2]),
-                                         int(sys.argv[3]))[1]
-    out[f"{m}/fast"] = jax_timing(*fast_update(m, rollout_sharding=sh), int(sys.argv[3]))[1]
+    out[f"{m}/default"] = jax_timing(fn, fargs, int(sys.argv[3]))[1]
+    out[f"{m}/old"] = jax_timing(*old_update(m, rollout_sharding=sh), int(sys.argv[3]))[1]
 print("RESULT", json.dumps(out), jax.device_count())
 """
 
@@ -636,14 +732,11 @@ def bench_cores(args, rec):
     for m in sizes:
         c_s = (float(np.median([c_iteration_s(exe, m, max(5, int(2000 / m) + 5), cores)
                                 for _ in range(5)])) if exe else None)
-        rows.append(dict(m=m, devices=cores, step_s=got[f"{m}/0"], block_s=got[f"{m}/{BLOCK}"],
-                         hash_s=got[f"{m}/hash"], hash_block_s=got[f"{m}/hash{BLOCK}"],
-                         fast_s=got[f"{m}/fast"], c_s=c_s))
-        print(f"cores m={m}: sharded over {cores} devices: per-step {got[f'{m}/0'] * 1e3:.2f} ms, "
-              f"rng_block={BLOCK} {got[f'{m}/{BLOCK}'] * 1e3:.2f} ms, hash {got[f'{m}/hash'] * 1e3:.2f}"
-              f" ms, both {got[f'{m}/hash{BLOCK}'] * 1e3:.2f} ms, fast {got[f'{m}/fast'] * 1e3:.2f}"
-              f" ms, C {c_s and c_s * 1e3} ms",
-              flush=True)
+        rows.append(dict(m=m, devices=cores, default_s=got[f"{m}/default"],
+                         old_s=got[f"{m}/old"], c_s=c_s))
+        print(f"cores m={m}: sharded over {cores} devices: default "
+              f"{got[f'{m}/default'] * 1e3:.2f} ms, old default {got[f'{m}/old'] * 1e3:.2f} ms, "
+              f"C {c_s and c_s * 1e3} ms", flush=True)
     rec["sharded"] = rows
 
 
@@ -679,7 +772,7 @@ def bench_early(args, rec):
     try:
         run = load_runs(ROOT / "configs" / "brax_inverted_pendulum.toml")[0]
         alg = make_em(run.env, run.policy, run.config)
-        bargs = (alg.init(jnp.asarray(run.theta0, jnp.float32)), jax.random.key(0),
+        bargs = (alg.init(jnp.asarray(run.theta0, jnp.float32)), prng.key(0, run.prng),
                  jax.tree.map(jnp.asarray, run.hparams))
         with full_length_rollouts():
             bfull = jax.jit(fresh(alg.update)).lower(*bargs).compile()
@@ -705,7 +798,8 @@ def bench_early(args, rec):
     rec["early"] = rows
 
 
-SECTIONS = {"targets": bench_targets, "synthetic": bench_synthetic, "sharded": bench_cores,
+SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_steady,
+            "synthetic": bench_synthetic, "sharded": bench_cores,
             "profile": bench_profile, "layout": bench_layout,
             "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
             "latency": bench_latency,
@@ -759,15 +853,13 @@ def tables(rec) -> str:
             return (f"{fmt.format(np.median(vals))} ({fmt.format(min(vals))}-"
                     f"{fmt.format(max(vals))})")
 
-        out += [f"### The speed targets at m = {tg['m']}, in {len(rows)} rounds (one JAX CPU "
-                f"device, C on {tg['threads']} threads)", "",
+        out += [f"### The speed targets, in {len(rows)} rounds (one JAX CPU device)", "",
+                section_stamp(rec, "targets"),
                 "Each round: the update's median of the calls, the C program, NumPy, back to "
                 "back. Median over rounds (range).", "",
-                "| | update | / C (target <= 1.25x) | NumPy / it (target >= 2x) |",
-                "|---|---|---|---|"]
-        for name, label in (("default", "default (threefry, per-step draws)"),
-                            ("both", "`train.prng=\"hash\"`, `algo.rng_block=50`"),
-                            ("fast", FAST_LABEL),
+                f"| m = {tg['m']} | update | / C on {tg['threads']} threads (target <= 1.25x) | "
+                "NumPy / it (target >= 2x) |", "|---|---|---|---|"]
+        for name, label in (("default", "the default"), ("old", OLD_LABEL),
                             ("floor", "not the engine: the same work hand-fused in JAX")):
             if name not in rows[0]:
                 continue
@@ -776,40 +868,70 @@ def tables(rec) -> str:
                        f"{spread([r['numpy_s'] / r[name] for r in rows], '{:.2f}')}x |")
         out += [f"| C reference | {spread([r['c_s'] * 1e3 for r in rows], '{:.2f}')} ms | | |",
                 f"| NumPy | {spread([r['numpy_s'] * 1e3 for r in rows], '{:.2f}')} ms | | |", ""]
+        if "default_small" in rows[0] and rows[0].get("c1_small_s"):
+            out += [f"| m = {tg['small_m']} | update | / C on 1 thread (target <= 1.5x) |",
+                    "|---|---|---|",
+                    f"| the default | {spread([r['default_small'] * 1e3 for r in rows], '{:.3f}')}"
+                    f" ms | {spread([r['default_small'] / r['c1_small_s'] for r in rows], '{:.2f}')}x |",
+                    f"| C reference, 1 thread | "
+                    f"{spread([r['c1_small_s'] * 1e3 for r in rows], '{:.3f}')} ms | |", ""]
+    if "evosax" in rec:
+        out += ["### Against evosax: one generation of the same rollouts (T = 100), 3 rounds", "",
+                section_stamp(rec, "evosax"),
+                "evosax's SimpleES with CEM's settings (`algo.name = \"evosax:SimpleES\"`): ask, "
+                "one 100-step rollout per candidate without exploration, tell. CEM: the "
+                "project's, on the same rollouts. MCEM: the default update (per-step "
+                "exploration). Medians over rounds.", "",
+                "| m | evosax SimpleES | CEM | MCEM | MCEM / evosax (target < 1) |",
+                "|---|---|---|---|---|"]
+        for r in rec["evosax"]:
+            out.append(f"| {r['m']} | {r['evosax:SimpleES_s'] * 1e3:.2f} ms | "
+                       f"{r['cem_s'] * 1e3:.2f} ms | {r['mcem_s'] * 1e3:.2f} ms | "
+                       f"{r['mcem_over_evosax']:.2f}x |")
+        out.append("")
+    if "steady" in rec:
+        out += ["### The commands in steady state: environment steps per second", "",
+                section_stamp(rec, "steady"),
+                "By difference of a run of N and of 4N iterations (fixed costs cancel); "
+                "exploring, evaluation and line-search steps counted. C: the reference on a "
+                "batch of the same number of rollouts (seeds x rollouts), all cores.", "",
+                "| command | runs (programs) | N, 4N | steps/s | C steps/s | / C (target >= 50%) |",
+                "|---|---|---|---|---|---|"]
+        for r in rec["steady"]:
+            frac = (f"{r['steps_per_s'] / r['c_steps_per_s']:.0%}" if r.get("c_steps_per_s")
+                    else "n/a")
+            c = f"{r['c_steps_per_s']:.3g}" if r.get("c_steps_per_s") else "n/a"
+            out.append(f"| `{r['case']}` | {r['runs']} ({r['programs']}) | "
+                       f"{r['iterations'][0]}, {r['iterations'][1]} | "
+                       f"{r['steps_per_s']:.3g} | {c} | {frac} |")
+        out.append("")
     if "synthetic" in rec:
         out += ["### Synthetic problem, one MCEM update (T_max = 100)", "",
-                "| m | JAX update | steps/s | compile | JAX `rng_block=50` | JAX `prng=hash` | "
-                "JAX both | JAX fast | NumPy / JAX | Python loop / JAX | "
-                f"C ({rec['cores']} threads) | JAX / C | fast / C | NumPy / fast | C 1 thread |",
-                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                section_stamp(rec, "synthetic"),
+                "| m | default | steps/s | compile | old default | old / default | NumPy / default | "
+                f"Python loop / default | C ({rec['cores']} threads) | default / C | C 1 thread |",
+                "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rec["synthetic"]:
             c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
-            jc = f"{r['jax_s'] / r['c_s']:.2f}x" if r["c_s"] else "n/a"
             c1 = f"{r['c1_s'] * 1e3:.2f} ms" if r["c1_s"] else "n/a"
             py = f"{r['python_s'] / r['jax_s']:.0f}x" if r["python_s"] else "not run"
             out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.2f} ms | {r['jax_steps_per_s']:.3g} | "
-                       f"{r['compile_s']:.2f} s | {r['jax_block_s'] * 1e3:.2f} ms | "
-                       f"{r['jax_hash_s'] * 1e3:.2f} ms | {r['jax_hash_block_s'] * 1e3:.2f} ms | "
-                       f"{r['jax_fast_s'] * 1e3:.2f} ms | "
-                       f"{r['numpy_s'] / r['jax_s']:.2f}x | {py} | {c} | {jc} | "
-                       f"{ratio_or_na(r['jax_fast_s'], r['c_s'])} | "
-                       f"{r['numpy_s'] / r['jax_fast_s']:.2f}x | {c1} |")
+                       f"{r['compile_s']:.2f} s | {r['jax_old_s'] * 1e3:.2f} ms | "
+                       f"{r['jax_old_s'] / r['jax_s']:.2f}x | {r['numpy_s'] / r['jax_s']:.2f}x | "
+                       f"{py} | {c} | {ratio_or_na(r['jax_s'], r['c_s'])} | {c1} |")
         out.append("")
     if "sharded" in rec:
         out += ["### One update's rollouts sharded over one CPU device per core", "",
-                "| m | devices | per-step random numbers | `rng_block=50` | `prng=hash` | both | "
-                "fast | C, all cores | best JAX / C | NumPy / best JAX |",
-                "|---|---|---|---|---|---|---|---|---|---|"]
+                section_stamp(rec, "sharded"),
+                "| m | devices | default | old default | C, all cores | default / C | "
+                "NumPy / default |", "|---|---|---|---|---|---|---|"]
         numpy = {r["m"]: r["numpy_s"] for r in rec.get("synthetic", [])}
         for r in rec["sharded"]:
-            best = min(r["step_s"], r["block_s"], r["hash_s"], r["hash_block_s"], r["fast_s"])
-            ratio = f"{best / r['c_s']:.2f}x" if r["c_s"] else "n/a"
+            ratio = f"{r['default_s'] / r['c_s']:.2f}x" if r["c_s"] else "n/a"
             c = f"{r['c_s'] * 1e3:.2f} ms" if r["c_s"] else "n/a"
-            vs_np = f"{numpy[r['m']] / best:.2f}x" if r["m"] in numpy else "n/a"
-            out.append(f"| {r['m']} | {r['devices']} | {r['step_s'] * 1e3:.2f} ms | "
-                       f"{r['block_s'] * 1e3:.2f} ms | {r['hash_s'] * 1e3:.2f} ms | "
-                       f"{r['hash_block_s'] * 1e3:.2f} ms | {r['fast_s'] * 1e3:.2f} ms | {c} | "
-                       f"{ratio} | {vs_np} |")
+            vs_np = f"{numpy[r['m']] / r['default_s']:.2f}x" if r["m"] in numpy else "n/a"
+            out.append(f"| {r['m']} | {r['devices']} | {r['default_s'] * 1e3:.2f} ms | "
+                       f"{r['old_s'] * 1e3:.2f} ms | {c} | {ratio} | {vs_np} |")
         out.append("")
     if "profile" in rec:
         p = rec["profile"]
@@ -836,16 +958,16 @@ def tables(rec) -> str:
         out.append("")
     if "helicopter" in rec:
         out += ["### Helicopter, one MCEM update (T_max = 600, per-step exploration)", "",
+                section_stamp(rec, "helicopter"),
                 "NumPy and the Python loop: `scripts/reference/numpy_helicopter.py` (float64), the same "
                 "rollouts, channels and E-step.", "",
-                "| m | update | steps/s | compile | both (`prng=hash`, `rng_block=50`) | NumPy | "
-                "NumPy / JAX | NumPy / both | Python loop / JAX |",
-                "|---|---|---|---|---|---|---|---|---|"]
+                "| m | default | steps/s | compile | old default | NumPy | NumPy / default | "
+                "Python loop / default |", "|---|---|---|---|---|---|---|---|"]
         for r in rec["helicopter"]:
-            both = r.get("jax_hash_block_s")
-            both_txt = f"{both * 1e3:.1f} ms ({r['jax_s'] / both:.2f}x faster)" if both else "n/a"
+            old = r.get("jax_old_s")
+            old_txt = f"{old * 1e3:.1f} ms ({old / r['jax_s']:.2f}x)" if old else "n/a"
             out.append(f"| {r['m']} | {r['jax_s'] * 1e3:.1f} ms | {r['jax_steps_per_s']:.3g} | "
-                       f"{r['compile_s']:.2f} s | {both_txt} | {without_jax_cells(r, both)} |")
+                       f"{r['compile_s']:.2f} s | {old_txt} | {without_jax_cells(r)} |")
         out.append("")
     if "robba" in rec:
         out += ["### RobBa, one MCEM update with reuse (T_max = 200)", "",
@@ -861,7 +983,7 @@ def tables(rec) -> str:
     if "memory" in rec:
         base = rec["memory"][0]["peak_bytes"]
         out += ["### Peak memory of one update (m = 1024, XLA memory analysis)", "",
-                "| T_max | peak | temporaries | vs T_max = 100 | `rng_block=50`: peak | vs T_max = 100 |",
+                "| T_max | default: peak | temporaries | vs T_max = 100 | `rng_block=0`: peak | vs T_max = 100 |",
                 "|---|---|---|---|---|---|"]
         base_b = rec["memory"][0].get("block_peak_bytes")
         for r in rec["memory"]:

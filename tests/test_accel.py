@@ -200,7 +200,8 @@ def test_buffer_keeps_the_best_rollouts_of_all_iterations():
     the N best of every rollout run so far, stored with the theta they ran under."""
     m, H, N = 8, 30, 5
     hp = EMHParams(0.95, 0.99, jnp.ones(2), SYN.make_params(noise=0.01))
-    alg = make_em(SYN, SYN_POLICY, EMConfig(algo="power", rollouts=m, T_max=H, reuse=N))
+    cfg = EMConfig(algo="power", rollouts=m, T_max=H, reuse=N)
+    alg = make_em(SYN, SYN_POLICY, cfg)
     state = alg.init(jnp.array([-1.0, 1.0]))
     seen = []          # (return, theta it ran under)
     for i in range(4):
@@ -209,7 +210,7 @@ def test_buffer_keeps_the_best_rollouts_of_all_iterations():
         b0, rho = 1.0 / H, 1.0
         stats, _ = rollouts(SYN, SYN_POLICY, state.theta, jnp.ones(2), jnp.full((m,), H - 1),
                             jax.random.split(k_r, m), hp.env, jnp.float32(b0), jnp.float32(rho),
-                            T_max=H)
+                            T_max=H, rng_block=cfg.resolved().rng_block)
         seen += [(float(r), np.asarray(state.theta)) for r in np.asarray(stats.ret[:, 0])]
         state, _ = jax.jit(alg.update)(state, key, hp)
         best = sorted(seen, key=lambda x: -x[0])[:N]
