@@ -419,7 +419,9 @@ def bench_steady(args, rec):
 
 
 def bench_profile(args, rec):
-    """The update's parts at m = 4096: its random numbers alone, its rollouts alone, all of it."""
+    """The default update's parts at m = 4096: its rollouts alone, per-step random numbers of
+    its generator alone, the dynamics with the noise given, and flat draws of the same
+    numbers."""
     m = 4096
     fn, fargs, run = synthetic_update(m)
     _, full_s, _, _ = jax_timing(fn, fargs, args.repeats)
@@ -469,8 +471,9 @@ def bench_profile(args, rec):
     noise = jax.random.normal(key, (m, T, 4))
     _, dyn_s, _, _ = jax_timing(dynamics_only, (state.theta, noise), args.repeats)
     n = m * T * 4                       # the normals a rollout batch needs: 4 per step
-    _, bits_s, _, _ = jax_timing(lambda k: jax.random.bits(k, (n,)), (key,), args.repeats)
-    _, normal_s, _, _ = jax_timing(lambda k: jax.random.normal(k, (n,)), (key,), args.repeats)
+    tkey = jax.random.key(0)            # threefry, JAX's own
+    _, bits_s, _, _ = jax_timing(lambda k: jax.random.bits(k, (n,)), (tkey,), args.repeats)
+    _, normal_s, _, _ = jax_timing(lambda k: jax.random.normal(k, (n,)), (tkey,), args.repeats)
 
     def hash_bits(seed):
         # a murmur3-finaliser counter hash: what a cheaper (non-cryptographic) generator costs
@@ -486,6 +489,31 @@ def bench_profile(args, rec):
     print(f"profile m={m}: update {full_s * 1e3:.2f} ms, rollouts {roll_s * 1e3:.2f} ms, random "
           f"numbers alone {rng_s * 1e3:.2f} ms, dynamics with the noise given "
           f"{dyn_s * 1e3:.2f} ms", flush=True)
+
+
+OVERHEAD_SIZES = (16, 64, 256, 1024)
+
+
+def bench_overhead(args, rec):
+    """Why small batches miss the C program: the default update's time per step at m = 16 ...
+    1024: ``a``, the time per step of the smallest batch (what a step costs whatever the
+    batch: the kernels XLA:CPU runs), and ``b``, the cost of one more rollout-step between the
+    two largest, with the number of fusions (kernels) in the compiled update."""
+    rows = []
+    for m in OVERHEAD_SIZES:
+        fn, fargs, _ = synthetic_update(m)
+        _, s_, _, compiled = jax_timing(fn, fargs, args.repeats)
+        steps = int(compiled(*fargs)[1].env_steps)
+        text = jax.jit(fn).lower(*fargs).compile().as_text()
+        rows.append(dict(m=m, update_s=s_, env_steps=steps,
+                         fusions=len(re.findall(r"^\s*\S+ = \S+ fusion\(", text, re.M))))
+    # the smallest batch's time per step is the floor a step costs; the largest two give the
+    # cost of one more rollout-step (the loop runs at most T steps)
+    a = rows[0]["update_s"] / T
+    b = (rows[-1]["update_s"] - rows[-2]["update_s"]) / T / (rows[-1]["m"] - rows[-2]["m"])
+    rec["overhead"] = dict(rows=rows, T=T, fixed_per_step_s=float(a), per_rollout_step_s=float(b))
+    print(f"overhead: {a * 1e6:.2f} us per step whatever the batch, {b * 1e9:.2f} ns per "
+          f"rollout-step; fusions {[r['fusions'] for r in rows]}", flush=True)
 
 
 def helicopter_update(m: int, rng_block: int | None = None, rollout_axis: str | None = None,
@@ -800,7 +828,7 @@ def bench_early(args, rec):
 
 SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_steady,
             "synthetic": bench_synthetic, "sharded": bench_cores,
-            "profile": bench_profile, "layout": bench_layout,
+            "profile": bench_profile, "overhead": bench_overhead, "layout": bench_layout,
             "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
             "latency": bench_latency,
             "devices": bench_devices, "early": bench_early, "compile": bench_compile}
@@ -841,10 +869,60 @@ def section_stamp(rec, name) -> str:
             f"{meta['date']}.\n")
 
 
+def target_rows(rec) -> list[tuple[str, str, bool]]:
+    """Each target of the project that this record measured: ``(target, result, met)``."""
+    med = lambda xs: float(np.median(xs))
+    rows = []
+    tg = rec.get("targets")
+    if tg and tg["rounds"][0].get("c_s") and "default" in tg["rounds"][0]:
+        r = tg["rounds"]
+        x = med([q["default"] / q["c_s"] for q in r])
+        rows.append((f"default update, m = {tg['m']}: <= 1.25x the C reference on all cores",
+                     f"{x:.2f}x", x <= 1.25))
+        x = med([q["numpy_s"] / q["default"] for q in r])
+        rows.append((f"default update, m = {tg['m']}: >= 2x faster than NumPy", f"{x:.2f}x",
+                     x >= 2))
+        if r[0].get("c1_small_s"):
+            x = med([q["default_small"] / q["c1_small_s"] for q in r])
+            rows.append((f"default update, m = {tg['small_m']}: <= 1.5x the C reference on "
+                         "one thread", f"{x:.2f}x", x <= 1.5))
+    for q in rec.get("steady", []):
+        if q.get("c_steps_per_s"):
+            x = q["steps_per_s"] / q["c_steps_per_s"]
+            rows.append((f"`{q['case']}`, steady state: >= 50% of the C reference's steps/s",
+                         f"{x:.0%}", x >= 0.5))
+    for q in rec.get("early", []):
+        rows.append((f"{q['case']}: the update <= {q['target']}x the full-length one",
+                     f"{q['ratio']:.2f}x", q["ratio"] <= q["target"]))
+    for q in rec.get("evosax", []):
+        rows.append((f"default MCEM update faster than an evosax SimpleES generation, "
+                     f"m = {q['m']}", f"{q['mcem_over_evosax']:.2f}x", q["mcem_over_evosax"] < 1))
+    if rec.get("memory"):
+        mem = rec["memory"]
+        x = mem[-1]["peak_bytes"] / mem[0]["peak_bytes"] - 1
+        rows.append((f"peak memory flat in T_max ({mem[0]['T_max']} to {mem[-1]['T_max']}, "
+                     "at most +10%)", f"{x:+.1%}", x <= 0.10))
+    lat = rec.get("latency")
+    if lat:
+        rows.append(("`mcem-jax run configs/synthetic.toml`, cold: first iteration < 2 s",
+                     f"{lat['cold']['first_iteration_s']:.2f} s",
+                     lat["cold"]["first_iteration_s"] < 2))
+        rows.append(("... warm (compilation cache filled): first iteration < 1 s",
+                     f"{lat['warm']['first_iteration_s']:.2f} s",
+                     lat["warm"]["first_iteration_s"] < 1))
+    return rows
+
+
 def tables(rec) -> str:
     out = [f"Machine: {rec['cpu']}, {rec['cores']} cores; {rec['machine']}; numpy "
            f"{np.__version__}; gcc {rec['gcc']}. Date {rec['date']}, commit {rec['commit']}.",
            f"Command: `{rec['command']}`. Medians of {rec['repeats']} calls after a warm-up.", ""]
+    targets = target_rows(rec)
+    if targets:
+        out += ["### The targets", "", "Each read off the tables below.", "",
+                "| target | measured | met? |", "|---|---|---|"]
+        out += [f"| {t} | {v} | {'yes' if ok else '**missed**'} |" for t, v, ok in targets]
+        out.append("")
     if "targets" in rec and rec["targets"]["rounds"][0]["c_s"]:
         tg = rec["targets"]
         rows = tg["rounds"]
@@ -938,13 +1016,26 @@ def tables(rec) -> str:
         out += [f"### Where the update's time goes (m = {p['m']}, T = {p['T']})", "",
                 "| part | time | share of the update |", "|---|---|---|"]
         for name, key in [("whole update", "update_s"), ("rollouts only (no M-step)", "rollouts_s"),
-                          ("its random numbers alone (fold_in, split, 2 normal draws per step)",
-                           "random_s"),
+                          ("per-step random numbers of the default generator alone (fold_in, "
+                           "split, 2 normal draws per step)", "random_s"),
                           ("dynamics + policy + E-step, random numbers given", "dynamics_given_noise_s"),
                           ("the same m x T x 4 values as one flat threefry `bits` call", "flat_bits_s"),
                           ("... as one flat `normal` call (bits + erfinv)", "flat_normal_s"),
                           ("... as a murmur3-finaliser counter hash (bits only)", "hash_bits_s")]:
             out.append(f"| {name} | {p[key] * 1e3:.2f} ms | {p[key] / p['update_s']:.0%} |")
+        out.append("")
+    if "overhead" in rec:
+        o = rec["overhead"]
+        out += ["### The cost of a step whatever the batch (the default update, T = 100)", "",
+                section_stamp(rec, "overhead"),
+                f"A step costs at least a = {o['fixed_per_step_s'] * 1e6:.2f} us (the smallest "
+                f"batch), and b = {o['per_rollout_step_s'] * 1e9:.2f} ns more per rollout-step "
+                "(the largest two). Fusions: the "
+                "kernels in the compiled update (a step's loop body runs most of them every "
+                "step).", "", "| m | update | per step | fusions |", "|---|---|---|---|"]
+        for r in o["rows"]:
+            out.append(f"| {r['m']} | {r['update_s'] * 1e3:.3f} ms | "
+                       f"{r['update_s'] / o['T'] * 1e6:.2f} us | {r['fusions']} |")
         out.append("")
     if "layout" in rec:
         out += ["### Rollouts first or last in a step's arrays (`algo.rollout_axis`), 3 rounds",

@@ -72,16 +72,18 @@ def block(docs: Path = ROOT / "docs") -> str:
     gym = _load(docs, "gymnasium_results.json")["envs"]["CartPole-v1"]
     pw = gym["rows"]["PoWER"]
     mc = next(r for k, r in gym["rows"].items() if k.startswith("MCEM, gamma 0.99"))
+    cem = next((r for k, r in gym["rows"].items() if k.startswith("CEM")), None)
     lines.append(f"| gymnasium CartPole-v1 (at most 500), flown outside JAX | {pm(mc)} "
-                 f"(long horizons) | {pm(pw)} | not run |")
+                 f"(long horizons) | {pm(pw)} | "
+                 f"{'CEM: ' + pm(cem) if cem else 'not run'} |")
     med = lambda key: statistics.median(r[key] for r in bench["rounds"])
     c = med("c_s")
     lines += ["", f"Speed, one update of m = {bench['m']} rollouts x 100 steps of the synthetic "
               f"problem on {bench['threads']} CPU cores (medians of {len(bench['rounds'])} rounds "
-              f"side by side): default settings {1e3 * med('default'):.1f} ms, "
-              f"{med('default') / c:.1f}x the C reference; fast settings "
-              f"{1e3 * med('fast'):.1f} ms, {med('fast') / c:.2f}x the C reference and "
-              f"{med('numpy_s') / med('fast'):.1f}x faster than NumPy. A CartPole iteration "
+              f"side by side): {1e3 * med('default'):.1f} ms, {med('default') / c:.2f}x the C "
+              f"reference and {med('numpy_s') / med('default'):.1f}x faster than NumPy (the "
+              f"settings that were the default until 2026-12-16: {1e3 * med('old'):.1f} ms, "
+              f"{med('old') / c:.1f}x the C reference). A CartPole iteration "
               f"flown in gymnasium takes {pw['iteration_s'] * 1e3:.0f} ms per seed (PoWER), "
               f"{pw['iteration_s'] / gym['jax_iteration_s']:.0f}x a JAX environment's iteration "
               "of the same size.", END]
