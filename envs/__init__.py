@@ -2,6 +2,7 @@
 environments (:func:`register_env`), which a config then names by ``env.name``."""
 
 from .base import Env, ParamError, register_env, registered_envs, scale_rewards
+from .movement_primitive import PRIMITIVE, PrimitiveParams
 from .helicopter import HELICOPTER, HELICOPTER_CHANNELS, HELICOPTER_EXPCOST, HelicopterParams
 from .robba import ROBBA, RobBaParams
 from .robba_mjx import ROBBA_MJX
@@ -9,4 +10,4 @@ from .synthetic import SYNTHETIC, SyntheticParams
 
 __all__ = ["Env", "ParamError", "register_env", "registered_envs", "scale_rewards", "SYNTHETIC",
            "SyntheticParams", "HELICOPTER", "HELICOPTER_CHANNELS", "HELICOPTER_EXPCOST",
-           "HelicopterParams", "ROBBA", "RobBaParams", "ROBBA_MJX"]
+           "HelicopterParams", "ROBBA", "RobBaParams", "ROBBA_MJX", "PRIMITIVE", "PrimitiveParams"]

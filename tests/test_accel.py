@@ -281,3 +281,31 @@ def test_variance_adaptation_stays_in_band_in_one_compiled_update():
     lo, hi = np.array(bands).T
     assert np.all(np.asarray(new.sigma_scale) >= lo[:, None] - 1e-6)
     assert np.all(np.asarray(new.sigma_scale) <= hi[:, None] + 1e-6)
+
+
+# --------------------------------------------------------------------------- ranking scores
+
+def test_detrended_scores_remove_the_horizons_linear_trend():
+    from mcem_jax.accel.elite import scores
+
+    n = jnp.array([5.0, 10, 20, 40, 80])
+    h = (n - 1).astype(jnp.int32)
+    finite = jnp.ones(5, bool)
+    # reward per step growing with the length exactly: every rollout is as good as its length
+    ret = (0.2 + 0.01 * n) * n
+    s = scores(ret[:, None], h, finite, "detrended")[:, 0]
+    np.testing.assert_allclose(np.asarray(s), np.full(5, float(s[0])), rtol=1e-5)
+    per_step = scores(ret[:, None], h, finite, "per_step")[:, 0]
+    assert int(jnp.argmax(per_step)) == 4                   # per step favours the longest
+    # one rollout above the trend is the best, whatever its length
+    better = ret.at[1].add(0.5 * n[1])
+    s = scores(better[:, None], h, finite, "detrended")[:, 0]
+    assert int(jnp.argmax(s)) == 1
+    # a rollout that may not be ranked neither counts in the fit nor scores
+    s_drop = scores(better.at[3].set(jnp.nan)[:, None], h, finite.at[3].set(False), "detrended")
+    assert float(s_drop[3, 0]) == -np.inf and int(jnp.argmax(s_drop[:, 0])) == 1
+    # one horizon for all: the per-step (and the return's) ranking
+    same = jnp.full(5, 29, jnp.int32)
+    r = jnp.array([3.0, 1.0, 4.0, 1.5, 9.0])[:, None]
+    np.testing.assert_allclose(np.asarray(scores(r, same, finite, "detrended")),
+                               np.asarray(scores(r, same, finite, "per_step")), rtol=1e-6)

@@ -7,7 +7,14 @@ channel enter the M-step (as in the cross-entropy method):
 * MCEM (``rule="per_step"``): ``R_i = (sum_{t=0}^{T_i} r_it) / (T_i + 1)``, the
   average reward per step of its drawn horizon, since lengths differ. The
   thesis divides by ``T_i``; dividing by the number of steps ``T_i + 1``
-  is the same ranking for long rollouts and is defined for ``T_i = 0``.
+  is the same ranking for long rollouts and is defined for ``T_i = 0``;
+* horizon-corrected (``rule="detrended"``, this project's): the per-step reward
+  ``s_i`` with its linear trend in the rollout's length removed,
+  ``R_i = s_i - beta (n_i - mean n)``, ``n_i = T_i + 1``, ``beta`` the least-squares
+  slope of ``s`` on ``n`` over the rollouts being ranked. When the reward grows
+  during an episode, a long rollout has a higher reward per step whatever its
+  policy; detrended, it ranks high only if it beats what its length predicts.
+  With one horizon for all (PoWER) it is the per-step ranking.
 
 Rollouts with a non-finite value never count as elite.
 """
@@ -21,15 +28,27 @@ import jax.numpy as jnp
 
 from mcem_jax.base import Option, in_range, positive_int
 
-RULES = ("return", "per_step")
+RULES = ("return", "per_step", "detrended")
 
 
 def scores(ret, horizons, finite, rule: str):
-    """Scores ``(m, K)`` from returns ``(m, K)`` and drawn horizons ``(m,)``."""
+    """Scores ``(m, K)`` from returns ``(m, K)`` and drawn horizons ``(m,)`` (``finite``:
+    the rollouts that may be ranked)."""
     if rule == "return":
         s = ret
-    elif rule == "per_step":
-        s = ret / (horizons + 1).astype(ret.dtype)[:, None]
+    elif rule in ("per_step", "detrended"):
+        n = (horizons + 1).astype(ret.dtype)[:, None]
+        s = ret / n
+        if rule == "detrended":
+            w = finite.astype(ret.dtype)[:, None]
+            s0 = jnp.where(finite[:, None], s, 0.0)
+            count = jnp.maximum(jnp.sum(w), 1.0)
+            n_bar = jnp.sum(w * n) / count
+            s_bar = jnp.sum(w * s0, 0) / count
+            var = jnp.sum(w * (n - n_bar) ** 2)
+            beta = jnp.where(var > 0, jnp.sum(w * (n - n_bar) * (s0 - s_bar), 0)
+                             / jnp.where(var > 0, var, 1.0), 0.0)
+            s = s - beta * (n - n_bar)
     else:
         raise ValueError(f"elite rule must be one of {RULES}, got {rule!r}")
     return jnp.where(finite[:, None], s, -jnp.inf)

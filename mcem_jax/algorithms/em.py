@@ -42,7 +42,7 @@ import numpy as np
 from mcem_jax.envs.base import Env
 from mcem_jax.accel import line_search as ls
 from mcem_jax.accel import reuse, variance
-from mcem_jax.accel.elite import selection_options, elite_mask, resolve_elite, scores
+from mcem_jax.accel.elite import RULES, selection_options, elite_mask, resolve_elite, scores
 from mcem_jax.base import (Algorithm, BuildContext, LinePlan, Method, Metrics, Option, Plan,
                            Results, check_range, concrete, param_vector, positive_int,
                            register_method, validated)
@@ -164,6 +164,7 @@ class PoWERConfig(NamedTuple):
     variance: str = "constant"
     rng_block: int | None = None
     rollout_axis: str = "auto"
+    elite_rule: str | None = None   # override: "return" (PoWER) | "per_step" | "detrended"
 
     def em_config(self) -> EMConfig:
         fields = self._asdict()
@@ -213,8 +214,8 @@ def check_config(cfg: EMConfig | PoWERConfig) -> None:
         bad(f"algo.horizon must be 'geometric' or 'fixed', got {r.horizon!r}")
     if r.weights not in ("geometric", "uniform"):
         bad(f"algo.weights must be 'geometric' or 'uniform', got {r.weights!r}")
-    if r.elite_rule not in ("per_step", "return"):
-        bad(f"algo.elite_rule must be 'per_step' or 'return', got {r.elite_rule!r}")
+    if r.elite_rule not in RULES:
+        bad(f"algo.score must be one of {RULES}, got {r.elite_rule!r}")
 
 
 def mstep_weights(stats: RolloutStats, horizons, *, elite: int, elite_rule: str, valid=None):
@@ -459,6 +460,9 @@ def _shared_options() -> dict[str, Option]:
         "variance": _choice("variance", "constant", variance.MODES, "exploration variance"),
         "sigma_decay": Option("float", 1.0, "variance = schedule: s_k = decay^k"),
         "sigma_band": Option("floats", [0.1, 10.0], "[lo, hi] clip of the scale s_k"),
+        "score": _choice("score", "auto", ("auto",) + RULES,
+                         "how rollouts are ranked for selection and reuse (auto: MCEM "
+                         "per_step, PoWER return; detrended: per step, horizon-corrected)"),
         "rng_block": Option("int", None, "draw random numbers this many steps at a time (0: "
                             "per step; unset: the engine's, min(T_max, 50))",
                             check=lambda v: v is None or positive_int("algo.rng_block", 0)(v)),
@@ -494,7 +498,8 @@ def _power_options() -> dict[str, Option]:
 def _statics(v: dict, elite: int) -> dict:
     keys = ("rollouts", "exploration", "line_search", "ls_rollouts", "ls_max", "ls_steps",
             "reuse", "variance", "rng_block", "rollout_axis")
-    return dict({k: v[k] for k in keys}, elite=elite)
+    return dict({k: v[k] for k in keys}, elite=elite,
+                elite_rule=None if v["score"] == "auto" else v["score"])
 
 
 def _build_mcem(v: dict, ctx: BuildContext):
