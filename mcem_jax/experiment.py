@@ -50,7 +50,7 @@ class Run:
     eval_steps: int
     on_nonfinite: str
     resolved: dict
-    prng: str = "threefry"
+    prng: str = "hash"
 
 
 def check_policy(env: Env, policy: Policy) -> None:
@@ -92,7 +92,7 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
              method: "str | Method | None" = None,
              name: str = "main", label: str | None = None, iterations: int = 100,
              seeds: int = 10, seed: int = 0, eval_rollouts: int = 10, eval_steps: int = 100,
-             on_nonfinite: str = "error", prng: str = "threefry",
+             on_nonfinite: str = "error", prng: str = "hash",
              resolved: dict | None = None) -> Run:
     """A validated :class:`Run` from objects (``ValueError`` naming what is wrong).
 

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mcem_jax.cli import main
@@ -227,3 +228,33 @@ def test_an_out_folder_that_cannot_be_made_is_one_line(cfg, tmp_path, capsys):
     line = one_error_line(capsys)
     assert line.startswith(f"mcem-jax: error: --out {out}: cannot create it"), line
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_the_ablation_study_runs_and_its_verdicts_are_its_numbers(tmp_path):
+    """scripts/mcem_ablations.py on one problem, a few iterations: its tables, heatmaps and
+    the verdict lines, each a difference of two of its rows."""
+    import json
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, str(root / "scripts" / "mcem_ablations.py"), "--only",
+                    "synthetic 0.01", "--iterations", "3", "--seeds", "2", "--out",
+                    str(tmp_path)], check=True, capture_output=True, cwd=root)
+    rep = json.loads((tmp_path / "ablations_results.json").read_text())
+    block = rep["problems"]["synthetic 0.01"]
+    assert set(block["ablations"]) == {"MCEM", "fixed horizon", "uniform b(t)",
+                                       "ranked by return", "ranked detrended", "PoWER"}
+    assert set(block["tuning"]) == {"MCEM", "PoWER", "CEM", "eNAC"}
+    for t in block["tuning"].values():
+        g = np.asarray(t["grid"])
+        assert g.shape == (3, 3) and list(np.unravel_index(np.argmax(g), g.shape)) == t["best_at"]
+    page = (tmp_path / "ablations_results.md").read_text()
+    assert (tmp_path / "img" / "ablations_synthetic_001.png").is_file()
+    ab = block["ablations"]
+    line = re.search(r"PoWER (ahead of|behind) MCEM by ([\d.]+)", page)
+    assert line and abs(float(line.group(2)) - abs(ab["PoWER"]["final_mean"]
+                                                   - ab["MCEM"]["final_mean"])) < 0.006

@@ -1,0 +1,366 @@
+"""Where MCEM loses to PoWER, and why: ablations of its pieces, and every method tuned on an
+equal budget.
+
+    python scripts/mcem_ablations.py [--quick] [--seeds 10] [--out docs] [--only PROBLEM ...]
+
+**Ablations.** On each problem, MCEM as the project runs it, and MCEM with one piece switched
+at a time: the horizon prior (geometric -> fixed, ``algo.horizon``), the reward weights
+``b(t)`` (geometric -> uniform, ``algo.weights``), the score that ranks rollouts for selection
+and reuse (reward per step -> total, ``"return"``, or the horizon-corrected ``"detrended"``,
+``algo.score``); PoWER beside them. Every variant on the same seeds.
+
+**Equal tuning budgets.** MCEM, PoWER, CEM and eNAC (the best gradient method of
+docs/comparison.md) each get the same 9 points over two of their own hyperparameters, by one
+rule: the exploration (or search) std at 1/3, 1 and 3 times the problem's, and three values of
+the method's second knob (MCEM ``delta`` 0.97, 0.99, 0.999; PoWER ``H`` at 1/4, 1/2 and all of
+the horizon; CEM the elite fraction 0.05, 0.2, 0.5; eNAC the learning rate at 1/10, 1 and 10
+times its default). Each point is
+trained on ``TUNE_SEEDS`` seeds; the best point by final return is then trained on ``--seeds``
+fresh seeds, beside the method's defaults.
+
+Problems: the synthetic problem at noise 0.003, 0.01 and 0.03 (50 rollouts, 100 iterations),
+the movement primitive in Kober's set-up (``configs/movement_primitive.toml``: one rollout per
+iteration, the best 10 reused; the baselines get the same rollouts in batches of 10), RobBa
+(``configs/robba.toml``) and the helicopter (``configs/helicopter.toml``, ablations only: one
+of its runs takes minutes). ``--quick`` runs a small profile (the synthetic problem at 0.01 and
+the movement primitive, fewer iterations and seeds) in a few minutes.
+
+Writes ``OUT/ablations_results.{md,json}`` and ``OUT/img/ablations_*.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mcem_jax.config import load_runs
+from mcem_jax.files import atomic, write_text
+from mcem_jax.train import train_grouped
+from optimum import load as load_optimum
+from provenance import git_commit, machine
+
+ROOT = Path(__file__).resolve().parents[1]
+TUNE_SEEDS = 3
+SIGMA_FACTORS = (0.33, 1.0, 3.0)
+
+ABLATIONS = {   # label -> overrides on the problem's MCEM
+    "MCEM": [],
+    "fixed horizon": ['algo.horizon="fixed"'],
+    "uniform b(t)": ['algo.weights="uniform"'],
+    "ranked by return": ['algo.score="return"'],
+    "ranked detrended": ['algo.score="detrended"'],
+}
+
+
+def synthetic(noise):
+    """The thesis's 2-D problem; MCEM and PoWER keep the best 5 of 50 (so the ranking acts)."""
+    base = {"env": {"name": "synthetic", "noise": noise}, "policy": {"theta0": [0.0, 0.0]},
+            "train": {"eval_rollouts": 10, "eval_steps": 100}}
+    em = {"rollouts": 50, "sigma": 1.0, "elite": 5}
+    return dict(config=base, iterations=100, quick_iterations=40, sigma=[1.0, 1.0], T=100,
+                jstar=f"noise {noise}",
+                methods={"MCEM": {"algo": {**em, "name": "mcem", "T_max": 100}},
+                         "PoWER": {"algo": {**em, "name": "power", "H": 100}},
+                         "CEM": {"algo": {"name": "cem", "rollouts": 50, "H": 100, "sigma": 1.0,
+                                          "elite": 5, "cem_alpha": 0.7}},
+                         "eNAC": {"algo": {"name": "enac", "rollouts": 50, "H": 100,
+                                           "sigma": 1.0, "lr": 1.0}}},
+                tune=True)
+
+
+def primitive():
+    """Kober's set-up for MCEM and PoWER (configs/movement_primitive.toml); the baselines get
+    the same 1000 rollouts as 100 iterations of 10."""
+    base = {"env": {"name": "movement_primitive"}, "policy": {"name": "linear"},
+            "train": {"eval_rollouts": 1, "eval_steps": 100}}
+    kober = {"rollouts": 1, "sigma": 1.0, "exploration": "episode", "reuse": 10, "elite": 10}
+    batch = {"rollouts": 10, "H": 100, "sigma": 1.0}
+    return dict(config=base, iterations=1000, quick_iterations=300, sigma=[1.0] * 10, T=100,
+                jstar="movement primitive",
+                methods={"MCEM": {"algo": {**kober, "name": "mcem", "T_max": 100}},
+                         "PoWER": {"algo": {**kober, "name": "power", "H": 100}},
+                         "CEM": {"algo": {**batch, "name": "cem", "elite": 2},
+                                 "iterations": 0.1},
+                         "eNAC": {"algo": {**batch, "name": "enac", "lr": 1.0,
+                                           "exploration": "episode"}, "iterations": 0.1}},
+                tune=True)
+
+
+def robba():
+    """configs/robba.toml's set-up (20 rollouts, exploration once per rollout, reuse 20)."""
+    base = {"env": {"name": "robba"}, "train": {"eval_rollouts": 5, "eval_steps": 200}}
+    sigma = [17.0, 1.2, 6.0, 0.45]
+    em = {"rollouts": 20, "sigma": sigma, "exploration": "episode", "reuse": 20}
+    return dict(config=base, iterations=15, quick_iterations=5, sigma=sigma, T=200, jstar=None,
+                methods={"MCEM": {"algo": {**em, "name": "mcem", "T_max": 200, "gamma": 0.99,
+                                           "delta": 0.999}},
+                         "PoWER": {"algo": {**em, "name": "power", "H": 200}},
+                         "CEM": {"algo": {"name": "cem", "rollouts": 20, "H": 200,
+                                          "sigma": sigma, "elite": 4}},
+                         "eNAC": {"algo": {"name": "enac", "rollouts": 20, "H": 200,
+                                           "sigma": sigma, "lr": 1.0,
+                                           "exploration": "episode"}}},
+                tune=True)
+
+
+def helicopter():
+    """configs/helicopter.toml (the tuned set-up); ablations only: a run takes minutes."""
+    return dict(config=ROOT / "configs" / "helicopter.toml", iterations=60, quick_iterations=5,
+                sigma=None, T=600, jstar=None,
+                methods={"MCEM": {"variant": "mcem"}, "PoWER": {"variant": "power"}},
+                tune=False)
+
+
+PROBLEMS = {"synthetic 0.003": lambda: synthetic(0.003), "synthetic 0.01": lambda: synthetic(0.01),
+            "synthetic 0.03": lambda: synthetic(0.03), "movement primitive": primitive,
+            "RobBa": robba, "helicopter": helicopter}
+QUICK = ["synthetic 0.01", "movement primitive"]
+
+
+def sets_of(d: dict, prefix: str = "") -> list[str]:
+    """A nested dict of config values as ``--set`` overrides."""
+    out = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out += sets_of(v, f"{prefix}{k}.")
+        else:
+            out.append(f"{prefix}{k}={json.dumps(v)}")
+    return out
+
+
+def runs_of(problem: dict, method: str, extra: list[str], iterations: int, seeds: int,
+            seed: int = 0):
+    """The run of ``method`` on ``problem`` with ``extra`` overrides."""
+    spec = dict(problem["methods"][method])
+    variant = spec.pop("variant", None)
+    # a fraction: this method's iterations relative to the problem's (same rollouts in all)
+    its = max(1, round(spec.pop("iterations", 1.0) * iterations))
+    sets = sets_of(spec) + list(extra) + [f"train.iterations={its}", f"train.seeds={seeds}",
+                                           f"train.seed={seed}"]
+    runs = load_runs(problem["config"], sets)
+    if variant is not None:
+        runs = [r for r in runs if r.name == variant]
+    elif len(runs) > 1:
+        runs = runs[:1]
+    return runs[0]
+
+
+def summary(res) -> dict:
+    y = res["eval_return"]
+    return dict(final_mean=float(y[:, -1].mean()), final_sd=float(y[:, -1].std()),
+                start=float(y[:, 0].mean()), curve=y.mean(0).tolist(),
+                rollouts=res["rollouts"].mean(0).tolist())
+
+
+def tune_grid(problem: dict, method: str) -> tuple[list[str], list[list[str]], list]:
+    """The 9 points of ``method``: (axis names, overrides per point, axis values)."""
+    sig = problem["sigma"]
+    spec = problem["methods"][method]
+    sigmas = [[round(f * s, 6) for s in sig] for f in SIGMA_FACTORS]
+    if method == "MCEM":
+        second = ("algo.delta", [0.97, 0.99, 0.999])
+    elif method == "PoWER":
+        T = problem["T"]
+        second = ("algo.H", [T // 4, T // 2, T])
+    elif method == "CEM":
+        second = ("algo.elite_frac", [0.05, 0.2, 0.5])
+    else:
+        lr = spec["algo"].get("lr", 1.0)
+        second = ("algo.lr", [round(lr / 10, 6), lr, 10 * lr])
+    points = [[f"algo.sigma={json.dumps(s)}", f"{second[0]}={json.dumps(v)}"]
+              + (["algo.elite=0"] if second[0] == "algo.elite_frac" else [])
+              for s in sigmas for v in second[1]]
+    return ["sigma factor", second[0]], points, [list(SIGMA_FACTORS), second[1]]
+
+
+def primitive_optimum() -> float:
+    """The movement primitive's best deterministic return, by gradient ascent (Adam) from
+    several starts: the return is smooth in theta when ``noise = 0``."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    from mcem_jax.registry import get_env, get_policy
+
+    env = get_env("movement_primitive")
+    policy, p = get_policy(env), env.make_params()
+
+    def J(theta):
+        state, obs = env.reset(jax.random.key(0), p)
+
+        def body(c, _):
+            s, o = c
+            s, o, r, _ = env.step_noise(s, policy.apply(theta, o), 0.0, p)
+            return (s, o), r[0]
+        return jnp.sum(jax.lax.scan(body, (state, obs), None, length=100)[1])
+
+    grad = jax.jit(jax.value_and_grad(J))
+    opt = optax.adam(0.05)
+    best = -np.inf
+    for seed in range(5):
+        theta = jax.random.normal(jax.random.key(seed), (policy.n_params,))
+        st = opt.init(theta)
+        for _ in range(3000):
+            v, g = grad(theta)
+            up, st = opt.update(-g, st)
+            theta = optax.apply_updates(theta, up)
+        best = max(best, float(J(theta)))
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a small profile (a few minutes)")
+    ap.add_argument("--seeds", type=int, default=None, help="seeds of each result (10; quick 4)")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs")
+    ap.add_argument("--only", nargs="*", choices=list(PROBLEMS))
+    ap.add_argument("--iterations", type=int, help="every problem's iterations (a smoke test)")
+    args = ap.parse_args()
+    seeds = args.seeds or (4 if args.quick else 10)
+    names = args.only or (QUICK if args.quick else list(PROBLEMS))
+    (args.out / "img").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    opt = {k: v["J"] for k, v in load_optimum(ROOT / "docs").items()}
+    report = dict(commit=git_commit(), machine=machine(), date=time.strftime("%Y-%m-%d"),
+                  command="python scripts/mcem_ablations.py" + (" --quick" if args.quick else "")
+                  + (f" --seeds {args.seeds}" if args.seeds else "")
+                  + (f" --only {' '.join(repr(n) for n in args.only)}" if args.only else "")
+                  + (f" --iterations {args.iterations}" if args.iterations else ""),
+                  seeds=seeds, tune_seeds=TUNE_SEEDS, problems={})
+    for name in names:
+        problem = PROBLEMS[name]()
+        its = args.iterations or (problem["quick_iterations"] if args.quick
+                                  else problem["iterations"])
+        jstar = opt.get(problem["jstar"]) if problem["jstar"] in opt else None
+        if problem["jstar"] == "movement primitive":
+            jstar = primitive_optimum()
+        block = dict(iterations=its, jstar=jstar, ablations={}, tuning={})
+        # -- ablations: MCEM one piece at a time, PoWER beside, on the same seeds
+        runs = [runs_of(problem, "MCEM", extra, its, seeds) for extra in ABLATIONS.values()]
+        runs.append(runs_of(problem, "PoWER", [], its, seeds))
+        results, _ = train_grouped(runs, progress=False)
+        for label, res in zip(list(ABLATIONS) + ["PoWER"], results):
+            block["ablations"][label] = summary(res)
+            print(f"{name}: {label}: {block['ablations'][label]['final_mean']:.2f} +- "
+                  f"{block['ablations'][label]['final_sd']:.2f}", flush=True)
+        # -- equal tuning budgets
+        if problem["tune"]:
+            for method in problem["methods"]:
+                axes, points, values = tune_grid(problem, method)
+                pruns = [runs_of(problem, method, p, its, TUNE_SEEDS, seed=1000)
+                         for p in points]
+                pres, _ = train_grouped(pruns, progress=False)
+                finals = [float(r["eval_return"][:, -1].mean()) for r in pres]
+                best = int(np.argmax(finals))
+                final_runs = [runs_of(problem, method, [], its, seeds),
+                              runs_of(problem, method, points[best], its, seeds)]
+                fres, _ = train_grouped(final_runs, progress=False)
+                block["tuning"][method] = dict(
+                    axes=axes, values=values, grid=np.reshape(finals, (3, 3)).tolist(),
+                    best=points[best], best_at=[best // 3, best % 3],
+                    default=summary(fres[0]), tuned=summary(fres[1]))
+                print(f"{name}: {method}: default {block['tuning'][method]['default']['final_mean']:.2f}"
+                      f", tuned {block['tuning'][method]['tuned']['final_mean']:.2f} at "
+                      f"{points[best]}", flush=True)
+        report["problems"][name] = block
+    report["wall_s"] = time.perf_counter() - t0
+    write_pages(report, args.out)
+
+
+def pm(r) -> str:
+    return f"{r['final_mean']:.2f} +- {r['final_sd']:.2f}"
+
+
+def verdicts(report) -> list[str]:
+    """What costs MCEM where: each ablation's change of MCEM's final return, against the two
+    standard errors of the difference (the variants share their seeds)."""
+    out = []
+    n = report["seeds"]
+    for name, block in report["problems"].items():
+        ab = block["ablations"]
+        base = ab["MCEM"]
+        for label in list(ABLATIONS)[1:]:
+            r = ab[label]
+            diff = r["final_mean"] - base["final_mean"]
+            se = np.sqrt((r["final_sd"] ** 2 + base["final_sd"] ** 2) / n)
+            if abs(diff) > 2 * se:
+                word = "helps" if diff > 0 else "hurts"
+                out.append(f"- {name}: {label} {word} MCEM by {diff:+.2f} ({pm(base)} -> "
+                           f"{pm(r)}, {n} seeds)")
+        gap = ab["PoWER"]["final_mean"] - base["final_mean"]
+        out.append(f"- {name}: PoWER {'ahead of' if gap > 0 else 'behind'} MCEM by "
+                   f"{abs(gap):.2f} ({pm(ab['PoWER'])} vs {pm(base)})")
+    return out
+
+
+def write_pages(report: dict, out: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lines = ["# MCEM's pieces, one at a time, and every method tuned on an equal budget "
+             "(generated)", "",
+             f"`{report['command']}`; commit {report['commit']}, {report['machine']}, "
+             f"{report['date']}, {report['wall_s']:.0f} s. Final return of the deterministic "
+             f"policy, mean +- sd over {report['seeds']} seeds; '/ J*' the fraction of the "
+             f"problem's optimum where it is known. Tuning: 9 points a method, "
+             f"{report['tune_seeds']} seeds each (other seeds than the results'), the best "
+             f"then run on {report['seeds']} seeds.", "", "## What changes MCEM's result", "",
+             "A piece is listed where switching it moves MCEM's final return by more than two "
+             "standard errors of the difference.", ""]
+    lines += verdicts(report) + [""]
+    for name, block in report["problems"].items():
+        js = block["jstar"]
+        frac = lambda r: f" | {r['final_mean'] / js:.3f}" if js else " | "
+        lines += [f"## {name}", "", f"{block['iterations']} iterations"
+                  + (f"; J* = {js:.2f}" if js else "") + ".", "",
+                  "| variant | start | final | / J* |", "|---|---|---|---|"]
+        for label, r in block["ablations"].items():
+            lines.append(f"| {label} | {r['start']:.2f} | {pm(r)}{frac(r)} |")
+        lines.append("")
+        if block["tuning"]:
+            lines += ["| method | default | tuned | tuned at (* on the grid's edge) | "
+                      "/ J* (tuned) |", "|---|---|---|---|---|"]
+            for method, t in block["tuning"].items():
+                i, j = t["best_at"]
+                edge = lambda k: "*" if k != 1 else ""
+                at = (f"sigma x{t['values'][0][i]}{edge(i)}, "
+                      f"{t['axes'][1].split('.')[-1]} {t['values'][1][j]}{edge(j)}")
+                lines.append(f"| {method} | {pm(t['default'])} | {pm(t['tuned'])} | {at}"
+                             f"{frac(t['tuned'])} |")
+            lines.append("")
+            slug = name.replace(" ", "_").replace(".", "")
+            img = f"img/ablations_{slug}.png"
+            fig, axs = plt.subplots(1, len(block["tuning"]),
+                                    figsize=(3.2 * len(block["tuning"]), 3), squeeze=False)
+            for ax, (method, t) in zip(axs[0], block["tuning"].items()):
+                g = np.asarray(t["grid"])
+                im = ax.imshow(g, origin="lower", cmap="viridis")
+                ax.set_xticks(range(3), [str(v) for v in t["values"][1]])
+                ax.set_yticks(range(3), [str(v) for v in t["values"][0]])
+                ax.set_xlabel(t["axes"][1].split(".")[-1])
+                ax.set_ylabel("sigma x")
+                ax.set_title(method)
+                for i in range(3):
+                    for j in range(3):
+                        ax.text(j, i, f"{g[i, j]:.3g}", ha="center", va="center", color="w",
+                                fontsize=8)
+                fig.colorbar(im, ax=ax, shrink=0.8)
+            fig.suptitle(f"{name}: final return over the 9 tuning points")
+            fig.tight_layout()
+            with atomic(out / img, "wb") as f:
+                fig.savefig(f, format="png", dpi=90)
+            plt.close(fig)
+            lines += [f"![{name}]({img})", ""]
+    write_text(out / "ablations_results.md", "\n".join(lines))
+    with atomic(out / "ablations_results.json") as f:
+        json.dump(report, f, indent=1)
+    print(f"wrote {out / 'ablations_results.md'}, .json in {report['wall_s']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
