@@ -100,7 +100,13 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--out", type=Path, default=ROOT / "docs")
+    ap.add_argument("--page-only", action="store_true",
+                    help="rewrite OUT/gymnasium_results.md from OUT/gymnasium_results.json")
     args = ap.parse_args()
+    if args.page_only:
+        report = json.loads((args.out / "gymnasium_results.json").read_text())
+        write_page(report, args.out, int(report["command"].split("--seeds ")[1].split()[0]))
+        return
     (args.out / "img").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     report = dict(commit=git_commit(), machine=machine(), date=time.strftime("%Y-%m-%d"),
@@ -135,11 +141,16 @@ def main() -> None:
     report["wall_s"] = time.perf_counter() - t0
     with atomic(args.out / "gymnasium_results.json") as f:
         json.dump(report, f, indent=1)
+    write_page(report, args.out, args.seeds)
+
+
+def write_page(report: dict, out: Path, seeds: int) -> None:
+    """``OUT/gymnasium_results.md`` from the report (``--page-only``: from its JSON)."""
     lines = ["# gymnasium environments through ask/tell (generated)", "",
              f"`{report['command']}`; commit {report['commit']}, {report['machine']}, "
              f"{report['date']}, {report['wall_s']:.0f} s. A linear policy from zero gains, "
              "exploration once per rollout (std 0.5 per gain), 10 rollouts per iteration, "
-             f"{args.seeds} seeds; the return is the mean raw return of 5 deterministic "
+             f"{seeds} seeds; the return is the mean raw return of 5 deterministic "
              "episodes. Pendulum learns from exp(r / 2). 'JAX' is one iteration of the same "
              "size (10 rollouts, 5 evaluation episodes, the same steps) of MCEM on the "
              "synthetic problem, measured in the same run. 'Improved' means a final mean "
@@ -150,20 +161,20 @@ def main() -> None:
                   "| method | start | final (mean +- sd) | best seed | seeds at the cap | "
                   "wall per iteration and seed |", "|---|---|---|---|---|---|"]
         for label, r in block["rows"].items():
-            cap = "" if r["reached_best"] is None else f"{r['reached_best']}/{args.seeds}"
+            cap = "" if r["reached_best"] is None else f"{r['reached_best']}/{seeds}"
             lines.append(f"| {label} | {r['start']:.1f} | {r['final_mean']:.1f} +- "
                          f"{r['final_sd']:.1f} | {r['best_seed']:.1f} | {cap} | "
                          f"{r['iteration_s'] * 1e3:.0f} ms |")
         better = [lab for lab, r in block["rows"].items()
-                  if r["final_mean"] - r["start"] > 2 * r["final_sd"] / np.sqrt(args.seeds)]
+                  if r["final_mean"] - r["start"] > 2 * r["final_sd"] / np.sqrt(seeds)]
         worse = [lab for lab in block["rows"] if lab not in better]
-        lines += ["", f"Improved: {', '.join(better) or 'none'}; not improved: "
-                  f"{', '.join(worse) or 'none'}."]
+        quote = lambda labs: "; ".join(f"'{lab}'" for lab in labs) or "none"
+        lines += ["", f"Improved: {quote(better)}. Not improved: {quote(worse)}."]
         lines += ["", f"JAX environment, same size: {block['jax_iteration_s'] * 1e3:.2f} ms per "
                   "iteration and seed (compiled, median of 7 calls).", ""]
-    with atomic(args.out / "gymnasium_results.md") as f:
+    with atomic(out / "gymnasium_results.md") as f:
         f.write("\n".join(lines))
-    print(f"wrote {args.out / 'gymnasium_results.md'}, .json in {report['wall_s']:.0f} s")
+    print(f"wrote {out / 'gymnasium_results.md'}, .json in {report['wall_s']:.0f} s")
 
 
 if __name__ == "__main__":
