@@ -108,9 +108,10 @@ def robba():
 
 
 def helicopter():
-    """configs/helicopter.toml (the tuned set-up); ablations only: a run takes minutes."""
+    """configs/helicopter.toml (the tuned set-up); ablations only, on 5 seeds as in its
+    reproduction: a run takes minutes."""
     return dict(config=ROOT / "configs" / "helicopter.toml", iterations=60, quick_iterations=5,
-                sigma=None, T=600, jstar=None,
+                sigma=None, T=600, jstar=None, seeds=5,
                 methods={"MCEM": {"variant": "mcem"}, "PoWER": {"variant": "power"}},
                 tune=False)
 
@@ -238,10 +239,11 @@ def main() -> None:
         jstar = opt.get(problem["jstar"]) if problem["jstar"] in opt else None
         if problem["jstar"] == "movement primitive":
             jstar = primitive_optimum()
-        block = dict(iterations=its, jstar=jstar, ablations={}, tuning={})
+        n = min(seeds, problem.get("seeds", seeds))
+        block = dict(iterations=its, jstar=jstar, seeds=n, ablations={}, tuning={})
         # -- ablations: MCEM one piece at a time, PoWER beside, on the same seeds
-        runs = [runs_of(problem, "MCEM", extra, its, seeds) for extra in ABLATIONS.values()]
-        runs.append(runs_of(problem, "PoWER", [], its, seeds))
+        runs = [runs_of(problem, "MCEM", extra, its, n) for extra in ABLATIONS.values()]
+        runs.append(runs_of(problem, "PoWER", [], its, n))
         results, _ = train_grouped(runs, progress=False)
         for label, res in zip(list(ABLATIONS) + ["PoWER"], results):
             block["ablations"][label] = summary(res)
@@ -279,8 +281,8 @@ def verdicts(report) -> list[str]:
     """What costs MCEM where: each ablation's change of MCEM's final return, against the two
     standard errors of the difference (the variants share their seeds)."""
     out = []
-    n = report["seeds"]
     for name, block in report["problems"].items():
+        n = block.get("seeds", report["seeds"])
         ab = block["ablations"]
         base = ab["MCEM"]
         for label in list(ABLATIONS)[1:]:
@@ -316,7 +318,7 @@ def write_pages(report: dict, out: Path) -> None:
     for name, block in report["problems"].items():
         js = block["jstar"]
         frac = lambda r: f" | {r['final_mean'] / js:.3f}" if js else " | "
-        lines += [f"## {name}", "", f"{block['iterations']} iterations"
+        lines += [f"## {name}", "", f"{block['iterations']} iterations, {block['seeds']} seeds"
                   + (f"; J* = {js:.2f}" if js else "") + ".", "",
                   "| variant | start | final | / J* |", "|---|---|---|---|"]
         for label, r in block["ablations"].items():
