@@ -270,6 +270,19 @@ def main() -> None:
                       f"{points[best]}", flush=True)
         report["problems"][name] = block
     report["wall_s"] = time.perf_counter() - t0
+    old = args.out / "ablations_results.json"
+    if args.only and old.is_file():
+        # some problems only: keep the others' results, each stamped with its own run
+        prev = json.loads(old.read_text())
+        stamp = {k: report[k] for k in ("commit", "date", "command", "wall_s")}
+        for block in report["problems"].values():
+            block["made_by"] = stamp
+        for name, block in prev["problems"].items():
+            block.setdefault("made_by", {k: prev[k] for k in ("commit", "date", "command",
+                                                              "wall_s")})
+        order = list(PROBLEMS)
+        merged = {**prev["problems"], **report["problems"]}
+        report = {**prev, "problems": {k: merged[k] for k in order if k in merged}}
     write_pages(report, args.out)
 
 
@@ -318,8 +331,11 @@ def write_pages(report: dict, out: Path) -> None:
     for name, block in report["problems"].items():
         js = block["jstar"]
         frac = lambda r: f" | {r['final_mean'] / js:.3f}" if js else " | "
+        made = block.get("made_by")
+        by = (f" Made by `{made['command']}` at commit {made['commit']} ({made['date']}, "
+              f"{made['wall_s']:.0f} s)." if made else "")
         lines += [f"## {name}", "", f"{block['iterations']} iterations, {block['seeds']} seeds"
-                  + (f"; J* = {js:.2f}" if js else "") + ".", "",
+                  + (f"; J* = {js:.2f}" if js else "") + "." + by, "",
                   "| variant | start | final | / J* |", "|---|---|---|---|"]
         for label, r in block["ablations"].items():
             lines.append(f"| {label} | {r['start']:.2f} | {pm(r)}{frac(r)} |")
