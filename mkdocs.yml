@@ -39,6 +39,8 @@ nav:
       - gymnasium environments: gymnasium_results.md
       - Comparison: comparison.md
       - Comparison tables: comparison_results.md
+      - "Ablations: where MCEM loses": ablations.md
+      - Ablation tables: ablations_results.md
   - Benchmarks:
       - Benchmarks: benchmarks.md
       - Benchmark tables: bench_results.md
