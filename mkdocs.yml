@@ -44,4 +44,5 @@ nav:
   - Benchmarks:
       - Benchmarks: benchmarks.md
       - Benchmark tables: bench_results.md
+      - "Sweep against a loop": bench_sweep.md
       - The counter hash through dieharder: prng_battery.md

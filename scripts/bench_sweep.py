@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from mcem_jax.config import load_sweep_grid
+from mcem_jax.files import atomic
 from mcem_jax.sweep import expand
 from mcem_jax.train import group_runs, train, train_grouped
 from provenance import git_commit, machine
@@ -68,15 +69,23 @@ def main() -> None:
         points=len(runs), seeds=S, iterations=args.iterations, programs_sweep=programs,
         programs_loop=len(runs), runs=rec, median=med,
         speedup=med["loop"] / med["sweep"], speedup_steady=med["loop_steady"] / med["sweep_steady"])
-    Path(args.out).write_text(json.dumps(report, indent=1))
-    print(f"{len(runs)} points x {S} seeds x {args.iterations} iterations; medians of "
-          f"{args.repeats}:\n"
-          f"| | wall (compile included) | without first iterations |\n|---|---|---|\n"
-          f"| sweep ({programs} programs) | {med['sweep']:.1f} s | {med['sweep_steady']:.1f} s |\n"
-          f"| Python loop ({len(runs)} programs) | {med['loop']:.1f} s | "
-          f"{med['loop_steady']:.1f} s |\n"
-          f"| speedup | {report['speedup']:.1f}x | {report['speedup_steady']:.1f}x |")
-    print(f"wrote {args.out}")
+    table = (f"`{report['command']}`; commit {report['commit']}, {report['machine']}, "
+             f"{report['date']}. {len(runs)} points x {S} seeds x {args.iterations} iterations; "
+             f"medians of {args.repeats}.\n\n"
+             f"| | wall (compile included) | without each program's first iteration |\n"
+             f"|---|---|---|\n"
+             f"| sweep ({programs} programs) | {med['sweep']:.1f} s | {med['sweep_steady']:.1f} s |\n"
+             f"| Python loop over points ({len(runs)} programs) | {med['loop']:.1f} s | "
+             f"{med['loop_steady']:.1f} s |\n"
+             f"| **speedup** | **{report['speedup']:.1f}x** | **{report['speedup_steady']:.1f}x** |\n")
+    with atomic(args.out) as f:
+        json.dump(report, f, indent=1)
+    md = str(Path(args.out).with_suffix(".md"))
+    with atomic(md) as f:
+        f.write("# The noise study as a sweep against a loop over its points (generated)\n\n"
+                + table)
+    print(table)
+    print(f"wrote {args.out}, {md}")
 
 
 if __name__ == "__main__":
