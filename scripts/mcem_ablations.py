@@ -12,7 +12,8 @@ and reuse (reward per step -> total, ``"return"``, or the horizon-corrected ``"d
 **Equal tuning budgets.** MCEM, PoWER, CEM and eNAC (the best gradient method of
 docs/comparison.md) each get the same 9 points over two of their own hyperparameters, by one
 rule: the exploration (or search) std at 1/3, 1 and 3 times the problem's, and three values of
-the method's second knob (MCEM ``delta`` 0.97, 0.99, 0.999; PoWER ``H`` at 1/4, 1/2 and all of
+the method's second knob (MCEM ``delta`` 0.97, 0.99, 0.999, ``gamma`` kept as far below it as in
+the set-up; PoWER ``H`` at 1/4, 1/2 and all of
 the horizon; CEM the elite fraction 0.05, 0.2, 0.5; eNAC the learning rate at 1/10, 1 and 10
 times its default). Each point is
 trained on ``TUNE_SEEDS`` seeds; the best point by final return is then trained on ``--seeds``
@@ -163,7 +164,7 @@ def tune_grid(problem: dict, method: str) -> tuple[list[str], list[list[str]], l
     spec = problem["methods"][method]
     sigmas = [[round(f * s, 6) for s in sig] for f in SIGMA_FACTORS]
     if method == "MCEM":
-        second = ("algo.delta", [0.97, 0.99, 0.999])
+        second = ("algo.delta", [0.97, 0.99, 0.999])      # gamma moves with it (below)
     elif method == "PoWER":
         T = problem["T"]
         second = ("algo.H", [T // 4, T // 2, T])
@@ -172,8 +173,15 @@ def tune_grid(problem: dict, method: str) -> tuple[list[str], list[list[str]], l
     else:
         lr = spec["algo"].get("lr", 1.0)
         second = ("algo.lr", [round(lr / 10, 6), lr, 10 * lr])
-    points = [[f"algo.sigma={json.dumps(s)}", f"{second[0]}={json.dumps(v)}"]
-              + (["algo.elite=0"] if second[0] == "algo.elite_frac" else [])
+    extra = lambda v: []
+    if second[0] == "algo.elite_frac":
+        extra = lambda v: ["algo.elite=0"]
+    elif second[0] == "algo.delta":
+        # keep delta - gamma as in the method's set-up, so that gamma < delta everywhere
+        a = spec["algo"]
+        gap = a.get("delta", 0.99) - a.get("gamma", 0.95)
+        extra = lambda v: [f"algo.gamma={round(v - gap, 6)}"]
+    points = [[f"algo.sigma={json.dumps(s)}", f"{second[0]}={json.dumps(v)}"] + extra(v)
               for s in sigmas for v in second[1]]
     return ["sigma factor", second[0]], points, [list(SIGMA_FACTORS), second[1]]
 
@@ -237,7 +245,17 @@ def main() -> None:
                   + (f" --only {' '.join(repr(n) for n in args.only)}" if args.only else "")
                   + (f" --iterations {args.iterations}" if args.iterations else ""),
                   seeds=seeds, tune_seeds=TUNE_SEEDS, problems={})
+    path = args.out / "ablations_results.json"
+    prev = json.loads(path.read_text()) if path.is_file() else None
+    stamp = {k: report[k] for k in ("commit", "date", "command")}
     for name in names:
+        old = (prev or {}).get("problems", {}).get(name)
+        if old and {k: old.get("made_by", {}).get(k) for k in ("commit", "command")} == {
+                k: stamp[k] for k in ("commit", "command")}:
+            print(f"{name}: kept from the interrupted run of this command", flush=True)
+            report["problems"][name] = old
+            continue
+        t_problem = time.perf_counter()
         problem = PROBLEMS[name]()
         its = args.iterations or (problem["quick_iterations"] if args.quick
                                   else problem["iterations"])
@@ -273,22 +291,14 @@ def main() -> None:
                 print(f"{name}: {method}: default {block['tuning'][method]['default']['final_mean']:.2f}"
                       f", tuned {block['tuning'][method]['tuned']['final_mean']:.2f} at "
                       f"{points[best]}", flush=True)
+        block["made_by"] = dict(stamp, wall_s=time.perf_counter() - t_problem)
         report["problems"][name] = block
-    report["wall_s"] = time.perf_counter() - t0
-    old = args.out / "ablations_results.json"
-    if args.only and old.is_file():
-        # some problems only: keep the others' results, each stamped with its own run
-        prev = json.loads(old.read_text())
-        stamp = {k: report[k] for k in ("commit", "date", "command", "wall_s")}
-        for block in report["problems"].values():
-            block["made_by"] = stamp
-        for name, block in prev["problems"].items():
-            block.setdefault("made_by", {k: prev[k] for k in ("commit", "date", "command",
-                                                              "wall_s")})
-        order = list(PROBLEMS)
-        merged = {**prev["problems"], **report["problems"]}
-        report = {**prev, "problems": {k: merged[k] for k in order if k in merged}}
-    write_pages(report, args.out)
+        report["wall_s"] = time.perf_counter() - t0
+        # after every problem, merged with the problems of earlier runs: an interrupted run
+        # loses at most the problem it was on, and rerunning the command resumes
+        merged = {**(prev or {}).get("problems", {}), **report["problems"]}
+        write_pages({**report, "problems": {k: merged[k] for k in PROBLEMS if k in merged}},
+                    args.out)
 
 
 def pm(r) -> str:
@@ -355,7 +365,8 @@ def write_pages(report: dict, out: Path) -> None:
         frac = lambda r: f" | {r['final_mean'] / js:.3f}" if js else " | "
         made = block.get("made_by")
         by = (f" Made by `{made['command']}` at commit {made['commit']} ({made['date']}, "
-              f"{made['wall_s']:.0f} s)." if made else "")
+              f"{made['wall_s']:.0f} s)." if made and made["command"] != report["command"]
+              else "")
         lines += [f"## {name}", "", f"{block['iterations']} iterations, {block['seeds']} seeds"
                   + (f"; J* = {js:.2f}" if js else "") + "." + by, "",
                   "| variant | start | final | / J* |", "|---|---|---|---|"]
