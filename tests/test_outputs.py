@@ -241,9 +241,12 @@ def test_the_ablation_study_runs_and_its_verdicts_are_its_numbers(tmp_path):
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    subprocess.run([sys.executable, str(root / "scripts" / "mcem_ablations.py"), "--only",
-                    "synthetic 0.01", "--iterations", "3", "--seeds", "2", "--out",
-                    str(tmp_path)], check=True, capture_output=True, cwd=root)
+    cmd = [sys.executable, str(root / "scripts" / "mcem_ablations.py"), "--only",
+           "synthetic 0.01", "--iterations", "3", "--seeds", "2", "--out", str(tmp_path)]
+    subprocess.run(cmd, check=True, capture_output=True, cwd=root)
+    # the same command again resumes: the problem it finished is kept, not rerun
+    again = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=root)
+    assert "synthetic 0.01: kept" in again.stdout
     rep = json.loads((tmp_path / "ablations_results.json").read_text())
     block = rep["problems"]["synthetic 0.01"]
     assert set(block["ablations"]) == {"MCEM", "fixed horizon", "uniform b(t)",
