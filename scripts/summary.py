@@ -77,13 +77,15 @@ def block(docs: Path = ROOT / "docs") -> str:
                  f"(long horizons) | {pm(pw)} | "
                  f"{'CEM: ' + pm(cem) if cem else 'not run'} |")
     med = lambda key: statistics.median(r[key] for r in bench["rounds"])
-    c = med("c_s")
+    # ratios as the benchmark's targets table takes them: the median over rounds of each
+    # round's ratio (the two sides of a ratio share a round's load)
+    ratio = lambda a, b: statistics.median(r[a] / r[b] for r in bench["rounds"])
     lines += ["", f"Speed, one update of m = {bench['m']} rollouts x 100 steps of the synthetic "
               f"problem on {bench['threads']} CPU cores (medians of {len(bench['rounds'])} rounds "
-              f"side by side): {1e3 * med('default'):.1f} ms, {med('default') / c:.2f}x the C "
-              f"reference and {med('numpy_s') / med('default'):.1f}x faster than NumPy (the "
+              f"side by side): {1e3 * med('default'):.1f} ms, {ratio('default', 'c_s'):.2f}x the C "
+              f"reference and {ratio('numpy_s', 'default'):.1f}x faster than NumPy (the "
               f"settings that were the default until 2026-12-16: {1e3 * med('old'):.1f} ms, "
-              f"{med('old') / c:.1f}x the C reference). A CartPole iteration "
+              f"{ratio('old', 'c_s'):.1f}x the C reference). A CartPole iteration "
               f"flown in gymnasium takes {pw['iteration_s'] * 1e3:.0f} ms per seed (PoWER), "
               f"{pw['iteration_s'] / gym['jax_iteration_s']:.0f}x a JAX environment's iteration "
               "of the same size.", END]
