@@ -143,12 +143,27 @@ def runs_of(problem: dict, method: str, extra: list[str], iterations: int, seeds
     its = max(1, round(spec.pop("iterations", 1.0) * iterations))
     sets = sets_of(spec) + list(extra) + [f"train.iterations={its}", f"train.seeds={seeds}",
                                            f"train.seed={seed}"]
-    runs = load_runs(problem["config"], sets)
+    config = problem["config"]
     if variant is not None:
-        runs = [r for r in runs if r.name == variant]
-    elif len(runs) > 1:
-        runs = runs[:1]
+        config = one_variant(config, variant)  # the overrides then reach that variant only
+    runs = load_runs(config, sets)
     return runs[0]
+
+
+def one_variant(path: Path, variant: str) -> dict:
+    """The TOML config at ``path`` as a table without variants: its ``variant`` merged in."""
+    import tomllib
+
+    table = tomllib.loads(Path(path).read_text())
+    chosen = table.pop("variants")[variant]
+    chosen.pop("label", None)
+
+    def merge(base: dict, extra: dict) -> dict:
+        out = dict(base)
+        for k, v in extra.items():
+            out[k] = merge(out.get(k, {}), v) if isinstance(v, dict) else v
+        return out
+    return merge(table, chosen)
 
 
 def summary(res) -> dict:
