@@ -88,6 +88,15 @@ class Plan(NamedTuple):
         """``theta + eps``: the parameters to fly, ``(m, T, d)`` or ``(m, 1, d)``."""
         return np.asarray(self.theta)[None, None] + np.asarray(self.eps)
 
+    @classmethod
+    def of_candidates(cls, iteration, theta, offsets, keys, steps: int, key) -> "Plan":
+        """A black-box method's plan: candidate ``i`` is ``theta + offsets[i]`` (``offsets``
+        ``(m, d)``), flown once for ``steps`` steps without exploration, with ``keys[i]``."""
+        m = offsets.shape[0]
+        return cls(iteration=iteration, theta=theta,
+                   horizons=jnp.full((m,), steps - 1, jnp.int32), eps=offsets[:, None],
+                   keys=keys, steps=steps, key=key)
+
 
 class Results(NamedTuple):
     """What the rollouts of a :class:`Plan` earned (``tell``'s input).

@@ -108,8 +108,9 @@ class Session:
                            "plan/theta": np.asarray(p.theta),
                            "plan/horizons": np.asarray(p.horizons), "plan/eps": np.asarray(p.eps),
                            "plan/keys": np.asarray(jax.random.key_data(p.keys)),
-                           "plan/key": np.asarray(jax.random.key_data(p.key)),
                            "plan/steps": np.asarray(p.steps)})
+            if p.key is not None:           # a method of your own may leave it out
+                arrays["plan/key"] = np.asarray(jax.random.key_data(p.key))
         arrays["meta"] = np.asarray(json.dumps(dict(format=FORMAT, told_row=self.told_row,
                                                     fingerprint=fingerprint(self.run),
                                                     source=self.source)))
@@ -154,8 +155,9 @@ class Session:
                                 keys=jax.random.wrap_key_data(jnp.asarray(data["plan/keys"]),
                                                               impl=impl),
                                 steps=int(data["plan/steps"]),
-                                key=jax.random.wrap_key_data(jnp.asarray(data["plan/key"]),
-                                                             impl=impl))
+                                key=(jax.random.wrap_key_data(jnp.asarray(data["plan/key"]),
+                                                              impl=impl)
+                                     if "plan/key" in data else None))
 
     # -- ask and tell -------------------------------------------------------------------------
     def iteration_key(self, iteration: int):

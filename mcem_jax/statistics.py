@@ -66,6 +66,14 @@ def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_pa
     )
 
 
+def taken_and_failed(results, m: int, T: int):
+    """``results.mask`` ``(m, T)`` and ``results.failed`` ``(m,)`` as booleans, their defaults
+    (every step taken, no rollout failed) where they are ``None``."""
+    taken = jnp.ones((m, T), bool) if results.mask is None else jnp.asarray(results.mask, bool)
+    failed = jnp.zeros((m,), bool) if results.failed is None else jnp.asarray(results.failed, bool)
+    return taken, failed
+
+
 def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, *,
                      second_moment: bool = False) -> RolloutStats:
     """Per-rollout statistics of rollouts flown elsewhere (``mcem_jax.base.Results``), by the
@@ -80,8 +88,7 @@ def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, 
         raise ValueError(f"results.rewards must have {K} reward channel(s) per step, got "
                          f"shape {rewards.shape}")
     dtype = eps.dtype
-    mask = jnp.ones((m, T), bool) if results.mask is None else jnp.asarray(results.mask, bool)
-    failed = jnp.zeros((m,), bool) if results.failed is None else jnp.asarray(results.failed, bool)
+    mask, failed = taken_and_failed(results, m, T)
     eps = jnp.broadcast_to(eps, (m, T, eps.shape[-1])) if eps.shape[1] == 1 else eps[:, :T]
     d = eps.shape[-1]
 
@@ -107,7 +114,7 @@ class StepReturns(NamedTuple):
     """Rollouts flown elsewhere reduced to what the gradient and black-box methods read."""
 
     rewards: jax.Array    # (m, T) the reward channels summed, 0 where a step does not count
-    live: jax.Array       # (m, T) the step counts (taken, within the horizon, rollout usable)
+    live: jax.Array       # (m, T) the step was taken and is within the horizon
     ret: jax.Array        # (m,)   undiscounted return (0 for an unusable rollout)
     steps: jax.Array      # (m,)   steps taken
     good: jax.Array       # (m,)   not failed, every counted reward finite
@@ -121,8 +128,7 @@ def returns_from_steps(results, horizons) -> StepReturns:
     rewards = jnp.asarray(results.rewards)
     m, T = rewards.shape[:2]
     rewards = jnp.sum(rewards.reshape(m, T, -1), -1)
-    taken = jnp.ones((m, T), bool) if results.mask is None else jnp.asarray(results.mask, bool)
-    failed = jnp.zeros((m,), bool) if results.failed is None else jnp.asarray(results.failed, bool)
+    taken, failed = taken_and_failed(results, m, T)
     live = taken & (jnp.arange(T)[None] <= jnp.asarray(horizons)[:, None])
     good = ~failed & jnp.all(jnp.where(live, jnp.isfinite(rewards), True), -1)
     counted = live & good[:, None]

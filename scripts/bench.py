@@ -331,6 +331,20 @@ def bench_targets(args, rec):
 EVOSAX_SIZES = (50, 4096)
 
 
+def black_box_update(m: int, name: str):
+    """A black-box method's compiled update (``algo.name = name``, population ``m``, one
+    ``T``-step rollout per candidate) on the synthetic problem at the C reference's settings:
+    ``(fn, args)``."""
+    run = load_runs(ROOT / "configs" / "synthetic.toml",
+                    [f'algo.name="{name}"', f"algo.rollouts={m}", f"algo.H={T}",
+                     f"algo.sigma={SIG}", f"env.noise={NOISE}", f"policy.theta0={list(THETA0)}"]
+                    + (["algo.elite=0"] if name == "cem" else []))[0]
+    alg = run.method.make(run.env, run.policy, run.config)
+    state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+    return ((lambda s_, k, h: alg.update(s_, k, h)),
+            (state, prng.key(0, run.prng), jax.tree.map(jnp.asarray, run.hparams)))
+
+
 def bench_evosax(args, rec):
     """Against the JAX library a user would pick instead: one evosax generation (its SimpleES
     with CEM's settings, ``algo.name = "evosax:SimpleES"``: ask, fitness = one 100-step rollout
@@ -345,17 +359,7 @@ def bench_evosax(args, rec):
     for m in EVOSAX_SIZES:
         progs = {}
         for name in ("mcem", "cem", "evosax:SimpleES"):
-            fn, fargs, _ = synthetic_update(m, algo=name) if name == "mcem" else (None, None, None)
-            if name != "mcem":
-                run = load_runs(ROOT / "configs" / "synthetic.toml",
-                                [f'algo.name="{name}"', f"algo.rollouts={m}", f"algo.H={T}",
-                                 f"algo.sigma={SIG}", f"env.noise={NOISE}",
-                                 f"policy.theta0={list(THETA0)}"]
-                                + (["algo.elite=0"] if name == "cem" else []))[0]
-                alg = run.method.make(run.env, run.policy, run.config)
-                st = alg.init(jnp.asarray(run.theta0, jnp.float32))
-                fn = (lambda a: lambda s_, k, h: a.update(s_, k, h))(alg)
-                fargs = (st, prng.key(0, run.prng), jax.tree.map(jnp.asarray, run.hparams))
+            fn, fargs = synthetic_update(m)[:2] if name == "mcem" else black_box_update(m, name)
             progs[name] = (jax_timing(fn, fargs, 1)[3], fargs)
         rounds = [{name: median_time(lambda: jax.block_until_ready(c(*a)), args.repeats)[0]
                    for name, (c, a) in progs.items()} for _ in range(3 if not args.quick else 1)]

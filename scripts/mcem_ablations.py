@@ -274,7 +274,7 @@ def main() -> None:
         problem = PROBLEMS[name]()
         its = args.iterations or (problem["quick_iterations"] if args.quick
                                   else problem["iterations"])
-        jstar = opt.get(problem["jstar"]) if problem["jstar"] in opt else None
+        jstar = opt.get(problem["jstar"])
         if problem["jstar"] == "movement primitive":
             jstar = primitive_optimum()
         n = min(seeds, problem.get("seeds", seeds))

@@ -296,3 +296,18 @@ def test_other_methods_sessions_resume_exactly_and_take_negative_rewards(tmp_pat
     assert whole == resumed and len(whole.splitlines()) == 4
     thetas = [row.split(",")[-1] for row in whole.splitlines()[1:]]
     assert len(set(thetas)) == 3                 # it moved every iteration
+
+
+def test_a_plan_without_asks_key_is_saved_and_reloaded(tmp_path):
+    """``Plan.key`` is optional (a method of your own may leave it out): the state file then
+    has no ``plan/key``, and the reopened session's plan has none either."""
+    (tmp_path / "small.toml").write_text(SMALL)
+    session = open_session(tmp_path / "s", tmp_path / "small.toml")
+    plan = session.ask()
+    session.pending = plan._replace(key=None)
+    session.save()
+    with np.load(tmp_path / "s" / "state.npz") as z:
+        assert "plan/key" not in z.files and "plan/keys" in z.files
+    again = open_session(tmp_path / "s").pending
+    assert again.key is None
+    np.testing.assert_array_equal(np.asarray(again.eps), np.asarray(plan.eps))

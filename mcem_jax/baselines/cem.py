@@ -105,9 +105,7 @@ def make_cem(env: Env, policy: Policy, config: CEMConfig = CEMConfig()) -> Algor
         mu = state.theta
         k_cand, k_env = jax.random.split(key)
         eps = start(state, hp) * jax.random.normal(k_cand, (K,) + mu.shape, mu.dtype)
-        return Plan(iteration=state.iteration, theta=mu,
-                    horizons=jnp.full((K,), H - 1, jnp.int32), eps=eps[:, None],
-                    keys=jax.random.split(k_env, K), steps=H, key=key)
+        return Plan.of_candidates(state.iteration, mu, eps, jax.random.split(k_env, K), H, key)
 
     def told(state: CEMState, plan: Plan, got, hp: CEMHParams):
         mu, R, good = state.theta, got.ret, got.good

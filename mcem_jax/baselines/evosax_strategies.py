@@ -149,10 +149,8 @@ def make_evosax(env: Env, policy: Policy, config: EvosaxConfig) -> Algorithm:
     def ask(state: EvosaxState, key, hp: EvosaxHParams) -> Plan:
         """The generation's ``K`` candidates, each flown once (``eps = candidate - theta``)."""
         g = draw(state, key, hp)
-        return Plan(iteration=state.iteration, theta=state.theta,
-                    horizons=jnp.full((K,), H - 1, jnp.int32),
-                    eps=(g["cands"] - state.theta)[:, None], keys=jax.random.split(g["k_env"], K),
-                    steps=H, key=key)
+        return Plan.of_candidates(state.iteration, state.theta, g["cands"] - state.theta,
+                                  jax.random.split(g["k_env"], K), H, key)
 
     def told(state: EvosaxState, g: dict, got):
         R, good = got.ret, got.good

@@ -44,10 +44,9 @@ def make_fd(env: Env, policy: Policy, config: PGConfig = PGConfig(algo="fd")) ->
         sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, theta.dtype), theta.shape)
         k_dir, k_env = jax.random.split(key)
         d_theta = sigma * jax.random.normal(k_dir, (K,) + theta.shape, theta.dtype)
-        eps = jnp.concatenate([jnp.zeros_like(theta)[None], d_theta])[:, None]
-        return Plan(iteration=state.iteration, theta=theta,
-                    horizons=jnp.full((K + 1,), H - 1, jnp.int32), eps=eps,
-                    keys=jnp.broadcast_to(k_env, (K + 1,)), steps=H, key=key)
+        offsets = jnp.concatenate([jnp.zeros_like(theta)[None], d_theta])
+        return Plan.of_candidates(state.iteration, theta, offsets,
+                                  jnp.broadcast_to(k_env, (K + 1,)), H, key)
 
     def tell(state: PGState, plan: Plan, results: Results, hp: PGHParams):
         return told(state, plan, returns_from_steps(results, plan.horizons), hp)
