@@ -38,13 +38,16 @@ def test_seeded_runs_are_bitwise_reproducible():
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mcem", "power"])
 def test_learning_improves_the_deterministic_policy(algo):
-    res = train(load_runs(small(name=algo, H=60))[0], progress=False)
+    # 25 iterations: after 12 a seed's return still varies by a factor of 2 with the random
+    # stream (one of the hash stream's seeds was at 11), after 25 every seed of both streams
+    # is past 26
+    cfg = small(name=algo, H=60)
+    cfg["train"]["iterations"] = 25
+    res = train(load_runs(cfg)[0], progress=False)
     y = res["eval_return"]
     assert y[:, 0].max() < 1.0           # from theta = 0 the policy earns nothing
-    # every seed learned (from < 1 to > 5; a seed's path after 12 iterations varies by a
-    # factor of 2 with the random stream), and on average to > 15 of the optimum's 40-odd
-    assert y[:, -1].min() > 5.0 and y[:, -1].mean() > 15.0
-    assert res["rollouts"][0, -1] == 12 * 30
+    assert y[:, -1].min() > 20.0         # every seed learned
+    assert res["rollouts"][0, -1] == 25 * 30
     assert np.all(np.diff(res["env_steps"], axis=1) > 0)
 
 
