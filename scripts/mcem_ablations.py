@@ -2,6 +2,7 @@
 equal budget.
 
     python scripts/mcem_ablations.py [--quick] [--seeds 10] [--out docs] [--only PROBLEM ...]
+                                     [--sections ablations tuning]
 
 **Ablations.** On each problem, MCEM as the project runs it, and MCEM with one piece switched
 at a time: the horizon prior (geometric -> fixed, ``algo.horizon``), the reward weights
@@ -22,9 +23,11 @@ fresh seeds, beside the method's defaults.
 Problems: the synthetic problem at noise 0.003, 0.01 and 0.03 (50 rollouts, 100 iterations),
 the movement primitive in Kober's set-up (``configs/movement_primitive.toml``: one rollout per
 iteration, the best 10 reused; the baselines get the same rollouts in batches of 10), RobBa
-(``configs/robba.toml``) and the helicopter (``configs/helicopter.toml``, ablations only: one
-of its runs takes minutes). ``--quick`` runs a small profile (the synthetic problem at 0.01 and
-the movement primitive, fewer iterations and seeds) in a few minutes.
+(``configs/robba.toml``) and the helicopter (``configs/helicopter.toml``: its MCEM and PoWER
+variants, CEM and eNAC on the same rollouts; over an hour on 2 cores). ``--quick`` runs a
+small profile (the synthetic problem at 0.01 and the movement primitive, fewer iterations and
+seeds) in a few minutes. ``--sections tuning`` reruns only the tuning, keeping the ablations
+on disk (and what made them).
 
 Writes ``OUT/ablations_results.{md,json}`` and ``OUT/img/ablations_*.png``.
 """
@@ -33,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -109,18 +113,33 @@ def robba():
 
 
 def helicopter():
-    """configs/helicopter.toml (the tuned set-up); ablations only, on 5 seeds as in its
-    reproduction: a run takes minutes."""
-    return dict(config=ROOT / "configs" / "helicopter.toml", iterations=60, quick_iterations=5,
-                sigma=None, T=600, jstar=None, seeds=5,
-                methods={"MCEM": {"variant": "mcem"}, "PoWER": {"variant": "power"}},
-                tune=False)
+    """configs/helicopter.toml (the tuned set-up): its MCEM and PoWER variants, on 5 seeds as
+    in its reproduction for the ablations; CEM and eNAC on the same environment, rollouts,
+    horizon, exploration std and evaluation."""
+    import tomllib
+
+    path = ROOT / "configs" / "helicopter.toml"
+    table = tomllib.loads(path.read_text())
+    base = {k: v for k, v in table.items() if k not in ("variants", "algo", "title")}
+    a = table["algo"]
+    same = {"rollouts": a["rollouts"], "H": a["H"], "sigma": a["sigma"]}
+    return dict(config=path, iterations=60, quick_iterations=5, sigma=a["sigma"], T=a["T_max"],
+                jstar=None, seeds=5,
+                methods={"MCEM": {"variant": "mcem",    # gamma, delta for the tuning grid
+                                  "algo": {"gamma": a["gamma"], "delta": a["delta"]}},
+                         "PoWER": {"variant": "power"},
+                         "CEM": {"config": base, "algo": {**same, "name": "cem",
+                                                          "elite": a["elite"]}},
+                         "eNAC": {"config": base, "algo": {**same, "name": "enac", "lr": 1.0,
+                                                           "exploration": a["exploration"]}}},
+                tune=True)
 
 
 PROBLEMS = {"synthetic 0.003": lambda: synthetic(0.003), "synthetic 0.01": lambda: synthetic(0.01),
             "synthetic 0.03": lambda: synthetic(0.03), "movement primitive": primitive,
             "RobBa": robba, "helicopter": helicopter}
 QUICK = ["synthetic 0.01", "movement primitive"]
+SECTIONS = ("ablations", "tuning")
 
 
 def sets_of(d: dict, prefix: str = "") -> list[str]:
@@ -139,11 +158,11 @@ def runs_of(problem: dict, method: str, extra: list[str], iterations: int, seeds
     """The run of ``method`` on ``problem`` with ``extra`` overrides."""
     spec = dict(problem["methods"][method])
     variant = spec.pop("variant", None)
+    config = spec.pop("config", problem["config"])
     # a fraction: this method's iterations relative to the problem's (same rollouts in all)
     its = max(1, round(spec.pop("iterations", 1.0) * iterations))
     sets = sets_of(spec) + list(extra) + [f"train.iterations={its}", f"train.seeds={seeds}",
                                            f"train.seed={seed}"]
-    config = problem["config"]
     if variant is not None:
         config = one_variant(config, variant)  # the overrides then reach that variant only
     runs = load_runs(config, sets)
@@ -243,6 +262,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "docs")
     ap.add_argument("--only", nargs="*", choices=list(PROBLEMS))
     ap.add_argument("--iterations", type=int, help="every problem's iterations (a smoke test)")
+    ap.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS),
+                    help="run only these parts of each problem, keeping the others' results "
+                         "from OUT/ablations_results.json")
     ap.add_argument("--page-only", action="store_true",
                     help="rewrite the pages from OUT/ablations_results.json")
     args = ap.parse_args()
@@ -258,7 +280,9 @@ def main() -> None:
                   command="python scripts/mcem_ablations.py" + (" --quick" if args.quick else "")
                   + (f" --seeds {args.seeds}" if args.seeds else "")
                   + (f" --only {' '.join(repr(n) for n in args.only)}" if args.only else "")
-                  + (f" --iterations {args.iterations}" if args.iterations else ""),
+                  + (f" --iterations {args.iterations}" if args.iterations else "")
+                  + (f" --sections {' '.join(args.sections)}"
+                     if list(args.sections) != list(SECTIONS) else ""),
                   seeds=seeds, tune_seeds=TUNE_SEEDS, problems={})
     path = args.out / "ablations_results.json"
     prev = json.loads(path.read_text()) if path.is_file() else None
@@ -280,15 +304,24 @@ def main() -> None:
         n = min(seeds, problem.get("seeds", seeds))
         block = dict(iterations=its, jstar=jstar, seeds=n, ablations={}, tuning={})
         # -- ablations: MCEM one piece at a time, PoWER beside, on the same seeds
-        runs = [runs_of(problem, "MCEM", extra, its, n) for extra in ABLATIONS.values()]
-        runs.append(runs_of(problem, "PoWER", [], its, n))
-        results, _ = train_grouped(runs, progress=False)
-        for label, res in zip(list(ABLATIONS) + ["PoWER"], results):
-            block["ablations"][label] = summary(res)
-            print(f"{name}: {label}: {block['ablations'][label]['final_mean']:.2f} +- "
-                  f"{block['ablations'][label]['final_sd']:.2f}", flush=True)
+        if "ablations" in args.sections:
+            runs = [runs_of(problem, "MCEM", extra, its, n) for extra in ABLATIONS.values()]
+            runs.append(runs_of(problem, "PoWER", [], its, n))
+            results, _ = train_grouped(runs, progress=False)
+            for label, res in zip(list(ABLATIONS) + ["PoWER"], results):
+                block["ablations"][label] = summary(res)
+                print(f"{name}: {label}: {block['ablations'][label]['final_mean']:.2f} +- "
+                      f"{block['ablations'][label]['final_sd']:.2f}", flush=True)
+        else:   # kept from the results on disk, with what made them
+            if not (old and old.get("ablations")):
+                print(f"mcem_ablations.py: error: --sections without ablations needs {name!r}'s "
+                      f"ablations in {path}; run them first", file=sys.stderr)
+                sys.exit(2)
+            block["ablations"] = old["ablations"]
+            block["ablations_made_by"] = old.get("ablations_made_by", old.get("made_by"))
+            block["seeds"] = old["seeds"]
         # -- equal tuning budgets
-        if problem["tune"]:
+        if problem["tune"] and "tuning" in args.sections:
             for method in problem["methods"]:
                 axes, points, values = tune_grid(problem, method)
                 pruns = [runs_of(problem, method, p, its, TUNE_SEEDS, seed=1000)
@@ -382,6 +415,10 @@ def write_pages(report: dict, out: Path) -> None:
         by = (f" Made by `{made['command']}` at commit {made['commit']} ({made['date']}, "
               f"{made['wall_s']:.0f} s)." if made and made["command"] != report["command"]
               else "")
+        ab_made = block.get("ablations_made_by")
+        if ab_made:
+            by += (f" Its ablations made by `{ab_made['command']}` at commit "
+                   f"{ab_made['commit']} ({ab_made['date']}, {ab_made['wall_s']:.0f} s).")
         lines += [f"## {name}", "", f"{block['iterations']} iterations, {block['seeds']} seeds"
                   + (f"; J* = {js:.2f}" if js else "") + "." + by, "",
                   "| variant | start | final | / J* |", "|---|---|---|---|"]

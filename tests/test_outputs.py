@@ -261,3 +261,19 @@ def test_the_ablation_study_runs_and_its_verdicts_are_its_numbers(tmp_path):
     line = re.search(r"PoWER (ahead of|behind) MCEM by ([\d.]+)", page)
     assert line and abs(float(line.group(2)) - abs(ab["PoWER"]["final_mean"]
                                                    - ab["MCEM"]["final_mean"])) < 0.006
+    # --sections tuning reruns only the tuning: the ablations are those on disk, with what
+    # made them
+    tuned = subprocess.run(cmd + ["--sections", "tuning"], check=True, capture_output=True,
+                           text=True, cwd=root)
+    assert "synthetic 0.01: MCEM: default" in tuned.stdout
+    assert "fixed horizon:" not in tuned.stdout
+    after = json.loads((tmp_path / "ablations_results.json").read_text())["problems"]
+    assert after["synthetic 0.01"]["ablations"] == ab
+    assert after["synthetic 0.01"]["ablations_made_by"]["command"] == rep["command"]
+    assert "Its ablations made by" in (tmp_path / "ablations_results.md").read_text()
+    # a problem without ablations on disk: one line naming it, exit 2, nothing trained
+    bad = subprocess.run([sys.executable, str(root / "scripts" / "mcem_ablations.py"), "--only",
+                          "synthetic 0.03", "--sections", "tuning", "--out", str(tmp_path)],
+                         capture_output=True, text=True, cwd=root)
+    assert bad.returncode == 2, bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and "'synthetic 0.03'" in bad.stderr
