@@ -49,6 +49,10 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                all ``T_max`` steps.
 ``compile``    the first iteration of every config in ``configs/`` and of every method, cold
                (empty compilation cache) and warm, each in a fresh process.
+``coldpath``   where the default run's cold first iteration goes (trace, lower, XLA compile),
+               and the same programs compiled by XLA's classic emitters: compile time,
+               iteration time, same numbers or not (the default run, m = 4096, RobBa, the
+               helicopter).
 
 Writes ``OUT.json`` (every measurement) and ``OUT.md`` (the tables, with machine, versions, date
 and command); docs/benchmarks.md quotes them.
@@ -830,12 +834,83 @@ def bench_early(args, rec):
     rec["early"] = rows
 
 
+COLD_PROBE = """
+import sys, time, json, jax, numpy as np
+from mcem_jax import resources
+from mcem_jax.config import load_runs
+import mcem_jax.train
+tr = sys.modules["mcem_jax.train"]
+CLASSIC = {"xla_cpu_use_fusion_emitters": False}
+out = {}
+
+def probe(jitted, args, what, lower, devices=None):
+    if not what.endswith("the update"):
+        return jitted.trace(*args).lower().compile()
+    t = time.perf_counter(); traced = jitted.trace(*args); out["trace_s"] = time.perf_counter() - t
+    t = time.perf_counter(); lowered = traced.lower(); out["lower_s"] = time.perf_counter() - t
+    one = args[:3] + (jax.numpy.int32(1),) + args[4:]
+    res = {}
+    for name, opts in (("fusion", {}), ("classic", CLASSIC))[::int(sys.argv[2])]:
+        t = time.perf_counter(); c = lowered.compile(compiler_options=opts)
+        out[f"{name}_compile_s"] = time.perf_counter() - t
+        res[name] = jax.tree.leaves(jax.block_until_ready(c(*one)))
+        ts = []
+        for _ in range(7):
+            t = time.perf_counter(); jax.block_until_ready(c(*one)); ts.append(time.perf_counter() - t)
+        out[f"{name}_iteration_s"] = float(np.median(ts))
+    out["identical"] = all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+                           for a, b in zip(res["fusion"], res["classic"]))
+    print("RESULT", json.dumps(out), flush=True)
+    sys.exit(0)
+
+resources.compile_checked = probe
+tr.train(load_runs(sys.argv[1], json.loads(sys.argv[3]))[0], progress=False)
+"""
+
+COLD_CASES = [("configs/synthetic.toml (the default run)", "synthetic.toml", []),
+              ("synthetic, algo.rollouts = 4096", "synthetic.toml",
+               ["algo.rollouts=4096", "train.seeds=1"]),
+              ("configs/robba.toml", "robba.toml", []),
+              ("configs/helicopter.toml (MCEM)", "helicopter.toml", ["train.seeds=1"])]
+
+
+def bench_coldpath(args, rec):
+    """Where a cold first iteration's time goes: tracing, lowering and XLA's compile of the
+    training loop's program, in a fresh process with the cache off; and the same program
+    compiled by XLA:CPU's classic emitters (``xla_cpu_use_fusion_emitters = False``): its
+    compile time, its iteration time, and whether its numbers are bit for bit the same. Three
+    fresh processes a case, the emitters' order alternating; medians."""
+    rows = []
+    cases = COLD_CASES[:1] if args.quick else COLD_CASES
+    for label, config, sets in cases:
+        runs = []
+        for r in range(3):
+            done = subprocess.run([sys.executable, "-c", COLD_PROBE, str(ROOT / "configs" / config),
+                                   "1" if r % 2 == 0 else "-1", json.dumps(sets)],
+                                  capture_output=True, text=True, cwd=ROOT,
+                                  env={**os.environ, "MCEM_JAX_CACHE_DIR": "off"})
+            m = re.search(r"RESULT (.*)", done.stdout)
+            if done.returncode != 0 or not m:
+                raise RuntimeError(f"coldpath {label}: {done.stderr.strip()[-300:]}")
+            runs.append(json.loads(m.group(1)))
+        row = {k: float(np.median([r[k] for r in runs])) for k in runs[0] if k != "identical"}
+        row.update(case=label, identical=all(r["identical"] for r in runs))
+        rows.append(row)
+        print(f"coldpath {label}: trace {row['trace_s']:.2f} s, lower {row['lower_s']:.2f} s, "
+              f"compile {row['fusion_compile_s']:.2f} s (classic {row['classic_compile_s']:.2f} s)"
+              f", iteration {row['fusion_iteration_s'] * 1e3:.2f} ms (classic "
+              f"{row['classic_iteration_s'] * 1e3:.2f} ms), identical {row['identical']}",
+              flush=True)
+    rec["coldpath"] = rows
+
+
 SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_steady,
             "synthetic": bench_synthetic, "sharded": bench_cores,
             "profile": bench_profile, "overhead": bench_overhead, "layout": bench_layout,
             "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
             "latency": bench_latency,
-            "devices": bench_devices, "early": bench_early, "compile": bench_compile}
+            "devices": bench_devices, "early": bench_early, "compile": bench_compile,
+            "coldpath": bench_coldpath}
 
 
 def cpu_name() -> str:
@@ -1119,6 +1194,22 @@ def tables(rec) -> str:
             out.append(f"| {r['config']} | {r['cold']['variants']} | "
                        f"{r['cold']['first_iteration_s']:.2f} s | {warm} | "
                        f"{r['cold']['wall_s']:.1f} s |")
+        out.append("")
+    if "coldpath" in rec:
+        out += ["### Where a cold first iteration goes (the training loop's program, a fresh "
+                "process, no cache)", "", section_stamp(rec, "coldpath"),
+                "Tracing and lowering are Python; compile is XLA's, with its default fusion "
+                "emitters and with its classic emitters (`xla_cpu_use_fusion_emitters = "
+                "False`); one iteration of the same program compiled each way; whether the "
+                "two give the same numbers bit for bit. Medians of 3 fresh processes.", "",
+                "| program of | trace | lower | compile | compile, classic | iteration | "
+                "iteration, classic | same numbers |", "|---|---|---|---|---|---|---|---|"]
+        for r in rec["coldpath"]:
+            out.append(f"| {r['case']} | {r['trace_s']:.2f} s | {r['lower_s']:.2f} s | "
+                       f"{r['fusion_compile_s']:.2f} s | {r['classic_compile_s']:.2f} s | "
+                       f"{r['fusion_iteration_s'] * 1e3:.2f} ms | "
+                       f"{r['classic_iteration_s'] * 1e3:.2f} ms | "
+                       f"{'yes' if r['identical'] else 'no'} |")
         out.append("")
     if "devices" in rec:
         one = rec["devices"][0]["iteration_s"]
