@@ -45,6 +45,19 @@ class Metrics(NamedTuple):
     nonfinite_rollouts: Any = 0    # rollouts dropped for a NaN or inf
     extra: dict = {}
 
+    @classmethod
+    def of_candidates(cls, got, theta_new, theta, sigma, extra: dict) -> "Metrics":
+        """A black-box update's metrics from its candidates' returns ``got`` (one rollout
+        each; ``mcem_jax.statistics.StepReturns``): the mean return of the usable ones, their
+        steps, ``||theta_new - theta||`` and the mean of ``sigma``."""
+        good = got.good
+        return cls(
+            explore_return=jnp.sum(jnp.where(good, got.ret, 0.0)) / jnp.maximum(jnp.sum(good), 1),
+            rollouts=jnp.asarray(good.shape[0], jnp.int32), env_steps=jnp.sum(got.steps),
+            step_norm=jnp.linalg.norm(theta_new - theta), sigma=jnp.mean(sigma),
+            negative_reward=jnp.zeros((), bool), no_reward=jnp.zeros((), bool),
+            nonfinite_rollouts=jnp.sum(~good), extra=extra)
+
     def as_dict(self) -> dict:
         d = self._asdict()
         return {**{k: v for k, v in d.items() if k != "extra"}, **d["extra"]}

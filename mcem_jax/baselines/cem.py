@@ -112,13 +112,9 @@ def make_cem(env: Env, policy: Policy, config: CEMConfig = CEMConfig()) -> Algor
         cands = plan.theta + plan.eps[:, 0]
         new_mu, new_s, order = refit(mu, start(state, hp), cands, R, good, k, hp.alpha,
                                      hp.noise)
-        metrics = Metrics(
-            explore_return=jnp.sum(jnp.where(good, R, 0.0)) / jnp.maximum(jnp.sum(good), 1),
-            rollouts=jnp.asarray(K, jnp.int32), env_steps=jnp.sum(got.steps),
-            step_norm=jnp.linalg.norm(new_mu - mu), sigma=jnp.mean(new_s),
-            negative_reward=jnp.zeros((), bool), no_reward=jnp.zeros((), bool),
-            nonfinite_rollouts=jnp.sum(~good),
-            extra=dict(elite_return=jnp.mean(R[order[:k]]), usable_rollouts=jnp.sum(good)))
+        metrics = Metrics.of_candidates(
+            got, new_mu, mu, new_s,
+            dict(elite_return=jnp.mean(R[order[:k]]), usable_rollouts=jnp.sum(good)))
         return CEMState(new_mu, state.iteration + 1, new_s), metrics
 
     def tell(state: CEMState, plan: Plan, results: Results, hp: CEMHParams):

@@ -163,13 +163,9 @@ def make_evosax(env: Env, policy: Policy, config: EvosaxConfig) -> Algorithm:
         scale = g["scale"]
         theta = scale * jnp.asarray(new_es.mean, state.theta.dtype)
         std = getattr(new_es, "std", None)
-        metrics = Metrics(
-            explore_return=jnp.sum(jnp.where(good, R, 0.0)) / jnp.maximum(jnp.sum(good), 1),
-            rollouts=jnp.asarray(K, jnp.int32), env_steps=jnp.sum(got.steps),
-            step_norm=jnp.linalg.norm(theta - state.theta),
-            sigma=jnp.mean(scale * std) if std is not None else jnp.mean(scale),
-            nonfinite_rollouts=jnp.sum(~good),
-            extra=dict(best_return=jnp.max(jnp.where(good, R, -jnp.inf))))
+        metrics = Metrics.of_candidates(
+            got, theta, state.theta, scale * std if std is not None else scale,
+            dict(best_return=jnp.max(jnp.where(good, R, -jnp.inf))))
         return EvosaxState(theta, state.iteration + 1, new_es), metrics
 
     def tell(state: EvosaxState, plan: Plan, results: Results, hp: EvosaxHParams):
