@@ -372,6 +372,11 @@ def verdicts(report) -> list[str]:
         gap = ab["PoWER"]["final_mean"] - base["final_mean"]
         out.append(f"- {name}: PoWER {'ahead of' if gap > 0 else 'behind'} MCEM by "
                    f"{abs(gap):.2f} ({pm(ab['PoWER'])} vs {pm(base)})")
+        tuned = block.get("tuning") or {}
+        if tuned:
+            order = sorted(tuned, key=lambda m: -tuned[m]["tuned"]["final_mean"])
+            out.append(f"- {name}, each method tuned on 9 points, {report['seeds']} seeds at "
+                       "its best: " + ", ".join(f"{m} {pm(tuned[m]['tuned'])}" for m in order))
     return out
 
 
