@@ -11,10 +11,12 @@
 ``block``   one key per block of 2^20 words (``fold_in(key, j)``), its counters 0..2^20-1.
 
 It writes until the reader closes the pipe. ``--report RAW`` instead turns a saved dieharder
-output into ``docs/prng_battery.md`` (every test's line, and the counts of each assessment):
+output into ``docs/prng_battery.md`` (every test's line, and the counts of each assessment),
+and ``--retest`` adds the WEAK tests rerun one by one with ``-Y 1``:
 
     python scripts/prng_stream.py --mode steps | dieharder -a -g 200 > RAW
-    python scripts/prng_stream.py --report RAW --mode steps
+    python scripts/prng_stream.py --mode steps | dieharder -g 200 -d 203 -n 28 -Y 1 > RAW203
+    python scripts/prng_stream.py --report RAW --mode steps --retest RAW203 ...
 """
 
 from __future__ import annotations
@@ -61,6 +63,25 @@ def report(raw: Path, args) -> int:
     for r in rows:
         cells = [c.strip() for c in r.split("|")]
         lines.append("| " + " | ".join(cells[:6]) + " |")
+    if args.retest:
+        # dieharder -Y 1 ("resolve ambiguity") adds p-samples to a WEAK test until it passes
+        # or fails; each file is one such run, its last line the verdict
+        lines += ["", "## The WEAK tests again, with `-Y 1`", "",
+                  "`python scripts/prng_stream.py --prng "
+                  f"{args.prng} --mode {args.mode} | dieharder -g 200 -d TEST -n NTUP -Y 1`: "
+                  "dieharder adds 100 p-samples at a time to a WEAK test until it PASSES or "
+                  "FAILS. The last line of each run:", "",
+                  "| test | ntup | tsamples | psamples | p-value | assessment |",
+                  "|---|---|---|---|---|---|"]
+        for path in args.retest:
+            again = [line for line in Path(path).read_text().splitlines()
+                     if re.match(r"\s*\w+\|\s*\d+\|", line)]
+            if not again:
+                print(f"prng_stream.py: error: --retest {path}: no dieharder result in it",
+                      file=sys.stderr)
+                return 2
+            cells = [c.strip() for c in again[-1].split("|")]
+            lines.append("| " + " | ".join(cells[:6]) + " |")
     out = ROOT / "docs" / "prng_battery.md"
     out.write_text("\n".join(lines) + "\n")
     print(f"wrote {out}: {len(rows)} tests, {counts}")
@@ -74,6 +95,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--report", type=Path, metavar="RAW",
                     help="write docs/prng_battery.md from this saved dieharder output")
+    ap.add_argument("--retest", type=Path, nargs="+", metavar="RAW_Y1",
+                    help="with --report: saved outputs of single WEAK tests rerun with -Y 1")
     args = ap.parse_args(argv)
     if args.report:
         return report(args.report, args)

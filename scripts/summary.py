@@ -5,8 +5,8 @@
 
 Every number in the block comes from a file another script wrote: ``comparison_results.json``
 (``compare_methods.py``), ``optimum.json`` (``optimum.py``), ``helicopter_results.json``
-(``reproduce_helicopter.py``), ``gymnasium_results.json`` (``reproduce_gymnasium.py``) and
-``bench_results.json`` (``bench.py``). Each of those pages
+(``reproduce_helicopter.py``), ``gymnasium_results.json`` (``reproduce_gymnasium.py``),
+``ablations_results.json`` (``mcem_ablations.py``) and ``bench_results.json`` (``bench.py``). Each of those pages
 names its command and commit.
 """
 
@@ -66,9 +66,16 @@ def block(docs: Path = ROOT / "docs") -> str:
     score = lambda k: statistics.fmean(f["mean"] for f in heli[k]["learned"])
     sd = lambda k: statistics.pstdev([f["mean"] for f in heli[k]["learned"]])
     base = heli["helicopter/mcem"]["baseline"]["mean"]
+    # the helicopter's black-box method: CEM of the ablation study's equal tuning budgets
+    abl = (_load(docs, "ablations_results.json") if (docs / "ablations_results.json").is_file()
+           else {"problems": {}})
+    tuned = abl["problems"].get("helicopter", {}).get("tuning", {}).get("CEM")
+    heli_cem = (f"CEM, tuned on 9 points ({abl['seeds']} seeds, [ablations](docs/ablations.md)): "
+                f"{tuned['tuned']['final_mean']:.0f} +- {tuned['tuned']['final_sd']:.0f}"
+                if tuned else "not run")
     lines.append(f"| helicopter, score per 6000-step flight (baseline {base:.0f}), tuned set-up | "
                  f"{score('helicopter/mcem'):.0f} +- {sd('helicopter/mcem'):.0f} | "
-                 f"{score('helicopter/power'):.0f} +- {sd('helicopter/power'):.0f} | not run |")
+                 f"{score('helicopter/power'):.0f} +- {sd('helicopter/power'):.0f} | {heli_cem} |")
     gym = _load(docs, "gymnasium_results.json")["envs"]["CartPole-v1"]
     pw = gym["rows"]["PoWER"]
     mc = next(r for k, r in gym["rows"].items() if k.startswith("MCEM, gamma 0.99"))
