@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax import prng
+from mcem_jax.files import write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 1 << 18          # steps per JAX call (``steps``); 8 words each
@@ -69,8 +70,10 @@ def report(raw: Path, args) -> int:
         lines += ["", "## The WEAK tests again, with `-Y 1`", "",
                   "`python scripts/prng_stream.py --prng "
                   f"{args.prng} --mode {args.mode} | dieharder -g 200 -d TEST -n NTUP -Y 1`: "
-                  "dieharder adds 100 p-samples at a time to a WEAK test until it PASSES or "
-                  "FAILS. The last line of each run:", "",
+                  "each WEAK test rerun alone, on the stream from its start (other numbers "
+                  "than it saw in the battery); with `-Y 1` dieharder adds 100 p-samples at a "
+                  "time while a test stays WEAK, so the last line of each run is its verdict "
+                  "(the raw outputs are `docs/prng_battery_retest_*.txt`):", "",
                   "| test | ntup | tsamples | psamples | p-value | assessment |",
                   "|---|---|---|---|---|---|"]
         for path in args.retest:
@@ -82,8 +85,8 @@ def report(raw: Path, args) -> int:
                 return 2
             cells = [c.strip() for c in again[-1].split("|")]
             lines.append("| " + " | ".join(cells[:6]) + " |")
-    out = ROOT / "docs" / "prng_battery.md"
-    out.write_text("\n".join(lines) + "\n")
+    out = args.page
+    write_text(out, "\n".join(lines) + "\n")     # whole or not at all
     print(f"wrote {out}: {len(rows)} tests, {counts}")
     return 0
 
@@ -95,6 +98,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--report", type=Path, metavar="RAW",
                     help="write docs/prng_battery.md from this saved dieharder output")
+    ap.add_argument("--page", type=Path, default=ROOT / "docs" / "prng_battery.md",
+                    help="with --report: the page to write")
     ap.add_argument("--retest", type=Path, nargs="+", metavar="RAW_Y1",
                     help="with --report: saved outputs of single WEAK tests rerun with -Y 1")
     args = ap.parse_args(argv)

@@ -52,3 +52,35 @@ def test_learning_with_the_hash_matches_threefry_statistically():
     assert not np.allclose(a, b)                         # really another stream
     with pytest.raises(ConfigError, match="train.prng must be one of"):
         load_runs("configs/synthetic.toml", ['train.prng="xorshift"'])
+
+
+def test_the_battery_page_counts_its_tests_and_adds_the_retests(tmp_path):
+    """scripts/prng_stream.py --report: one row per dieharder line, the assessments counted,
+    each --retest file's last line appended; a retest file without a result is refused."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    head = "        test_name   |ntup| tsamples |psamples|  p-value |Assessment\n"
+    raw = tmp_path / "raw.txt"
+    raw.write_text(head + "   diehard_birthdays|   0|       100|     100|0.52017885|  PASSED  \n"
+                   "    rgb_permutations|   5|    100000|     100|0.99740564|   WEAK   \n"
+                   "        dab_monobit2|  12|  65000000|       1|0.81838981|  PASSED  \n")
+    again = tmp_path / "again.txt"
+    again.write_text(head + "    rgb_permutations|   5|    100000|     100|0.99600000|   WEAK   \n"
+                     "    rgb_permutations|   5|    100000|     200|0.61000000|  PASSED  \n")
+    page = tmp_path / "page.md"
+    cmd = [sys.executable, str(root / "scripts" / "prng_stream.py"), "--report", str(raw),
+           "--page", str(page)]
+    subprocess.run(cmd + ["--retest", str(again)], check=True, capture_output=True, cwd=root)
+    text = page.read_text()
+    assert "Tests run: 3; PASSED 2, WEAK 1, FAILED 0. The battery ran to its last test" in text
+    retests = text.split("## The WEAK tests again")[1]
+    assert "| rgb_permutations | 5 | 100000 | 200 | 0.61000000 | PASSED |" in retests
+    assert "0.99600000" not in retests            # only a rerun's verdict, its last line
+    empty = tmp_path / "empty.txt"
+    empty.write_text("# dieharder was killed before its first result\n")
+    bad = subprocess.run(cmd + ["--retest", str(empty)], capture_output=True, text=True, cwd=root)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert "empty.txt" in bad.stderr
