@@ -431,7 +431,9 @@ def write_pages(report: dict, out: Path) -> None:
             lines.append(f"| {label} | {r['start']:.2f} | {pm(r)}{frac(r)} |")
         lines.append("")
         if block["tuning"]:
-            lines += ["| method | default | tuned | tuned at (* on the grid's edge) | "
+            lines += [f"Each method at its defaults and at its best of the 9 points, "
+                      f"{report['seeds']} seeds each:", "",
+                      "| method | default | tuned | tuned at (* on the grid's edge) | "
                       "/ J* (tuned) |", "|---|---|---|---|---|"]
             for method, t in block["tuning"].items():
                 i, j = t["best_at"]
