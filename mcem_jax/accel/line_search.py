@@ -52,7 +52,7 @@ def line_search(evaluate: Callable, theta, direction, key, *, max_multiple: int,
     """Search ``theta + j * direction``, ``j = 0..max_multiple``.
 
     ``evaluate(theta, key) -> (mean_return, env_steps)`` is one evaluation of
-    ``n`` rollouts without exploration.
+    ``n`` rollouts without exploration (a scalar of ``theta``'s dtype and an int32 count).
     """
     if mode not in MODES[1:]:
         raise ValueError(f"line search mode must be 'sequential' or 'batch', got {mode!r}")
@@ -69,20 +69,25 @@ def line_search(evaluate: Callable, theta, direction, key, *, max_multiple: int,
         return LineSearchResult(point(best), best, values[best], values[0],
                                 jnp.asarray(J + 1, jnp.int32), jnp.sum(steps))
 
-    v0, s0 = evaluate(theta, key_of(0))
-
+    # R(0) is the loop's first evaluation (j = 0, at theta itself), so the evaluation is
+    # traced and compiled once, not once before the loop and once in it
     def cond(c):
         return ~c[3]
 
+    dtype = jnp.result_type(theta)
+
     def body(c):
-        j, best, value, _, evals, steps = c
-        j = j + 1
-        v, s = evaluate(point(j), key_of(j))
-        improved = v > value
-        return (j, jnp.where(improved, j, best), jnp.where(improved, v, value),
-                ~improved | (j >= J), evals + 1, steps + s)
+        j, best, value, _, evals, steps, v0 = c
+        first = j == 0
+        v, s = evaluate(jnp.where(first, theta, point(j)), key_of(j))
+        v, s = jnp.asarray(v, dtype), jnp.asarray(s, jnp.int32)   # the engine's own types
+        improved = first | (v > value)
+        return (j + 1, jnp.where(improved, j, best), jnp.where(improved, v, value),
+                ~first & (~improved | (j >= J)), evals + 1, steps + s,
+                jnp.where(first, v, v0))
 
     zero = jnp.zeros((), jnp.int32)
-    init = (zero, zero, v0, jnp.zeros((), bool), jnp.ones((), jnp.int32), s0)
-    _, best, value, _, evals, steps = jax.lax.while_loop(cond, body, init)
+    nothing = jnp.zeros((), dtype)
+    init = (zero, zero, nothing, jnp.zeros((), bool), zero, zero, nothing)
+    _, best, value, _, evals, steps, v0 = jax.lax.while_loop(cond, body, init)
     return LineSearchResult(point(best), best, value, v0, evals, steps)
