@@ -87,6 +87,23 @@ def test_line_search_forms_agree_with_the_sequential_algorithm_on_random_returns
     assert len(seen) >= 4                                      # the cases were varied
 
 
+def test_sequential_line_search_traces_its_evaluation_once():
+    """R(0) is the loop's first evaluation: the rollouts of an evaluation appear once in the
+    program (a second copy before the loop doubled the helicopter's compile), and the start
+    value is R(0) at theta itself."""
+    traced = []
+
+    def value(theta, key):
+        traced.append(1)
+        return -jnp.sum((theta - 2.0) ** 2), jnp.asarray(3, jnp.int32)
+
+    res = jax.jit(lambda th: line_search(value, th, jnp.ones(1), jax.random.key(0),
+                                         max_multiple=5, mode="sequential"))(jnp.zeros(1))
+    assert len(traced) == 1
+    assert float(res.start_value) == -4.0 and int(res.multiple) == 2
+    assert int(res.evaluations) == 4 and int(res.steps) == 12     # j = 0, 1, 2, 3
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["sequential", "batch"])
 def test_line_search_never_returns_a_point_worse_than_its_start(mode):
