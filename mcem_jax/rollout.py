@@ -265,11 +265,13 @@ def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, *,
 def candidates(env: Env, policy: Policy, params, keys, env_params, *, T: int):
     """Candidate ``k``'s parameters ``params[k]`` flown once for ``T`` steps without
     exploration, with ``keys[k]`` (the black-box methods' fitness): ``RolloutStats``
-    ``(K, ...)``."""
+    ``(K, ...)``. One key (``keys.shape == ()``) is every candidate's: common random numbers,
+    drawn once for the batch (the same numbers as that key broadcast to every candidate, whose
+    fused derivation XLA:CPU compiles for many seconds)."""
     one = jnp.ones((), jnp.result_type(params))
     fly = lambda th, k: rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(T - 1), k,
                                 env_params, one, one, T_max=T, explore=False)[0]
-    return jax.vmap(fly)(params, keys)
+    return jax.vmap(fly, in_axes=(0, 0 if keys.shape else None))(params, keys)
 
 
 def evaluate(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int,

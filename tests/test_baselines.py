@@ -172,3 +172,24 @@ def test_configs_choose_the_method_and_refuse_keys_of_another_family():
                       (['algo.name="reinforce"', "algo.rollouts=1"], "rollouts must be >= 2")]:
         with pytest.raises(ConfigError, match=msg):
             load_runs(base, sets)
+
+
+def test_candidates_sharing_one_key_fly_the_numbers_of_that_key_broadcast():
+    """``rollout.candidates`` with one key (finite differences' common random numbers) draws
+    the batch's noise once: the candidates' returns are those of the key given to each (to
+    float rounding: XLA fuses the two programs differently), and each candidate sees the
+    same noise (two equal candidates earn the same)."""
+    from mcem_jax.registry import get_env
+    from mcem_jax.rollout import candidates
+
+    env = get_env("synthetic")
+    pol = env.policy(env)
+    params = jnp.asarray([[0.5, -0.2], [0.5, -0.2], [1.0, 0.3], [-0.4, 0.8]], jnp.float32)
+    hp = env.params_type(noise=0.05, width=1.0)         # a reward everywhere
+    key = jax.random.key(3)
+    shared = candidates(env, pol, params, key, hp, T=60)
+    each = candidates(env, pol, params, jnp.broadcast_to(key, (4,)), hp, T=60)
+    np.testing.assert_allclose(np.asarray(shared.ret), np.asarray(each.ret), rtol=1e-5)
+    assert float(shared.ret[0, 0]) == float(shared.ret[1, 0])
+    other = candidates(env, pol, params, jax.random.split(key, 4), hp, T=60)
+    assert not np.allclose(np.asarray(other.ret[0]), np.asarray(other.ret[1]))

@@ -59,7 +59,8 @@ def make_fd(env: Env, policy: Policy, config: PGConfig = PGConfig(algo="fd")) ->
 
     def update(state: PGState, key, hp: PGHParams):
         plan = ask(state, key, hp)
-        stats = candidates(env, policy, plan.theta + plan.eps[:, 0], plan.keys, hp.env, T=H)
+        # every candidate shares the key (plan.keys is it, broadcast): flown with it once
+        stats = candidates(env, policy, plan.theta + plan.eps[:, 0], plan.keys[0], hp.env, T=H)
         return told(state, plan, returns_of(stats), hp)
 
     return Algorithm(init, update, config, ask=ask, tell=tell)
