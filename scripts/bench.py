@@ -48,7 +48,8 @@ them), so their ratios are measured under the same load. Sections (``--only``):
 ``early``      an update that stops once its batch has ended against the same update run for
                all ``T_max`` steps.
 ``compile``    the first iteration of every config in ``configs/`` and of every method, cold
-               (empty compilation cache) and warm, each in a fresh process.
+               (empty compilation cache) and warm, each in a fresh process (``--match TEXT``:
+               only the rows whose label contains it, remeasured and stamped, the rest kept).
 ``coldpath``   where the default run's cold first iteration goes (trace, lower, XLA compile),
                and the same programs compiled by XLA's classic emitters: compile time,
                iteration time, same numbers or not (the default run, m = 4096, RobBa, the
@@ -683,6 +684,8 @@ def bench_compile(args, rec):
              for m in COMPILE_METHODS]
     if args.quick:
         jobs = jobs[:2] + jobs[-2:]
+    if args.match:      # these rows again, the others kept (each remeasured row stamped)
+        jobs = [j for j in jobs if args.match in j[0]]
     rows = []
     for label, config, extra in jobs:
         with tempfile.TemporaryDirectory() as tmp:
@@ -703,10 +706,16 @@ def bench_compile(args, rec):
                     break
                 row[kind] = dict(first_iteration_s=max(firsts), variants=len(firsts),
                                  wall_s=wall)
+            if args.match:
+                row["commit"] = rec["commit"]
             rows.append(row)
             print(f"compile {label}: " + ", ".join(
                 f"{k} {row[k]['first_iteration_s']:.2f} s" for k in ("cold", "warm")
                 if row.get(k)) + (f" ({row['error']})" if "error" in row else ""), flush=True)
+    if args.match:
+        new = {r["config"]: r for r in rows}
+        old = rec.get("compile", [])
+        rows = [new.pop(r["config"], r) for r in old] + list(new.values())
     rec["compile"] = rows
 
 
@@ -1191,7 +1200,8 @@ def tables(rec) -> str:
                 out.append(f"| {r['config']} | | failed: {r.get('error', '')} | | |")
                 continue
             warm = f"{r['warm']['first_iteration_s']:.2f} s" if r.get("warm") else "-"
-            out.append(f"| {r['config']} | {r['cold']['variants']} | "
+            label = r["config"] + (f" (remeasured at {r['commit']})" if r.get("commit") else "")
+            out.append(f"| {label} | {r['cold']['variants']} | "
                        f"{r['cold']['first_iteration_s']:.2f} s | {warm} | "
                        f"{r['cold']['wall_s']:.1f} s |")
         out.append("")
@@ -1228,6 +1238,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke test)")
     ap.add_argument("--only", nargs="*", choices=list(SECTIONS), help="these sections only")
     ap.add_argument("--out", default=str(ROOT / "docs" / "bench_results"))
+    ap.add_argument("--match", help="compile: only the configs and methods whose label contains "
+                                    "this, the other rows kept")
     args = ap.parse_args()
     gcc = subprocess.run(["gcc", "-dumpfullversion"], capture_output=True, text=True).stdout.strip()
     rec = dict(commit=git_commit(), machine=machine(), cpu=cpu_name(), cores=os.cpu_count(),
@@ -1238,8 +1250,10 @@ def main() -> None:
         # commit and command (nothing measured before is lost)
         old = json.loads(Path(args.out + ".json").read_text())
         stamp = {k: rec[k] for k in ("commit", "date", "command")}
+        # (a --match run of the compile table stamps its rows, not the table)
         rec = {**old, "sections": {**old.get("sections", {}),
-                                   **{name: stamp for name in args.only}}}
+                                   **{name: stamp for name in args.only
+                                      if not (args.match and name == "compile")}}}
     for name in args.only or SECTIONS:
         SECTIONS[name](args, rec)
     with atomic(args.out + ".json") as f:
