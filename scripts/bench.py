@@ -707,7 +707,7 @@ def bench_compile(args, rec):
                 row[kind] = dict(first_iteration_s=max(firsts), variants=len(firsts),
                                  wall_s=wall)
             if args.match:
-                row["commit"] = rec["commit"]
+                row["commit"] = git_commit()       # rec["commit"] is the tables' header
             rows.append(row)
             print(f"compile {label}: " + ", ".join(
                 f"{k} {row[k]['first_iteration_s']:.2f} s" for k in ("cold", "warm")
