@@ -54,6 +54,7 @@ def test_learning_with_the_hash_matches_threefry_statistically():
         load_runs("configs/synthetic.toml", ['train.prng="xorshift"'])
 
 
+@pytest.mark.slow        # subprocesses, as the other script tests
 def test_the_battery_page_counts_its_tests_and_adds_the_retests(tmp_path):
     """scripts/prng_stream.py --report: one row per dieharder line, the assessments counted,
     each --retest file's last line appended; a retest file without a result is refused."""
