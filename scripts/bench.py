@@ -1241,6 +1241,8 @@ def main() -> None:
     ap.add_argument("--match", help="compile: only the configs and methods whose label contains "
                                     "this, the other rows kept")
     args = ap.parse_args()
+    if args.match and args.only != ["compile"]:
+        ap.error("--match remeasures rows of the compile table: use it with --only compile")
     gcc = subprocess.run(["gcc", "-dumpfullversion"], capture_output=True, text=True).stdout.strip()
     rec = dict(commit=git_commit(), machine=machine(), cpu=cpu_name(), cores=os.cpu_count(),
                gcc=gcc or "absent", date=time.strftime("%Y-%m-%d"), repeats=args.repeats,

@@ -287,6 +287,12 @@ def main() -> None:
     path = args.out / "ablations_results.json"
     prev = json.loads(path.read_text()) if path.is_file() else None
     stamp = {k: report[k] for k in ("commit", "date", "command")}
+    if "ablations" not in args.sections:    # checked before anything trains
+        for name in names:
+            if not (prev or {}).get("problems", {}).get(name, {}).get("ablations"):
+                print(f"mcem_ablations.py: error: --sections without ablations needs {name!r}'s "
+                      f"ablations in {path}; run them first", file=sys.stderr)
+                sys.exit(2)
     for name in names:
         old = (prev or {}).get("problems", {}).get(name)
         if old and {k: old.get("made_by", {}).get(k) for k in ("commit", "command")} == {
@@ -313,10 +319,6 @@ def main() -> None:
                 print(f"{name}: {label}: {block['ablations'][label]['final_mean']:.2f} +- "
                       f"{block['ablations'][label]['final_sd']:.2f}", flush=True)
         else:   # kept from the results on disk, with what made them
-            if not (old and old.get("ablations")):
-                print(f"mcem_ablations.py: error: --sections without ablations needs {name!r}'s "
-                      f"ablations in {path}; run them first", file=sys.stderr)
-                sys.exit(2)
             block["ablations"] = old["ablations"]
             block["ablations_made_by"] = old.get("ablations_made_by", old.get("made_by"))
             block["seeds"] = old["seeds"]

@@ -271,9 +271,11 @@ def test_the_ablation_study_runs_and_its_verdicts_are_its_numbers(tmp_path):
     assert after["synthetic 0.01"]["ablations"] == ab
     assert after["synthetic 0.01"]["ablations_made_by"]["command"] == rep["command"]
     assert "Its ablations made by" in (tmp_path / "ablations_results.md").read_text()
-    # a problem without ablations on disk: one line naming it, exit 2, nothing trained
+    # a problem without ablations on disk: one line naming it, exit 2, before anything trains
+    # (not even the problem before it, which has its ablations)
     bad = subprocess.run([sys.executable, str(root / "scripts" / "mcem_ablations.py"), "--only",
-                          "synthetic 0.03", "--sections", "tuning", "--out", str(tmp_path)],
-                         capture_output=True, text=True, cwd=root)
+                          "synthetic 0.01", "synthetic 0.03", "--sections", "tuning", "--out",
+                          str(tmp_path)], capture_output=True, text=True, cwd=root)
     assert bad.returncode == 2, bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and "'synthetic 0.03'" in bad.stderr
+    assert "synthetic 0.01:" not in bad.stdout
