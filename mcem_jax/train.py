@@ -7,7 +7,9 @@ deterministic policy (``eval_rollouts`` rollouts of ``eval_steps`` steps,
 no exploration; mean undiscounted return), then updates it. Iterations run on the
 device several per dispatch (a ``lax.fori_loop``), as many as take about a second; the
 iteration's key is ``fold_in(seed_key, iteration)``, so the numbers are those of one
-iteration at a time, and errors still name the iteration and seed.
+iteration at a time, and errors still name the iteration and seed. The final
+parameters are evaluated by the same program (iteration ``N``, its update unused), so a
+run compiles one program.
 """
 
 from __future__ import annotations
@@ -34,8 +36,9 @@ class TrainingError(RuntimeError):
 
 
 def make_step(run: Run):
-    """``step(state, seed_key, iteration, hparams) -> (state, metrics)``: evaluate ``theta_k``,
-    then update it; the iteration's key is ``fold_in(seed_key, iteration)``."""
+    """``(alg, step)``: ``step(state, seed_key, iteration, hparams) -> (state, metrics)``
+    evaluates ``theta_k``, then updates it; the iteration's key is
+    ``fold_in(seed_key, iteration)``."""
     alg = run.method.make(run.env, run.policy, run.config)
 
     def step(state, seed_key, iteration, hp):
@@ -48,12 +51,7 @@ def make_step(run: Run):
                             f"mcem_jax.base.Metrics), got {type(metrics).__name__}")
         return new_state, dict(metrics.as_dict(), eval_return=eval_return, theta=state.theta)
 
-    def final_eval(state, seed_key, iteration, hp):
-        k_eval, _ = jax.random.split(jax.random.fold_in(seed_key, iteration))
-        return evaluate(run.env, run.policy, state.theta, k_eval, hp.env,
-                        n=run.eval_rollouts, T=run.eval_steps)[0]
-
-    return alg, step, final_eval
+    return alg, step
 
 
 # Iterations run on the device in chunks of up to MAX_ITERATIONS_PER_DISPATCH per host round
@@ -214,7 +212,7 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     run = runs[0]
     if run.env.external is not None:
         return _train_external(runs, progress)
-    alg, step, final_eval = make_step(run)
+    alg, step = make_step(run)
     P, S = len(runs), run.seeds
     devices = list(jax.devices() if devices is None else devices)
     M = P * S
@@ -248,7 +246,6 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
                                               out_shardings=sharding), (placed["theta0"],),
                                       f"[{label}] the method's state", sizes,
                                       devices)(placed["theta0"])
-    eval_fn = jax.jit(jax.vmap(final_eval, in_axes=(0, 0, None, 0)))
     # (M_pad, ...) on the devices -> per run (S, ...) on the host
     split = lambda tree: [jax.tree.map(lambda x: x[p * S:(p + 1) * S], tree)
                           for p in range(P)]
@@ -294,8 +291,11 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
             k = _same_on_every_process(int(max(1, min(K, DISPATCH_SECONDS * k
                                                       / max(elapsed, 1e-9)))))
         bar.close()
+        # theta_N's evaluation is iteration N's, by the loop's own program: one update more,
+        # discarded and unchecked, instead of a second program compiled for it
         beat.phase("evaluating the final parameters")
-        last_return = split(fetch(eval_fn(state, keys, run.iterations, hp)))
+        last = chunk_fn(state, keys, iteration(N), iteration(1), hp)[1]["eval_return"][:, 0]
+        last_return = split(fetch(last))
     last_theta = split(fetch(state.theta))
     wall_s = time.perf_counter() - t0
     return [_result(r, [row[p] for row in rows], last_return[p], last_theta[p], wall_s, compile_s)

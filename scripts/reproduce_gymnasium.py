@@ -82,7 +82,7 @@ def jax_iteration_s(T: int) -> float:
     run = load_runs(ROOT / "configs" / "synthetic.toml",
                     ["algo.rollouts=10", f"algo.T_max={T}", "train.seeds=1",
                      "train.eval_rollouts=5", f"train.eval_steps={T}"])[0]
-    alg, step, _ = make_step(run)
+    alg, step = make_step(run)
     state = alg.init(jnp.asarray(run.theta0, jnp.float32))
     args = (state, seed_keys(run)[0], jnp.int32(0), jax.tree.map(jnp.asarray, run.hparams))
     f = jax.jit(step).lower(*args).compile()

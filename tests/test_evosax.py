@@ -60,12 +60,12 @@ def test_a_sweep_over_a_strategy_parameter_is_one_program(monkeypatch):
     traces, real = [], train_mod.make_step
 
     def counting(run):
-        alg, step, final_eval = real(run)
+        alg, step = real(run)
 
         def traced(*a):
             traces.append(run.method.name)
             return step(*a)
-        return alg, traced, final_eval
+        return alg, traced
 
     monkeypatch.setattr(train_mod, "make_step", counting)
     runs = [r for _, r in expand(quad("evosax:CMA_ES", iterations=6),

@@ -132,12 +132,12 @@ def test_one_trace_per_compiled_program_however_many_points(monkeypatch):
     real = train_mod.make_step
 
     def counting(run):
-        alg, step, final_eval = real(run)
+        alg, step = real(run)
 
         def traced(*a):
             traces.append(run.method.name)
             return step(*a)
-        return alg, traced, final_eval
+        return alg, traced
 
     monkeypatch.setattr(train_mod, "make_step", counting)
     cfg = {"env": {"name": "synthetic"}, "algo": {"rollouts": 6, "T_max": 20, "H": 20},

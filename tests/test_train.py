@@ -176,3 +176,27 @@ def test_a_chunk_of_iterations_is_one_iteration_repeated(monkeypatch):
     single = train(run, progress=False)
     for k in ("theta", "eval_return", "explore_return", "env_steps", "rollouts"):
         np.testing.assert_array_equal(chunked[k], single[k], err_msg=k)
+
+
+def test_the_final_evaluation_is_the_loops_own_program(monkeypatch):
+    """theta_N is evaluated by one more pass of the training loop's program (its update
+    discarded), not by a second program: the evaluation is traced once, and the last
+    return is the evaluation of the final theta with iteration N's evaluation key."""
+    import sys
+
+    from mcem_jax.rollout import evaluate
+    from mcem_jax.train import seed_keys
+
+    T = sys.modules["mcem_jax.train"]
+    traced = []
+    monkeypatch.setattr(T, "evaluate", lambda *a, **k: (traced.append(1), evaluate(*a, **k))[1])
+    cfg = small(rollouts=8, T_max=20)
+    cfg["train"].update(iterations=3, seeds=2, eval_steps=20, eval_rollouts=3)
+    run = load_runs(cfg)[0]
+    res = train(run, progress=False)
+    assert len(traced) == 1
+    for s, key in enumerate(seed_keys(run)):
+        k_eval = jax.random.split(jax.random.fold_in(key, run.iterations))[0]
+        direct = evaluate(run.env, run.policy, jnp.asarray(res["theta"][s, -1]), k_eval,
+                          jax.tree.map(jnp.asarray, run.hparams.env), n=3, T=20)[0]
+        np.testing.assert_allclose(res["eval_return"][s, -1], direct, rtol=1e-6)
