@@ -9,11 +9,12 @@ device several per dispatch (a ``lax.fori_loop``), as many as take about a secon
 iteration's key is ``fold_in(seed_key, iteration)``, so the numbers are those of one
 iteration at a time, and errors still name the iteration and seed. The final
 parameters are evaluated by the same program (iteration ``N``, its update unused), so a
-run compiles one program.
+run compiles one program for its iterations and evaluations.
 """
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from typing import Any
@@ -92,7 +93,13 @@ def _same_on_every_process(k: int) -> int:
 def seed_keys(run: Run):
     """Seed ``s``'s key is ``key(train.seed + s)``."""
     seeds = np.arange(run.seed, run.seed + run.seeds, dtype=np.uint32)
-    return jax.vmap(lambda s: prng.key(s, run.prng))(seeds)
+    return _seed_keys(run.prng)(seeds)
+
+
+@functools.cache
+def _seed_keys(name: str):
+    # one small program, not the seeding rule's few operations each compiled on its own
+    return jax.jit(jax.vmap(lambda s: prng.key(s, name)))
 
 
 def _check(run: Run, it: int, metrics: dict):
@@ -294,8 +301,8 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
         # theta_N's evaluation is iteration N's, by the loop's own program: one update more,
         # discarded and unchecked, instead of a second program compiled for it
         beat.phase("evaluating the final parameters")
-        last = chunk_fn(state, keys, iteration(N), iteration(1), hp)[1]["eval_return"][:, 0]
-        last_return = split(fetch(last))
+        last = chunk_fn(state, keys, iteration(N), iteration(1), hp)[1]["eval_return"]
+        last_return = split(fetch(last)[:, 0])
     last_theta = split(fetch(state.theta))
     wall_s = time.perf_counter() - t0
     return [_result(r, [row[p] for row in rows], last_return[p], last_theta[p], wall_s, compile_s)
