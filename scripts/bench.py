@@ -653,31 +653,53 @@ def bench_memory(args, rec):
 
 
 def bench_latency(args, rec):
+    """``mcem-jax run configs/synthetic.toml`` whole, cold and warm (medians of
+    ``--processes`` pairs of fresh processes)."""
+    tries = [_first_iteration_pair(str(ROOT / "configs" / "synthetic.toml"), [])
+             for _ in range(args.processes)]
+    bad = [t["error"] for t in tries if "error" in t]
+    if bad:
+        raise RuntimeError(f"latency: mcem-jax run configs/synthetic.toml failed: {bad[0]}")
     rows = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        env = {**os.environ, "MCEM_JAX_CACHE_DIR": str(Path(tmp) / "cache")}
-        for label in ("cold", "warm"):
-            t = time.perf_counter()
-            out = subprocess.run([sys.executable, "-m", "mcem_jax.cli", "run",
-                                  str(ROOT / "configs" / "synthetic.toml"), "--quiet", "--out",
-                                  str(Path(tmp) / label)], capture_output=True, text=True,
-                                 env=env, cwd=ROOT, check=True).stdout
-            wall = time.perf_counter() - t
-            first = float(re.search(r"first iteration \(compile\) ([\d.]+) s", out).group(1))
-            rows[label] = dict(wall_s=wall, first_iteration_s=first)
-            print(f"latency {label} cache: mcem-jax run {wall:.2f} s, first iteration "
-                  f"{first:.2f} s", flush=True)
+    for label in ("cold", "warm"):
+        rows[label] = {k: float(np.median([t[label][k] for t in tries]))
+                       for k in ("wall_s", "first_iteration_s")}
+        rows[label]["processes"] = len(tries)
+        print(f"latency {label} cache: mcem-jax run {rows[label]['wall_s']:.2f} s, first "
+              f"iteration {rows[label]['first_iteration_s']:.2f} s", flush=True)
     rec["latency"] = rows
 
 
 COMPILE_METHODS = ["mcem", "power", "reinforce", "gpomdp", "enac", "fd", "cem", "evosax:CMA_ES"]
 
 
+def _first_iteration_pair(config: str, extra: list[str]) -> dict:
+    """``mcem-jax run config *extra`` in a fresh process with an empty compilation cache
+    (cold), then again with the cache that run filled (warm): the first iteration each reports
+    (the slowest variant's) and the process's wall time; or ``{"error": ...}``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "MCEM_JAX_CACHE_DIR": str(Path(tmp) / "cache")}
+        out = {}
+        for kind in ("cold", "warm"):
+            t = time.perf_counter()
+            done = subprocess.run([sys.executable, "-m", "mcem_jax.cli", "run", config, *extra,
+                                   "--quiet", "--out", str(Path(tmp) / kind)],
+                                  capture_output=True, text=True, env=env, cwd=ROOT)
+            wall = time.perf_counter() - t
+            firsts = [float(x) for x in re.findall(r"first iteration \(compile\) ([\d.]+) s",
+                                                   done.stdout)]
+            if done.returncode != 0 or not firsts:
+                return {"error": (done.stderr.strip().splitlines() or ["?"])[-1][:200]}
+            out[kind] = dict(first_iteration_s=max(firsts), variants=len(firsts), wall_s=wall)
+        return out
+
+
 def bench_compile(args, rec):
     """The first iteration (compile and one iteration) of every config in configs/ and of
     every method on the synthetic problem, in a fresh process with an empty compilation cache
     (cold) and again with the cache that run filled (warm); each run is one iteration of one
-    seed (``--seeds 1 --set train.iterations=1``), its variants all trained."""
+    seed (``--seeds 1 --set train.iterations=1``), its variants all trained; medians of
+    ``--processes`` such pairs."""
     jobs = [(p.stem, str(p), []) for p in sorted((ROOT / "configs").glob("*.toml"))]
     jobs += [(f"synthetic, algo.name = {m}", str(ROOT / "configs" / "synthetic.toml"),
               ["--set", f'algo.name="{m}"'])
@@ -688,30 +710,26 @@ def bench_compile(args, rec):
         jobs = [j for j in jobs if args.match in j[0]]
     rows = []
     for label, config, extra in jobs:
-        with tempfile.TemporaryDirectory() as tmp:
-            env = {**os.environ, "MCEM_JAX_CACHE_DIR": str(Path(tmp) / "cache")}
-            row = dict(config=label)
+        row, tries = dict(config=label), []
+        for _ in range(args.processes):  # cold then warm, each try with a cache of its own
+            one = _first_iteration_pair(config, ["--seeds", "1", "--set", "train.iterations=1",
+                                                 *extra])
+            if "error" in one:
+                row.update(cold=None, error=one["error"])
+                break
+            tries.append(one)
+        if tries and "error" not in row:
+            med = lambda kind, k: float(np.median([t[kind][k] for t in tries]))
             for kind in ("cold", "warm"):
-                t = time.perf_counter()
-                done = subprocess.run([sys.executable, "-m", "mcem_jax.cli", "run", config,
-                                       "--seeds", "1", "--set", "train.iterations=1", *extra,
-                                       "--quiet", "--out", str(Path(tmp) / kind)],
-                                      capture_output=True, text=True, env=env, cwd=ROOT)
-                wall = time.perf_counter() - t
-                firsts = [float(x) for x in re.findall(r"first iteration \(compile\) ([\d.]+) s",
-                                                       done.stdout)]
-                if done.returncode != 0 or not firsts:
-                    row[kind] = None
-                    row["error"] = (done.stderr.strip().splitlines() or ["?"])[-1][:200]
-                    break
-                row[kind] = dict(first_iteration_s=max(firsts), variants=len(firsts),
-                                 wall_s=wall)
-            if args.match:
-                row["commit"] = git_commit()       # rec["commit"] is the tables' header
-            rows.append(row)
-            print(f"compile {label}: " + ", ".join(
-                f"{k} {row[k]['first_iteration_s']:.2f} s" for k in ("cold", "warm")
-                if row.get(k)) + (f" ({row['error']})" if "error" in row else ""), flush=True)
+                row[kind] = dict(first_iteration_s=med(kind, "first_iteration_s"),
+                                 wall_s=med(kind, "wall_s"), variants=tries[0][kind]["variants"],
+                                 processes=len(tries))
+        if args.match:
+            row["commit"] = git_commit()       # rec["commit"] is the tables' header
+        rows.append(row)
+        print(f"compile {label}: " + ", ".join(
+            f"{k} {row[k]['first_iteration_s']:.2f} s" for k in ("cold", "warm")
+            if row.get(k)) + (f" ({row['error']})" if "error" in row else ""), flush=True)
     if args.match:
         new = {r["config"]: r for r in rows}
         old = rec.get("compile", [])
@@ -948,6 +966,14 @@ def without_jax_cells(r, both_s=False) -> str:
     return " | ".join(cells)
 
 
+def _medians_of(rows) -> str:
+    """How many fresh processes a table's medians are of (a record without the count: one)."""
+    counts = sorted({r.get("processes", 1) for r in rows})
+    n = "/".join(map(str, counts)) or "1"
+    return f"Medians of {n} pairs of fresh processes (`--processes`), " if n != "1" else \
+        "One pair of fresh processes a row, "
+
+
 def section_stamp(rec, name) -> str:
     """Where a section measured with ``--only`` came from, when it differs from the header's."""
     meta = rec.get("sections", {}).get(name)
@@ -1175,6 +1201,9 @@ def tables(rec) -> str:
         out.append("")
     if "latency" in rec:
         out += ["### First call of `mcem-jax run configs/synthetic.toml` (a fresh process)", "",
+                section_stamp(rec, "latency"),
+                _medians_of(rec["latency"].values()) + "each pair with a cache of its own, "
+                "cold then warm.", "",
                 "| compilation cache | wall | first iteration (compile + 1 step) |",
                 "|---|---|---|"]
         for label, r in rec["latency"].items():
@@ -1193,7 +1222,9 @@ def tables(rec) -> str:
         out += ["### First iteration of every config and method (compile + one iteration, a "
                 "fresh process)", "", section_stamp(rec, "compile"),
                 "Cold: an empty compilation cache; warm: the cache the cold run filled. The "
-                "slowest variant of a config is shown.", "",
+                "slowest variant of a config is shown. "
+                + _medians_of(r["cold"] for r in rec["compile"] if r.get("cold")) + "each "
+                "pair with a cache of its own.", "",
                 "| config | variants | cold | warm | cold wall (process) |", "|---|---|---|---|---|"]
         for r in rec["compile"]:
             if not r.get("cold"):
@@ -1235,6 +1266,8 @@ def tables(rec) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--processes", type=int, default=3,
+                    help="latency, compile: fresh processes a row (its medians)")
     ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke test)")
     ap.add_argument("--only", nargs="*", choices=list(SECTIONS), help="these sections only")
     ap.add_argument("--out", default=str(ROOT / "docs" / "bench_results"))
