@@ -1,6 +1,6 @@
 """Throughput, memory and latency of the engine, against NumPy, plain Python and the C reference.
 
-    python scripts/bench.py [--repeats 7] [--quick] [--only NAME ...] [--out docs/bench_results]
+    python scripts/bench.py [--repeats 7] [--processes 3] [--quick] [--only NAME ...] [--out docs/bench_results]
 
 Every figure is the median of ``--repeats`` timed calls after a warm-up call, each call ended by
 ``block_until_ready``; compilation (``jit(...).lower(...).compile()``) is timed separately. All
@@ -1274,6 +1274,9 @@ def main() -> None:
     ap.add_argument("--match", help="compile: only the configs and methods whose label contains "
                                     "this, the other rows kept")
     args = ap.parse_args()
+    if args.processes < 1:
+        ap.error(f"--processes must be >= 1 (the fresh processes a row's medians are of), got "
+                 f"{args.processes}")
     if args.match and args.only != ["compile"]:
         ap.error("--match remeasures rows of the compile table: use it with --only compile")
     gcc = subprocess.run(["gcc", "-dumpfullversion"], capture_output=True, text=True).stdout.strip()
