@@ -1,6 +1,7 @@
 """Throughput, memory and latency of the engine, against NumPy, plain Python and the C reference.
 
-    python scripts/bench.py [--repeats 7] [--processes 3] [--quick] [--only NAME ...] [--out docs/bench_results]
+    python scripts/bench.py [--repeats 7] [--processes 3] [--quick] [--only NAME ...]
+                            [--out docs/bench_results]
 
 Every figure is the median of ``--repeats`` timed calls after a warm-up call, each call ended by
 ``block_until_ready``; compilation (``jit(...).lower(...).compile()``) is timed separately. All
