@@ -72,6 +72,9 @@ class Env:
       rollouts_last: from this many rollouts in a batch on, its steps run faster with the
         rollouts last in the arrays (``algo.rollout_axis = "auto"`` then takes ``"last"``);
         0: never. Declared from ``scripts/bench.py``'s layout table.
+      episode_length: the steps of one of its episodes (``None``: it declares none). A config
+        that gives no ``train.eval_steps``, ``algo.T_max`` or ``algo.H`` takes this (else 100),
+        and its resolved ``config.toml`` lists those keys under ``from_env``.
     """
 
     name: str
@@ -89,11 +92,16 @@ class Env:
     nonnegative: bool = True
     external: Any = None
     rollouts_last: int = 0
+    episode_length: int | None = None
 
     def __post_init__(self):
         if (self.noise is None) != (self.step_noise is None):
             raise ValueError(f"environment {self.name!r}: give both noise and step_noise, "
                              "or neither")
+        n = self.episode_length
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise ValueError(f"environment {self.name!r}: episode_length must be a positive "
+                             f"integer or None, got {n!r}")
 
     def step_score(self, state, reward, params):
         """The score of a step that reached ``state`` with ``reward``."""

@@ -22,6 +22,9 @@ import jax.numpy as jnp
 from .base import Env, ParamError
 
 BACKENDS = ("generalized", "positional", "spring", "mjx")
+# the episode brax's own trainers fly by default (``brax.training.agents.*.train``'s
+# ``episode_length``); brax environments declare none of their own
+BRAX_EPISODE_LENGTH = 1000
 
 
 class BraxParams(NamedTuple):
@@ -29,12 +32,14 @@ class BraxParams(NamedTuple):
 
 
 def from_brax(make_env: Callable[[], object], name: str, obs_size: int | None = None,
-              action_size: int | None = None, policy=None, nonnegative: bool = False) -> Env:
+              action_size: int | None = None, policy=None, nonnegative: bool = False,
+              episode_length: int | None = BRAX_EPISODE_LENGTH) -> Env:
     """An engine :class:`~.base.Env` around the brax environment ``make_env()``.
 
     Sizes left ``None`` are read from the brax environment (``observation_size``,
     ``action_size``; this builds it); sizes given are checked against it when it is first
-    built, with a ``ValueError`` naming the size that differs."""
+    built, with a ``ValueError`` naming the size that differs. ``episode_length``: the
+    episode the environment declares (by default the 1000 steps of brax's trainers)."""
     checked = []
 
     def built():
@@ -65,7 +70,7 @@ def from_brax(make_env: Callable[[], object], name: str, obs_size: int | None = 
 
     return Env(name=name, reset=reset, step=step, params_type=BraxParams, obs_size=obs_size,
                action_size=action_size, num_rewards=1, check_params=lambda p: None,
-               policy=policy, nonnegative=nonnegative)
+               policy=policy, nonnegative=nonnegative, episode_length=episode_length)
 
 
 @functools.lru_cache(maxsize=None)

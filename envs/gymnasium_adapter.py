@@ -119,6 +119,8 @@ def gymnasium_env(env_id: str) -> Env:
         raise ParamError(f"env.name = 'gymnasium:{env_id}': gymnasium cannot make it "
                          f"({type(e).__name__}: {str(e).splitlines()[0][:160]})") from None
     obs_space, act_space = probe.observation_space, probe.action_space
+    spec = getattr(probe, "spec", None)
+    length = getattr(spec, "max_episode_steps", None)
     probe.close()
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise ParamError(f"env.name = 'gymnasium:{env_id}': a linear policy needs a flat Box "
@@ -135,4 +137,6 @@ def gymnasium_env(env_id: str) -> Env:
     return Env(name=f"gymnasium:{env_id}", reset=_not_in_jax, step=_not_in_jax,
                params_type=GymParams, obs_size=int(math.prod(obs_space.shape)),
                action_size=size, check_params=_check, nonnegative=False,
-               external=GymnasiumRollouts(env_id, kind, low, high))
+               external=GymnasiumRollouts(env_id, kind, low, high),
+               # gymnasium's TimeLimit: CartPole-v1's 500 steps, Pendulum-v1's 200
+               episode_length=int(length) if length else None)

@@ -255,7 +255,8 @@ def _env(name, num_rewards, reward_fn=None, channels=False, nonnegative=True):
                obs_size=12, action_size=4, num_rewards=num_rewards, check_params=check_params,
                score=lambda state, params: competition_reward(state), noise=noise,
                step_noise=rewarded(step_with_gusts),
-               policy=lambda env: helicopter_blocks(channels=channels), nonnegative=nonnegative)
+               policy=lambda env: helicopter_blocks(channels=channels), nonnegative=nonnegative,
+               episode_length=6000)     # the competition's episode: 10 minutes at 10 Hz
 
 
 # The simulator with the competition's reward (negative: for scoring, and for methods that do

@@ -94,4 +94,5 @@ PRIMITIVE = register_env(Env(
     noise=noise,
     step_noise=step_noise,
     policy=lambda env: linear(env.obs_size),
+    episode_length=100,
 ))

@@ -346,7 +346,8 @@ def robba_state_feedback() -> Policy:
 ROBBA = register_env(Env(
     name="robba", reset=reset, step=step, params_type=RobBaParams, obs_size=4, action_size=1,
     num_rewards=1, check_params=check_params, noise=sensor_noise, step_noise=step_noise,
-    policy=lambda env: robba_state_feedback()))
+    policy=lambda env: robba_state_feedback(),
+    episode_length=200))         # 4 s at 50 Hz, the thesis's rollouts (fig 3.15)
 
 
 # --- the linearised model and LQR ---------------------------------------------------------------

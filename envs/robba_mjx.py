@@ -136,4 +136,4 @@ def robba_mjx_env(params: RobBaParams = RobBaParams()):
 # the engine's environment ``robba_mjx`` (brax is imported when it is first reset or stepped)
 ROBBA_MJX = register_env(from_brax(robba_mjx_env, "robba_mjx", obs_size=4, action_size=1,
                                    policy=lambda env: robba.robba_state_feedback(),
-                                   nonnegative=True))
+                                   nonnegative=True, episode_length=robba.ROBBA.episode_length))

@@ -97,4 +97,5 @@ SYNTHETIC = register_env(Env(
     # with blocked hash draws, rollouts last took 1.05x the time at m = 256, 0.96x at 1024,
     # 0.82x at 4096 (docs/bench_results.md, "Rollouts first or last")
     rollouts_last=1024,
+    episode_length=100,          # the thesis's horizon (section 3.1)
 ))

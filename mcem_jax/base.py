@@ -243,13 +243,16 @@ KINDS = ("int", "float", "str", "floats", "bool")
 @dataclasses.dataclass(frozen=True)
 class Option:
     """One ``[algo]`` key: its kind, default and help; ``choices`` for a string; ``check``
-    (``value -> None``, raising ``ValueError``) for a range."""
+    (``value -> None``, raising ``ValueError``) for a range; ``env_default``: the name of an
+    :class:`~mcem_jax.envs.Env` attribute (``"episode_length"``) whose value, when the
+    environment declares one, is the default instead of ``default``."""
 
     kind: str
     default: Any
     help: str = ""
     choices: tuple | None = None
     check: Callable[[Any], None] | None = None
+    env_default: str | None = None
 
     def __post_init__(self):
         if self.kind not in KINDS:

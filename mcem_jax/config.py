@@ -10,7 +10,8 @@ drawn on one plot::
                theta0 = [...] (a number is broadcast); the other keys: the family's options
     [algo]     name = a registered method | "package.module:METHOD"; the other keys are that
                method's (each method declares them, with defaults and checks: mcem_jax.base)
-    [train]    iterations, seeds, seed, eval_rollouts, eval_steps, on_nonfinite, prng
+    [train]    iterations, seeds, seed, eval_rollouts, eval_steps, on_nonfinite, prng; and
+               log ("none" | "tensorboard"), progress_every (seconds), which change no number
     [variants.NAME]                            a partial config merged over the base;
                label = "..."                  its ``label`` names the curve
 
@@ -35,7 +36,7 @@ import numpy as np
 
 from mcem_jax.base import BuildContext, Method, NameError_, get_method, registered_methods
 from mcem_jax.envs.base import Env, ParamError
-from mcem_jax.experiment import ON_NONFINITE, PRNGS, Run, check_policy, make_run
+from mcem_jax.experiment import LOGS, ON_NONFINITE, PRNGS, Run, check_policy, make_run
 from mcem_jax.registry import get_env, get_policy
 
 
@@ -53,10 +54,17 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "eval_steps": ("int", 100),
         "on_nonfinite": ("str", "error"),
         "prng": ("str", "hash"),     # or "threefry": JAX's default (mcem_jax/prng.py)
+        # how a run is watched; they change no number (not in the store's fingerprint)
+        "log": ("str", "none"),      # or "tensorboard": event files under OUT/tb/
+        "progress_every": ("float", 30.0),   # seconds between progress lines off a terminal
     },
 }
+# keys whose default is the environment's own when it declares one (Env.episode_length)
+ENV_DEFAULTS = {"train.eval_steps": "episode_length"}
 TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants", "landscape",
-             "sweep"}
+             "sweep", "from_env"}
+# ``from_env``: written into a resolved config.toml, the keys whose values the environment gave
+# (its episode length); read back, it is ignored
 # [sweep] (read by `mcem-jax sweep`): grid = {"algo.gamma" = [0.85, 0.95], ...}, the axes
 # the command line's --grid adds to (a --grid axis replaces the config's axis of that name).
 SWEEP = {"grid"}
@@ -71,7 +79,7 @@ LANDSCAPE = {
     "steps": ("int", 0),              # steps per rollout (0: train.eval_steps)
     "starts": ("points", []),         # theta0 of each learning path ([] : policy.theta0 only)
 }
-CHOICES = {"train.on_nonfinite": ON_NONFINITE, "train.prng": PRNGS}
+CHOICES = {"train.on_nonfinite": ON_NONFINITE, "train.prng": PRNGS, "train.log": LOGS}
 
 
 def _unknown(key: str, known, where: str) -> ConfigError:
@@ -217,14 +225,25 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
         sec, key = path.split(".")
         if train[key] not in choices:
             raise ConfigError(f"{path} must be one of {list(choices)}, got {train[key]!r}")
+    if not train["progress_every"] > 0:
+        raise ConfigError(f"train.progress_every must be > 0 seconds, got "
+                          f"{train['progress_every']!r}")
 
     env, env_params, env_resolved = resolve_env(dict(raw.get("env", {})))
+    from_env = []
+    for path, attr in ENV_DEFAULTS.items():
+        key = path.split(".")[1]
+        if key not in raw.get("train", {}) and getattr(env, attr, None) is not None:
+            train[key] = getattr(env, attr)
+            from_env.append(path)
     policy, policy_resolved = resolve_policy(dict(raw.get("policy", {})), env)
     try:
         check_policy(env, policy)
     except ValueError as e:
         raise ConfigError(f"policy.name: {e}") from None
-    algo_name, method, values = resolve_algo(dict(raw.get("algo", {})))
+    algo_name, method, values = resolve_algo(dict(raw.get("algo", {})), env)
+    from_env += [f"algo.{k}" for k, opt in method.options.items() if opt.env_default
+                 and k not in raw.get("algo", {}) and getattr(env, opt.env_default, None)]
     ctx = BuildContext(env=env, policy=policy, env_params=env_params, n_params=policy.n_params)
     try:
         config, hparams = method.build(values, ctx)
@@ -240,7 +259,7 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
                 # an option left at None (a default only the method computes) is omitted
                 "algo": {"name": algo_name, **{k: v for k, v in values.items() if v is not None}},
                 "train": train}
-    return dataclasses.replace(run, resolved=resolved)
+    return dataclasses.replace(run, resolved=resolved, from_env=tuple(from_env))
 
 
 def _table(section: str, table: dict, fields: dict) -> dict:
@@ -310,9 +329,9 @@ def _foreign_defaults(method: Method) -> dict[str, list]:
     return out
 
 
-def resolve_algo(table: dict) -> tuple[str, Method, dict]:
+def resolve_algo(table: dict, env: Env | None = None) -> tuple[str, Method, dict]:
     """``[algo]`` -> ``(name as given, method, values)``: every option of the method, typed and
-    checked.
+    checked; an option with an ``env_default`` that ``env`` declares defaults to that value.
 
     A key another method declares is accepted at that method's default (one config can hold
     several methods' variants) or when the method lists it in ``accepts``; set to anything else
@@ -338,7 +357,10 @@ def resolve_algo(table: dict) -> tuple[str, Method, dict]:
                               f"(its keys: {sorted(method.options)})")
         raise _unknown(key, ["name", *method.options], "algo.")
     for key, opt in method.options.items():
-        v = _check_type(f"algo.{key}", opt.kind, table[key]) if key in table else opt.default
+        default = opt.default
+        if opt.env_default and getattr(env, opt.env_default, None) is not None:
+            default = getattr(env, opt.env_default)
+        v = _check_type(f"algo.{key}", opt.kind, table[key]) if key in table else default
         if opt.choices is not None and v not in opt.choices:
             raise ConfigError(f"algo.{key} must be one of {list(opt.choices)}, got {v!r}")
         if opt.check is not None:

@@ -27,6 +27,9 @@ from mcem_jax.policies import Policy
 
 ON_NONFINITE = ("error", "drop")
 PRNGS = ("threefry", "hash")
+LOGS = ("none", "tensorboard")
+# [train] keys that change how a run is watched, not its numbers (left out of fingerprints)
+PRESENTATION = ("log", "progress_every")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +54,16 @@ class Run:
     on_nonfinite: str
     resolved: dict
     prng: str = "hash"
+    log: str = "none"
+    progress_every: float = 30.0
+    from_env: tuple[str, ...] = ()   # config keys whose values the environment gave
+
+
+def identity(resolved: dict) -> dict:
+    """The part of a resolved config that decides a run's numbers: all but the
+    :data:`PRESENTATION` keys of ``[train]`` (what stores and sessions fingerprint)."""
+    train = {k: v for k, v in resolved.get("train", {}).items() if k not in PRESENTATION}
+    return {**resolved, "train": train} if "train" in resolved else dict(resolved)
 
 
 def check_policy(env: Env, policy: Policy) -> None:
@@ -91,13 +104,15 @@ def plain(obj, none=None):
 def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
              method: "str | Method | None" = None,
              name: str = "main", label: str | None = None, iterations: int = 100,
-             seeds: int = 10, seed: int = 0, eval_rollouts: int = 10, eval_steps: int = 100,
-             on_nonfinite: str = "error", prng: str = "hash",
+             seeds: int = 10, seed: int = 0, eval_rollouts: int = 10,
+             eval_steps: int | None = None, on_nonfinite: str = "error", prng: str = "hash",
+             log: str = "none", progress_every: float = 30.0,
              resolved: dict | None = None) -> Run:
     """A validated :class:`Run` from objects (``ValueError`` naming what is wrong).
 
-    ``theta0`` defaults to the policy's default start (else zeros); ``method`` is found from
-    ``config``'s type when not given. ``resolved`` (the config table) is built from the
+    ``theta0`` defaults to the policy's default start (else zeros); ``eval_steps`` to the
+    environment's ``episode_length`` (else 100); ``method`` is found from ``config``'s type
+    when not given. ``resolved`` (the config table) is built from the
     objects when not given."""
     spec = method_of(config, method)
     check_policy(env, policy)
@@ -108,6 +123,7 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
     theta0 = np.broadcast_to(theta0, (d,)).copy() if theta0.shape in ((), (1,)) else theta0
     if theta0.shape != (d,) or not np.all(np.isfinite(theta0)):
         raise ValueError(f"policy.theta0 must be {d} finite numbers, got {theta0.tolist()!r}")
+    eval_steps = env.episode_length or 100 if eval_steps is None else eval_steps
     for key, value, lo in (("iterations", iterations, 0), ("seeds", seeds, 1), ("seed", seed, 0),
                            ("eval_rollouts", eval_rollouts, 1), ("eval_steps", eval_steps, 1)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
@@ -119,6 +135,8 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
                          f"{on_nonfinite!r}")
     if prng not in PRNGS:
         raise ValueError(f"train.prng must be one of {list(PRNGS)}, got {prng!r}")
+    if log not in LOGS:
+        raise ValueError(f"train.log must be one of {list(LOGS)}, got {log!r}")
     if resolved is None:
         hp = {k: v for k, v in hparams._asdict().items() if k != "env"}
         resolved = {"title": "", "env": {"name": env.name, **plain(hparams.env, "none")},
@@ -126,9 +144,10 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
                     "algo": {"name": spec.name, **plain(config, "none"), **plain(hp, "none")},
                     "train": dict(iterations=iterations, seeds=seeds, seed=seed,
                                   eval_rollouts=eval_rollouts, eval_steps=eval_steps,
-                                  on_nonfinite=on_nonfinite, prng=prng)}
+                                  on_nonfinite=on_nonfinite, prng=prng, log=log,
+                                  progress_every=progress_every)}
     return Run(name=name, label=label or name, env=env, policy=policy, method=spec,
                config=config, hparams=hparams, theta0=theta0, iterations=int(iterations),
                seeds=int(seeds), seed=int(seed), eval_rollouts=int(eval_rollouts),
                eval_steps=int(eval_steps), on_nonfinite=on_nonfinite, resolved=resolved,
-               prng=prng)
+               prng=prng, log=log, progress_every=float(progress_every))

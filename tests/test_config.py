@@ -101,3 +101,67 @@ def test_malformed_toml_is_a_clear_error(tmp_path):
 def test_shipped_configs_are_valid(path):
     runs = load_runs(path)
     assert runs and all(r.iterations > 0 for r in runs)
+
+
+# --- defaults from the environment (Env.episode_length) ------------------------------------
+
+def test_an_environment_s_episode_length_is_the_default_of_eval_steps_and_horizons():
+    from mcem_jax.config import load_runs
+
+    cart = load_runs({"env": {"name": "gymnasium:CartPole-v1"}, "algo": {"name": "power"}})[0]
+    assert (cart.eval_steps, cart.config.H) == (500, 500)        # gymnasium's TimeLimit
+    assert set(cart.from_env) == {"train.eval_steps", "algo.H"}
+    heli = load_runs({"env": {"name": "helicopter"}, "algo": {"name": "mcem"}})[0]
+    assert (heli.eval_steps, heli.config.T_max) == (6000, 6000)
+    given = load_runs({"env": {"name": "gymnasium:CartPole-v1"},
+                       "algo": {"name": "power", "H": 50}, "train": {"eval_steps": 20}})[0]
+    assert (given.eval_steps, given.config.H, given.from_env) == (20, 50, ())
+
+
+def test_an_environment_without_an_episode_length_keeps_the_old_defaults():
+    import dataclasses
+
+    from helpers import QUAD_ENV
+    from mcem_jax.algorithms.em import EMConfig, EMHParams
+    from mcem_jax.config import load_runs
+    from mcem_jax.experiment import make_run
+    from mcem_jax.policies import linear
+
+    assert QUAD_ENV.episode_length is None
+    run = load_runs({"env": {"name": QUAD_ENV.name}, "policy": {"name": "linear"}})[0]
+    assert (run.eval_steps, run.config.T_max, run.from_env) == (100, 100, ())
+    env = dataclasses.replace(QUAD_ENV, episode_length=37)
+    hp = EMHParams(gamma=0.9, delta=0.95, sigma=1.0, env=env.default_params())
+    made = make_run(env, linear(env.obs_size), EMConfig(rollouts=4, T_max=5), hp, seeds=1)
+    assert made.eval_steps == 37
+    with pytest.raises(ValueError, match="episode_length"):
+        dataclasses.replace(QUAD_ENV, episode_length=0)
+
+
+def test_a_gymnasium_config_without_evaluation_keys_evaluates_the_whole_episode(tmp_path):
+    """CartPole's 500 steps, not 100: a balancing controller reports 500, and config.toml says
+    which values the environment gave."""
+    import tomllib
+
+    from mcem_jax.cli import main
+
+    cfg = tmp_path / "cart.toml"
+    cfg.write_text('[env]\nname = "gymnasium:CartPole-v1"\n[policy]\nname = "linear"\n'
+                   'theta0 = [0.0, 0.0, 10.0, 1.0]\n[algo]\nname = "power"\nrollouts = 2\n'
+                   '[train]\niterations = 0\nseeds = 1\neval_rollouts = 2\n')
+    assert main(["run", str(cfg), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    rows = (tmp_path / "out" / "metrics.csv").read_text().splitlines()
+    assert rows[1].split(",")[5] == "500"
+    table = tomllib.loads((tmp_path / "out" / "config.toml").read_text())["variants"]["main"]
+    assert table["train"]["eval_steps"] == 500 and table["algo"]["H"] == 500
+    assert set(table["from_env"]) == {"train.eval_steps", "algo.H"}
+
+
+@pytest.mark.slow
+def test_a_brax_config_without_evaluation_keys_takes_brax_s_episode_length():
+    from mcem_jax.config import load_runs
+
+    run = load_runs({"env": {"name": "brax:inverted_pendulum"}, "policy": {"name": "linear"},
+                     "algo": {"name": "power"}})[0]
+    assert (run.eval_steps, run.config.H) == (1000, 1000)
+    assert set(run.from_env) == {"train.eval_steps", "algo.H"}

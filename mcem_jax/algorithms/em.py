@@ -478,7 +478,8 @@ MCEM_ONLY = ("T_max", "gamma", "delta", "truncation")
 def _mcem_options() -> dict[str, Option]:
     return {
         **_shared_options(),
-        "T_max": Option("int", 100, "longest rollout (steps)", check=positive_int("algo.T_max")),
+        "T_max": Option("int", 100, "longest rollout (steps; default: the episode length)",
+                        check=positive_int("algo.T_max"), env_default="episode_length"),
         "gamma": Option("float", 0.95, "reward weights b(t) = (1 - gamma/delta)(gamma/delta)^t"),
         "delta": Option("float", 0.99, "horizon prior a(T) = (1 - delta) delta^T"),
         "truncation": _choice("truncation", "renormalise", TRUNCATIONS,
@@ -492,7 +493,8 @@ def _mcem_options() -> dict[str, Option]:
 
 def _power_options() -> dict[str, Option]:
     return {**_shared_options(),
-            "H": Option("int", 100, "steps per rollout", check=positive_int("algo.H"))}
+            "H": Option("int", 100, "steps per rollout (default: the episode length)",
+                          check=positive_int("algo.H"), env_default="episode_length")}
 
 
 def _statics(v: dict, elite: int) -> dict:

@@ -189,7 +189,8 @@ def evosax_method(name: str) -> Method:
     own = scalar_params(make_strategy(name, 8, 2))
     options = {"rollouts": Option("int", 50, "population size",
                                   check=positive_int("algo.rollouts")),
-               "H": Option("int", 100, "steps per rollout", check=positive_int("algo.H")),
+               "H": Option("int", 100, "steps per rollout (default: the episode length)",
+                          check=positive_int("algo.H"), env_default="episode_length"),
                "sigma": Option("floats", 1.0, "initial std of the search distribution, one "
                                "or one per parameter (the scale of the search; traced)")}
     for field in own:

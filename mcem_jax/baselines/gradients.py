@@ -192,7 +192,8 @@ def pg_options(lr: float) -> dict[str, Option]:
     return {
         "rollouts": Option("int", 50, "rollouts per gradient estimate (fd: perturbations)",
                            check=positive_int("algo.rollouts", 2)),
-        "H": Option("int", 100, "steps per rollout", check=positive_int("algo.H")),
+        "H": Option("int", 100, "steps per rollout (default: the episode length)",
+                          check=positive_int("algo.H"), env_default="episode_length"),
         "sigma": Option("floats", 1.0, "exploration std per parameter (fd: perturbation size)"),
         "exploration": Option("str", "step", "eps drawn every step, or once per rollout",
                               choices=("step", "episode")),
