@@ -14,7 +14,7 @@ in the helicopter); single-channel policies map every parameter to 0.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -22,13 +22,23 @@ import jax.numpy as jnp
 
 @dataclasses.dataclass(frozen=True)
 class Policy:
-    """``apply(theta_eff, obs) -> action``, linear in ``theta_eff``."""
+    """``apply(theta_eff, obs) -> action``, linear in ``theta_eff``.
+
+    ``spec`` describes the policy for a program without JAX: its family and options as
+    ``(key, value)`` pairs (``(("family", "linear"), ("n_features", 4), ...)``), which
+    ``mcem-jax export`` writes and ``mcem_jax/numpy_controller.py`` rebuilds in NumPy;
+    ``None`` for a policy of one's own that has no NumPy form."""
 
     name: str
     n_params: int
     apply: Callable[[jax.Array, jax.Array], jax.Array]
     channel_of_param: tuple[int, ...]
     default_theta: tuple[float, ...] | None = None   # the start a config gets by default (None: 0)
+    spec: tuple[tuple[str, Any], ...] | None = None
+
+    def describe(self) -> dict | None:
+        """``spec`` as a dict (``None`` without one)."""
+        return None if self.spec is None else dict(self.spec)
 
     @property
     def num_channels(self) -> int:
@@ -41,7 +51,8 @@ def sigmoid_linear(n_features: int) -> Policy:
     def apply(theta, obs):
         return (jax.nn.sigmoid(jnp.dot(theta, obs)) - 0.5)[None]
 
-    return Policy("sigmoid_linear", n_features, apply, (0,) * n_features)
+    return Policy("sigmoid_linear", n_features, apply, (0,) * n_features,
+                  spec=(("family", "sigmoid_linear"), ("n_features", n_features)))
 
 
 def linear(n_features: int, n_actions: int = 1, clip: float | None = None) -> Policy:
@@ -51,7 +62,9 @@ def linear(n_features: int, n_actions: int = 1, clip: float | None = None) -> Po
         u = theta.reshape(n_actions, n_features) @ obs
         return u if clip is None else jnp.clip(u, -clip, clip)
 
-    return Policy("linear", n_features * n_actions, apply, (0,) * (n_features * n_actions))
+    return Policy("linear", n_features * n_actions, apply, (0,) * (n_features * n_actions),
+                  spec=(("family", "linear"), ("n_features", n_features),
+                        ("n_actions", n_actions), ("clip", None if clip is None else float(clip))))
 
 
 # The helicopter controller (thesis eqs 3.5-3.8, §3.2): four linear sub-controllers, 12
@@ -89,4 +102,4 @@ def helicopter_blocks(channels: bool = True) -> Policy:
                           wz * z + ww * w + tc])
 
     return Policy("helicopter_blocks", 12, apply, _HELI_CHANNEL_OF if channels else (0,) * 12,
-                  HELICOPTER_BASELINE)
+                  HELICOPTER_BASELINE, spec=(("family", "helicopter_blocks"),))
