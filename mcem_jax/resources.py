@@ -277,6 +277,35 @@ def duration(seconds: float) -> str:
     return f"{seconds / 86400:.0f} days"
 
 
+class ProgressLines:
+    """Progress off a terminal (where no bar is drawn): ``update(done, value)`` writes
+    ``label iteration done/total (P%), eval_return v; T so far, about R left`` at most once
+    every ``every`` seconds, and for the last iteration once one was written; the time left is the mean time of an
+    iteration so far times those left; a run shorter than ``every`` writes nothing.
+    ``enabled=False`` writes nothing."""
+
+    def __init__(self, label: str, total: int, every: float, enabled: bool = True,
+                 write=None, clock=time.perf_counter):
+        self.label, self.total, self.every, self.enabled = label, total, every, enabled
+        self.write = write or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.clock = clock
+        self._t0 = self._last = clock()
+        self._shown = False
+
+    def update(self, done: int, value: float) -> None:
+        now = self.clock()
+        if not self.enabled or (now - self._last < self.every
+                                and (done < self.total or not self._shown)):
+            return
+        self._last, self._shown = now, True
+        elapsed = now - self._t0
+        left = elapsed / max(done, 1) * (self.total - done)
+        pct = 100.0 * done / max(self.total, 1)
+        self.write(f"{self.label} iteration {done}/{self.total} ({pct:.0f}%), eval_return "
+                   f"{value:.4g}; {duration(elapsed)} so far, "
+                   + ("done" if done >= self.total else f"about {duration(left)} left"))
+
+
 class Heartbeat:
     """``with Heartbeat(label) as beat: beat.phase("compiling"); ...``: once a phase has lasted
     ``after`` seconds, write ``label: <phase>, N s so far`` every ``every`` seconds until the

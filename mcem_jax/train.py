@@ -137,8 +137,14 @@ STATIC_FIELDS = ("config", "iterations", "seeds", "seed", "eval_rollouts", "eval
                  "on_nonfinite", "prng")
 
 
-def train(run: Run, progress: bool = True, devices=None) -> dict[str, Any]:
+def train(run: Run, progress: bool = True, devices=None, watch=None) -> dict[str, Any]:
     """Run ``run.iterations`` iterations for ``run.seeds`` seeds; per-iteration metrics as NumPy.
+
+    ``watch(p, iteration, metrics)`` (optional) is called on the host as each iteration's
+    metrics arrive (``p``: the run's index, 0 here; ``metrics``: one update's values, each
+    ``(seeds, ...)``, with ``eval_return`` and ``theta`` of ``theta_k``), e.g. a
+    :class:`mcem_jax.tracking.TensorBoard`. Off a terminal a progress line with the time
+    left is written every ``run.progress_every`` seconds.
 
     Arrays are ``(seeds, iterations + 1, ...)``: entry ``k`` describes ``theta_k``
     and the rollouts and environment steps used to reach it (evaluation
@@ -146,11 +152,11 @@ def train(run: Run, progress: bool = True, devices=None) -> dict[str, Any]:
     values are ``(seeds, iterations)``: ``sigma`` (mean exploration std) and,
     with line search, ``ls_multiple`` (the multiple of the EM step taken).
     """
-    return _train([run], progress, batched=False, devices=devices)[0]
+    return _train([run], progress, batched=False, devices=devices, watch=watch)[0]
 
 
 def train_batch(runs: list[Run], progress: bool = True, devices=None,
-                pad_to: int | None = None) -> list[dict[str, Any]]:
+                pad_to: int | None = None, watch=None) -> list[dict[str, Any]]:
     """Train several runs that differ only in traced values (hyperparameters, environment
     parameters, ``theta0``) as one compiled program: a ``vmap`` over the runs of the ``vmap``
     over seeds. Returns one result per run, as :func:`train` would (equal to float rounding).
@@ -173,7 +179,8 @@ def train_batch(runs: list[Run], progress: bool = True, devices=None,
                              f"{diff}: they cannot share one compiled program")
     n = len(runs)
     padded = runs + [runs[-1]] * max(0, (pad_to or 0) - n)
-    return _train(padded, progress, batched=True, devices=devices)[:n]
+    shown = None if watch is None else (lambda p, it, m: watch(p, it, m) if p < n else None)
+    return _train(padded, progress, batched=True, devices=devices, watch=shown)[:n]
 
 
 def static_settings(run: Run) -> dict[str, Any]:
@@ -207,7 +214,7 @@ def train_grouped(runs: list[Run], progress: bool = True,
     return results, len(groups)
 
 
-def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
+def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=None):
     """Every (run, seed) pair is one *member* of a flat batch axis, sharded over ``devices``.
 
     Member ``p * S + s`` is run ``p``'s seed ``s``; each member carries its own key, hparams
@@ -218,7 +225,7 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
     """
     run = runs[0]
     if run.env.external is not None:
-        return _train_external(runs, progress)
+        return _train_external(runs, progress, watch)
     alg, step = make_step(run)
     P, S = len(runs), run.seeds
     devices = list(jax.devices() if devices is None else devices)
@@ -274,6 +281,9 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
                                              f"[{label}] the update", sizes, devices)
         compile_s = time.perf_counter() - t0
         beat.note = _time_notice(run, label, M_pad, devices, progress, sizes)
+        lines = resources.ProgressLines(f"[{label}]", N, run.progress_every,
+                                        enabled=progress and bar.disable,
+                                        write=lambda line: tqdm.write(line, file=sys.stderr))
         it, k = 0, 1                    # one iteration first: it times an iteration
         while it < N:
             k = min(k, N - it)
@@ -287,12 +297,16 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None):
                 compile_s += elapsed
             for j in range(k):
                 per = split(jax.tree.map(lambda x: x[:, j], chunk))
-                for r, m in zip(runs, per):
+                for p, (r, m) in enumerate(zip(runs, per)):
                     _check(r, it + j, m)
+                    if watch is not None:
+                        watch(p, it + j, m)
                 rows.append(per)
             it += k
             bar.update(k)
-            bar.set_postfix(eval_return=f"{np.mean(rows[-1][0]['eval_return']):.3g}")
+            shown = float(np.mean(rows[-1][0]['eval_return']))
+            bar.set_postfix(eval_return=f"{shown:.3g}")
+            lines.update(it, shown)
             # as many iterations per dispatch as fit in DISPATCH_SECONDS (the bar moves);
             # every process dispatches process 0's choice
             k = _same_on_every_process(int(max(1, min(K, DISPATCH_SECONDS * k
@@ -314,7 +328,7 @@ def _host_seed(key) -> int:
     return int(jax.random.randint(key, (), 0, 2 ** 31 - 1))
 
 
-def _train_external(runs: list[Run], progress: bool):
+def _train_external(runs: list[Run], progress: bool, watch=None):
     """Training on an environment flown outside JAX (``Env.external``): every (run, seed)
     member through the method's compiled ``ask``/``tell`` (and ``ask_line``/``tell_line``),
     its rollouts and evaluations flown on the host. The keys are those of the compiled loop:
@@ -344,6 +358,9 @@ def _train_external(runs: list[Run], progress: bool):
                                                               hp.env)
     bar = tqdm(range(run.iterations), desc=run.label, disable=None if progress else True,
                leave=False)
+    lines = resources.ProgressLines(f"[{run.label}]", run.iterations, run.progress_every,
+                                    enabled=progress and bar.disable,
+                                    write=lambda line: tqdm.write(line, file=sys.stderr))
     for it in bar:
         t_it = time.perf_counter()
         per = []
@@ -366,16 +383,22 @@ def _train_external(runs: list[Run], progress: bool):
                     told, extra = tell_line(state, told, line, jnp.asarray(returns), hp)
                     m.update(extra)
                     m["rollouts"] = m["rollouts"] + extra["ls_rollouts"]
+                    # the step taken, not the EM step's (as the compiled update reports it)
+                    m["step_norm"] = jnp.linalg.norm(told.theta - state.theta)
                 out.append(dict(jax.device_get(m), eval_return=np.float32(eval_return),
                                 theta=np.asarray(state.theta)))
                 members[p][s] = (key, hp, told)
             stacked = {k: np.stack([np.asarray(o[k]) for o in out]) for k in out[0]}
             _check(r, it, stacked)
+            if watch is not None:
+                watch(p, it, stacked)
             per.append(stacked)
         rows.append(per)
         if it == 0:
             compile_s = time.perf_counter() - t_it
-        bar.set_postfix(eval_return=f"{np.mean(per[0]['eval_return']):.3g}")
+        shown = float(np.mean(per[0]['eval_return']))
+        bar.set_postfix(eval_return=f"{shown:.3g}")
+        lines.update(it + 1, shown)
     results = []
     for p, r in enumerate(runs):
         last = np.array([host_evaluate(st.theta, r.eval_rollouts, r.eval_steps,
@@ -427,7 +450,7 @@ def _result(run: Run, rows, last_return, last_theta, wall_s, compile_s):
         [zeros[:, None], np.cumsum(np.stack([r[name] for r in rows], 1).astype(np.int64), 1)], 1
     ) if rows else zeros[:, None]
     per_iteration = {name: np.stack([r[name] for r in rows], 1)
-                     for name in ("ls_multiple", "sigma") if rows and name in rows[0]}
+                     for name in ("ls_multiple", "sigma", "step_norm") if rows and name in rows[0]}
     return dict(
         per_iteration,
         iteration=np.arange(N + 1),
