@@ -6,6 +6,7 @@
     mcem-jax sweep CONFIG --grid section.key=v1,v2 [--grid ...] [--seeds N] [--set ...] [--out DIR]
     mcem-jax ask SESSION [--config CONFIG] [--set ...]
     mcem-jax tell SESSION RESULTS
+    mcem-jax export RUN [--out DIR]
 
 ``run`` writes ``config.toml`` (the resolved config of every variant),
 ``metrics.csv`` (one row per variant, seed and iteration) and
@@ -20,9 +21,12 @@ start and, with ``--run``, from every seed's final parameters in that run's
 crash, and writes ``flights.json`` and ``flight.png`` (one flight of each).
 ``sweep`` trains every variant at every grid point as the fewest compiled
 programs, storing each finished point in ``OUT/sweep.sqlite`` (default
-``runs/sweep-<config>``: rerunning the same command resumes), and exports
+``runs/sweep-<config>-<time>``, new for each command; rerunning the same command resumes
+its folder), and exports
 ``points.csv`` (one row per point) and ``metrics.csv`` (every iteration).
-``ask`` and ``tell`` drive a learning session from outside (:mod:`mcem_jax.session`): ``ask``
+``export`` writes a run's final parameters per variant and seed with the policy's description
+(``controllers.json``, ``controllers.npz``) and ``mcem_controller.py``, a NumPy-only loader
+(:mod:`mcem_jax.export`). ``ask`` and ``tell`` drive a learning session from outside (:mod:`mcem_jax.session`): ``ask``
 writes the next plan to ``SESSION/plan.json``, ``tell`` reads a results file and saves.
 """
 
@@ -48,21 +52,14 @@ from mcem_jax.train import TrainingError, train
 
 
 def write_metrics(path: Path, results) -> None:
+    """``metrics.csv`` in the one schema of :mod:`mcem_jax.records`."""
+    from mcem_jax.records import header, result_rows
+
     with atomic(path, "w", newline="") as f:
-        w = None
+        w = csv.writer(f)
+        w.writerow(header(results[0][1]["theta"].shape[-1]))
         for run, res in results:
-            S, N1 = res["eval_return"].shape
-            d = res["theta"].shape[-1]
-            if w is None:
-                w = csv.writer(f)
-                w.writerow(["variant", "seed", "iteration", "rollouts", "env_steps", "eval_return",
-                            "explore_return"] + [f"theta_{j}" for j in range(d)])
-            for s in range(S):
-                for k in range(N1):
-                    w.writerow([run.name, run.seed + s, k, int(res["rollouts"][s, k]),
-                                int(res["env_steps"][s, k]), f"{res['eval_return'][s, k]:.6g}",
-                                f"{res['explore_return'][s, k]:.6g}"]
-                               + [f"{v:.6g}" for v in res["theta"][s, k]])
+            w.writerows(result_rows(run.name, run.seed, res))
 
 
 def summary_line(run, res) -> str:
@@ -77,6 +74,8 @@ def _overrides(args) -> list[str]:
     overrides = list(args.set or [])
     if args.seeds is not None:
         overrides.append(f"train.seeds={args.seeds}")
+    if getattr(args, "log", None) is not None:
+        overrides.append(f'train.log="{args.log}"')
     return overrides
 
 
@@ -88,7 +87,9 @@ def _out_dir(args, kind: str = "") -> Path:
 
 
 def _write_config(out: Path, runs, extra: dict | None = None) -> None:
-    table = {"variants": {r.name: {"label": r.label, **plain(r.resolved)} for r in runs}}
+    table = {"variants": {r.name: {"label": r.label, **plain(r.resolved),
+                                   **({"from_env": list(r.from_env)} if r.from_env else {})}
+                          for r in runs}}
     if extra:
         table.update(plain(extra))
     write_text(out / "config.toml", tomli_w.dumps(table))
@@ -112,18 +113,29 @@ def _jax_environments_only(runs, command: str) -> None:
 def cmd_run(args) -> int:
     from mcem_jax.plots import learning_curves
 
+    from mcem_jax.tracking import tracker
+
     runs = load_runs(args.config, _overrides(args))
     out = _out_dir(args)
     _write_config(out, runs)
     results = []
-    for run in runs:
-        res = train(run, progress=not args.quiet, devices=_devices(args))
-        results.append((run, res))
-        print(summary_line(run, res), flush=True)
+    tb = tracker(runs[0].log, out)
+    try:
+        for run in runs:
+            watch = None if tb is None else (lambda p, it, m, run=run: tb.iteration(run, it, m))
+            res = train(run, progress=not args.quiet, devices=_devices(args), watch=watch)
+            if tb is not None:
+                tb.final(run, res)
+            results.append((run, res))
+            print(summary_line(run, res), flush=True)
+    finally:
+        if tb is not None:
+            tb.close()
     write_metrics(out / "metrics.csv", results)
     title = _title(runs, args)
     learning_curves([(r.label, res) for r, res in results], out / "learning_curve.png", title=title)
-    print(f"wrote {out}/config.toml, metrics.csv, learning_curve.png")
+    print(f"wrote {out}/config.toml, metrics.csv, learning_curve.png"
+          + (", tb/ (tensorboard --logdir " + str(out / "tb") + ")" if tb is not None else ""))
     return 0
 
 
@@ -169,21 +181,12 @@ def cmd_landscape(args) -> int:
     return 0
 
 
-def final_thetas(metrics_csv: Path, variant: str) -> np.ndarray:
-    """Each seed's parameters at the last iteration of ``variant`` in a run's metrics.csv."""
-    rows = [r for r in csv.DictReader(metrics_csv.open()) if r["variant"] == variant]
-    if not rows:
-        raise ConfigError(f"{metrics_csv} has no rows for variant '{variant}'")
-    last = max(int(r["iteration"]) for r in rows)
-    rows = sorted((r for r in rows if int(r["iteration"]) == last), key=lambda r: int(r["seed"]))
-    keys = sorted((k for k in rows[0] if k.startswith("theta_")), key=lambda k: int(k[6:]))
-    return np.array([[float(r[k]) for k in keys] for r in rows])
-
-
 def _final_thetas_or_error(metrics: Path, run) -> np.ndarray:
     """A run folder's final parameters for ``run``, or one clear line about the file."""
+    from mcem_jax.export import final_thetas
+
     try:
-        thetas = final_thetas(metrics, run.name)
+        thetas = np.stack(list(final_thetas(metrics, run.name).values()))
     except ConfigError:
         raise
     except (ValueError, KeyError, TypeError, csv.Error, UnicodeDecodeError) as e:
@@ -258,11 +261,16 @@ def cmd_sweep(args) -> int:
     from mcem_jax.distributed import is_main
     from mcem_jax.sweep import export, parse_grid, run_sweep
 
-    stem = Path(args.config).stem
-    out = Path(args.out) if args.out else Path("runs") / f"sweep-{stem}"
-    # a sweep resumes into its own folder (one holding its store), never into another's files
-    output_folder(str(out), "", overwrite=args.overwrite,
-                  resume=(out / "sweep.sqlite").is_file())
+    if args.out:
+        out = Path(args.out)
+        # a sweep resumes into its own folder (one holding its store), never into another's
+        output_folder(str(out), "", overwrite=args.overwrite,
+                      resume=(out / "sweep.sqlite").is_file())
+    elif getattr(args, "coordinator", None) is not None:
+        raise ConfigError("a multi-process sweep (--coordinator) needs --out: every process "
+                          "must name the same folder")
+    else:
+        out = _default_sweep_folder(args)
     result = run_sweep(args.config, parse_grid(args.grid or []), _overrides(args), out=out,
                        chunk=args.chunk, devices=_devices(args), progress=not args.quiet,
                        log=lambda line: print(line, flush=True))
@@ -271,6 +279,39 @@ def cmd_sweep(args) -> int:
     written = export(result)
     print(f"wrote {out}/" + ", ".join(written))
     return 0
+
+
+def _sweep_command(args) -> dict:
+    """What makes two sweep commands the same: the config (its path and text), the grid and
+    the overrides (``--set``, ``--seeds``, ``--log``)."""
+    import hashlib
+
+    path = Path(args.config)
+    try:
+        text = hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        text = ""                        # load_runs reports the missing file
+    return {"config": str(path.resolve()), "config_sha256": text,
+            "grid": list(args.grid or []), "overrides": _overrides(args)}
+
+
+def _default_sweep_folder(args) -> Path:
+    """``runs/sweep-<config>-<time>``, new for each command; the newest such folder of the
+    same command (:func:`_sweep_command`, in its ``sweep.json``) is resumed instead."""
+    stem = Path(args.config).stem
+    command = _sweep_command(args)
+    for folder in sorted(Path("runs").glob(f"sweep-{stem}-*"), reverse=True):
+        try:
+            same = json.loads((folder / "sweep.json").read_text(encoding="utf-8")) == command
+        except (OSError, ValueError):
+            continue
+        if same and (folder / "sweep.sqlite").is_file():
+            print(f"resuming {folder} (the same command's sweep; --out names another folder)",
+                  flush=True)
+            return folder
+    out = output_folder(None, str(Path("runs") / f"sweep-{stem}"))
+    write_text(out / "sweep.json", json.dumps(command, indent=1))
+    return out
 
 
 def cmd_ask(args) -> int:
@@ -301,6 +342,21 @@ def cmd_tell(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from mcem_jax.export import export_run
+
+    out, entries = export_run(args.run, args.out, overwrite=args.overwrite)
+    variants = list(dict.fromkeys(e["variant"] for e in entries))
+    no_numpy = sorted({e["policy"]["name"] for e in entries if e["policy"]["family"] is None})
+    print(f"exported {len(entries)} controller(s) ({len(variants)} variant(s): "
+          f"{', '.join(variants)}); wrote {out}/controllers.json, controllers.npz, "
+          "mcem_controller.py")
+    if no_numpy:
+        print(f"note: policy {', '.join(no_numpy)} has no NumPy form (Policy.spec): its "
+              "parameters are exported, mcem_controller.py cannot act with them")
+    return 0
+
+
 def _devices(args):
     import jax
 
@@ -321,6 +377,8 @@ def _common(p, set_example: str, seeds_help: str, out_default: str) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="write into a non-empty --out, replacing the files this command writes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--log", choices=("none", "tensorboard"), help="also write TensorBoard "
+                   "event files under OUT/tb/ (overrides train.log; metrics.csv stays the record)")
     p.add_argument("--devices", type=int, help="shard seeds and points over the first N devices "
                    "(default: all of jax.devices())")
 
@@ -370,12 +428,20 @@ def build_parser() -> argparse.ArgumentParser:
     tl.add_argument("session", help="the session folder")
     tl.add_argument("results", help="the results file")
     tl.set_defaults(func=cmd_tell)
+    ex = sub.add_parser("export", help="a finished run's controllers (final parameters and "
+                        "policy, JSON and NPZ) with a NumPy-only loader, for the robot")
+    ex.add_argument("run", help="a `mcem-jax run` output folder")
+    ex.add_argument("--out", help="output folder (default RUN/export)")
+    ex.add_argument("--overwrite", action="store_true",
+                    help="write into a non-empty --out, replacing the files this command writes")
+    ex.set_defaults(func=cmd_export)
     sw = sub.add_parser("sweep", help="every variant at every grid point, as the fewest compiled "
                         "programs; resumable (SQLite store)")
     sw.add_argument("config", help="a TOML config, e.g. configs/synthetic.toml")
     sw.add_argument("--grid", action="append", metavar="KEY=V1,V2",
                     help="an axis, e.g. --grid algo.gamma=0.85,0.95 (repeatable; lists in [..])")
-    _common(sw, "algo.sigma=0.5", "seeds per point", "runs/sweep-<config>; reruns resume")
+    _common(sw, "algo.sigma=0.5", "seeds per point",
+            "runs/sweep-<config>-<time>; the same command resumes its folder")
     sw.add_argument("--coordinator", metavar="HOST:PORT", help="join a multi-process sweep "
                     "(jax.distributed; 'auto' on SLURM/MPI/TPU); with --num-processes, --process-id")
     sw.add_argument("--num-processes", type=int, help="processes in the multi-process sweep")

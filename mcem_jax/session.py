@@ -15,7 +15,9 @@ one that never stopped.
                  ``exploration`` (``"step"`` or ``"episode"``), ``theta``, ``horizons`` (m: rollout
                  ``i`` takes steps ``0 .. horizons[i]``) and ``params`` (m x T x d, or m x 1 x d
                  with exploration per episode: the parameters to fly at each step).
-``metrics.csv``  one row per iteration.
+``metrics.csv``  the schema of ``run``'s (:mod:`mcem_jax.records`): a row per iteration told
+                 and one for the current parameters; counts cumulative, ``eval_return``
+                 ``nan`` (the robot flies no evaluation).
 
 With a line search (``algo.line_search`` on) an iteration is two asks and two tells: after the
 rollouts' ``tell``, the next ``ask`` writes ``plan.json`` with ``kind = "line_search"``:
@@ -47,7 +49,7 @@ import numpy as np
 
 from mcem_jax.base import LinePlan, Plan, Results
 from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.experiment import Run
+from mcem_jax.experiment import Run, identity
 from mcem_jax.files import atomic
 from mcem_jax.train import seed_keys
 
@@ -60,7 +62,7 @@ class SessionError(ConfigError):
 
 def fingerprint(run: Run) -> str:
     """The resolved config's hash: a state file from another config is refused."""
-    text = json.dumps(run.resolved, sort_keys=True, default=str)
+    text = json.dumps(identity(run.resolved), sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -185,37 +187,64 @@ class Session:
             self.state, extra = self._tell_line(self.state, self.told, self.pending, returns,
                                                 self.hp)
             row = dict(self.told_row, **{k: float(np.asarray(v)) for k, v in extra.items()})
+            # the line search's rollouts and steps count, as in the compiled update (each of
+            # its evaluations flown for ls_steps steps)
             row["rollouts"] = row.get("rollouts", 0.0) + row["ls_rollouts"]
+            row["env_steps"] = row.get("env_steps", 0.0) + row["ls_rollouts"] * int(
+                self.pending.steps)
             self.told, self.told_row = None, {}
         else:
             res = self.check(results)
             told, metrics = self._tell(self.state, self.pending, res, self.hp)
             row = {"iteration": it, **{k: float(np.asarray(v))
                                        for k, v in metrics.as_dict().items() if np.size(v) == 1}}
+            row["theta_k"] = np.asarray(self.pending.theta).tolist()
             if self.alg.ask_line is not None:
                 self.told, self.told_row = told, row
                 self.pending = self._ask_line(self.state, told, self.iteration_key(it), self.hp)
                 self.save()
                 return dict(row, line_search="pending")
             self.state = told
+        theta_k = np.asarray(row.pop("theta_k"))
+        row["step_norm"] = float(np.linalg.norm(np.asarray(self.state.theta) - theta_k))
         row["theta"] = " ".join(f"{v:.9g}" for v in np.asarray(self.state.theta))
         self.pending = None
-        self._write_row(row)      # first: a crash before save() re-tells and replaces the row
+        self._write_row(row, theta_k)   # first: a crash before save() re-tells, replacing it
         self.save()
         return row
 
-    def _write_row(self, row: dict) -> None:
-        """``metrics.csv`` with ``row`` in place of any earlier row of its iteration, written
-        whole (a tell repeated after a crash does not add a second row)."""
+    def _write_row(self, row: dict, theta_k) -> None:
+        """``metrics.csv`` in the schema of ``run``'s (:mod:`mcem_jax.records`): iteration
+        ``k``'s row (``theta_k``, the counts before it, its rollouts' return) in place of any
+        earlier row of ``k`` or later, and row ``k + 1`` (``theta_{k+1}``, the counts after
+        it), written whole: a tell repeated after a crash adds no row."""
+        from mcem_jax.records import header, row as record
+
         path = self.folder / "metrics.csv"
-        rows = []
+        k = int(row["iteration"])
+        kept, before = [], (0, 0)
         if path.exists():
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if r["iteration"] != str(row["iteration"])]
+            try:
+                with open(path, newline="", encoding="utf-8") as f:
+                    old = list(csv.reader(f))[1:]
+                kept = [r for r in old if int(r[2]) < k]
+                prior = [r for r in old if int(r[2]) == k]
+                if prior:
+                    before = (int(prior[0][3]), int(prior[0][4]))
+            except (OSError, ValueError, IndexError, csv.Error, UnicodeDecodeError) as e:
+                raise SessionError(f"{path}: not a session metrics.csv ({type(e).__name__}); "
+                                   "move it away to start the file anew") from None
+        name, seed = self.run.name, self.run.seed
+        per = (row.get("sigma"), row.get("step_norm"))
+        now = record(name, seed, k, before[0], before[1], None, row.get("explore_return"),
+                     theta_k, per_update=per)
+        used = (before[0] + int(row.get("rollouts", 0)), before[1] + int(row.get("env_steps", 0)))
+        after = record(name, seed, k + 1, used[0], used[1], None, None,
+                       np.asarray(self.state.theta), per_update=(None, None))
         out = io.StringIO()
-        w = csv.DictWriter(out, fieldnames=list(row), lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows + [row])
+        w = csv.writer(out, lineterminator="\n")
+        w.writerow(header(np.size(theta_k)))
+        w.writerows(kept + [now, after])
         with atomic(path) as f:
             f.write(out.getvalue())
 
@@ -337,7 +366,8 @@ def open_session(folder, config=None, overrides=()) -> Session:
     session = Session(folder, runs[0], str(Path(config).resolve().parent))
     folder.mkdir(parents=True, exist_ok=True)
     with atomic(saved) as f:
-        f.write(tomli_w.dumps(plain(runs[0].resolved)))
+        from_env = {"from_env": list(runs[0].from_env)} if runs[0].from_env else {}
+        f.write(tomli_w.dumps({**plain(runs[0].resolved), **from_env}))
     session.save()
     return session
 

@@ -19,7 +19,7 @@ import itertools
 from pathlib import Path
 
 from mcem_jax.config import ConfigError, load_runs, parse_value
-from mcem_jax.experiment import Run, plain
+from mcem_jax.experiment import Run, identity, plain
 from mcem_jax.files import printable
 from mcem_jax.train import group_runs
 
@@ -154,7 +154,7 @@ def point_key(run: Run) -> str:
     from mcem_jax import __version__
     from mcem_jax.store import fingerprint
 
-    return fingerprint({"name": run.name, **plain(run.resolved)}, __version__)
+    return fingerprint({"name": run.name, **plain(identity(run.resolved))}, __version__)
 
 
 def run_sweep(config, grid: dict | None = None, overrides=(), *, out, chunk="auto",
@@ -176,13 +176,16 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
                log=print) -> SweepResult:
     """The sweep of ``(point, run)`` pairs built by hand (``make_run``) or by :func:`expand`:
     what is not in ``out/sweep.sqlite`` yet is trained, piece by piece, each piece stored when
-    done. With several processes (``jax.distributed``) every process trains, process 0 writes."""
+    done. With several processes (``jax.distributed``) every process trains, process 0 writes.
+    With the runs' ``train.log = "tensorboard"``, each stored piece's points
+    are written as event files under ``out/tb/POINT/`` (:mod:`mcem_jax.tracking`)."""
     import time
 
     from tqdm.auto import tqdm
 
     from mcem_jax.distributed import is_main
     from mcem_jax.store import Store
+    from mcem_jax.tracking import tracker
     from mcem_jax.train import train_batch
 
     if not pairs:
@@ -214,6 +217,7 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
                 f"already in {out / 'sweep.sqlite'}, {len(todo)} to run in {len(pieces)} "
                 "piece(s)")
         t0 = time.perf_counter()
+        tb = tracker(pairs[0][1].log, out) if main else None
         bar = tqdm(total=len(todo), desc="points", unit="pt",
                    disable=None if (main and progress) else True)
         for n, piece, size in pieces:
@@ -222,12 +226,19 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
                                   devices=devices, pad_to=size)
             store.put_many([(key, name, run.name, point, plain(run.resolved), res)
                             for (key, point, run), res in zip(piece, results)])
+            if tb is not None:
+                for (key, point, run), res in zip(piece, results):
+                    where = (point_label(point) or "point",)
+                    tb.result(run, res, where)
+                    tb.point(run, point, res, where)
             bar.update(len(piece))
             if main:
                 bar.write(f"program {n}/{len(groups)}: {len(piece)} point(s) in "
                           f"{time.perf_counter() - t_piece:.1f} s (first iteration, compile "
                           f"included: {results[0]['first_iteration_s']:.1f} s); stored")
         bar.close()
+        if tb is not None:
+            tb.close()
         if todo and main:
             log(f"trained {len(todo)} point(s) in {time.perf_counter() - t0:.1f} s, "
                 f"{len(groups)} program(s) compiled (or read from the compilation cache)")
@@ -305,6 +316,7 @@ def export(result: SweepResult, log=print) -> list[str]:
     import csv
 
     from mcem_jax.files import atomic
+    from mcem_jax.records import header, result_rows
 
     done = result.points()
     axes, grid, out = result.axes, result.grid, result.out
@@ -318,16 +330,14 @@ def export(result: SweepResult, log=print) -> list[str]:
                         f"{y.std():.6g}", int(row["result"]["rollouts"][:, -1].mean()), row["key"]])
             log(f"{run.label:<44s} return {y.mean():9.3f} +- {y.std():.3f}")
     with atomic(out / "metrics.csv", "w", newline="") as f:
+        # the schema of mcem_jax.records, the axes after the variant (no per-update columns:
+        # the store keeps the curves, not each update's sigma and step)
         w = csv.writer(f)
-        w.writerow(["variant", *axes, "seed", "iteration", "rollouts", "env_steps",
-                    "eval_return"])
+        d = done[0][0]["result"]["theta"].shape[-1] if done else 0
+        w.writerow(header(d, axes, per_update=False))
         for row, point, run in done:
-            res = row["result"]
-            for s in range(res["eval_return"].shape[0]):
-                for k in range(res["eval_return"].shape[1]):
-                    w.writerow([run.name, *[point[a] for a in axes], run.seed + s, k,
-                                int(res["rollouts"][s, k]), int(res["env_steps"][s, k]),
-                                f"{res['eval_return'][s, k]:.6g}"])
+            w.writerows(result_rows(run.name, run.seed, row["result"],
+                                    [point[a] for a in axes], per_update=False))
     written = ["sweep.sqlite", "points.csv", "metrics.csv"]
     if done:
         from mcem_jax.plots import heatmap, sweep_curves
@@ -345,6 +355,8 @@ def export(result: SweepResult, log=print) -> list[str]:
             heatmap(cells, x_axis, y_axis, out / "heatmap.png", title=f"sweep {result.name}",
                     panel_axes=panel_axes)
             written.append("heatmap.png")
+        elif (out / "heatmap.png").exists():
+            (out / "heatmap.png").unlink()     # an earlier grid's map, not this sweep's
         sweep_curves([({**({"variant": run.name} if multi_variant else {}), **point},
                        row["result"]) for row, point, run in done], x_axis, out / "curves.png",
                      title=f"sweep {result.name}: mean and sd over seeds")

@@ -1,5 +1,6 @@
 """A learning session that outlives the process: ask/tell through files, restarts, refusals."""
 
+import csv
 import json
 import shutil
 import sys
@@ -73,9 +74,22 @@ def test_a_session_fed_the_rollouts_of_its_plans_learns_what_run_learns(tmp_path
                        for p, k in zip(line.points, line.keys)]
             session = open_session(tmp_path / "s")            # a restart in the middle
             session.tell(dict(iteration=int(line.iteration), returns=returns))
-    want = train(run, progress=False)["theta"][0, 4]
-    np.testing.assert_allclose(np.asarray(session.state.theta), want, rtol=1e-5, atol=1e-6)
-    assert len((tmp_path / "s" / "metrics.csv").read_text().splitlines()) == 5
+    res = train(run, progress=False)
+    np.testing.assert_allclose(np.asarray(session.state.theta), res["theta"][0, 4], rtol=1e-5,
+                               atol=1e-6)
+    # its metrics.csv has run's columns and, but for the evaluation it does not fly, run's rows
+    from mcem_jax.records import header, result_rows
+
+    lines = (tmp_path / "s" / "metrics.csv").read_text().splitlines()
+    assert lines[0].split(",") == header(run.policy.n_params)
+    got = [r.split(",") for r in lines[1:]]
+    want = [[str(v) for v in r] for r in result_rows(run.name, run.seed, res)]
+    assert len(got) == len(want) == 5
+    for g, w in zip(got, want):
+        assert g[:5] == w[:5]                          # variant, seed, iteration, counts
+        assert g[5] == "nan"                           # no evaluation flown
+        np.testing.assert_allclose(np.asarray(g[6:], float), np.asarray(w[6:], float),
+                                   rtol=1e-4, atol=1e-6)
 
 
 def _drive(folder, config, asks, kill_after_ask=None, shift=0.0):
@@ -114,7 +128,7 @@ def test_a_tell_repeated_after_a_crash_before_the_save_replaces_its_metrics_row(
     once = (folder / "metrics.csv").read_text()
     (folder / "state.npz").write_bytes(before)              # the save never happened
     assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 0
-    assert (folder / "metrics.csv").read_text() == once and len(once.splitlines()) == 2
+    assert (folder / "metrics.csv").read_text() == once and len(once.splitlines()) == 3
 
 
 @pytest.mark.parametrize("text, asks, kill", [(SMALL, 3, 1),
@@ -125,7 +139,7 @@ def test_killed_between_ask_and_tell_it_resumes_with_the_same_numbers(tmp_path, 
     (tmp_path / "small.toml").write_text(text)
     whole = _drive(tmp_path / "a", tmp_path / "small.toml", asks)
     resumed = _drive(tmp_path / "b", tmp_path / "small.toml", asks, kill_after_ask=kill)
-    assert whole == resumed and len(whole.splitlines()) == 4
+    assert whole == resumed and len(whole.splitlines()) == 5
 
 
 @pytest.fixture()
@@ -257,9 +271,9 @@ def test_the_example_robot_program_learns_cartpole_through_the_files(tmp_path):
                            "cartpole", "--session", str(tmp_path / "s"), "--iterations", "4"],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    rows = (tmp_path / "s" / "metrics.csv").read_text().splitlines()
+    rows = list(csv.DictReader(open(tmp_path / "s" / "metrics.csv")))
     assert len(rows) == 5
-    returns = [float(r.split(",")[1]) for r in rows[1:]]
+    returns = [float(r["explore_return"]) for r in rows[:-1]]
     assert returns[-1] > returns[0]                    # longer balancing after 4 iterations
 
 
@@ -293,9 +307,9 @@ def test_other_methods_sessions_resume_exactly_and_take_negative_rewards(tmp_pat
     (tmp_path / "o.toml").write_text(OTHER.replace('name = "NAME"', f'name = "{name}"{extra}'))
     whole = _drive(tmp_path / "a", tmp_path / "o.toml", 3, shift=-0.5)
     resumed = _drive(tmp_path / "b", tmp_path / "o.toml", 3, kill_after_ask=1, shift=-0.5)
-    assert whole == resumed and len(whole.splitlines()) == 4
-    thetas = [row.split(",")[-1] for row in whole.splitlines()[1:]]
-    assert len(set(thetas)) == 3                 # it moved every iteration
+    assert whole == resumed and len(whole.splitlines()) == 5
+    thetas = [(r["theta_0"], r["theta_1"]) for r in csv.DictReader(whole.splitlines())]
+    assert len(set(thetas)) == 4                 # it moved every iteration
 
 
 def test_a_plan_without_asks_key_is_saved_and_reloaded(tmp_path):

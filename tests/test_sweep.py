@@ -7,6 +7,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -175,3 +176,30 @@ def test_a_config_sweep_table_gives_the_axes_and_the_command_line_adds_to_them(t
         with pytest.raises(ConfigError, match=msg):
             load_sweep_grid(cfg)
             load_runs(cfg)
+
+
+def test_default_sweep_folders_are_new_per_command_and_resumed_by_the_same_command(
+        tmp_path, monkeypatch, capsys):
+    """runs/sweep-<config>-<time>: another grid gets a folder of its own (no earlier map beside
+    its outputs); the same command again resumes its own folder and trains nothing."""
+    from mcem_jax.cli import main
+
+    config = Path("configs/synthetic.toml").resolve()
+    monkeypatch.chdir(tmp_path)
+    common = ["sweep", str(config), "--set", "train.iterations=1", "--seeds", "1", "--quiet"]
+    assert main(common + ["--grid", "algo.gamma=0.8,0.9", "--grid", "algo.sigma=0.5,1"]) == 0
+    first = sorted((tmp_path / "runs").iterdir())
+    assert len(first) == 1 and first[0].name.startswith("sweep-synthetic-")
+    assert (first[0] / "heatmap.png").is_file()
+    capsys.readouterr()
+    assert main(common + ["--grid", "algo.gamma=0.8"]) == 0
+    folders = sorted((tmp_path / "runs").iterdir())
+    assert len(folders) == 2
+    second = next(f for f in folders if f != first[0])
+    assert (second / "points.csv").is_file() and not (second / "heatmap.png").exists()
+    capsys.readouterr()
+    assert main(common + ["--grid", "algo.gamma=0.8,0.9", "--grid", "algo.sigma=0.5,1"]) == 0
+    out = capsys.readouterr().out
+    assert f"resuming {Path('runs') / first[0].name}" in out and "0 already" not in out
+    assert "4 already in" in out
+    assert len(list((tmp_path / "runs").iterdir())) == 2
