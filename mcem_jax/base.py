@@ -63,8 +63,10 @@ class Metrics(NamedTuple):
         return {**{k: v for k, v in d.items() if k != "extra"}, **d["extra"]}
 
     def __getitem__(self, name):
+        """``metrics["sigma"]``, a method's own ``metrics["ls_multiple"]``, or the dict of
+        them, ``metrics["extra"]``; an integer indexes the tuple."""
         if isinstance(name, str):
-            return self.as_dict()[name]
+            return self.extra if name == "extra" else self.as_dict()[name]
         return tuple.__getitem__(self, name)
 
 

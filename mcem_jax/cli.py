@@ -96,9 +96,11 @@ def _write_config(out: Path, runs, extra: dict | None = None) -> None:
 
 
 def _title(runs, args) -> str:
-    """A plot's title: the config's, and the methods that ran (a title written for MCEM stays
-    honest when --set algo.name= ran another)."""
+    """A plot's title: the config's, and the methods that ran; after ``--set algo.name=`` the
+    config's name instead of its title (one written for MCEM said MCEM above PoWER's curve)."""
     title = runs[0].resolved.get("title") or Path(args.config).stem
+    if any(s.split("=", 1)[0].strip() == "algo.name" for s in (getattr(args, "set", None) or [])):
+        title = Path(args.config).stem       # the config's title was written for its method
     methods = ", ".join(dict.fromkeys(r.method.name for r in runs))
     return printable(f"{title} [{methods}]")
 

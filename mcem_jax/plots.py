@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
 
 
 def _save(fig, path, title: str = "", tight: bool = True) -> Path:
     """Title, save (``tight``: tight_layout, else a tight bounding box for colorbars), close."""
     if title:
-        fig.suptitle(title)
+        # wrapped to the figure's width (a one-panel figure clipped a long config title)
+        fig.suptitle(textwrap.fill(title, max(30, int(fig.get_figwidth() * 9))))
     from mcem_jax.files import atomic
 
     path = Path(path)
@@ -46,6 +49,10 @@ def learning_curves(curves, path: str | Path, title: str = "", ylabel: str = "re
     ax_it.set_xlabel("iteration")
     ax_ro.set_xlabel("rollouts used")
     ax_st.set_xlabel("environment steps used")
+    for ax in (ax_ro, ax_st):
+        # counts of 10^5 and more as a x10^k offset, at most 6 ticks (fig3_2's collided)
+        ax.xaxis.set_major_locator(MaxNLocator(6))
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4), useMathText=True)
     ax_it.set_ylabel(ylabel)
     for ax in (ax_it, ax_ro, ax_st):
         ax.grid(alpha=0.3)
@@ -193,7 +200,10 @@ def heatmap(cells, x_axis: str, y_axis: str, path: str | Path, title: str = "",
                     ax.text(j, i, f"{M[i, j]:.3g}\n±{S[i, j]:.2g}", ha="center", va="center",
                             fontsize=7, color="white" if M[i, j] < (vmin + vmax) / 2 else "black")
         ax.set_xticks(range(len(xs)), [str(x) for x in xs])
-        ax.set_yticks(range(len(ys)), [str(y) for y in ys])
+        if y_axis:
+            ax.set_yticks(range(len(ys)), [str(y) for y in ys])
+        else:
+            ax.set_yticks([])                   # one axis: no y values (it showed 'None')
         ax.set_xlabel(x_axis)
         ax.set_ylabel(y_axis or "" if n == 0 else "")
         ax.set_title(", ".join(f"{a}={v}" for a, v in zip(panel_axes, panel)), fontsize=9)

@@ -77,6 +77,13 @@ def point_label(point: dict) -> str:
     return ", ".join(f"{k.split('.')[-1]}={v}" for k, v in point.items())
 
 
+def labelled(run: Run, point: dict) -> str:
+    """``run``'s label with its grid point (as :func:`expand` makes it; a pair built by hand
+    has the run's own label)."""
+    tag = f"[{point_label(point)}]" if point else ""
+    return run.label if not tag or run.label.endswith(tag) else f"{run.label} {tag}"
+
+
 def expand(config, grid: dict[str, list], overrides: list[str] = ()) -> list[tuple[dict, Run]]:
     """Every (point, run): each variant of ``config`` at each grid point, validated."""
     out = []
@@ -328,7 +335,7 @@ def export(result: SweepResult, log=print) -> list[str]:
             y = row["result"]["eval_return"][:, -1]
             w.writerow([run.name, *[point[a] for a in axes], len(y), f"{y.mean():.6g}",
                         f"{y.std():.6g}", int(row["result"]["rollouts"][:, -1].mean()), row["key"]])
-            log(f"{run.label:<44s} return {y.mean():9.3f} +- {y.std():.3f}")
+            log(f"{labelled(run, point):<44s} return {y.mean():9.3f} +- {y.std():.3f}")
     with atomic(out / "metrics.csv", "w", newline="") as f:
         # the schema of mcem_jax.records, the axes after the variant (no per-update columns:
         # the store keeps the curves, not each update's sigma and step)

@@ -242,3 +242,22 @@ def test_brax_inverted_pendulum_trains_from_a_config(tmp_path):
         load_runs({"env": {"name": "brax:nope"}})
     with pytest.raises(ConfigError, match="env.backend must be one of"):
         load_runs({"env": {"name": "brax:inverted_pendulum", "backend": "warp"}})
+
+
+@pytest.mark.slow
+def test_the_own_problem_page_s_python_snippet_runs_as_written(tmp_path):
+    """docs/own_problem.md: point.py and the Python snippet, copied from the page, run from the
+    folder that holds my_project/ (the snippet puts it on sys.path itself)."""
+    import re
+    import subprocess
+    import sys
+
+    page = (Path(__file__).parents[1] / "docs" / "own_problem.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", page, re.S)
+    (tmp_path / "my_project").mkdir()
+    (tmp_path / "my_project" / "point.py").write_text(blocks[0])
+    snippet = next(b for b in blocks if "sys.path.insert" in b)
+    done = subprocess.run([sys.executable, "-c", snippet], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "sw" / "points.csv").is_file()
