@@ -379,8 +379,10 @@ def _common(p, set_example: str, seeds_help: str, out_default: str) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="write into a non-empty --out, replacing the files this command writes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--log", choices=("none", "tensorboard"), help="also write TensorBoard "
-                   "event files under OUT/tb/ (overrides train.log; metrics.csv stays the record)")
+    p.add_argument("--log", choices=("none", "tensorboard", "mlflow", "wandb"),
+                   help="also write TensorBoard event files under OUT/tb/ (or log to MLflow or "
+                   "Weights & Biases, if installed); overrides train.log; metrics.csv stays "
+                   "the record")
     p.add_argument("--devices", type=int, help="shard seeds and points over the first N devices "
                    "(default: all of jax.devices())")
 

@@ -27,7 +27,7 @@ from mcem_jax.policies import Policy
 
 ON_NONFINITE = ("error", "drop")
 PRNGS = ("threefry", "hash")
-LOGS = ("none", "tensorboard")
+LOGS = ("none", "tensorboard", "mlflow", "wandb")   # mlflow and wandb only where installed
 # [train] keys that change how a run is watched, not its numbers (left out of fingerprints)
 PRESENTATION = ("log", "progress_every")
 

@@ -89,3 +89,92 @@ def test_progress_lines_give_the_time_left_at_most_every_so_many_seconds():
     short.update(1, 0.0)
     short.update(2, 0.0)
     assert quiet == []                     # a run shorter than the interval writes nothing
+
+
+class _FakeMLflow:
+    """What the tracker calls of mlflow, recorded."""
+
+    def __init__(self):
+        self.metrics, self.params, self.runs = {}, {}, []
+
+    def start_run(self, run_name=None):
+        self.runs.append(run_name)
+        return run_name
+
+    def log_metric(self, key, value, step=None):
+        self.metrics.setdefault(key, {})[step] = value
+
+    def log_params(self, params):
+        self.params.update(params)
+
+    def end_run(self):
+        self.runs.append("ended")
+
+
+def test_mlflow_gets_the_scalars_of_metrics_csv_when_installed(tmp_path, monkeypatch):
+    import sys
+
+    fake = _FakeMLflow()
+    monkeypatch.setitem(sys.modules, "mlflow", fake)
+    out = tmp_path / "run"
+    assert main(["run", "configs/synthetic.toml", "--set", "train.iterations=2", "--seeds", "1",
+                 "--out", str(out), "--quiet", "--log", "mlflow"]) == 0
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert fake.runs == ["run", "ended"]
+    for r in rows:
+        k = int(r["iteration"])
+        for col in ("eval_return", "rollouts", "env_steps", "theta_1"):
+            np.testing.assert_allclose(fake.metrics[f"main.seed_0.{col}"][k], float(r[col]),
+                                       rtol=1e-5, atol=1e-6)
+
+
+def test_a_tracker_that_is_not_installed_is_one_line(tmp_path, monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "wandb", None)          # import wandb fails
+    assert main(["run", "configs/synthetic.toml", "--set", "train.iterations=1", "--seeds", "1",
+                 "--out", str(tmp_path / "r"), "--quiet", "--log", "wandb"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pip install wandb" in err
+    assert not (tmp_path / "r").exists()                      # nothing was trained
+
+
+class _FakeWandbRun:
+    def __init__(self):
+        self.logged, self.defined, self.finished = [], [], False
+        self.config, self.summary = {}, {}
+        self.config = type("C", (dict,), {"update": lambda s, d, allow_val_change=False:
+                                          dict.update(s, d)})()
+
+    def define_metric(self, name, step_metric=None):
+        self.defined.append((name, step_metric))
+
+    def log(self, values):
+        self.logged.append(values)
+
+    def finish(self):
+        self.finished = True
+
+
+def test_weights_and_biases_gets_each_series_against_its_own_iteration(tmp_path, monkeypatch):
+    import sys
+    import types
+
+    run = _FakeWandbRun()
+    fake = types.SimpleNamespace(init=lambda **kw: run)
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    out = tmp_path / "run"
+    assert main(["run", "configs/fig3_1.toml", "--set", "train.iterations=2", "--seeds", "1",
+                 "--out", str(out), "--quiet", "--log", "wandb"]) == 0
+    assert run.finished
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    for variant in {r["variant"] for r in rows}:
+        prefix = f"{variant}/seed_0"
+        assert (f"{prefix}/*", f"{prefix}/iteration") in run.defined
+        got = {v[f"{prefix}/iteration"]: v[f"{prefix}/eval_return"] for v in run.logged
+               if f"{prefix}/eval_return" in v}
+        want = {int(r["iteration"]): float(r["eval_return"]) for r in rows
+                if r["variant"] == variant}
+        assert set(got) == set(want)
+        np.testing.assert_allclose([got[k] for k in sorted(got)],
+                                   [want[k] for k in sorted(want)], rtol=1e-5, atol=1e-6)
