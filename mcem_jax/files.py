@@ -1,7 +1,9 @@
 """Files the commands write: whole or not at all, into folders never overwritten unasked.
 
 * :func:`atomic` writes through a temporary file in the same folder and ``os.replace`` puts it
-  in place, so a reader (or a kill) sees the old file or the new one, never half of one;
+  in place, so a reader (or a kill) sees the old file or the new one, never half of one; the
+  file gets the mode ``open`` would give it (``666`` less the umask: ``644`` under ``022``), so
+  a team can read each other's results;
 * :func:`output_folder` makes a command's ``--out`` folder: an existing non-empty folder is an
   error unless the user passed ``--overwrite`` (or the command resumes into it, as ``sweep``
   does); a default name is made unique by exclusive creation, so two runs started in the same
@@ -27,6 +29,7 @@ def atomic(path: str | Path, mode: str = "w", **open_kwargs):
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())     # mkstemp's 600: the mode open() would give
         with os.fdopen(fd, mode, **open_kwargs) as f:
             yield f
             f.flush()
@@ -38,6 +41,13 @@ def atomic(path: str | Path, mode: str = "w", **open_kwargs):
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    """The process's umask (read by setting it, then putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def printable(text: str) -> str:

@@ -279,3 +279,15 @@ def test_the_ablation_study_runs_and_its_verdicts_are_its_numbers(tmp_path):
     assert bad.returncode == 2, bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and "'synthetic 0.03'" in bad.stderr
     assert "synthetic 0.01:" not in bad.stdout
+
+
+@pytest.mark.parametrize("mask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_files_written_whole_honour_the_umask(tmp_path, mask, mode):
+    old = os.umask(mask)
+    try:
+        with atomic(tmp_path / "f.csv") as f:
+            f.write("x\n")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "f.csv").stat().st_mode & 0o777 == mode
+    assert list(tmp_path.iterdir()) == [tmp_path / "f.csv"]      # no temporary file left
