@@ -47,6 +47,7 @@ from mcem_jax.experiment import plain
 from mcem_jax.files import OutputError, atomic, forget_created, keep_created, output_folder
 from mcem_jax.files import printable, write_text
 from mcem_jax.resources import Heartbeat, ResourceError, compile_checked, time_notice
+from mcem_jax.signals import Interrupted
 from mcem_jax.store import StoreError
 from mcem_jax.train import TrainingError, train
 
@@ -87,9 +88,7 @@ def _out_dir(args, kind: str = "") -> Path:
 
 
 def _write_config(out: Path, runs, extra: dict | None = None) -> None:
-    table = {"variants": {r.name: {"label": r.label, **plain(r.resolved),
-                                   **({"from_env": list(r.from_env)} if r.from_env else {})}
-                          for r in runs}}
+    table = _config_table(runs)
     if extra:
         table.update(plain(extra))
     write_text(out / "config.toml", tomli_w.dumps(table))
@@ -112,28 +111,93 @@ def _jax_environments_only(runs, command: str) -> None:
                               f"'{r.env.name}' runs outside JAX (use run or sweep)")
 
 
-def cmd_run(args) -> int:
-    from mcem_jax.plots import learning_curves
+def _config_table(runs) -> dict:
+    return {"variants": {r.name: {"label": r.label, **plain(r.resolved),
+                                  **({"from_env": list(r.from_env)} if r.from_env else {})}
+                         for r in runs}}
 
+
+def first_difference(a, b, where: str = "") -> str | None:
+    """The first dotted key at which two config tables differ (``None``: they agree)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b)):
+            if key not in a or key not in b:
+                return f"{where}{key}"
+            got = first_difference(a[key], b[key], f"{where}{key}.")
+            if got is not None:
+                return got
+        return None
+    return None if a == b else where.rstrip(".")
+
+
+def _run_folder(args, runs) -> tuple[Path, bool]:
+    """``(folder, resuming)``: rerunning the same command with the same ``--out`` resumes it
+    from its checkpoints; another config there is refused naming the first key that differs."""
+    import shutil
+    import tomllib
+
+    from mcem_jax.experiment import identity
+
+    if args.out is None or args.overwrite:
+        out = _out_dir(args)
+        if args.overwrite and (out / "checkpoints").is_dir():
+            shutil.rmtree(out / "checkpoints")         # --overwrite trains from zero
+        return out, False
+    folder = Path(args.out)
+    if not (folder / "checkpoints").is_dir() or not (folder / "config.toml").is_file():
+        return _out_dir(args), False                   # a fresh or foreign folder
+    try:
+        saved = tomllib.loads((folder / "config.toml").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise OutputError(f"--out {folder}: its config.toml cannot be read ({e}); name another "
+                          "folder, or pass --overwrite") from None
+    strip = lambda t: {n: identity(v) for n, v in plain(t).get("variants", {}).items()}
+    diff = first_difference(strip(saved), strip(_config_table(runs)))
+    if diff is not None:
+        raise OutputError(f"--out {folder} holds a run of another config (first difference: "
+                          f"variants.{diff}): name another folder, or pass --overwrite to train "
+                          "this one from zero")
+    output_folder(args.out, "", resume=True)           # cleans a killed write's files
+    return folder, True
+
+
+def cmd_run(args) -> int:
+    from mcem_jax import signals
+    from mcem_jax.checkpoint import Checkpoints
+    from mcem_jax.plots import learning_curves
     from mcem_jax.tracking import tracker
 
     runs = load_runs(args.config, _overrides(args))
-    out = _out_dir(args)
-    _write_config(out, runs)
+    out, resuming = _run_folder(args, runs)
+    ckpt = Checkpoints(out / "checkpoints", every=runs[0].checkpoint_every)
+    if not resuming:
+        _write_config(out, runs)
     results = []
     tb = tracker(runs[0].log, out)
     try:
-        for run in runs:
-            watch = None if tb is None else (lambda p, it, m, run=run: tb.iteration(run, it, m))
-            res = train(run, progress=not args.quiet, devices=_devices(args), watch=watch)
-            if tb is not None:
-                tb.final(run, res)
-            results.append((run, res))
-            print(summary_line(run, res), flush=True)
+        with signals.handled():
+            for run in runs:
+                res = ckpt.result(run)
+                if res is None:
+                    watch = (None if tb is None else
+                             (lambda p, it, m, run=run: tb.iteration(run, it, m)))
+                    res = train(run, progress=not args.quiet, devices=_devices(args),
+                                watch=watch, checkpoint=ckpt)
+                    ckpt.save_result(run, res)
+                    if tb is not None:
+                        tb.final(run, res)
+                results.append((run, res))
+                print(summary_line(run, res), flush=True)
+                # what is finished is on disk as soon as it is (a kill keeps it)
+                write_metrics(out / "metrics.csv", results)
+                signals.check()
+    except signals.Interrupted as e:
+        raise signals.Interrupted(e.signum, f"[{out}] {len(results)} of {len(runs)} variant(s) "
+                                  f"finished (metrics.csv), the one in progress checkpointed; "
+                                  f"rerun with --out {out} to resume") from None
     finally:
         if tb is not None:
             tb.close()
-    write_metrics(out / "metrics.csv", results)
     title = _title(runs, args)
     learning_curves([(r.label, res) for r, res in results], out / "learning_curve.png", title=title)
     print(f"wrote {out}/config.toml, metrics.csv, learning_curve.png"
@@ -273,9 +337,17 @@ def cmd_sweep(args) -> int:
                           "must name the same folder")
     else:
         out = _default_sweep_folder(args)
-    result = run_sweep(args.config, parse_grid(args.grid or []), _overrides(args), out=out,
-                       chunk=args.chunk, devices=_devices(args), progress=not args.quiet,
-                       log=lambda line: print(line, flush=True))
+    from mcem_jax import signals
+
+    try:
+        with signals.handled():
+            result = run_sweep(args.config, parse_grid(args.grid or []), _overrides(args),
+                               out=out, chunk=args.chunk, devices=_devices(args),
+                               progress=not args.quiet, log=lambda line: print(line, flush=True))
+    except signals.Interrupted as e:
+        raise signals.Interrupted(e.signum, f"[{out}] the finished points are in sweep.sqlite, the "
+                                  "piece in progress checkpointed; rerun the same command to "
+                                  "resume") from None
     if not is_main():
         return 0
     written = export(result)
@@ -317,10 +389,11 @@ def _default_sweep_folder(args) -> Path:
 
 
 def cmd_ask(args) -> int:
-    from mcem_jax.session import open_session
+    from mcem_jax.session import locked, open_session
 
-    session = open_session(args.session, args.config, args.set or [])
-    plan = session.ask()
+    with locked(args.session):
+        session = open_session(args.session, args.config, args.set or [])
+        plan = session.ask()
     if hasattr(plan, "points"):
         what = (f"line search: {plan.points.shape[0]} points, {int(plan.rollouts)} rollouts of "
                 f"{int(plan.steps)} steps each")
@@ -331,10 +404,12 @@ def cmd_ask(args) -> int:
 
 
 def cmd_tell(args) -> int:
-    from mcem_jax.session import open_session, read_results
+    from mcem_jax.session import locked, open_session, read_results
 
-    session = open_session(args.session)
-    row = session.tell(read_results(args.results))
+    results = read_results(args.results)
+    with locked(args.session):                 # a second tell waits, then finds it told
+        session = open_session(args.session)
+        row = session.tell(results)
     if row.get("line_search") == "pending":
         print(f"iteration {row['iteration']}: rollouts told (explore_return "
               f"{row['explore_return']:.4g}); the line search's points are next (ask)")
@@ -515,6 +590,13 @@ def main(argv=None) -> int:
     except (ConfigError, TrainingError, OutputError, StoreError, ResourceError) as e:
         print(f"mcem-jax: error: {e}", file=sys.stderr)
         return 2
+    except Interrupted as e:
+        print(f"mcem-jax: stopped by {e.name}: {e.detail}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:          # Ctrl-C in a command that keeps nothing to resume
+        print("mcem-jax: stopped by SIGINT (Ctrl-C); files are written whole, so none is "
+              "half-written", file=sys.stderr)
+        return 130
     finally:
         keep_created() if ok else forget_created()
 

@@ -11,7 +11,8 @@ drawn on one plot::
     [algo]     name = a registered method | "package.module:METHOD"; the other keys are that
                method's (each method declares them, with defaults and checks: mcem_jax.base)
     [train]    iterations, seeds, seed, eval_rollouts, eval_steps, on_nonfinite, prng; and
-               log ("none" | "tensorboard"), progress_every (seconds), which change no number
+               log ("none" | "tensorboard" | ...), progress_every and checkpoint_every
+               (seconds), which change no number
     [variants.NAME]                            a partial config merged over the base;
                label = "..."                  its ``label`` names the curve
 
@@ -57,6 +58,7 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         # how a run is watched; they change no number (not in the store's fingerprint)
         "log": ("str", "none"),      # or "tensorboard": event files under OUT/tb/
         "progress_every": ("float", 30.0),   # seconds between progress lines off a terminal
+        "checkpoint_every": ("float", 60.0), # seconds between checkpoints of `run`
     },
 }
 # keys whose default is the environment's own when it declares one (Env.episode_length)
@@ -225,9 +227,9 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
         sec, key = path.split(".")
         if train[key] not in choices:
             raise ConfigError(f"{path} must be one of {list(choices)}, got {train[key]!r}")
-    if not train["progress_every"] > 0:
-        raise ConfigError(f"train.progress_every must be > 0 seconds, got "
-                          f"{train['progress_every']!r}")
+    for key in ("progress_every", "checkpoint_every"):
+        if not train[key] > 0:
+            raise ConfigError(f"train.{key} must be > 0 seconds, got {train[key]!r}")
 
     env, env_params, env_resolved = resolve_env(dict(raw.get("env", {})))
     from_env = []

@@ -29,7 +29,7 @@ ON_NONFINITE = ("error", "drop")
 PRNGS = ("threefry", "hash")
 LOGS = ("none", "tensorboard", "mlflow", "wandb")   # mlflow and wandb only where installed
 # [train] keys that change how a run is watched, not its numbers (left out of fingerprints)
-PRESENTATION = ("log", "progress_every")
+PRESENTATION = ("log", "progress_every", "checkpoint_every")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +56,7 @@ class Run:
     prng: str = "hash"
     log: str = "none"
     progress_every: float = 30.0
+    checkpoint_every: float = 60.0
     from_env: tuple[str, ...] = ()   # config keys whose values the environment gave
 
 
@@ -106,7 +107,7 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
              name: str = "main", label: str | None = None, iterations: int = 100,
              seeds: int = 10, seed: int = 0, eval_rollouts: int = 10,
              eval_steps: int | None = None, on_nonfinite: str = "error", prng: str = "hash",
-             log: str = "none", progress_every: float = 30.0,
+             log: str = "none", progress_every: float = 30.0, checkpoint_every: float = 60.0,
              resolved: dict | None = None) -> Run:
     """A validated :class:`Run` from objects (``ValueError`` naming what is wrong).
 
@@ -145,9 +146,11 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
                     "train": dict(iterations=iterations, seeds=seeds, seed=seed,
                                   eval_rollouts=eval_rollouts, eval_steps=eval_steps,
                                   on_nonfinite=on_nonfinite, prng=prng, log=log,
-                                  progress_every=progress_every)}
+                                  progress_every=progress_every,
+                                  checkpoint_every=checkpoint_every)}
     return Run(name=name, label=label or name, env=env, policy=policy, method=spec,
                config=config, hparams=hparams, theta0=theta0, iterations=int(iterations),
                seeds=int(seeds), seed=int(seed), eval_rollouts=int(eval_rollouts),
                eval_steps=int(eval_steps), on_nonfinite=on_nonfinite, resolved=resolved,
-               prng=prng, log=log, progress_every=float(progress_every))
+               prng=prng, log=log, progress_every=float(progress_every),
+               checkpoint_every=float(checkpoint_every))

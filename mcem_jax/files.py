@@ -25,9 +25,14 @@ class OutputError(ValueError):
 
 @contextlib.contextmanager
 def atomic(path: str | Path, mode: str = "w", **open_kwargs):
-    """``with atomic(path) as f: ...`` writes ``path`` whole or not at all."""
+    """``with atomic(path) as f: ...`` writes ``path`` whole or not at all. A write that fails
+    (a full disk, a read-only folder) is an :class:`OutputError` naming the file, and the file
+    it would have replaced is left as it was."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
+    except OSError as e:
+        raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
     try:
         os.fchmod(fd, 0o666 & ~_umask())     # mkstemp's 600: the mode open() would give
         with os.fdopen(fd, mode, **open_kwargs) as f:
@@ -37,10 +42,52 @@ def atomic(path: str | Path, mode: str = "w", **open_kwargs):
         os.replace(tmp, path)
         if path.parent in _CREATED:
             _WRITTEN.append(path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise OutputError(f"cannot write {path}: {e.strerror or e} (the files written "
+                              "before it are kept)") from None
         raise
+
+
+TMP_SUFFIX = ".tmp"
+
+
+def clean_stray(folder: str | Path) -> list[Path]:
+    """Remove the temporary files a killed write left in ``folder`` (``.NAME.XXXX.tmp``, as
+    :func:`atomic` names them); call it only in a folder this command owns."""
+    removed = []
+    for p in Path(folder).glob(f".*{TMP_SUFFIX}"):
+        with contextlib.suppress(OSError):
+            p.unlink()
+            removed.append(p)
+    return removed
+
+
+@contextlib.contextmanager
+def folder_lock(path: str | Path, log=print, what: str = "another command"):
+    """An exclusive lock on ``path`` (``fcntl.flock``) for a command's whole work on its
+    folder: a second command on the same folder waits (saying so), then finds the first one's
+    work done (a sweep trains no point twice, a session tells no iteration twice)."""
+    import fcntl
+
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path, "a+")
+    except OSError as e:
+        raise OutputError(f"cannot use the folder {path.parent}: {e.strerror or e}") from None
+    with f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"{what} is using {path.parent}; waiting for it to finish")
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _umask() -> int:
@@ -101,22 +148,34 @@ def output_folder(out: str | None, default: str, *, overwrite: bool = False,
         raise OutputError(f"{what} {folder}: cannot create it ({e.strerror})") from None
     if not os.access(folder, os.W_OK | os.X_OK):
         raise OutputError(f"{what} {folder}: not writable")
+    if existed and (overwrite or resume):
+        clean_stray(folder)                  # a killed command's half-written files
     if not existed:
         _CREATED.append(folder)
     return folder
 
 
+# what a failed command never removes: its results so far (a run's checkpoints and finished
+# variants' metrics, a sweep's store, a session's state)
+VALUABLE = ("metrics.csv", "checkpoints", "sweep.sqlite", "state.npz", "points.csv")
+
+
 def forget_created() -> None:
     """A command failed: remove the folders this process created, with the files it wrote
     into them (a ``config.toml`` of a run that never trained), unless something else is there
-    too."""
+    too or the folder holds results (:data:`VALUABLE`), which are kept with the folder."""
+    valuable = {folder for folder in _CREATED if any((folder / n).exists() for n in VALUABLE)}
     while _WRITTEN:
-        with contextlib.suppress(OSError):
-            _WRITTEN.pop().unlink()
+        path = _WRITTEN.pop()
+        if path.parent not in valuable:
+            with contextlib.suppress(OSError):
+                path.unlink()
     while _CREATED:
         folder = _CREATED.pop()
-        with contextlib.suppress(OSError):
-            folder.rmdir()                               # only succeeds when empty
+        if folder not in valuable:
+            clean_stray(folder)
+            with contextlib.suppress(OSError):
+                folder.rmdir()                           # only succeeds when empty
 
 
 def keep_created() -> None:

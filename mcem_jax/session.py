@@ -36,6 +36,7 @@ a session fed the rollouts of the plan's keys learns what ``mcem-jax run`` learn
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -252,19 +253,15 @@ class Session:
         """A line search's results: ``iteration`` and ``returns`` (one mean return per point)."""
         line = self.pending
         n = int(line.points.shape[0])
-        it = results.get("iteration")
-        if it is None or int(np.asarray(it)) != int(line.iteration):
-            raise SessionError(f"results.iteration = {it!r}: the pending line search is for "
-                               f"iteration {int(line.iteration)}")
-        try:
-            r = np.asarray(results.get("returns"), np.float64)
-        except (TypeError, ValueError):
-            r = None
-        if r is None or r.shape != (n,):
+        _check_iteration(results, int(line.iteration), "the pending line search")
+        if "returns" not in results:
+            raise SessionError(f"results.returns is missing: {n} numbers, the mean return of "
+                               "each line-search point")
+        r = real_numbers("results.returns", results["returns"])
+        if r.shape != (n,):
             raise SessionError(f"results.returns must be {n} numbers, the mean return of each "
-                               "line-search point")
-        if not np.all(np.isfinite(r)):
-            raise SessionError(f"results.returns[{int(np.argmin(np.isfinite(r)))}] is NaN or inf")
+                               f"line-search point, got shape {r.shape}")
+        _check_finite("results.returns", r)
         return jnp.asarray(r, jnp.result_type(float))
 
     def check(self, results: dict) -> Results:
@@ -272,14 +269,12 @@ class Session:
         plan = self.pending
         m, T = plan.eps.shape[0], int(plan.steps)
         K = self.run.env.num_rewards
-        it = results.get("iteration")
-        if it is None or int(np.asarray(it)) != int(plan.iteration):
-            raise SessionError(f"results.iteration = {it!r}: the pending plan is iteration "
-                               f"{int(plan.iteration)} (results must answer the last ask)")
+        _check_iteration(results, int(plan.iteration), "the pending plan")
         rewards = results.get("rewards")
         if rewards is None:
             raise SessionError("results.rewards is missing")
-        if isinstance(rewards, np.ndarray) and rewards.dtype != object:
+        if isinstance(rewards, np.ndarray):
+            real_numbers("results.rewards", rewards)          # its dtype
             rows = list(rewards.reshape(rewards.shape[0], rewards.shape[1], -1)) \
                 if rewards.ndim >= 2 else None
         else:
@@ -291,15 +286,16 @@ class Session:
         mask = np.zeros((m, T), bool)
         failed = np.zeros(m, bool)
         if results.get("failed") is not None:
-            f = np.asarray(results["failed"])
-            if f.shape != (m,) or f.dtype.kind not in "bi":
-                raise SessionError(f"results.failed must be {m} booleans")
+            f = results["failed"]
+            ok = (isinstance(f, np.ndarray) and f.dtype.kind == "b") or (
+                isinstance(f, list) and all(isinstance(v, bool) for v in f))
+            f = np.asarray(f)
+            if not ok or f.shape != (m,):
+                raise SessionError(f"results.failed must be {m} booleans (true/false)")
             failed = f.astype(bool)
+        total = 0.0
         for i, row in enumerate(rows):
-            try:
-                r = np.asarray(row, np.float64)
-            except (TypeError, ValueError):
-                raise SessionError(f"results.rewards[{i}] is not a list of numbers") from None
+            r = real_numbers(f"results.rewards[{i}]", row)
             if r.ndim == 1 and K == 1:
                 r = r[:, None]
             if r.ndim != 2 or r.shape[1] != K or r.shape[0] > T:
@@ -313,6 +309,13 @@ class Session:
             if bad.any():
                 raise SessionError(f"results.rewards[{i}] has a NaN or inf at step "
                                    f"{int(np.argwhere(bad)[0][0])}: mark the rollout failed")
+            _check_finite(f"results.rewards[{i}]", r[:used])
+            total += float(np.sum(np.abs(r[:used])))
+            if total >= MAX_TOTAL:
+                raise SessionError(f"results.rewards: the rewards' total |r| reaches {total:.3g} "
+                                   f"by rollout {i}, past {MAX_TOTAL:.3g} (the square root of "
+                                   "float32's largest number), where the update's sums and "
+                                   "products overflow: scale the rewards down")
             if self.run.method.nonnegative_rewards and (r[:used] < 0).any():
                 raise SessionError(f"results.rewards[{i}] has a negative reward at step "
                                    f"{int(np.argwhere(r[:used] < 0)[0][0])}: EM needs rewards "
@@ -338,6 +341,26 @@ class Session:
                     horizons=np.asarray(p.horizons).tolist(), params=params.tolist())
         with atomic(self.folder / "plan.json") as f:
             json.dump(plan, f)
+
+
+@contextlib.contextmanager
+def locked(folder):
+    """The session folder to oneself (``SESSION/.lock``): a second ``ask`` or ``tell`` waits,
+    then loads what the first saved, so no iteration is told twice. A folder that cannot be
+    made or used is one :class:`SessionError` line."""
+    from mcem_jax.files import OutputError, folder_lock
+
+    folder = Path(folder)
+    if folder.is_symlink() and not folder.exists():
+        raise SessionError(f"session folder {folder} is a symbolic link to nothing")
+    if folder.exists() and not folder.is_dir():
+        raise SessionError(f"session folder {folder} is a file, not a folder")
+    try:
+        with folder_lock(folder / ".lock", lambda line: print(line, file=sys.stderr, flush=True),
+                         "another ask or tell"):
+            yield
+    except OutputError as e:
+        raise SessionError(f"session folder {folder}: {e}") from None
 
 
 def open_session(folder, config=None, overrides=()) -> Session:
@@ -381,8 +404,58 @@ def _source(folder: Path) -> str:
         return ""                         # load() reports a bad state file with its own line
 
 
+# the most the rewards of one iteration may add up to (in |r|): the update forms products of
+# such sums (reward-weighted exploration and its square), which must stay finite in float32
+MAX_TOTAL = float(np.sqrt(np.finfo(np.float32).max))
+
+
+def real_numbers(path: str, value) -> np.ndarray:
+    """``value`` (a results file's list or array) as float64, or one :class:`SessionError`:
+    booleans, strings, complex numbers and nulls are not rewards."""
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "iuf":
+            raise SessionError(f"{path} must hold real numbers, got an array of dtype "
+                               f"{value.dtype}")
+        return value.astype(np.float64)
+
+    def walk(v):
+        if isinstance(v, (list, tuple)):
+            for x in v:
+                walk(x)
+        elif isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise SessionError(f"{path} must hold numbers, got {v!r} ({type(v).__name__})")
+    walk(value)
+    try:
+        return np.asarray(value, np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise SessionError(f"{path} is not a list of numbers of one shape") from None
+
+
+def _check_finite(path: str, r: np.ndarray) -> None:
+    """Finite after the cast to the engine's float32 (1e39 would become inf)."""
+    with np.errstate(over="ignore"):
+        cast = r.astype(np.float32)
+    bad = ~np.isfinite(cast)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise SessionError(f"{path}{list(where)} = {r[where]!r} is not a finite float32 (at "
+                           f"most {float(np.finfo(np.float32).max):.3g})")
+
+
+def _check_iteration(results: dict, want: int, what: str) -> None:
+    it = results.get("iteration")
+    if isinstance(it, np.ndarray) and it.shape == () and it.dtype.kind in "iu":
+        it = int(it)
+    if isinstance(it, bool) or not isinstance(it, int):
+        raise SessionError(f"results.iteration must be an integer ({what} is iteration {want}), "
+                           f"got {it!r}")
+    if it != want:
+        raise SessionError(f"results.iteration = {it}: {what} is iteration {want} (results "
+                           "must answer the last ask)")
+
+
 def read_results(path) -> dict:
-    """A results file (``.json`` or ``.npz``) as a dict."""
+    """A results file (``.json`` or ``.npz``) as a dict (its top level an object)."""
     path = Path(path)
     if not path.is_file():
         raise SessionError(f"results file {path} not found")
@@ -390,6 +463,10 @@ def read_results(path) -> dict:
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 return {k: z[k] for k in z.files}
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text(encoding="utf-8"))
     except Exception as e:
         raise SessionError(f"{path}: not a results file ({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict):
+        raise SessionError(f"{path}: a results file is a JSON object with iteration and rewards "
+                           f"(or returns), got a {type(data).__name__}")
+    return data

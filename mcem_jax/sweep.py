@@ -20,7 +20,7 @@ from pathlib import Path
 
 from mcem_jax.config import ConfigError, load_runs, parse_value
 from mcem_jax.experiment import Run, identity, plain
-from mcem_jax.files import printable
+from mcem_jax.files import folder_lock, printable
 from mcem_jax.train import group_runs
 
 
@@ -192,8 +192,11 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
 
     from mcem_jax.distributed import is_main
     from mcem_jax.store import Store
+    import jax
+
+    from mcem_jax.checkpoint import Checkpoints
     from mcem_jax.tracking import tracker
-    from mcem_jax.train import train_batch
+    from mcem_jax.train import checkpoint_name, train_batch
 
     if not pairs:
         raise ConfigError("the sweep has no points")
@@ -203,7 +206,8 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
                                           for a in pairs[0][0]}
     main = is_main()
     keyed = [(point_key(run), point, run) for point, run in pairs]
-    lock = folder_lock(out / "sweep.lock", log) if main else contextlib.nullcontext()
+    lock = (folder_lock(out / "sweep.lock", log, "another sweep") if main
+            else contextlib.nullcontext())
     with lock, Store(out / "sweep.sqlite") if main else _NoStore() as store:
         seen, todo = set(), []
         for k in keyed:                     # one training per distinct key
@@ -225,14 +229,21 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
                 "piece(s)")
         t0 = time.perf_counter()
         tb = tracker(pairs[0][1].log, out) if main else None
+        # a long point checkpoints as a run does (one process only: the others would not
+        # resume with it)
+        ckpt = (Checkpoints(out / "checkpoints", every=pairs[0][1].checkpoint_every)
+                if jax.process_count() == 1 else None)
         bar = tqdm(total=len(todo), desc="points", unit="pt",
                    disable=None if (main and progress) else True)
         for n, piece, size in pieces:
             t_piece = time.perf_counter()
-            results = train_batch([run for _, _, run in piece], progress=main and progress,
-                                  devices=devices, pad_to=size)
+            piece_runs = [run for _, _, run in piece]
+            results = train_batch(piece_runs, progress=main and progress,
+                                  devices=devices, pad_to=size, checkpoint=ckpt)
             store.put_many([(key, name, run.name, point, plain(run.resolved), res)
                             for (key, point, run), res in zip(piece, results)])
+            if ckpt is not None:
+                ckpt.forget(checkpoint_name(piece_runs + [piece_runs[-1]] * (size - len(piece))))
             if tb is not None:
                 for (key, point, run), res in zip(piece, results):
                     where = (point_label(point) or "point",)
@@ -252,25 +263,6 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
         rows = {r["key"]: r for r in store.rows(name)} if main else {}
     return SweepResult(out=out, name=name, axes=list(grid), grid=grid, keyed=keyed, rows=rows,
                        trained=len(todo), programs=len(groups))
-
-
-@contextlib.contextmanager
-def folder_lock(path: Path, log=print):
-    """An exclusive lock on ``path`` (``fcntl.flock``) for the whole sweep: a second sweep into
-    the same folder waits, then finds the first one's points stored and trains none twice."""
-    import fcntl
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            log(f"another sweep is writing to {path.parent}; waiting for it to finish")
-            fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def json_value(value) -> str:

@@ -26,7 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from mcem_jax import prng, resources
+from mcem_jax import prng, resources, signals
 from mcem_jax.base import Metrics
 from mcem_jax.experiment import Run
 from mcem_jax.rollout import evaluate
@@ -137,7 +137,8 @@ STATIC_FIELDS = ("config", "iterations", "seeds", "seed", "eval_rollouts", "eval
                  "on_nonfinite", "prng")
 
 
-def train(run: Run, progress: bool = True, devices=None, watch=None) -> dict[str, Any]:
+def train(run: Run, progress: bool = True, devices=None, watch=None,
+          checkpoint=None) -> dict[str, Any]:
     """Run ``run.iterations`` iterations for ``run.seeds`` seeds; per-iteration metrics as NumPy.
 
     ``watch(p, iteration, metrics)`` (optional) is called on the host as each iteration's
@@ -146,17 +147,23 @@ def train(run: Run, progress: bool = True, devices=None, watch=None) -> dict[str
     :class:`mcem_jax.tracking.TensorBoard`. Off a terminal a progress line with the time
     left is written every ``run.progress_every`` seconds.
 
+    ``checkpoint`` (a :class:`mcem_jax.checkpoint.Checkpoints`): training resumes from its
+    latest checkpoint of this run, saves one every ``checkpoint.every`` seconds, and on
+    SIGINT/SIGTERM (inside :func:`mcem_jax.signals.handled`) saves one and raises
+    :class:`mcem_jax.signals.Interrupted`.
+
     Arrays are ``(seeds, iterations + 1, ...)``: entry ``k`` describes ``theta_k``
     and the rollouts and environment steps used to reach it (evaluation
     rollouts are measurement, not learning, and are not counted). Per-update
     values are ``(seeds, iterations)``: ``sigma`` (mean exploration std) and,
     with line search, ``ls_multiple`` (the multiple of the EM step taken).
     """
-    return _train([run], progress, batched=False, devices=devices, watch=watch)[0]
+    return _train([run], progress, batched=False, devices=devices, watch=watch,
+                  checkpoint=checkpoint)[0]
 
 
 def train_batch(runs: list[Run], progress: bool = True, devices=None,
-                pad_to: int | None = None, watch=None) -> list[dict[str, Any]]:
+                pad_to: int | None = None, watch=None, checkpoint=None) -> list[dict[str, Any]]:
     """Train several runs that differ only in traced values (hyperparameters, environment
     parameters, ``theta0``) as one compiled program: a ``vmap`` over the runs of the ``vmap``
     over seeds. Returns one result per run, as :func:`train` would (equal to float rounding).
@@ -180,7 +187,8 @@ def train_batch(runs: list[Run], progress: bool = True, devices=None,
     n = len(runs)
     padded = runs + [runs[-1]] * max(0, (pad_to or 0) - n)
     shown = None if watch is None else (lambda p, it, m: watch(p, it, m) if p < n else None)
-    return _train(padded, progress, batched=True, devices=devices, watch=shown)[:n]
+    return _train(padded, progress, batched=True, devices=devices, watch=shown,
+                  checkpoint=checkpoint)[:n]
 
 
 def static_settings(run: Run) -> dict[str, Any]:
@@ -214,7 +222,39 @@ def train_grouped(runs: list[Run], progress: bool = True,
     return results, len(groups)
 
 
-def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=None):
+def checkpoint_name(runs: list[Run]) -> str:
+    """The name training of ``runs`` checkpoints under: the run's, or a piece's fingerprint."""
+    from mcem_jax.checkpoint import fingerprint
+
+    return runs[0].name if len(runs) == 1 else f"piece-{fingerprint(runs)[:16]}"
+
+
+def _restore(checkpoint, runs, state, M: int, sharding):
+    """``(iteration, state, rows)`` from ``checkpoint`` (the state padded back to the member
+    axis and placed as ``state`` is), or ``(0, state, [])``."""
+    if checkpoint is None:
+        return 0, state, []
+    got = checkpoint.load(checkpoint_name(runs), runs, fetch(state))
+    if got is None:
+        return 0, state, []
+    it, host, rows = got
+    M_pad = jax.tree.leaves(state)[0].shape[0]
+
+    def place(x, like):
+        x = np.concatenate([x, np.repeat(x[:1], M_pad - M, 0)]) if M_pad > M else x
+        return jax.make_array_from_callback(x.shape, sharding,
+                                            lambda i, x=x: x[i]).astype(like.dtype)
+    return it, jax.tree.map(place, host, state), rows
+
+
+def _save(checkpoint, runs, it: int, state, rows, M: int) -> None:
+    if checkpoint is not None and it > 0:
+        host = jax.tree.map(lambda x: x[:M], fetch(state))
+        checkpoint.save(checkpoint_name(runs), runs, it, host, rows)
+
+
+def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=None,
+           checkpoint=None):
     """Every (run, seed) pair is one *member* of a flat batch axis, sharded over ``devices``.
 
     Member ``p * S + s`` is run ``p``'s seed ``s``; each member carries its own key, hparams
@@ -284,7 +324,11 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
         lines = resources.ProgressLines(f"[{label}]", N, run.progress_every,
                                         enabled=progress and bar.disable,
                                         write=lambda line: tqdm.write(line, file=sys.stderr))
-        it, k = 0, 1                    # one iteration first: it times an iteration
+        it, state, rows = _restore(checkpoint, runs, state, M, sharding)
+        if it:
+            bar.update(it)
+            beat.note = ""
+        k = 1                           # one iteration first: it times an iteration
         while it < N:
             k = min(k, N - it)
             t_it = time.perf_counter()
@@ -307,6 +351,11 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
             shown = float(np.mean(rows[-1][0]['eval_return']))
             bar.set_postfix(eval_return=f"{shown:.3g}")
             lines.update(it, shown)
+            if signals.requested() is not None:
+                _save(checkpoint, runs, it, state, rows, M)
+                signals.check()
+            if checkpoint is not None and checkpoint.due():
+                _save(checkpoint, runs, it, state, rows, M)
             # as many iterations per dispatch as fit in DISPATCH_SECONDS (the bar moves);
             # every process dispatches process 0's choice
             k = _same_on_every_process(int(max(1, min(K, DISPATCH_SECONDS * k

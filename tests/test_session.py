@@ -174,8 +174,22 @@ def test_bad_results_are_one_line_and_leave_the_session_unchanged(asked, capsys)
         (dict(iteration=0, rewards=nan), "rewards[2] has a NaN or inf at step 0"),
         (dict(iteration=0, rewards=neg), "rewards[4] has a negative reward at step 1"),
         (dict(iteration=0, rewards=long), "at most 30 steps"),
-        (dict(iteration=0, rewards=[["a"]] * 10), "rewards[0] is not a list of numbers"),
+        (dict(iteration=0, rewards=[["a"]] * 10), "rewards[0] must hold numbers, got 'a'"),
         (dict(iteration=0, rewards=good, failed=[True] * 3), "failed must be 10 booleans"),
+        (dict(iteration=0, rewards=good, failed=[1] * 10), "failed must be 10 booleans"),
+        # a schema, not a traceback or a silent cast (issue: results files)
+        (dict(iteration="abc", rewards=good), "iteration must be an integer"),
+        (dict(iteration=[], rewards=good), "iteration must be an integer"),
+        (dict(iteration={}, rewards=good), "iteration must be an integer"),
+        (dict(iteration=float("inf"), rewards=good), "iteration must be an integer"),
+        (dict(iteration=float("nan"), rewards=good), "iteration must be an integer"),
+        (dict(iteration=0.0, rewards=good), "iteration must be an integer"),
+        (dict(iteration=True, rewards=good), "iteration must be an integer"),
+        (dict(iteration=0, rewards=[[3e38] * 5] * 10), "total |r|"),
+        (dict(iteration=0, rewards=[[1e39] * 5] * 10), "not a finite float32"),
+        (dict(iteration=0, rewards=[[True] * 5] * 10), "must hold numbers, got True"),
+        (dict(iteration=0, rewards=[["1.0"] * 5] * 10), "must hold numbers, got '1.0'"),
+        (dict(iteration=0, rewards=[[None] * 5] * 10), "must hold numbers, got None"),
     ]
     state = (folder / "state.npz").read_bytes()
     for results, fragment in cases:
@@ -186,6 +200,21 @@ def test_bad_results_are_one_line_and_leave_the_session_unchanged(asked, capsys)
     (tmp / "r.json").write_text("{not json")
     assert main(["tell", str(folder), str(tmp / "r.json")]) == 2
     _one_line_error(capsys, "not a results file")
+    (tmp / "r.json").write_text(json.dumps([0, good]))
+    assert main(["tell", str(folder), str(tmp / "r.json")]) == 2
+    _one_line_error(capsys, "a results file is a JSON object")
+    # NPZ: the arrays' dtypes are checked too
+    rect = np.asarray([r[:5] + [0.0] * (5 - len(r[:5])) for r in good])
+    for arrays, fragment in [
+            (dict(iteration=np.int64(0), rewards=rect.astype(complex)), "dtype complex128"),
+            (dict(iteration=np.int64(0), rewards=rect > 0), "dtype bool"),
+            (dict(iteration=np.float64(0), rewards=rect), "iteration must be an integer"),
+            (dict(iteration=np.int64(0), rewards=rect, failed=np.zeros(10, int)),
+             "failed must be 10 booleans")]:
+        np.savez(tmp / "r.npz", **arrays)
+        assert main(["tell", str(folder), str(tmp / "r.npz")]) == 2, fragment
+        _one_line_error(capsys, fragment)
+    assert (folder / "state.npz").read_bytes() == state
     assert main(["tell", str(folder), str(tmp / "missing.json")]) == 2
     _one_line_error(capsys, "not found")
     # a NaN rollout marked failed is left out; then a second tell has no plan to answer
