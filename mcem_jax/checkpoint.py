@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from mcem_jax.experiment import identity, plain
-from mcem_jax.files import atomic
+from mcem_jax.files import atomic, clean_stray
 
 FORMAT = 1
 KEEP = 2
@@ -58,11 +58,13 @@ def _safe(name: str) -> str:
 
 class Checkpoints:
     """The checkpoints in ``folder``; ``every``: seconds between saves of training in
-    progress (:meth:`due`)."""
+    progress (:meth:`due`). Opening them removes the temporary file of a write a kill cut
+    short: one command at a time owns the folder (a sweep holds its lock)."""
 
     def __init__(self, folder, every: float = 60.0):
         self.folder, self.every = Path(folder), float(every)
         self._last = time.monotonic()
+        clean_stray(self.folder)            # a write a kill cut short
 
     # -- training in progress ----------------------------------------------------------------
     def due(self) -> bool:

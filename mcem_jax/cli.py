@@ -132,7 +132,8 @@ def first_difference(a, b, where: str = "") -> str | None:
 
 def _run_folder(args, runs) -> tuple[Path, bool]:
     """``(folder, resuming)``: rerunning the same command with the same ``--out`` resumes it
-    from its checkpoints; another config there is refused naming the first key that differs."""
+    from its checkpoints (from zero if it was killed before the first); another config there
+    is refused naming the first key that differs."""
     import shutil
     import tomllib
 
@@ -144,8 +145,8 @@ def _run_folder(args, runs) -> tuple[Path, bool]:
             shutil.rmtree(out / "checkpoints")         # --overwrite trains from zero
         return out, False
     folder = Path(args.out)
-    if not (folder / "checkpoints").is_dir() or not (folder / "config.toml").is_file():
-        return _out_dir(args), False                   # a fresh or foreign folder
+    if not (folder / "config.toml").is_file():
+        return _out_dir(args), False                   # a fresh folder, or not a run's
     try:
         saved = tomllib.loads((folder / "config.toml").read_text(encoding="utf-8"))
     except (OSError, ValueError) as e:
