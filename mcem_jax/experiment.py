@@ -15,6 +15,7 @@ reward channels, the action's shape) and the training settings.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -86,6 +87,88 @@ def check_policy(env: Env, policy: Policy) -> None:
                          f"environment '{env.name}' takes {env.action_size} action(s)")
 
 
+# what JAX raises for Python control flow on a traced value
+_NOT_JITTABLE = (jax.errors.TracerBoolConversionError, jax.errors.ConcretizationTypeError,
+                 jax.errors.TracerIntegerConversionError, jax.errors.TracerArrayConversionError)
+
+
+def _shapes(tree):
+    return jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), tree)
+
+
+def _traced(env: Env, what: str, fn, *args):
+    """``jax.eval_shape(fn, *args)`` (nothing is compiled), its failures as one line."""
+    try:
+        return jax.eval_shape(fn, *args)
+    except _NOT_JITTABLE as e:
+        where = getattr(fn, "__module__", "") + "." + getattr(fn, "__qualname__", "")
+        raise ValueError(f"environment '{env.name}': {what} ({where.strip('.')}) is not "
+                         "jittable: it branches or "
+                         "converts on a traced value (a Python if, for, int() or float() of an "
+                         "array; use jnp.where, lax.cond or lax.fori_loop): "
+                         f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
+    except Exception as e:              # noqa: BLE001 - any failure of the user's function
+        raise ValueError(f"environment '{env.name}': {what} fails when traced: "
+                         f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
+
+
+def check_env(env: Env, params) -> None:
+    """The environment keeps the protocol (``mcem_jax.envs.base``), checked by tracing
+    ``reset`` and ``step`` with ``jax.eval_shape`` before anything is compiled: ``reset``
+    gives ``(state, obs)``, ``step`` gives ``(state, obs, reward, done)`` with ``obs`` of
+    ``obs_size`` numbers, ``num_rewards`` rewards, ``done`` a boolean scalar and a state of the
+    same structure, shapes and dtypes as the one it took (``ValueError``: one line saying
+    which)."""
+    if env.external is not None:
+        return
+    leaves, tree = jax.tree.flatten(params)
+    spec = (tree, tuple((np.shape(x), str(jnp.asarray(x).dtype)) for x in leaves))
+    _check_env(env, spec)
+
+
+@functools.lru_cache(maxsize=256)
+def _check_env(env: Env, spec) -> None:
+    tree, leaves = spec
+    params = jax.tree.unflatten(tree, [jax.ShapeDtypeStruct(s, d) for s, d in leaves])
+    key = jax.eval_shape(lambda: jax.random.key(0))
+    out = _traced(env, "reset(key, params)", env.reset, key, params)
+    if not isinstance(out, tuple) or len(out) != 2:
+        raise ValueError(f"environment '{env.name}': reset(key, params) must return (state, "
+                         f"obs), got {type(out).__name__}")
+    state, obs = out
+    if not hasattr(obs, "shape") or tuple(obs.shape) != (env.obs_size,):
+        raise ValueError(f"environment '{env.name}': reset's obs must have shape "
+                         f"({env.obs_size},) (obs_size), got {getattr(obs, 'shape', obs)}")
+    action = jax.ShapeDtypeStruct((env.action_size,), jnp.result_type(float))
+    got = _traced(env, "step(state, action, key, params)", env.step, state, action, key, params)
+    if not isinstance(got, tuple) or len(got) != 4:
+        raise ValueError(f"environment '{env.name}': step must return (state, obs, reward, "
+                         f"done), got {type(got).__name__} of {len(got) if isinstance(got, tuple) else 1}")
+    new, obs, reward, done = got
+    if not hasattr(obs, "shape") or tuple(obs.shape) != (env.obs_size,):
+        raise ValueError(f"environment '{env.name}': step's obs must have shape "
+                         f"({env.obs_size},) (obs_size), got {getattr(obs, 'shape', obs)}")
+    if not hasattr(reward, "shape") or int(np.prod(reward.shape)) != env.num_rewards or (
+            reward.ndim > 1):
+        raise ValueError(f"environment '{env.name}': step's reward must have shape "
+                         f"({env.num_rewards},) (num_rewards; a scalar for one), got "
+                         f"{getattr(reward, 'shape', reward)}")
+    if not hasattr(done, "dtype") or done.dtype != jnp.bool_ or tuple(done.shape) != ():
+        raise ValueError(f"environment '{env.name}': step's done must be a boolean scalar, got "
+                         f"{getattr(done, 'dtype', type(done).__name__)} of shape "
+                         f"{getattr(done, 'shape', ())}")
+    if jax.tree.structure(new) != jax.tree.structure(state):
+        raise ValueError(f"environment '{env.name}': step's state has another structure than "
+                         "reset's (the loop carries it: it must keep its fields)")
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(state)[0],
+                            jax.tree.leaves(new)):
+        if (tuple(a.shape), a.dtype) != (tuple(b.shape), b.dtype):
+            where = jax.tree_util.keystr(path) or "the state"
+            raise ValueError(f"environment '{env.name}': step changes {where} from "
+                             f"{a.dtype}{list(a.shape)} to {b.dtype}{list(b.shape)} (the loop "
+                             "carries the state: keep its shapes and dtypes)")
+
+
 def plain(obj, none=None):
     """Config values as plain Python for JSON and TOML: dicts and NamedTuples as dicts, arrays
     and sequences as lists, NumPy scalars as numbers, ``None`` as ``none`` (TOML has no null)."""
@@ -117,6 +200,7 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
     objects when not given."""
     spec = method_of(config, method)
     check_policy(env, policy)
+    check_env(env, hparams.env)
     spec.make(env, policy, config)          # the method's static checks
     d = policy.n_params
     theta0 = np.asarray(policy.default_theta or [0.0] * d if theta0 is None else theta0,

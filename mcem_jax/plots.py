@@ -195,7 +195,7 @@ def heatmap(cells, x_axis: str, y_axis: str, path: str | Path, title: str = "",
             M[i, j], S[i, j] = np.mean(v), np.std(v)
         im = ax.imshow(M, cmap="viridis", vmin=vmin, vmax=vmax, aspect="auto", origin="lower")
         for i in range(len(ys)):
-            for j in range(len(xs)):
+            for j in range(len(xs) if M.size <= 400 else 0):     # numbers only where legible
                 if np.isfinite(M[i, j]):
                     ax.text(j, i, f"{M[i, j]:.3g}\n±{S[i, j]:.2g}", ha="center", va="center",
                             fontsize=7, color="white" if M[i, j] < (vmin + vmax) / 2 else "black")

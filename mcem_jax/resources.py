@@ -248,16 +248,18 @@ def estimate(env_steps: int, rate: float) -> float:
 
 
 def time_notice(env, policy, theta, env_params, *, steps: int, batch: int, label: str,
-                what: str, lower: str, repeats: int = 1, parallel: int = 1, write=None) -> str:
+                what: str, lower: str, repeats: int = 1, parallel: int = 1, write=None,
+                quiet: bool = False) -> str:
     """When ``steps`` environment steps (one ``what``, done ``repeats`` times) are many, probe
     the environment's speed here and, if it adds up to :data:`LONG_SECONDS` or more, write one
     line with the estimate and what to ``lower``; returns the estimate as a suffix for
-    :class:`Heartbeat` lines (``""`` when short)."""
+    :class:`Heartbeat` lines (``""`` when short). ``quiet`` (``--quiet``) writes it only when
+    the whole adds up to :data:`QUIET_SECONDS` (an hour) or more: quiet never hides that."""
     if steps < PROBE_STEPS:
         return ""
     rate = steps_per_second(env, policy, theta, env_params, batch=batch) * parallel
     seconds = estimate(steps, rate)
-    if seconds < LONG_SECONDS:
+    if seconds < LONG_SECONDS or (quiet and seconds * repeats < QUIET_SECONDS):
         return ""
     total = f" and {duration(seconds * repeats)} in all" if repeats > 1 else ""
     (write or (lambda line: print(line, file=sys.stderr, flush=True)))(
@@ -265,6 +267,9 @@ def time_notice(env, policy, theta, env_params, *, steps: int, batch: int, label
         f"a probe of environment '{env.name}' ran here, that is at least {duration(seconds)}"
         f"{total}. To go faster, lower {lower}")
     return f" (estimated at least {duration(seconds)})"
+
+
+QUIET_SECONDS = 3600.0
 
 
 def duration(seconds: float) -> str:
@@ -280,8 +285,9 @@ def duration(seconds: float) -> str:
 class ProgressLines:
     """Progress off a terminal (where no bar is drawn): ``update(done, value)`` writes
     ``label iteration done/total (P%), eval_return v; T so far, about R left`` at most once
-    every ``every`` seconds, and for the last iteration once one was written; the time left is the mean time of an
-    iteration so far times those left; a run shorter than ``every`` writes nothing.
+    every ``every`` seconds, and for the last iteration once one was written; the time left
+    is the mean time of an iteration so far times those left; a run shorter than ``every``
+    writes nothing.
     ``enabled=False`` writes nothing."""
 
     def __init__(self, label: str, total: int, every: float, enabled: bool = True,

@@ -52,7 +52,7 @@ from mcem_jax.base import LinePlan, Plan, Results
 from mcem_jax.config import ConfigError, load_runs
 from mcem_jax.experiment import Run, identity
 from mcem_jax.files import atomic
-from mcem_jax.train import seed_keys
+from mcem_jax.train import iteration_keys, seed_keys
 
 FORMAT = 1
 
@@ -165,7 +165,7 @@ class Session:
     # -- ask and tell -------------------------------------------------------------------------
     def iteration_key(self, iteration: int):
         """The key ``update`` gets at this iteration in :func:`mcem_jax.train.make_step`."""
-        return jax.random.split(jax.random.fold_in(self.key, iteration))[1]
+        return iteration_keys(self.key, iteration)[1]
 
     def ask(self) -> Plan:
         """The pending plan, or a new one (saved before it is returned)."""

@@ -93,8 +93,14 @@ class Store:
         for key, sw, variant, point, result in found:
             try:
                 res = {k: np.asarray(v) for k, v in json.loads(result).items()}
-            except ValueError as e:
+                missing = [k for k in RESULT_KEYS if k not in res]
+                if missing:
+                    raise ValueError(f"no {missing[0]}")
+                point = json.loads(point)
+                if not isinstance(point, dict):
+                    raise ValueError("its point is not an object")
+            except (ValueError, TypeError, AttributeError) as e:
                 raise StoreError(f"{self.path}: point {key} is garbled ({e}): move the file "
                                  "away or give another --out") from None
-            out.append(dict(key=key, sweep=sw, variant=variant, point=json.loads(point), result=res))
+            out.append(dict(key=key, sweep=sw, variant=variant, point=point, result=res))
         return out

@@ -18,6 +18,8 @@ import dataclasses
 import itertools
 from pathlib import Path
 
+import numpy as np
+
 from mcem_jax.config import ConfigError, load_runs, parse_value
 from mcem_jax.experiment import Run, identity, plain
 from mcem_jax.files import folder_lock, printable
@@ -105,16 +107,35 @@ def count_programs(runs: list[Run]) -> int:
 
 
 MAX_CONCURRENT_ROLLOUTS = 2 ** 20
-MAX_PIECE_POINTS = 8      # "auto" pieces: a kill loses at most this many points' training
+MAX_PIECE_POINTS = 8      # "auto": the first piece (it times a point)
+PIECE_SECONDS = 60.0      # "auto": the pieces after it take about this long each
+
+
+def memory_points(run: Run) -> int:
+    """The most points a piece holds: their rollouts (points x seeds x rollouts) within
+    :data:`MAX_CONCURRENT_ROLLOUTS`."""
+    per_point = run.seeds * max(getattr(run.config, "rollouts", 1), run.eval_rollouts)
+    return max(1, MAX_CONCURRENT_ROLLOUTS // per_point)
+
+
+def next_size(seconds_per_point: float, limit: int, left: int) -> int:
+    """``--chunk auto`` after a piece: the points of about :data:`PIECE_SECONDS`, as a power
+    of two (few sizes, so few programs to compile), within ``limit`` and the points ``left``
+    (rounded up to a power of two, so the last piece pads rather than compiles anew)."""
+    want = PIECE_SECONDS / max(seconds_per_point, 1e-9)
+    size = 2 ** max(0, int(np.floor(np.log2(max(want, 1.0)))))
+    left_pow2 = 2 ** int(np.ceil(np.log2(max(left, 1))))
+    limit_pow2 = 2 ** int(np.floor(np.log2(max(limit, 1))))
+    return int(max(1, min(size, limit_pow2, left_pow2)))
 
 
 def chunk_size(chunk, run: Run, n_points: int) -> int:
-    """Points per compiled call: ``chunk`` (a positive int), or for ``"auto"`` the most points
-    whose rollouts (points x seeds x rollouts) stay within :data:`MAX_CONCURRENT_ROLLOUTS`, and
-    at most :data:`MAX_PIECE_POINTS` (each piece is stored when done)."""
+    """Points per compiled call: ``chunk`` (a positive int), or for ``"auto"`` the first
+    piece's: at most :data:`MAX_PIECE_POINTS` and :func:`memory_points`; the sweep then sizes
+    the next pieces by the time a point took (:func:`next_size`). Each piece is stored when
+    done."""
     if str(chunk) == "auto":
-        per_point = run.seeds * max(getattr(run.config, "rollouts", 1), run.eval_rollouts)
-        return max(1, min(n_points, MAX_PIECE_POINTS, MAX_CONCURRENT_ROLLOUTS // per_point))
+        return max(1, min(n_points, MAX_PIECE_POINTS, memory_points(run)))
     try:
         size = int(chunk)
     except (TypeError, ValueError):
@@ -135,6 +156,36 @@ def chunks(group: list, chunk, run_of=lambda x: x):
 
 # ---------------------------------------------------------------------------------------------
 # Running a sweep: the store, pieces, several processes, and the exports
+
+class AutoPieces:
+    """``--chunk auto``'s pieces, ``(program, piece, size)``: the first of each program at
+    :func:`chunk_size`, the next ones sized by the time a point of the last piece took in
+    steady state (:meth:`took`; its first iteration, which compiles, left out). Every process
+    of a multi-process sweep takes process 0's size."""
+
+    def __init__(self, groups, chunk):
+        self.groups, self.chunk, self._last = groups, chunk, None
+
+    def took(self, points: int, seconds: float, first_iteration_s: float,
+             iterations: int) -> None:
+        steady = max(seconds - first_iteration_s, 0.0) * iterations / max(iterations - 1, 1)
+        self._last = steady / max(points, 1)
+
+    def __iter__(self):
+        from mcem_jax.train import _same_on_every_process
+
+        for n, group in enumerate(self.groups, 1):
+            run = group[0][2]
+            size, i = chunk_size(self.chunk, run, len(group)), 0
+            while i < len(group):
+                piece = group[i:i + size]
+                self._last = None
+                yield n, piece, size
+                i += len(piece)
+                if self._last is not None and i < len(group):
+                    size = _same_on_every_process(
+                        next_size(self._last, memory_points(run), len(group) - i))
+
 
 @dataclasses.dataclass
 class SweepResult:
@@ -217,16 +268,18 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
         todo = _agree(todo, keyed)
         n_grid = max(1, len({json_value(p) for _, p, _ in keyed}))
         groups = [[todo[i] for i in idx] for idx in group_runs([run for _, _, run in todo])]
-        pieces = [(n, piece, size) for n, group in enumerate(groups, 1)
-                  for piece, size in chunks(group, chunk, lambda k: k[2])]
+        auto = str(chunk) == "auto"
+        pieces = [] if auto else [(n, piece, size) for n, group in enumerate(groups, 1)
+                                  for piece, size in chunks(group, chunk, lambda k: k[2])]
         done_before = len({k for k, _, _ in keyed}) - len(todo)
         if main:
             log(f"sweep {name}: {len(keyed)} points ({n_grid} grid point(s) x "
                 f"{len(keyed) // n_grid} variant(s)), {keyed[0][2].seeds} seeds each, in "
                 f"{count_programs([r for _, _, r in keyed])} compiled program(s) on "
                 f"{len(devices) if devices is not None else 'all'} device(s); {done_before} "
-                f"already in {out / 'sweep.sqlite'}, {len(todo)} to run in {len(pieces)} "
-                "piece(s)")
+                f"already in {out / 'sweep.sqlite'}, {len(todo)} to run in "
+                + ("pieces of about a minute (--chunk auto)" if auto else
+                   f"{len(pieces)} piece(s)"))
         t0 = time.perf_counter()
         tb = tracker(pairs[0][1].log, out) if main else None
         # a long point checkpoints as a run does (one process only: the others would not
@@ -235,7 +288,8 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
                 if jax.process_count() == 1 else None)
         bar = tqdm(total=len(todo), desc="points", unit="pt",
                    disable=None if (main and progress) else True)
-        for n, piece, size in pieces:
+        order = AutoPieces(groups, chunk) if auto else None
+        for n, piece, size in (order if auto else pieces):
             t_piece = time.perf_counter()
             piece_runs = [run for _, _, run in piece]
             results = train_batch(piece_runs, progress=main and progress,
@@ -250,10 +304,14 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
                     tb.result(run, res, where)
                     tb.point(run, point, res, where)
             bar.update(len(piece))
+            took = time.perf_counter() - t_piece
+            if order is not None:
+                order.took(len(piece), took, results[0]["first_iteration_s"],
+                           piece[0][2].iterations)
             if main:
                 bar.write(f"program {n}/{len(groups)}: {len(piece)} point(s) in "
-                          f"{time.perf_counter() - t_piece:.1f} s (first iteration, compile "
-                          f"included: {results[0]['first_iteration_s']:.1f} s); stored")
+                          f"{took:.1f} s (first iteration, compile included: "
+                          f"{results[0]['first_iteration_s']:.1f} s); stored")
         bar.close()
         if tb is not None:
             tb.close()
@@ -309,6 +367,27 @@ def _agree(todo, keyed):
     return [k for k, m in zip(order, mask) if m]
 
 
+MAX_PANELS, MAX_CURVES = 8, 8      # curves.png of a large grid: a sample, said so
+
+
+def _even(values: list, n: int) -> list:
+    """At most ``n`` of ``values``, evenly spaced, the first and the last among them."""
+    if len(values) <= n:
+        return list(values)
+    return [values[i] for i in np.unique(np.linspace(0, len(values) - 1, n).round().astype(int))]
+
+
+def capped(items, panel_axis):
+    """``items`` (``(point, result)``) as ``curves.png`` draws them: at most
+    :data:`MAX_PANELS` values of ``panel_axis`` and :data:`MAX_CURVES` curves a panel."""
+    values = list(dict.fromkeys(p.get(panel_axis) for p, _ in items)) if panel_axis else [None]
+    out = []
+    for v in _even(values, MAX_PANELS):
+        out += _even([it for it in items if panel_axis is None or it[0].get(panel_axis) == v],
+                     MAX_CURVES)
+    return out
+
+
 def export(result: SweepResult, log=print) -> list[str]:
     """``points.csv`` (one row per point), ``metrics.csv`` (every iteration), ``heatmap.png``
     and ``curves.png`` in ``result.out``; returns the names written."""
@@ -356,8 +435,15 @@ def export(result: SweepResult, log=print) -> list[str]:
             written.append("heatmap.png")
         elif (out / "heatmap.png").exists():
             (out / "heatmap.png").unlink()     # an earlier grid's map, not this sweep's
-        sweep_curves([({**({"variant": run.name} if multi_variant else {}), **point},
-                       row["result"]) for row, point, run in done], x_axis, out / "curves.png",
-                     title=f"sweep {result.name}: mean and sd over seeds")
+        items = [({**({"variant": run.name} if multi_variant else {}), **point},
+                  row["result"]) for row, point, run in done]
+        shown = capped(items, x_axis)
+        title = f"sweep {result.name}: mean and sd over seeds"
+        if len(shown) < len(items):
+            log(f"curves.png shows {len(shown)} of the {len(items)} points' curves (at most "
+                f"{MAX_PANELS} panels of {MAX_CURVES} curves, evenly spaced); points.csv and "
+                "metrics.csv hold them all")
+            title += f" ({len(shown)} of {len(items)} points)"
+        sweep_curves(shown, x_axis, out / "curves.png", title=title)
         written.append("curves.png")
     return written

@@ -36,6 +36,12 @@ class TrainingError(RuntimeError):
     """The environment produced data the EM update cannot use."""
 
 
+def iteration_keys(seed_key, iteration):
+    """``(evaluation key, update key)`` of an iteration: ``split(fold_in(seed_key, k))``, the
+    one rule the compiled loop, the gymnasium loop and sessions share."""
+    return jax.random.split(jax.random.fold_in(seed_key, iteration))
+
+
 def make_step(run: Run):
     """``(alg, step)``: ``step(state, seed_key, iteration, hparams) -> (state, metrics)``
     evaluates ``theta_k``, then updates it; the iteration's key is
@@ -43,7 +49,7 @@ def make_step(run: Run):
     alg = run.method.make(run.env, run.policy, run.config)
 
     def step(state, seed_key, iteration, hp):
-        k_eval, k_update = jax.random.split(jax.random.fold_in(seed_key, iteration))
+        k_eval, k_update = iteration_keys(seed_key, iteration)
         eval_return, _ = evaluate(run.env, run.policy, state.theta, k_eval, hp.env,
                                   n=run.eval_rollouts, T=run.eval_steps)
         new_state, metrics = alg.update(state, k_update, hp)
@@ -247,6 +253,15 @@ def _restore(checkpoint, runs, state, M: int, sharding):
     return it, jax.tree.map(place, host, state), rows
 
 
+def _replay(watch, rows) -> None:
+    """A resumed run's checkpointed iterations, shown to ``watch`` again (a tracker counts
+    rollouts from the first iteration)."""
+    if watch is not None:
+        for i, per in enumerate(rows):
+            for p, metrics in enumerate(per):
+                watch(p, i, metrics)
+
+
 def _save(checkpoint, runs, it: int, state, rows, M: int) -> None:
     if checkpoint is not None and it > 0:
         host = jax.tree.map(lambda x: x[:M], fetch(state))
@@ -265,7 +280,7 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
     """
     run = runs[0]
     if run.env.external is not None:
-        return _train_external(runs, progress, watch)
+        return _train_external(runs, progress, watch, checkpoint)
     alg, step = make_step(run)
     P, S = len(runs), run.seeds
     devices = list(jax.devices() if devices is None else devices)
@@ -328,6 +343,7 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
         if it:
             bar.update(it)
             beat.note = ""
+            _replay(watch, rows)
         k = 1                           # one iteration first: it times an iteration
         while it < N:
             k = min(k, N - it)
@@ -377,7 +393,7 @@ def _host_seed(key) -> int:
     return int(jax.random.randint(key, (), 0, 2 ** 31 - 1))
 
 
-def _train_external(runs: list[Run], progress: bool, watch=None):
+def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None):
     """Training on an environment flown outside JAX (``Env.external``): every (run, seed)
     member through the method's compiled ``ask``/``tell`` (and ``ask_line``/``tell_line``),
     its rollouts and evaluations flown on the host. The keys are those of the compiled loop:
@@ -403,9 +419,21 @@ def _train_external(runs: list[Run], progress: bool, watch=None):
         members.append([(keys[s], hp, alg.init(jnp.asarray(r.theta0, jnp.result_type(float))))
                         for s in range(r.seeds)])
     rows, compile_s = [], 0.0
+    # every member's state stacked on one axis, as the compiled loop checkpoints it
+    all_states = lambda: jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]),
+                                      *[st for mine in members for _, _, st in mine])
+    it0 = 0
+    if checkpoint is not None:
+        got = checkpoint.load(checkpoint_name(runs), runs, all_states())
+        if got is not None:
+            it0, host, rows = got
+            flat = [jax.tree.map(lambda x, i=i: jnp.asarray(x[i]), host)
+                    for i in range(sum(len(m) for m in members))]
+            members = [[(key, hp, flat.pop(0)) for key, hp, _ in mine] for mine in members]
+            _replay(watch, rows)
     host_evaluate = lambda theta, n, T, key, hp: ext.evaluate(act, theta, n, T, _host_seed(key),
                                                               hp.env)
-    bar = tqdm(range(run.iterations), desc=run.label, disable=None if progress else True,
+    bar = tqdm(range(it0, run.iterations), desc=run.label, disable=None if progress else True,
                leave=False)
     lines = resources.ProgressLines(f"[{run.label}]", run.iterations, run.progress_every,
                                     enabled=progress and bar.disable,
@@ -416,7 +444,7 @@ def _train_external(runs: list[Run], progress: bool, watch=None):
         for p, r in enumerate(runs):
             out = []
             for s, (key, hp, state) in enumerate(members[p]):
-                k_eval, k_update = jax.random.split(jax.random.fold_in(key, it))
+                k_eval, k_update = iteration_keys(key, it)
                 eval_return = host_evaluate(state.theta, r.eval_rollouts, r.eval_steps, k_eval,
                                             hp)
                 plan = ask(state, k_update, hp)
@@ -448,10 +476,13 @@ def _train_external(runs: list[Run], progress: bool, watch=None):
         shown = float(np.mean(per[0]['eval_return']))
         bar.set_postfix(eval_return=f"{shown:.3g}")
         lines.update(it + 1, shown)
+        if checkpoint is not None and (checkpoint.due() or signals.requested() is not None):
+            checkpoint.save(checkpoint_name(runs), runs, it + 1, all_states(), rows)
+        signals.check()
     results = []
     for p, r in enumerate(runs):
         last = np.array([host_evaluate(st.theta, r.eval_rollouts, r.eval_steps,
-                                  jax.random.split(jax.random.fold_in(key, r.iterations))[0], hp)
+                                  iteration_keys(key, r.iterations)[0], hp)
                          for key, hp, st in members[p]], np.float32)
         theta = np.stack([np.asarray(st.theta) for _, _, st in members[p]])
         results.append((r, last, theta))
@@ -463,9 +494,10 @@ def _train_external(runs: list[Run], progress: bool, watch=None):
 def _time_notice(run: Run, label: str, members: int, devices, progress: bool,
                  sizes: resources.Sizes) -> str:
     """The run-time estimate of one iteration (:func:`resources.time_notice`), when it is
-    long; ``""`` for a method that does not declare its steps per update."""
+    long (with ``--quiet``, when the run takes an hour or more); ``""`` for a method that does
+    not declare its steps per update."""
     per_update = run.method.steps(run.config) if run.method.steps is not None else None
-    if not progress or per_update is None:
+    if per_update is None:
         return ""
     # CPU devices share the host's cores; other devices each bring their own
     parallel = 1 if devices[0].platform == "cpu" else len(devices)
@@ -475,7 +507,7 @@ def _time_notice(run: Run, label: str, members: int, devices, progress: bool,
         batch=members * getattr(run.config, "rollouts", 1), label=f"[{label}]",
         what=f"an iteration ({members} seed(s) x {per_update:.3g} steps per update, plus "
              "evaluation)", lower=sizes,
-        repeats=run.iterations, parallel=parallel,
+        repeats=run.iterations, parallel=parallel, quiet=not progress,
         write=lambda line: tqdm.write(line, file=sys.stderr))
 
 

@@ -244,3 +244,119 @@ def test_every_input_runs_or_is_one_error_line(case):
             assert "wrote " in out, (argv, out, err)
         if guarded is not None:
             assert snapshot(guarded) == before, (argv, "changed an existing folder")
+
+
+# --- results files and environments that break the contract ---------------------------------
+
+def _session_template(folder: Path) -> dict:
+    """A session asked once, for generated results to be told to (a copy per example)."""
+    cfg = folder / "s.toml"
+    cfg.write_text('[env]\nname = "synthetic"\n[algo]\nname = "mcem"\nrollouts = 4\nT_max = 5\n'
+                   '[train]\nseeds = 1\n')
+    assert main(["ask", str(folder / "s"), "--config", str(cfg)]) == 0
+    import json
+    return json.loads((folder / "s" / "plan.json").read_text())
+
+
+_reward = st.one_of(st.floats(0, 2), st.floats(allow_nan=True, allow_infinity=True),
+                    st.sampled_from([3e38, 1e39, -1.0, 1e300]), st.booleans(),
+                    st.text(max_size=3), st.none(), st.integers(-3, 3))
+_results = st.fixed_dictionaries(
+    {"iteration": st.one_of(st.just(0), st.integers(-2, 3), st.floats(allow_nan=True),
+                            st.text(max_size=3), st.lists(st.integers(), max_size=2),
+                            st.booleans(), st.none(), st.just({}))},
+    optional={"rewards": st.one_of(
+        st.lists(st.lists(_reward, min_size=1, max_size=6), min_size=3, max_size=5),
+        st.lists(st.lists(st.floats(0, 1), min_size=1, max_size=5), min_size=4, max_size=4),
+        _reward),
+        "failed": st.one_of(st.lists(st.booleans(), min_size=4, max_size=4),
+                            st.lists(st.integers(0, 1), min_size=4, max_size=4), st.booleans()),
+        "returns": st.lists(_reward, max_size=3)})
+
+
+@pytest.fixture(scope="module")
+def asked_session(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("fuzz-session")
+    return folder, _session_template(folder)
+
+
+@settings(max_examples=40)
+@given(results=st.one_of(_results, st.lists(st.integers(), max_size=2), st.integers()))
+def test_generated_results_files_are_told_or_one_line_with_the_session_unchanged(
+        asked_session, results):
+    import json
+    import shutil
+
+    folder, plan = asked_session
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        shutil.copytree(folder / "s", tmp / "s")
+        before = (tmp / "s" / "state.npz").read_bytes()
+        (tmp / "r.json").write_text(json.dumps(results))
+        code, out, err = _call(["tell", str(tmp / "s"), str(tmp / "r.json")])
+        event(f"tell: exit {code}")
+        assert code in (0, 2), (results, code, err)
+        if code == 2:
+            lines = err.strip().splitlines()
+            assert len(lines) == 1 and lines[0].startswith("mcem-jax: error: "), (results, err)
+            assert (tmp / "s" / "state.npz").read_bytes() == before
+        else:
+            assert "iteration 0 told" in out
+
+
+BREAKS = ("reset obs size", "step obs size", "reward shape", "done float", "done shape",
+          "state dtype", "if in reset", "if in step", "step arity", "reset arity")
+
+
+def _broken_env(breaks: frozenset, name: str):
+    import jax.numpy as jnp
+
+    from mcem_jax.envs.base import Env
+    from helpers import QuadParams
+
+    def reset(key, params):
+        if "if in reset" in breaks and params.peak > 0:        # a Python branch on a tracer
+            pass
+        obs = jnp.ones((2,) if "reset obs size" in breaks else (1,))
+        return (jnp.zeros((), jnp.int32), obs) + ((obs,) if "reset arity" in breaks else ())
+
+    def step(t, action, key, params):
+        a = jnp.reshape(action, ())
+        if "if in step" in breaks and a > 0:
+            a = a + 1
+        r = 1.0 / (1.0 + (a - params.peak) ** 2)
+        reward = (jnp.stack([r, r]) if "reward shape" in breaks else r[None])
+        done = jnp.zeros((1,) if "done shape" in breaks else (), bool)
+        done = done.astype(jnp.float32) if "done float" in breaks else done
+        new_t = t + (0.5 if "state dtype" in breaks else 1)
+        obs = jnp.ones((3,) if "step obs size" in breaks else (1,))
+        out = (new_t, obs, reward, done)
+        return out[:3] if "step arity" in breaks else out
+
+    return Env(name=name, reset=reset, step=step, params_type=QuadParams, obs_size=1,
+               action_size=1)
+
+
+@settings(max_examples=25)
+@given(breaks=st.sets(st.sampled_from(BREAKS), max_size=3).map(frozenset))
+def test_generated_environments_that_break_the_contract_are_one_line(breaks):
+    from mcem_jax.envs import register_env
+
+    name = "broken-" + "-".join(sorted(b.replace(" ", "_") for b in breaks))
+    register_env(_broken_env(breaks, name))
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "b.toml"
+        cfg.write_text(f'[env]\nname = "{name}"\n[policy]\nname = "linear"\n[algo]\n'
+                       'name = "power"\nrollouts = 3\nH = 4\n[train]\niterations = 1\n'
+                       'seeds = 1\neval_rollouts = 1\neval_steps = 4\n')
+        code, out, err = _call(["run", str(cfg), "--out", str(Path(tmp) / "o"), "--quiet"])
+    event(f"{sorted(breaks)}: exit {code}")
+    if breaks:
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("mcem-jax: error: "), \
+            (breaks, code, err)
+        assert f"environment '{name}'" in lines[0], lines
+        if breaks & {"if in reset", "if in step"} and len(breaks) == 1:
+            assert "not jittable" in lines[0]
+    else:
+        assert code == 0, err

@@ -103,6 +103,16 @@ def test_a_long_iteration_is_announced_with_an_estimate(cfg, monkeypatch, capsys
     train(run, progress=True)
     assert "environment steps" not in capsys.readouterr().err
 
+    # --quiet hides the notice of a run under an hour, never of one of hours
+    monkeypatch.setattr(resources, "LONG_SECONDS", 0.0)
+    monkeypatch.setattr(resources, "steps_per_second", lambda *a, **k: 1e6)
+    train(run, progress=False)
+    assert "environment steps" not in capsys.readouterr().err
+    monkeypatch.setattr(resources, "steps_per_second", lambda *a, **k: 1e-3)
+    train(run, progress=False)
+    err = capsys.readouterr().err
+    assert "environment steps" in err and " h" in err or "days" in err, err
+
 
 def test_an_ordinary_run_probes_nothing(cfg, monkeypatch):
     calls = []

@@ -240,3 +240,50 @@ def test_two_tells_of_one_session_at_once_count_once(tmp_path):
     assert "no plan is pending" in refused.strip().splitlines()[-1]
     rows = (folder / "metrics.csv").read_text().splitlines()
     assert len(rows) == 3                                      # header, iteration 0, current
+
+
+@pytest.mark.parametrize("config", ["configs/fig3_2.toml", "configs/cartpole.toml"],
+                         ids=["compiled", "gymnasium"])
+def test_interrupted_training_resumes_in_process_to_the_same_numbers(tmp_path, config):
+    """SIGINT's flag raised from inside the loop (a watch at iteration 2): training saves a
+    checkpoint and stops; training again from it gives an uninterrupted run's arrays."""
+    from mcem_jax import signals
+    from mcem_jax.checkpoint import Checkpoints
+    from mcem_jax.config import load_runs
+    from mcem_jax.train import train
+
+    if "cartpole" in config:
+        pytest.importorskip("gymnasium")
+    sets = ["train.iterations=5", "train.seeds=2", "algo.rollouts=4", "train.eval_rollouts=2"]
+    if "cartpole" in config:
+        sets += ["algo.H=30", "train.eval_steps=30"]
+    run = load_runs(ROOT / config, sets)[-1]
+    whole = train(run, progress=False)
+    ck = Checkpoints(tmp_path, every=1e9)
+
+    def stop_at_2(p, it, metrics):
+        if it == 2:
+            signals._requested.append(signal.SIGINT)
+
+    with signals.handled():
+        with pytest.raises(signals.Interrupted):
+            train(run, progress=False, watch=stop_at_2, checkpoint=ck)
+    assert list(tmp_path.glob("*.it-*.npz"))
+    resumed = train(run, progress=False, checkpoint=ck)
+    for key in ("eval_return", "explore_return", "theta", "rollouts", "env_steps"):
+        np.testing.assert_array_equal(resumed[key], whole[key], err_msg=key)
+
+
+def test_a_session_metrics_file_that_is_not_utf8_is_one_line(tmp_path, capsys):
+    folder = tmp_path / "s"
+    assert main(["ask", str(folder), "--config", str(ROOT / "configs" / "synthetic.toml")]) == 0
+    plan = json.loads((folder / "plan.json").read_text())
+    (folder / "metrics.csv").write_bytes(b"\xff\xfe not text")
+    (tmp_path / "r.json").write_text(json.dumps(
+        dict(iteration=0, rewards=[[0.5] * (h + 1) for h in plan["horizons"]])))
+    capsys.readouterr()
+    before = (folder / "state.npz").read_bytes()
+    assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a session metrics.csv" in err[0], err
+    assert (folder / "state.npz").read_bytes() == before

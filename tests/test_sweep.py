@@ -203,3 +203,62 @@ def test_default_sweep_folders_are_new_per_command_and_resumed_by_the_same_comma
     assert f"resuming {Path('runs') / first[0].name}" in out and "0 already" not in out
     assert "4 already in" in out
     assert len(list((tmp_path / "runs").iterdir())) == 2
+
+
+def test_a_store_row_without_a_result_key_is_one_line(tmp_path, capsys):
+    """A store edited by hand (a row without eval_return) is one line naming the file."""
+    import json as _json
+
+    out = tmp_path / "sw"
+    args = ["sweep", "configs/synthetic.toml", "--set", "train.iterations=1", "--seeds", "1",
+            "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    db = sqlite3.connect(out / "sweep.sqlite")
+    (key, result), = db.execute("SELECT key, result FROM points").fetchall()
+    res = _json.loads(result)
+    del res["eval_return"]
+    with db:
+        db.execute("UPDATE points SET result = ? WHERE key = ?", (_json.dumps(res), key))
+    db.close()
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is garbled (no eval_return)" in err[0], err
+
+
+def test_auto_pieces_are_sized_by_the_time_a_point_took():
+    from mcem_jax.sweep import PIECE_SECONDS, next_size
+
+    # 0.2 s a point: about a minute is 300 points, as a power of two
+    assert next_size(0.2, limit=10 ** 6, left=5000) == 256
+    assert next_size(0.2, limit=100, left=5000) == 64          # the memory limit
+    assert next_size(0.2, limit=10 ** 6, left=37) == 64         # the last piece pads
+    assert next_size(PIECE_SECONDS * 3, limit=10 ** 6, left=50) == 1   # slow points: one
+    assert next_size(0.0, limit=512, left=10 ** 6) == 512
+
+
+def test_a_large_grid_s_curves_are_a_sample_and_say_so(tmp_path):
+    from mcem_jax.sweep import MAX_CURVES, MAX_PANELS, capped
+
+    items = [({"a": a, "b": b}, None) for a in range(20) for b in range(30)]
+    shown = capped(items, "a")
+    assert len({p["a"] for p, _ in shown}) == MAX_PANELS
+    assert len(shown) == MAX_PANELS * MAX_CURVES
+    assert {0, 19} <= {p["a"] for p, _ in shown}                # the ends are kept
+    assert capped(items[:5], "a") == items[:5]
+
+
+@pytest.mark.slow
+def test_an_auto_sweep_of_many_small_points_grows_its_pieces(tmp_path, capsys):
+    from mcem_jax import sweep as sw
+
+    assert main(["sweep", "configs/synthetic.toml", "--grid",
+                 "algo.gamma=" + ",".join(f"{0.5 + 0.01 * i:.2f}" for i in range(40)),
+                 "--set", "train.iterations=1", "--seeds", "1", "--out", str(tmp_path / "s"),
+                 "--quiet"]) == 0
+    out = capsys.readouterr().out
+    sizes = [int(line.split(": ")[1].split(" point")[0]) for line in out.splitlines()
+             if line.startswith("program 1/1: ")]
+    assert sizes[0] == sw.MAX_PIECE_POINTS and max(sizes) > sw.MAX_PIECE_POINTS, sizes
+    assert sum(sizes) == 40
+    assert "curves.png shows" in out                               # 40 curves: a sample
