@@ -152,12 +152,15 @@ def _run_folder(args, runs) -> tuple[Path, bool]:
     except (OSError, ValueError) as e:
         raise OutputError(f"--out {folder}: its config.toml cannot be read ({e}); name another "
                           "folder, or pass --overwrite") from None
-    strip = lambda t: {n: identity(v) for n, v in plain(t).get("variants", {}).items()}
+    # a landscape's folder has a [landscape] table beside its variants: not this run's
+    strip = lambda t: {**{k: v for k, v in plain(t).items() if k != "variants"},
+                       "variants": {n: identity(v)
+                                    for n, v in plain(t).get("variants", {}).items()}}
     diff = first_difference(strip(saved), strip(_config_table(runs)))
     if diff is not None:
         raise OutputError(f"--out {folder} holds a run of another config (first difference: "
-                          f"variants.{diff}): name another folder, or pass --overwrite to train "
-                          "this one from zero")
+                          f"{diff}): name another folder, or pass --overwrite to train this one "
+                          "from zero")
     output_folder(args.out, "", resume=True)           # cleans a killed write's files
     return folder, True
 

@@ -132,6 +132,15 @@ def test_another_config_s_checkpoint_is_refused_naming_the_first_differing_key(t
     assert main(base + ["--set", "algo.gamma=0.9"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "first difference: variants.main.algo.gamma" in err[0], err
+    capsys.readouterr()
+    land = tmp_path / "land"
+    assert main(["landscape", str(ROOT / "configs" / "fig3_10.toml"), "--no-paths", "--set",
+                 "landscape.grid=[3,3]", "--set", "landscape.rollouts=1", "--out", str(land),
+                 "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["run", str(ROOT / "configs" / "fig3_10.toml"), "--out", str(land),
+                 "--quiet"]) == 2                               # not into a landscape's folder
+    assert "first difference: landscape" in capsys.readouterr().err
     assert main(base) == 0                                    # the same config: it resumes
     assert (out / "metrics.csv").read_text() == first
     # the log keys change no number: a rerun that only watches differently resumes too
