@@ -251,6 +251,7 @@ def test_two_tells_of_one_session_at_once_count_once(tmp_path):
     assert len(rows) == 3                                      # header, iteration 0, current
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", ["configs/fig3_2.toml", "configs/cartpole.toml"],
                          ids=["compiled", "gymnasium"])
 def test_interrupted_training_resumes_in_process_to_the_same_numbers(tmp_path, config):
