@@ -22,12 +22,11 @@ import jax
 import jax.numpy as jnp
 
 from mcem_jax.accel.elite import selection_options, resolve_elite
-from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, Plan, Results,
+from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, Plan,
                            check_range, param_vector, positive_int, register_method, validated)
+from mcem_jax.baselines.black_box import Proposal, make_black_box, per_parameter
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import candidates
-from mcem_jax.statistics import returns_from_steps, returns_of
 
 
 class CEMConfig(NamedTuple):
@@ -97,17 +96,16 @@ def make_cem(env: Env, policy: Policy, config: CEMConfig = CEMConfig()) -> Algor
 
     def start(state: CEMState, hp: CEMHParams):
         """``s``: ``algo.sigma`` before the first refit."""
-        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype), state.theta.shape)
-        return jnp.where(jnp.isnan(state.std), sigma, state.std)
+        return jnp.where(jnp.isnan(state.std), per_parameter(hp.sigma, state.theta), state.std)
 
-    def ask(state: CEMState, key, hp: CEMHParams) -> Plan:
-        """The ``K`` candidates ``mu + s z_k`` (``eps = s z``), each flown once."""
+    def propose(state: CEMState, key, hp: CEMHParams) -> Proposal:
+        """The ``K`` candidates ``mu + s z_k``."""
         mu = state.theta
         k_cand, k_env = jax.random.split(key)
         eps = start(state, hp) * jax.random.normal(k_cand, (K,) + mu.shape, mu.dtype)
-        return Plan.of_candidates(state.iteration, mu, eps, jax.random.split(k_env, K), H, key)
+        return Proposal(eps, mu + eps, jax.random.split(k_env, K))
 
-    def told(state: CEMState, plan: Plan, got, hp: CEMHParams):
+    def refit_(state: CEMState, plan: Plan, aux, got, hp: CEMHParams):
         mu, R, good = state.theta, got.ret, got.good
         cands = plan.theta + plan.eps[:, 0]
         new_mu, new_s, order = refit(mu, start(state, hp), cands, R, good, k, hp.alpha,
@@ -117,16 +115,7 @@ def make_cem(env: Env, policy: Policy, config: CEMConfig = CEMConfig()) -> Algor
             dict(elite_return=jnp.mean(R[order[:k]]), usable_rollouts=jnp.sum(good)))
         return CEMState(new_mu, state.iteration + 1, new_s), metrics
 
-    def tell(state: CEMState, plan: Plan, results: Results, hp: CEMHParams):
-        """The refit from the candidates' per-step rewards."""
-        return told(state, plan, returns_from_steps(results, plan.horizons), hp)
-
-    def update(state: CEMState, key, hp: CEMHParams):
-        plan = ask(state, key, hp)
-        stats = candidates(env, policy, plan.theta + plan.eps[:, 0], plan.keys, hp.env, T=H)
-        return told(state, plan, returns_of(stats), hp)
-
-    return Algorithm(init, update, config, ask=ask, tell=tell)
+    return make_black_box(env, policy, config, H, init, propose, refit_)
 
 
 def _build_cem(v: dict, ctx: BuildContext):

@@ -33,12 +33,11 @@ import numpy as np
 import optax
 
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, NameError_, Option, Plan,
-                           Results, check_range, param_vector, positive_int,
-                           register_method_family, strong, validated)
+                           check_range, param_vector, positive_int, register_method_family,
+                           strong, validated)
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import candidates
-from mcem_jax.statistics import returns_from_steps, returns_of
+from mcem_jax.baselines.black_box import Proposal, make_black_box, per_parameter
 
 PREFIX = "evosax"
 SIGMA_FIELD = "std_init"
@@ -136,7 +135,7 @@ def make_evosax(env: Env, policy: Policy, config: EvosaxConfig) -> Algorithm:
         """The generation's candidates ``sigma u`` and what ``es.tell`` needs; the same for the
         same key (``tell`` redraws them from the plan's key)."""
         params = defaults.replace(**unit, **hp.strategy)
-        scale = jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype), state.theta.shape)
+        scale = per_parameter(hp.sigma, state.theta)
         k_init, k_ask, k_env, k_tell = jax.random.split(key, 4)
         # the first generation starts from theta (in u = theta / sigma)
         fresh = strong(es.init(k_init, state.theta / scale, params))
@@ -146,13 +145,17 @@ def make_evosax(env: Env, policy: Policy, config: EvosaxConfig) -> Algorithm:
         return dict(params=params, scale=scale, u=u, es_state=es_state, k_env=k_env,
                     k_tell=k_tell, cands=scale * u.astype(state.theta.dtype))
 
-    def ask(state: EvosaxState, key, hp: EvosaxHParams) -> Plan:
-        """The generation's ``K`` candidates, each flown once (``eps = candidate - theta``)."""
+    def propose(state: EvosaxState, key, hp: EvosaxHParams) -> Proposal:
+        """The generation's ``K`` candidates (offsets ``candidate - theta``), each flown once;
+        ``aux``: what ``es.tell`` needs of the draw."""
         g = draw(state, key, hp)
-        return Plan.of_candidates(state.iteration, state.theta, g["cands"] - state.theta,
-                                  jax.random.split(g["k_env"], K), H, key)
+        return Proposal(g["cands"] - state.theta, g["cands"], jax.random.split(g["k_env"], K),
+                        g)
 
-    def told(state: EvosaxState, g: dict, got):
+    def told(state: EvosaxState, plan: Plan, g: dict, got, hp: EvosaxHParams):
+        """evosax's ``tell`` with ``-return`` of each candidate (``tell`` redraws ``g`` from
+        ``plan.key``: the candidates evosax is told about are its own, not their rounded
+        copies)."""
         R, good = got.ret, got.good
         # evosax minimises; an unusable candidate is the worst
         fitness = jnp.where(good, -R, jnp.finfo(R.dtype).max)
@@ -168,18 +171,7 @@ def make_evosax(env: Env, policy: Policy, config: EvosaxConfig) -> Algorithm:
             dict(best_return=jnp.max(jnp.where(good, R, -jnp.inf))))
         return EvosaxState(theta, state.iteration + 1, new_es), metrics
 
-    def tell(state: EvosaxState, plan: Plan, results: Results, hp: EvosaxHParams):
-        """evosax's ``tell`` with ``-return`` of each candidate (redrawn from ``plan.key``:
-        the candidates evosax is told about are its own, not their rounded copies)."""
-        return told(state, draw(state, plan.key, hp), returns_from_steps(results, plan.horizons))
-
-    def update(state: EvosaxState, key, hp: EvosaxHParams):
-        g = draw(state, key, hp)
-        stats = candidates(env, policy, g["cands"], jax.random.split(g["k_env"], K), hp.env,
-                           T=H)
-        return told(state, g, returns_of(stats))
-
-    return Algorithm(init, update, config, ask=ask, tell=tell)
+    return make_black_box(env, policy, config, H, init, propose, told)
 
 
 @functools.lru_cache(maxsize=None)

@@ -18,9 +18,8 @@ import jax.numpy as jnp
 
 from mcem_jax.envs.base import Env
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import candidates
-from mcem_jax.statistics import returns_from_steps, returns_of
-from mcem_jax.base import Algorithm, Method, Plan, Results, register_method
+from mcem_jax.base import Algorithm, Method, Plan, register_method
+from mcem_jax.baselines.black_box import Proposal, make_black_box, per_parameter
 from mcem_jax.baselines.gradients import (PGConfig, PGHParams, PGState, build_pg,
                                           check_pg_config, finish, pg_init, pg_options)
 from mcem_jax.baselines.optim import make_optimizer
@@ -38,32 +37,22 @@ def make_fd(env: Env, policy: Policy, config: PGConfig = PGConfig(algo="fd")) ->
     K, H = config.rollouts, config.T_max
     opt, init = make_optimizer(config.optimizer), pg_init(config)
 
-    def ask(state: PGState, key, hp: PGHParams) -> Plan:
-        """``theta`` (candidate 0) and ``theta + dtheta_k``, all with the same key."""
+    def propose(state: PGState, key, hp: PGHParams) -> Proposal:
+        """``theta`` (candidate 0) and ``theta + dtheta_k``, all flown with one key."""
         theta = state.theta
-        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, theta.dtype), theta.shape)
         k_dir, k_env = jax.random.split(key)
-        d_theta = sigma * jax.random.normal(k_dir, (K,) + theta.shape, theta.dtype)
+        d_theta = per_parameter(hp.sigma, theta) * jax.random.normal(
+            k_dir, (K,) + theta.shape, theta.dtype)
         offsets = jnp.concatenate([jnp.zeros_like(theta)[None], d_theta])
-        return Plan.of_candidates(state.iteration, theta, offsets,
-                                  jnp.broadcast_to(k_env, (K + 1,)), H, key)
+        return Proposal(offsets, theta + offsets, k_env)
 
-    def tell(state: PGState, plan: Plan, results: Results, hp: PGHParams):
-        return told(state, plan, returns_from_steps(results, plan.horizons), hp)
-
-    def told(state: PGState, plan: Plan, got, hp: PGHParams):
+    def refit(state: PGState, plan: Plan, aux, got, hp: PGHParams):
         # a NaN anywhere poisons the regression: skip the step (counted in nonfinite_rollouts)
         g = jnp.where(jnp.all(got.good), fd_gradient(plan.eps[1:, 0], got.ret), 0.0)
         return finish(opt, state, g, hp, got.ret, got.good, dict(fd_return=got.ret[0]), K + 1,
                       jnp.sum(got.steps))
 
-    def update(state: PGState, key, hp: PGHParams):
-        plan = ask(state, key, hp)
-        # every candidate shares the key (plan.keys is it, broadcast): flown with it once
-        stats = candidates(env, policy, plan.theta + plan.eps[:, 0], plan.keys[0], hp.env, T=H)
-        return told(state, plan, returns_of(stats), hp)
-
-    return Algorithm(init, update, config, ask=ask, tell=tell)
+    return make_black_box(env, policy, config, H, init, propose, refit)
 
 
 FD = register_method(Method(
