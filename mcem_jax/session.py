@@ -67,10 +67,31 @@ def fingerprint(run: Run) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def _is_key(leaf) -> bool:
+    return jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key)
+
+
 def _named(tree, prefix: str) -> dict[str, np.ndarray]:
+    """Every leaf of ``tree`` by its path (``prefix + "buffer/num"``); typed keys as their
+    key data. A state, a told state and a pending plan are saved alike."""
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return {prefix + jax.tree_util.keystr(path, simple=True, separator="/"): np.asarray(leaf)
+    return {prefix + jax.tree_util.keystr(path, simple=True, separator="/"):
+            np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
             for path, leaf in leaves}
+
+
+def _restored(template, data: dict, prefix: str, impl, path) -> object:
+    """The tree of ``template``'s structure from ``data`` (:func:`_named`'s names), each leaf
+    of the template's dtype and shape (keys wrapped with ``impl``), or one SessionError."""
+    leaves = []
+    for p, leaf in jax.tree_util.tree_flatten_with_path(template)[0]:
+        name = prefix + jax.tree_util.keystr(p, simple=True, separator="/")
+        got = data.get(name)
+        if got is None or (not _is_key(leaf) and got.shape != tuple(leaf.shape)):
+            raise SessionError(f"{path}: {name} is missing or has another shape")
+        leaves.append(jax.random.wrap_key_data(jnp.asarray(got), impl=impl) if _is_key(leaf)
+                      else jnp.asarray(got, leaf.dtype))
+    return jax.tree.unflatten(jax.tree.structure(template), leaves)
 
 
 class Session:
@@ -98,22 +119,10 @@ class Session:
     def save(self) -> None:
         arrays = _named(self.state, "state/")
         if isinstance(self.pending, LinePlan):
-            p = self.pending
             arrays.update(_named(self.told, "told/"))
-            arrays.update({"line/iteration": np.asarray(p.iteration),
-                           "line/points": np.asarray(p.points),
-                           "line/keys": np.asarray(jax.random.key_data(p.keys)),
-                           "line/rollouts": np.asarray(p.rollouts),
-                           "line/steps": np.asarray(p.steps)})
+            arrays.update(_named(self.pending, "line/"))
         elif self.pending is not None:
-            p = self.pending
-            arrays.update({"plan/iteration": np.asarray(p.iteration),
-                           "plan/theta": np.asarray(p.theta),
-                           "plan/horizons": np.asarray(p.horizons), "plan/eps": np.asarray(p.eps),
-                           "plan/keys": np.asarray(jax.random.key_data(p.keys)),
-                           "plan/steps": np.asarray(p.steps)})
-            if p.key is not None:           # a method of your own may leave it out
-                arrays["plan/key"] = np.asarray(jax.random.key_data(p.key))
+            arrays.update(_named(self.pending, "plan/"))
         arrays["meta"] = np.asarray(json.dumps(dict(format=FORMAT, told_row=self.told_row,
                                                     fingerprint=fingerprint(self.run),
                                                     source=self.source)))
@@ -132,35 +141,20 @@ class Session:
             raise SessionError(f"{path}: not a session state file ({type(e).__name__})") from None
         if meta.get("fingerprint") != fingerprint(self.run):
             raise SessionError(f"{path} is from another config than {self.folder / 'config.toml'}")
-        template = _named(self.state, "state/")
-        for name, leaf in template.items():
-            if name not in data or data[name].shape != leaf.shape:
-                raise SessionError(f"{path}: {name} is missing or has another shape")
-        leaves = [jnp.asarray(data[name], template[name].dtype) for name in template]
-        self.state = jax.tree.unflatten(jax.tree.structure(self.state), leaves)
         impl = jax.random.key_impl(self.key)
+        self.state = _restored(self.state, data, "state/", impl, path)
+        # a pending plan's structure is ask's (ask_line's) output, traced, not compiled
+        key = self.iteration_key(0)
         if "line/iteration" in data:
-            told = [jnp.asarray(data["told/" + name[len("state/"):]], template[name].dtype)
-                    for name in template]
-            self.told = jax.tree.unflatten(jax.tree.structure(self.state), told)
+            self.told = _restored(self.state, data, "told/", impl, path)
             self.told_row = meta.get("told_row", {})
-            self.pending = LinePlan(iteration=jnp.asarray(data["line/iteration"]),
-                                    points=jnp.asarray(data["line/points"]),
-                                    keys=jax.random.wrap_key_data(
-                                        jnp.asarray(data["line/keys"]), impl=impl),
-                                    rollouts=int(data["line/rollouts"]),
-                                    steps=int(data["line/steps"]))
+            shape = jax.eval_shape(self._ask_line, self.state, self.told, key, self.hp)
+            self.pending = _restored(shape, data, "line/", impl, path)
         if "plan/iteration" in data:
-            self.pending = Plan(iteration=jnp.asarray(data["plan/iteration"]),
-                                theta=jnp.asarray(data["plan/theta"]),
-                                horizons=jnp.asarray(data["plan/horizons"]),
-                                eps=jnp.asarray(data["plan/eps"]),
-                                keys=jax.random.wrap_key_data(jnp.asarray(data["plan/keys"]),
-                                                              impl=impl),
-                                steps=int(data["plan/steps"]),
-                                key=(jax.random.wrap_key_data(jnp.asarray(data["plan/key"]),
-                                                              impl=impl)
-                                     if "plan/key" in data else None))
+            shape = jax.eval_shape(self._ask, self.state, key, self.hp)
+            if "plan/key" not in data:          # Plan.key is optional (a method of one's own)
+                shape = shape._replace(key=None)
+            self.pending = _restored(shape, data, "plan/", impl, path)
 
     # -- ask and tell -------------------------------------------------------------------------
     def iteration_key(self, iteration: int):
