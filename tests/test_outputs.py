@@ -49,7 +49,8 @@ def test_an_existing_output_folder_is_never_overwritten_unasked(cfg, tmp_path, c
     before = (out / "metrics.csv").read_bytes()
     assert main(["run", str(cfg), "--out", str(out), "--quiet", "--set", "train.seed=5"]) == 2
     line = one_error_line(capsys)
-    assert "holds a run of another config" in line and "train.seed" in line and "--overwrite" in line
+    assert "holds a run of another config" in line and "train.seed" in line
+    assert "--overwrite" in line
     assert (out / "metrics.csv").read_bytes() == before
     assert main(["run", str(cfg), "--out", str(out), "--quiet", "--set", "train.seed=5",
                  "--overwrite"]) == 0
