@@ -22,15 +22,15 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import re
 import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax.experiment import identity, plain
-from mcem_jax.files import atomic, clean_stray
+from mcem_jax.files import atomic, clean_stray, safe_name
 
 FORMAT = 1
 KEEP = 2
@@ -46,14 +46,34 @@ def fingerprint(runs) -> str:
     return hashlib.sha256(f"{__version__}:{text}".encode()).hexdigest()[:24]
 
 
-def _named(tree) -> dict[str, np.ndarray]:
+def _is_key(leaf) -> bool:
+    return jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key)
+
+
+def named_leaves(tree, prefix: str = "") -> dict[str, np.ndarray]:
+    """Every leaf of ``tree`` by its path (``prefix + "buffer/num"``), typed keys as their key
+    data: how checkpoints and a session's ``state.npz`` store a pytree."""
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return {jax.tree_util.keystr(path, simple=True, separator="/"): np.asarray(leaf)
+    return {prefix + jax.tree_util.keystr(path, simple=True, separator="/"):
+            np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
             for path, leaf in leaves}
 
 
-def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.=,-]+", "_", name) or "_"
+def from_named(template, data: dict, prefix: str = "", impl=None, batched: bool = False):
+    """The tree of ``template``'s structure from :func:`named_leaves`' arrays, each leaf of the
+    template's dtype (keys wrapped with ``impl``) and shape (``batched``: after the first axis,
+    whose length may differ); a ``ValueError`` names a missing or misshapen leaf."""
+    leaves = []
+    for p, leaf in jax.tree_util.tree_flatten_with_path(template)[0]:
+        name = prefix + jax.tree_util.keystr(p, simple=True, separator="/")
+        got = data.get(name)
+        want = tuple(leaf.shape)[1:] if batched else tuple(leaf.shape)
+        if got is None or (not _is_key(leaf) and
+                           (got.shape[1:] if batched else got.shape) != want):
+            raise ValueError(f"{name} is missing or has another shape")
+        leaves.append(jax.random.wrap_key_data(jnp.asarray(got), impl=impl) if _is_key(leaf)
+                      else np.asarray(got).astype(leaf.dtype))
+    return jax.tree.unflatten(jax.tree.structure(template), leaves)
 
 
 class Checkpoints:
@@ -71,13 +91,13 @@ class Checkpoints:
         return time.monotonic() - self._last >= self.every
 
     def _files(self, name: str) -> list[Path]:
-        return sorted(self.folder.glob(f"{_safe(name)}.it-*.npz"))
+        return sorted(self.folder.glob(f"{safe_name(name)}.it-*.npz"))
 
     def save(self, name: str, runs, iteration: int, state, rows) -> None:
         """Training of ``runs`` after ``iteration`` iterations: ``state`` (host arrays, the
         members first) and ``rows`` (per iteration, per run, a dict of ``(seeds, ...)``)."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        arrays = {"state/" + k: v for k, v in _named(state).items()}
+        arrays = named_leaves(state, "state/")
         for p in range(len(runs)):
             for key in (rows[0][p] if rows else {}):
                 arrays[f"rows/{p}/{key}"] = np.stack([np.asarray(r[p][key]) for r in rows])
@@ -85,7 +105,7 @@ class Checkpoints:
                                                     fingerprint=fingerprint(runs))))
         buf = io.BytesIO()
         np.savez(buf, **arrays)
-        with atomic(self.folder / f"{_safe(name)}.it-{int(iteration):09d}.npz", "wb") as f:
+        with atomic(self.folder / f"{safe_name(name)}.it-{int(iteration):09d}.npz", "wb") as f:
             f.write(buf.getvalue())
         for old in self._files(name)[:-KEEP]:
             old.unlink(missing_ok=True)
@@ -96,7 +116,6 @@ class Checkpoints:
         without one); ``template``: a state of the right structure (its leaves give names,
         shapes after the first axis, and dtypes)."""
         want = fingerprint(runs)
-        named = _named(template)
         for path in reversed(self._files(name)):
             try:
                 with np.load(path) as z:
@@ -104,15 +123,9 @@ class Checkpoints:
                 meta = json.loads(str(data.pop("meta")))
                 if meta.get("format") != FORMAT or meta.get("fingerprint") != want:
                     continue
-                leaves = []
-                for key, leaf in named.items():
-                    got = data["state/" + key]
-                    if got.shape[1:] != leaf.shape[1:]:
-                        raise ValueError(f"{key} has shape {got.shape}")
-                    leaves.append(got.astype(leaf.dtype))
+                state = from_named(template, data, "state/", batched=True)
             except Exception:            # noqa: BLE001 - a truncated or foreign file: the one before
                 continue
-            state = jax.tree.unflatten(jax.tree.structure(template), leaves)
             n = int(meta["iteration"])
             rows = [[{k.split("/", 2)[2]: v[i] for k, v in data.items()
                       if k.startswith(f"rows/{p}/")} for p in range(len(runs))]
@@ -133,13 +146,13 @@ class Checkpoints:
                                                     fingerprint=fingerprint([run]))))
         buf = io.BytesIO()
         np.savez(buf, **arrays)
-        with atomic(self.folder / f"{_safe(run.name)}.done.npz", "wb") as f:
+        with atomic(self.folder / f"{safe_name(run.name)}.done.npz", "wb") as f:
             f.write(buf.getvalue())
         self.forget(run.name)
 
     def result(self, run) -> dict | None:
         """A finished variant's result, or ``None`` (none, another config's, unreadable)."""
-        path = self.folder / f"{_safe(run.name)}.done.npz"
+        path = self.folder / f"{safe_name(run.name)}.done.npz"
         try:
             with np.load(path) as z:
                 data = {k: z[k] for k in z.files}

@@ -43,7 +43,7 @@ import numpy as np
 import tomli_w
 
 from mcem_jax.config import ConfigError, load_landscape, load_runs
-from mcem_jax.experiment import plain
+from mcem_jax.experiment import plain, resolved_table
 from mcem_jax.files import OutputError, atomic, forget_created, keep_created, output_folder
 from mcem_jax.files import printable, write_text
 from mcem_jax.resources import Heartbeat, ResourceError, compile_checked, time_notice
@@ -112,9 +112,7 @@ def _jax_environments_only(runs, command: str) -> None:
 
 
 def _config_table(runs) -> dict:
-    return {"variants": {r.name: {"label": r.label, **plain(r.resolved),
-                                  **({"from_env": list(r.from_env)} if r.from_env else {})}
-                         for r in runs}}
+    return {"variants": {r.name: {"label": r.label, **resolved_table(r)} for r in runs}}
 
 
 def first_difference(a, b, where: str = "") -> str | None:
@@ -251,23 +249,6 @@ def cmd_landscape(args) -> int:
     return 0
 
 
-def _final_thetas_or_error(metrics: Path, run) -> np.ndarray:
-    """A run folder's final parameters for ``run``, or one clear line about the file."""
-    from mcem_jax.export import final_thetas
-
-    try:
-        thetas = np.stack(list(final_thetas(metrics, run.name).values()))
-    except ConfigError:
-        raise
-    except (ValueError, KeyError, TypeError, csv.Error, UnicodeDecodeError) as e:
-        raise ConfigError(f"{metrics}: not a metrics.csv written by `mcem-jax run` "
-                          f"({type(e).__name__}: {e})") from None
-    if thetas.ndim != 2 or thetas.shape[1] != run.policy.n_params:
-        raise ConfigError(f"{metrics}: its parameters have {thetas.shape[-1]} entries, the "
-                          f"policy of variant '{run.name}' has {run.policy.n_params}")
-    return thetas
-
-
 def cmd_flights(args) -> int:
     import jax
     import jax.numpy as jnp
@@ -285,7 +266,10 @@ def cmd_flights(args) -> int:
     metrics = Path(args.run) / "metrics.csv" if args.run else None
     if metrics is not None and not metrics.is_file():
         raise ConfigError(f"--run {args.run}: no metrics.csv there")
-    learned = {run.name: _final_thetas_or_error(metrics, run) for run in runs} if metrics else {}
+    from mcem_jax.export import thetas_of
+
+    learned = ({run.name: np.stack(list(thetas_of(metrics, run).values())) for run in runs}
+               if metrics else {})
     out = _out_dir(args, "-flights")
     report, shown = [], []
     for run in runs:
@@ -328,6 +312,7 @@ def cmd_flights(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    from mcem_jax import signals
     from mcem_jax.distributed import is_main
     from mcem_jax.sweep import export, parse_grid, run_sweep
 
@@ -341,8 +326,6 @@ def cmd_sweep(args) -> int:
                           "must name the same folder")
     else:
         out = _default_sweep_folder(args)
-    from mcem_jax import signals
-
     try:
         with signals.handled():
             result = run_sweep(args.config, parse_grid(args.grid or []), _overrides(args),

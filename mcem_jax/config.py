@@ -243,9 +243,8 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
         check_policy(env, policy)
     except ValueError as e:
         raise ConfigError(f"policy.name: {e}") from None
-    algo_name, method, values = resolve_algo(dict(raw.get("algo", {})), env)
-    from_env += [f"algo.{k}" for k, opt in method.options.items() if opt.env_default
-                 and k not in raw.get("algo", {}) and getattr(env, opt.env_default, None)]
+    algo_name, method, values, algo_from_env = resolve_algo(dict(raw.get("algo", {})), env)
+    from_env += [f"algo.{k}" for k in algo_from_env]
     ctx = BuildContext(env=env, policy=policy, env_params=env_params, n_params=policy.n_params)
     try:
         config, hparams = method.build(values, ctx)
@@ -331,9 +330,10 @@ def _foreign_defaults(method: Method) -> dict[str, list]:
     return out
 
 
-def resolve_algo(table: dict, env: Env | None = None) -> tuple[str, Method, dict]:
-    """``[algo]`` -> ``(name as given, method, values)``: every option of the method, typed and
-    checked; an option with an ``env_default`` that ``env`` declares defaults to that value.
+def resolve_algo(table: dict, env: Env | None = None) -> tuple[str, Method, dict, list]:
+    """``[algo]`` -> ``(name as given, method, values, keys the environment gave)``: every
+    option of the method, typed and checked; an option with an ``env_default`` that ``env``
+    declares defaults to that value.
 
     A key another method declares is accepted at that method's default (one config can hold
     several methods' variants) or when the method lists it in ``accepts``; set to anything else
@@ -358,10 +358,13 @@ def resolve_algo(table: dict, env: Env | None = None) -> tuple[str, Method, dict
             raise ConfigError(f"algo.{key} does not apply to algo.name = {method.name!r} "
                               f"(its keys: {sorted(method.options)})")
         raise _unknown(key, ["name", *method.options], "algo.")
+    from_env = []
     for key, opt in method.options.items():
         default = opt.default
         if opt.env_default and getattr(env, opt.env_default, None) is not None:
             default = getattr(env, opt.env_default)
+            if key not in table:
+                from_env.append(key)
         v = _check_type(f"algo.{key}", opt.kind, table[key]) if key in table else default
         if opt.choices is not None and v not in opt.choices:
             raise ConfigError(f"algo.{key} must be one of {list(opt.choices)}, got {v!r}")
@@ -371,7 +374,7 @@ def resolve_algo(table: dict, env: Env | None = None) -> tuple[str, Method, dict
             except ValueError as e:
                 raise ConfigError(str(e)) from None
         values[key] = v
-    return name, method, values
+    return name, method, values, from_env
 
 
 def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]:

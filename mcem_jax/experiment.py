@@ -61,6 +61,12 @@ class Run:
     from_env: tuple[str, ...] = ()   # config keys whose values the environment gave
 
 
+def resolved_table(run: Run) -> dict:
+    """``run.resolved`` as a ``config.toml`` writes it, with ``from_env`` (the keys whose
+    values the environment gave) when there are any."""
+    return {**plain(run.resolved), **({"from_env": list(run.from_env)} if run.from_env else {})}
+
+
 def identity(resolved: dict) -> dict:
     """The part of a resolved config that decides a run's numbers: all but the
     :data:`PRESENTATION` keys of ``[train]`` (what stores and sessions fingerprint)."""
@@ -90,10 +96,6 @@ def check_policy(env: Env, policy: Policy) -> None:
 # what JAX raises for Python control flow on a traced value
 _NOT_JITTABLE = (jax.errors.TracerBoolConversionError, jax.errors.ConcretizationTypeError,
                  jax.errors.TracerIntegerConversionError, jax.errors.TracerArrayConversionError)
-
-
-def _shapes(tree):
-    return jax.tree.map(lambda x: (tuple(x.shape), str(x.dtype)), tree)
 
 
 def _traced(env: Env, what: str, fn, *args):

@@ -49,23 +49,25 @@ def read_run(folder) -> list[tuple[object, dict[int, np.ndarray]]]:
         if not path.is_file():
             raise ConfigError(f"{folder}: no {path.name} there (not a `mcem-jax run` folder, or "
                               "one whose run has not finished)")
-    runs = load_runs(config)
-    out = []
-    for run in runs:
-        try:
-            thetas = final_thetas(metrics, run.name)
-        except ConfigError:
-            raise
-        except (ValueError, KeyError, TypeError, csv.Error, UnicodeDecodeError) as e:
-            raise ConfigError(f"{metrics}: not a metrics.csv written by `mcem-jax run` "
-                              f"({type(e).__name__}: {e})") from None
-        bad = [s for s, th in thetas.items() if th.shape != (run.policy.n_params,)]
-        if bad:
-            raise ConfigError(f"{metrics}: seed {bad[0]}'s parameters have "
-                              f"{thetas[bad[0]].size} entries, the policy of variant "
-                              f"'{run.name}' has {run.policy.n_params}")
-        out.append((run, thetas))
-    return out
+    return [(run, thetas_of(metrics, run)) for run in load_runs(config)]
+
+
+def thetas_of(metrics: Path, run) -> dict[int, np.ndarray]:
+    """:func:`final_thetas` of ``run``'s variant, each of the policy's size, or one
+    :class:`ConfigError` line about the file (``flights --run`` reads them so too)."""
+    try:
+        thetas = final_thetas(metrics, run.name)
+    except ConfigError:
+        raise
+    except (ValueError, KeyError, TypeError, csv.Error, UnicodeDecodeError) as e:
+        raise ConfigError(f"{metrics}: not a metrics.csv written by `mcem-jax run` "
+                          f"({type(e).__name__}: {e})") from None
+    bad = [s for s, th in thetas.items() if th.shape != (run.policy.n_params,)]
+    if bad:
+        raise ConfigError(f"{metrics}: seed {bad[0]}'s parameters have "
+                          f"{thetas[bad[0]].size} entries, the policy of variant "
+                          f"'{run.name}' has {run.policy.n_params}")
+    return thetas
 
 
 def action_mapping(env) -> dict:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 import time
 from pathlib import Path
@@ -95,6 +96,11 @@ def _umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+def safe_name(name) -> str:
+    """A file or folder name made from a variant's name or a point's label."""
+    return re.sub(r"[^A-Za-z0-9_.=,-]+", "_", str(name)).strip("_") or "_"
 
 
 def printable(text: str) -> str:

@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax.base import LinePlan, Plan, Results
+from mcem_jax.checkpoint import from_named, named_leaves
 from mcem_jax.config import ConfigError, load_runs
 from mcem_jax.experiment import Run, identity
 from mcem_jax.files import atomic
@@ -67,31 +68,12 @@ def fingerprint(run: Run) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _is_key(leaf) -> bool:
-    return jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key)
-
-
-def _named(tree, prefix: str) -> dict[str, np.ndarray]:
-    """Every leaf of ``tree`` by its path (``prefix + "buffer/num"``); typed keys as their
-    key data. A state, a told state and a pending plan are saved alike."""
-    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
-    return {prefix + jax.tree_util.keystr(path, simple=True, separator="/"):
-            np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
-            for path, leaf in leaves}
-
-
-def _restored(template, data: dict, prefix: str, impl, path) -> object:
-    """The tree of ``template``'s structure from ``data`` (:func:`_named`'s names), each leaf
-    of the template's dtype and shape (keys wrapped with ``impl``), or one SessionError."""
-    leaves = []
-    for p, leaf in jax.tree_util.tree_flatten_with_path(template)[0]:
-        name = prefix + jax.tree_util.keystr(p, simple=True, separator="/")
-        got = data.get(name)
-        if got is None or (not _is_key(leaf) and got.shape != tuple(leaf.shape)):
-            raise SessionError(f"{path}: {name} is missing or has another shape")
-        leaves.append(jax.random.wrap_key_data(jnp.asarray(got), impl=impl) if _is_key(leaf)
-                      else jnp.asarray(got, leaf.dtype))
-    return jax.tree.unflatten(jax.tree.structure(template), leaves)
+def _restored(template, data: dict, prefix: str, impl, path):
+    """:func:`~mcem_jax.checkpoint.from_named` as JAX arrays, or one SessionError."""
+    try:
+        return jax.tree.map(jnp.asarray, from_named(template, data, prefix, impl))
+    except ValueError as e:
+        raise SessionError(f"{path}: {e}") from None
 
 
 class Session:
@@ -117,12 +99,12 @@ class Session:
 
     # -- the state file ---------------------------------------------------------------------
     def save(self) -> None:
-        arrays = _named(self.state, "state/")
+        arrays = named_leaves(self.state, "state/")
         if isinstance(self.pending, LinePlan):
-            arrays.update(_named(self.told, "told/"))
-            arrays.update(_named(self.pending, "line/"))
+            arrays.update(named_leaves(self.told, "told/"))
+            arrays.update(named_leaves(self.pending, "line/"))
         elif self.pending is not None:
-            arrays.update(_named(self.pending, "plan/"))
+            arrays.update(named_leaves(self.pending, "plan/"))
         arrays["meta"] = np.asarray(json.dumps(dict(format=FORMAT, told_row=self.told_row,
                                                     fingerprint=fingerprint(self.run),
                                                     source=self.source)))
@@ -379,12 +361,11 @@ def open_session(folder, config=None, overrides=()) -> Session:
         raise SessionError(f"a session learns one run: {config} has {len(runs)} variants")
     import tomli_w
 
-    from mcem_jax.experiment import plain
+    from mcem_jax.experiment import resolved_table
     session = Session(folder, runs[0], str(Path(config).resolve().parent))
     folder.mkdir(parents=True, exist_ok=True)
     with atomic(saved) as f:
-        from_env = {"from_env": list(runs[0].from_env)} if runs[0].from_env else {}
-        f.write(tomli_w.dumps({**plain(runs[0].resolved), **from_env}))
+        f.write(tomli_w.dumps(resolved_table(runs[0])))
     session.save()
     return session
 

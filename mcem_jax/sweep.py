@@ -97,8 +97,7 @@ def expand(config, grid: dict[str, list], overrides: list[str] = ()) -> list[tup
             where = f" at grid point {point_label(point)}" if point else ""
             raise ConfigError(f"{e}{where}") from None
         for run in runs:
-            label = f"{run.label} [{point_label(point)}]" if point else run.label
-            out.append((point, dataclasses.replace(run, label=label)))
+            out.append((point, dataclasses.replace(run, label=labelled(run, point))))
     return out
 
 
@@ -241,13 +240,13 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
 
     from tqdm.auto import tqdm
 
-    from mcem_jax.distributed import is_main
-    from mcem_jax.store import Store
     import jax
 
     from mcem_jax.checkpoint import Checkpoints
+    from mcem_jax.distributed import is_main
+    from mcem_jax.store import Store
     from mcem_jax.tracking import tracker
-    from mcem_jax.train import checkpoint_name, train_batch
+    from mcem_jax.train import checkpoint_name, padded, train_batch
 
     if not pairs:
         raise ConfigError("the sweep has no points")
@@ -297,7 +296,7 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
             store.put_many([(key, name, run.name, point, plain(run.resolved), res)
                             for (key, point, run), res in zip(piece, results)])
             if ckpt is not None:
-                ckpt.forget(checkpoint_name(piece_runs + [piece_runs[-1]] * (size - len(piece))))
+                ckpt.forget(checkpoint_name(padded(piece_runs, size)))
             if tb is not None:
                 for (key, point, run), res in zip(piece, results):
                     where = (point_label(point) or "point",)

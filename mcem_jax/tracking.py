@@ -14,19 +14,23 @@ to MLflow or Weights & Biases when that package is installed (neither is require
 
 from __future__ import annotations
 
-import re
+import importlib
 from pathlib import Path
 
 import numpy as np
 
 from mcem_jax.config import ConfigError
+from mcem_jax.files import safe_name
 
 PER_UPDATE = ("explore_return", "sigma", "step_norm", "ls_multiple")
 
 
-def _safe(name: str) -> str:
-    """A folder name for a variant or a point label."""
-    return re.sub(r"[^A-Za-z0-9_.=,-]+", "_", str(name)).strip("_") or "_"
+def _needs(module: str, kind: str):
+    """The tracker's package, imported, or an ImportError saying what to install."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ImportError(f"train.log = '{kind}' needs {module} (pip install {module})") from None
 
 
 class Tracker:
@@ -106,17 +110,13 @@ class TensorBoard(Tracker):
 
     def __init__(self, folder):
         super().__init__()
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:              # brax depends on it; a stripped install may not
-            raise ImportError("train.log = 'tensorboard' needs tensorboardX "
-                              "(pip install tensorboardX)") from None
-        self._Writer = SummaryWriter
+        # brax depends on tensorboardX; a stripped install may not have it
+        self._Writer = _needs("tensorboardX", "tensorboard").SummaryWriter
         self.folder = Path(folder)
         self._writers: dict[tuple, object] = {}
 
     def writer(self, *parts: str):
-        key = tuple(_safe(p) for p in parts)
+        key = tuple(safe_name(p) for p in parts)
         if key not in self._writers:
             self._writers[key] = self._Writer(str(self.folder.joinpath(*key)), flush_secs=10)
         return self._writers[key]
@@ -140,19 +140,15 @@ class MLflow(Tracker):
 
     def __init__(self, folder):
         super().__init__()
-        try:
-            import mlflow
-        except ImportError:
-            raise ImportError("train.log = 'mlflow' needs mlflow (pip install mlflow)") from None
-        self.mlflow = mlflow
-        self.run = mlflow.start_run(run_name=Path(folder).name)
+        self.mlflow = _needs("mlflow", "mlflow")
+        self.run = self.mlflow.start_run(run_name=Path(folder).name)
 
     def scalar(self, series, tag, value, step):
-        self.mlflow.log_metric(".".join(map(_safe, series)) + "." + tag.replace("/", "_"),
+        self.mlflow.log_metric(".".join(map(safe_name, series)) + "." + tag.replace("/", "_"),
                                value, step=step)
 
     def hparams(self, series, values, metrics):
-        prefix = ".".join(map(_safe, series))
+        prefix = ".".join(map(safe_name, series))
         self.mlflow.log_params({f"{prefix}.{k}": v for k, v in values.items()})
         for k, v in metrics.items():
             self.mlflow.log_metric(f"{prefix}.{k}", v)
@@ -170,23 +166,19 @@ class WandB(Tracker):
 
     def __init__(self, folder):
         super().__init__()
-        try:
-            import wandb
-        except ImportError:
-            raise ImportError("train.log = 'wandb' needs wandb (pip install wandb)") from None
-        self.wandb = wandb
-        self.run = wandb.init(project="mcem-jax", name=Path(folder).name, dir=str(folder))
+        self.wandb = _needs("wandb", "wandb")
+        self.run = self.wandb.init(project="mcem-jax", name=Path(folder).name, dir=str(folder))
         self._defined: set = set()
 
     def scalar(self, series, tag, value, step):
-        prefix = "/".join(map(_safe, series))
+        prefix = "/".join(map(safe_name, series))
         if prefix not in self._defined:
             self.run.define_metric(f"{prefix}/*", step_metric=f"{prefix}/iteration")
             self._defined.add(prefix)
         self.run.log({f"{prefix}/{tag}": value, f"{prefix}/iteration": step})
 
     def hparams(self, series, values, metrics):
-        prefix = "/".join(map(_safe, series))
+        prefix = "/".join(map(safe_name, series))
         self.run.config.update({prefix: values}, allow_val_change=True)
         self.run.summary.update({f"{prefix}/{k}": v for k, v in metrics.items()})
 

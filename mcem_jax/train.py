@@ -191,10 +191,14 @@ def train_batch(runs: list[Run], progress: bool = True, devices=None,
             raise ValueError(f"runs '{runs[0].name}' and '{r.name}' differ in static settings "
                              f"{diff}: they cannot share one compiled program")
     n = len(runs)
-    padded = runs + [runs[-1]] * max(0, (pad_to or 0) - n)
     shown = None if watch is None else (lambda p, it, m: watch(p, it, m) if p < n else None)
-    return _train(padded, progress, batched=True, devices=devices, watch=shown,
+    return _train(padded(runs, pad_to), progress, batched=True, devices=devices, watch=shown,
                   checkpoint=checkpoint)[:n]
+
+
+def padded(runs: list[Run], pad_to: int | None) -> list[Run]:
+    """``runs`` with copies of the last up to ``pad_to`` (what :func:`train_batch` trains)."""
+    return runs + [runs[-1]] * max(0, (pad_to or 0) - len(runs))
 
 
 def static_settings(run: Run) -> dict[str, Any]:
@@ -260,6 +264,11 @@ def _replay(watch, rows) -> None:
         for i, per in enumerate(rows):
             for p, metrics in enumerate(per):
                 watch(p, i, metrics)
+
+
+def _saving(checkpoint) -> bool:
+    """A checkpoint is due, or a signal asked to stop (saved first, then raised)."""
+    return checkpoint is not None and (checkpoint.due() or signals.requested() is not None)
 
 
 def _save(checkpoint, runs, it: int, state, rows, M: int) -> None:
@@ -367,11 +376,9 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
             shown = float(np.mean(rows[-1][0]['eval_return']))
             bar.set_postfix(eval_return=f"{shown:.3g}")
             lines.update(it, shown)
-            if signals.requested() is not None:
+            if _saving(checkpoint):
                 _save(checkpoint, runs, it, state, rows, M)
-                signals.check()
-            if checkpoint is not None and checkpoint.due():
-                _save(checkpoint, runs, it, state, rows, M)
+            signals.check()
             # as many iterations per dispatch as fit in DISPATCH_SECONDS (the bar moves);
             # every process dispatches process 0's choice
             k = _same_on_every_process(int(max(1, min(K, DISPATCH_SECONDS * k
@@ -476,7 +483,7 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
         shown = float(np.mean(per[0]['eval_return']))
         bar.set_postfix(eval_return=f"{shown:.3g}")
         lines.update(it + 1, shown)
-        if checkpoint is not None and (checkpoint.due() or signals.requested() is not None):
+        if _saving(checkpoint):
             checkpoint.save(checkpoint_name(runs), runs, it + 1, all_states(), rows)
         signals.check()
     results = []
