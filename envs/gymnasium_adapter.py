@@ -100,10 +100,16 @@ class GymnasiumRollouts:
             alive &= ~(np.asarray(terminated) | np.asarray(truncated))
         return rewards, mask, raw
 
+    def flown(self, act, theta, n: int, T: int, seed: int, env_params) -> tuple[float, int]:
+        """``(mean raw return, steps taken)`` of ``n`` rollouts of ``T`` steps of ``theta`` (no
+        exploration)."""
+        params = np.broadcast_to(np.asarray(theta), (n, 1, np.size(theta)))
+        _, mask, raw = self.fly(act, params, np.full(n, T - 1), T, seed, env_params)
+        return float(np.mean(raw)), int(mask.sum())
+
     def evaluate(self, act, theta, n: int, T: int, seed: int, env_params) -> float:
         """The mean raw return of ``n`` rollouts of ``T`` steps of ``theta`` (no exploration)."""
-        params = np.broadcast_to(np.asarray(theta), (n, 1, np.size(theta)))
-        return float(np.mean(self.fly(act, params, np.full(n, T - 1), T, seed, env_params)[2]))
+        return self.flown(act, theta, n, T, seed, env_params)[0]
 
 
 def gymnasium_env(env_id: str) -> Env:

@@ -17,7 +17,7 @@ from mcem_jax.algorithms.em import (EMConfig, EMHParams, EMState, PoWERConfig, P
                                     make_em)
 from mcem_jax.base import Algorithm, Method, Metrics, Option, Plan, Results, register_method
 from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.envs.base import Env, register_env
+from mcem_jax.environment import Env, register_env
 from mcem_jax.experiment import Run, make_run
 from mcem_jax.policies import Policy
 from mcem_jax.registry import get_env, get_policy

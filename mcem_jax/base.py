@@ -113,6 +113,37 @@ class Plan(NamedTuple):
                    keys=keys, steps=steps, key=key)
 
 
+class Step(NamedTuple):
+    """What one step of one rollout shows a :class:`Reducer`: the step index ``t``, the
+    observation the action was taken from, the action, the exploration ``eps`` added to
+    ``theta`` (``(d,)``), the reward vector ``(K,)``, whether the step counts (``mask``: within
+    the horizon and before the episode's end), whether the next observation is finite, and
+    the environment's score of the step. A recorded rollout (a results file) has no
+    observation or action: ``None``."""
+
+    t: jax.Array
+    obs: Any
+    action: Any
+    eps: jax.Array
+    reward: jax.Array
+    mask: jax.Array
+    obs_finite: jax.Array
+    score: jax.Array
+
+
+class Reducer(NamedTuple):
+    """How a method folds a rollout, step by step, into what its ``tell`` reads, in memory
+    that does not grow with the horizon (purejaxrl's transition record, reduced as it is
+    made): ``init() -> carry`` for one rollout, ``step(carry, Step) -> carry``, and
+    ``done(carry) -> out``. Every flyer runs the same reducer: the compiled rollout loop
+    inside its scan (:mod:`mcem_jax.rollout`), and rollouts flown elsewhere over their
+    recorded steps (:func:`mcem_jax.statistics.reduce_steps`), so both give one number."""
+
+    init: Callable[[], Any]
+    step: Callable[[Any, Step], Any]
+    done: Callable[[Any], Any] = lambda carry: carry
+
+
 class Results(NamedTuple):
     """What the rollouts of a :class:`Plan` earned (``tell``'s input).
 
@@ -150,7 +181,10 @@ class Algorithm(NamedTuple, Generic[State]):
     equals ``update(state, key, hp)``. With a line search, ``tell``'s state holds the EM step's
     point; ``ask_line(state, told, key, hp) -> LinePlan`` gives the multiples of that step to
     evaluate and ``tell_line(state, told, line_plan, returns, hp) -> (state, metrics)`` takes
-    their returns and the multiple the update would take."""
+    their returns and the multiple the update would take. ``reducer(state, hparams) ->
+    Reducer`` (optional) is how the method folds one rollout's steps into what ``tell``
+    reads: a method written as ask, reducer and tell has ``update`` and ``tell`` derived from
+    them (:func:`mcem_jax.driver.from_ask_tell`)."""
 
     init: Callable[[Any], State]
     update: Callable[[State, jax.Array, Any], tuple[State, Metrics]]
@@ -159,6 +193,7 @@ class Algorithm(NamedTuple, Generic[State]):
     tell: Callable[[State, Plan, Results, Any], tuple[State, Metrics]] | None = None
     ask_line: Callable[..., LinePlan] | None = None
     tell_line: Callable[..., tuple[State, dict]] | None = None
+    reducer: Callable[[State, Any], "Reducer"] | None = None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from mcem_jax.base import BuildContext, Method, NameError_, get_method, registered_methods
-from mcem_jax.envs.base import Env, ParamError
+from mcem_jax.environment import Env, ParamError
 from mcem_jax.experiment import LOGS, ON_NONFINITE, PRNGS, Run, check_policy, make_run
 from mcem_jax.registry import get_env, get_policy
 

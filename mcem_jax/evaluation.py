@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax import resources
-from mcem_jax.envs.base import Env
+from mcem_jax.environment import Env
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import Trajectory, evaluate, rollout
 
@@ -43,9 +43,8 @@ def flights(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int)
 def flight_record(env: Env, policy: Policy, theta, key, env_params, *, T: int) -> Trajectory:
     """One deterministic flight of ``T`` steps with every step recorded (``mask``: before the end)."""
     theta = jnp.asarray(theta, jnp.result_type(float))
-    one = jnp.ones((), theta.dtype)
     record = jax.jit(lambda th, k: rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(T - 1),
-                                           k, env_params, one, one, T_max=T, explore=False,
+                                           k, env_params, T_max=T, explore=False,
                                            trajectory=True)[1])
     return resources.compile_checked(record, (theta, key), f"recording a flight of {T} steps",
                                      "--steps")(theta, key)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax.base import Method, method_of
-from mcem_jax.envs.base import Env
+from mcem_jax.environment import Env
 from mcem_jax.policies import Policy
 
 ON_NONFINITE = ("error", "drop")

@@ -16,9 +16,22 @@ from __future__ import annotations
 
 import inspect
 
-from mcem_jax import envs as _envs  # noqa: F401  (registers the built-in environments)
+import importlib
+
 from mcem_jax.base import NameError_, import_object
-from mcem_jax.envs.base import Env, ParamError, registered_envs
+from mcem_jax.environment import Env, ParamError, registered_envs
+
+# The built-in environments and the environment families, found by module name: importing
+# BUILTIN_ENVS registers the built-ins, and ENV_FAMILIES[prefix] makes ``PREFIX:NAME``. The
+# engine imports nothing from envs/ (mcem_jax.environment holds the protocol).
+BUILTIN_ENVS = "mcem_jax.envs"
+ENV_FAMILIES = {"brax": "mcem_jax.envs.brax_adapter:brax_env",
+                "gymnasium": "mcem_jax.envs.gymnasium_adapter:gymnasium_env"}
+
+
+def _family(prefix: str):
+    module, _, attr = ENV_FAMILIES[prefix].partition(":")
+    return getattr(importlib.import_module(module), attr)
 from mcem_jax.policies import Policy, linear, sigmoid_linear
 
 
@@ -38,6 +51,7 @@ POLICY_FAMILIES = {"linear": _linear, "sigmoid_linear": _sigmoid_linear}
 
 def get_env(name: str, backend: str | None = None) -> Env:
     """The environment ``name`` names (see the module docstring)."""
+    importlib.import_module(BUILTIN_ENVS)
     known = registered_envs()
     if backend is not None and not name.startswith("brax:"):
         raise NameError_(f"env.backend applies to brax environments ('brax:NAME'), not "
@@ -45,17 +59,13 @@ def get_env(name: str, backend: str | None = None) -> Env:
     if name in known:
         return known[name]
     if name.startswith("brax:"):
-        from mcem_jax.envs.brax_adapter import brax_env
-
         try:
-            return brax_env(name[5:], backend or "generalized")
+            return _family("brax")(name[5:], backend or "generalized")
         except ParamError as e:
             raise NameError_(str(e)) from None
     if name.startswith("gymnasium:"):
-        from mcem_jax.envs.gymnasium_adapter import gymnasium_env
-
         try:
-            return gymnasium_env(name[len("gymnasium:"):])
+            return _family("gymnasium")(name[len("gymnasium:"):])
         except ParamError as e:
             raise NameError_(str(e)) from None
     if ":" in name:

@@ -23,9 +23,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mcem_jax.envs.base import Env, as_reward_vector
+from mcem_jax.environment import Env, as_reward_vector
 from .policies import Policy
-from .statistics import RolloutStats, accumulate, init_stats
+from .base import Reducer, Step
+from .statistics import returns_reducer
 
 
 # without a trajectory, the loop over steps checks every STOP_CHECK steps (or every block of
@@ -99,26 +100,35 @@ def exploration(keys, sigma, *, T_max: int, per_episode: bool = False, rng_block
     return jax.vmap(one)(keys)
 
 
-def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, axis, *,
-         T_max: int, per_episode: bool = False, explore: bool = True, trajectory: bool = False,
-         second_moment: bool = False, rng_block: int = 0, stop_early: bool = True):
-    """The rollout program. Its per-rollout functions run as they are for one rollout
-    (``axis=None``) or vmapped over a batch on ``axis`` (``horizon`` and ``key`` carry it)."""
+def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reducer: Reducer,
+         axis, *, T_max: int, per_episode: bool = False, explore: bool = True,
+         trajectory: bool = False, rng_block: int = 0, stop_early: bool = True, eps=None):
+    """The rollout program: one loop over blocks of steps, each step folded into ``reducer``.
+    Its per-rollout functions run as they are for one rollout (``axis=None``) or vmapped
+    over a batch on ``axis`` (``horizon`` and ``key`` carry it).
+
+    Blocks are ``rng_block`` steps whose random numbers are drawn at once, or (``rng_block =
+    0``) ``STOP_CHECK`` steps drawing theirs step by step (the whole horizon when the loop
+    does not stop early). The blocks run while any rollout is live (``stop_early`` without a
+    trajectory) or all of them (a ``scan``, which also stacks the trajectory). ``eps`` (per
+    rollout ``(S, d)``, ``S`` is ``T_max`` or 1): the exploration given, not drawn."""
     bmap = _mapper(axis)
     d, K = policy.n_params, env.num_rewards
     dtype = jnp.result_type(theta)
-    B = min(rng_block, T_max) if rng_block else 0
+    B = min(rng_block, T_max) if rng_block and eps is None else 0
+    early = stop_early and not trajectory
+    L = B or (min(STOP_CHECK, T_max) if early else T_max)     # steps per block
+    n_blocks = -(-T_max // L)
 
-    def start(key):
+    def start(key, given):
         k_reset, k_eps, k_steps = _rollout_keys(key)
         state, obs = env.reset(k_reset, env_params)
-        eps_episode = _eps(k_eps, sigma, (), d, dtype)
-        zeros = jnp.zeros((d,), dtype)
-        carry = (state, obs, jnp.ones((), bool), zeros, zeros if second_moment else None,
-                 init_stats(d, K, dtype))
-        return carry, k_steps, eps_episode
+        eps_episode = _eps(k_eps, sigma, (), d, dtype) if given is None else given
+        return (state, obs, jnp.ones((), bool), reducer.init()), k_steps, eps_episode
 
-    def explore_eps(k_explore, eps_episode, shape=()):
+    def explore_eps(k_explore, eps_episode, shape=(), t=None):
+        if eps is not None:             # a plan's exploration, step t's (or the episode's)
+            return eps_episode[jnp.minimum(t, eps_episode.shape[0] - 1)]
         if not explore:
             return jnp.zeros(shape + (d,), dtype)
         if per_episode:
@@ -127,34 +137,31 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
 
     def block_draws(keys, eps_episode):
         k_e, k_s = keys
-        eps, noise = explore_eps(k_e, eps_episode, (B,)), jax.random.split(k_s, B)
+        drawn, noise = explore_eps(k_e, eps_episode, (B,)), jax.random.split(k_s, B)
         if env.noise is not None:       # the block's noise in one batch: no draw left in a step
             noise = jax.vmap(env.noise, (0, None))(noise, env_params)
-        return eps, noise
+        return drawn, noise
 
     def body(carry, t, horizon, k_steps, eps_episode, drawn):
-        state, obs, alive, cum_eps, cum_eps2, stats = carry
+        state, obs, alive, acc = carry
         if drawn is None:
             k_explore, k_env = _step_keys(k_steps, t)
-            eps = explore_eps(k_explore, eps_episode)
+            e = explore_eps(k_explore, eps_episode, t=t)
         else:
-            eps, k_env = drawn          # a key, or with env.noise that key's draws
-        action = policy.apply(theta + eps, obs)
+            e, k_env = drawn          # a key, or with env.noise that key's draws
+        action = policy.apply(theta + e, obs)
         step = env.step_noise if drawn is not None and env.noise is not None else env.step
         state, next_obs, reward, done = step(state, action, k_env, env_params)
         reward = as_reward_vector(reward, K)
         mask = alive & (t <= horizon) & (t < T_max)      # blocks may pad past T_max
-        cum_eps = cum_eps + eps
-        cum_eps2 = cum_eps2 + eps * eps if second_moment else None
-        b_t = b0 * rho ** t.astype(dtype)
-        stats = accumulate(stats, t, reward, cum_eps, b_t, mask, policy.channel_of_param,
-                           jnp.all(jnp.isfinite(next_obs)), cum_eps2,
-                           env.step_score(state, reward, env_params))
+        acc = reducer.step(acc, Step(t, obs, action, e, reward, mask,
+                                     jnp.all(jnp.isfinite(next_obs)),
+                                     env.step_score(state, reward, env_params)))
         alive = alive & ~(mask & done)
-        out = Trajectory(obs, action, eps, reward, mask) if trajectory else None
-        return (state, next_obs, alive, cum_eps, cum_eps2, stats), out
+        out = Trajectory(obs, action, e, reward, mask) if trajectory else None
+        return (state, next_obs, alive, acc), out
 
-    carry, k_steps, eps_episode = bmap(start, (True,))(key)
+    carry, k_steps, eps_episode = bmap(start, (True, True))(key, eps)
     step_fn = bmap(body, (True, False, True, True, True, B > 0))
 
     # the step index rides in the carry (``xs=None``): an ``arange(T_max)`` of inputs would be
@@ -164,22 +171,6 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
         inner, out = step_fn(inner, t, horizon, k_steps, eps_episode, drawn)
         return (inner, t + 1), out
 
-    def live(carry, t):
-        """Whether any rollout still has a step to take at ``t`` or later."""
-        return (t < T_max) & jnp.any(carry[2] & (t <= horizon))
-
-    t0 = jnp.zeros((), jnp.int32)
-    if not B:
-        if trajectory or not stop_early:
-            ((*_, stats), _), traj = jax.lax.scan(counted, (carry, t0), None, length=T_max)
-            return stats, traj
-        # no steps once every rollout has ended: chunks of C steps while any is live (the
-        # keys of step t are fold_in(k, t), so the numbers are those of the full scan)
-        C = min(STOP_CHECK, T_max)
-        chunk = lambda c: jax.lax.scan(counted, c, None, length=C)[0]
-        (*_, stats), _ = jax.lax.while_loop(lambda c: live(*c), chunk, (carry, t0))
-        return stats, None
-    n_blocks = -(-T_max // B)
     next_keys = bmap(_block_keys, (True, False))
     # a block's draws have its B steps first, for the inner scan to slice them
     draws = bmap(block_draws, (True, True), out_axis=1 if axis == 0 else -1)
@@ -188,28 +179,36 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, r
     # materialised, so XLA cannot fuse (and recompute) their derivation into every draw
     def block(c, _):
         (carry, keys), j = c
-        (carry, _), out = jax.lax.scan(counted, (carry, j * B), draws(keys, eps_episode))
-        return ((carry, next_keys(k_steps, j + 1)), j + 1), out
+        xs = draws(keys, eps_episode) if B else None
+        (carry, _), out = jax.lax.scan(counted, (carry, j * L), xs, length=L)
+        return ((carry, next_keys(k_steps, j + 1) if B else None), j + 1), out
 
-    start_c = ((carry, next_keys(k_steps, t0)), t0)
-    if stop_early and not trajectory:   # blocks while any rollout is live: same numbers
-        (((*_, stats), _), _) = jax.lax.while_loop(
-            lambda c: live(c[0][0], c[1] * B), lambda c: block(c, None)[0], start_c)
-        return stats, None
-    (((*_, stats), _), _), traj = jax.lax.scan(block, start_c, None, length=n_blocks)
+    def live(c):
+        """Whether any rollout still has a step to take at the block's first step or later
+        (the keys of step t do not depend on the blocks run, so the numbers are the same)."""
+        (carry, _), j = c
+        t = j * L
+        return (t < T_max) & jnp.any(carry[2] & (t <= horizon))
+
+    t0 = jnp.zeros((), jnp.int32)
+    start_c = ((carry, next_keys(k_steps, t0) if B else None), t0)
+    if early:
+        (((*_, acc), _), _) = jax.lax.while_loop(live, lambda c: block(c, None)[0], start_c)
+        return bmap(reducer.done, (True,))(acc), None
+    (((*_, acc), _), _), traj = jax.lax.scan(block, start_c, None, length=n_blocks)
     if traj is not None:
-        traj = jax.tree.map(lambda x: x.reshape((n_blocks * B,) + x.shape[2:])[:T_max], traj)
-    return stats, traj
+        traj = jax.tree.map(lambda x: x.reshape((n_blocks * L,) + x.shape[2:])[:T_max], traj)
+    return bmap(reducer.done, (True,))(acc), traj
 
 
-def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0, rho, *,
+def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reducer=None, *,
             T_max: int, per_episode: bool = False, explore: bool = True,
-            trajectory: bool = False, second_moment: bool = False, rng_block: int = 0,
-            stop_early: bool = True):
+            trajectory: bool = False, rng_block: int = 0, stop_early: bool = True):
     """One rollout of horizon ``horizon`` (``horizon + 1`` steps) under ``theta + eps_t``.
 
-    Returns ``(RolloutStats, Trajectory | None)``. ``b(t) = b0 * rho^t``.
-    ``second_moment`` also accumulates ``num2 = sum_t Q_t eps_t^2``.
+    Returns ``(reducer's output, Trajectory | None)``: every step is folded into ``reducer``
+    (a :class:`mcem_jax.base.Reducer`; default :func:`mcem_jax.statistics.returns_reducer`,
+    the return), e.g. the E-step's :func:`mcem_jax.statistics.em_reducer`.
 
     Random numbers: with ``rng_block = 0`` step ``t`` derives its keys as
     ``split(fold_in(k, t))`` (five threefry hashes a step with ``d = 2``). With
@@ -222,9 +221,14 @@ def rollout(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, b0
     ``stop_early`` (default) ends the loop once the rollout has ended (without a trajectory);
     ``False`` always runs ``T_max`` steps, for comparison: the numbers are the same.
     """
-    return _run(env, policy, theta, sigma, horizon, key, env_params, b0, rho, None,
-                T_max=T_max, per_episode=per_episode, explore=explore, trajectory=trajectory,
-                second_moment=second_moment, rng_block=rng_block, stop_early=stop_early)
+    return _run(env, policy, theta, sigma, horizon, key, env_params,
+                _default(reducer, env, theta), None, T_max=T_max, per_episode=per_episode,
+                explore=explore, trajectory=trajectory, rng_block=rng_block,
+                stop_early=stop_early)
+
+
+def _default(reducer, env, theta):
+    return returns_reducer(env.num_rewards, jnp.result_type(theta)) if reducer is None else reducer
 
 
 ROLLOUT_AXES = {"first": 0, "last": -1}
@@ -244,7 +248,7 @@ def auto_axis(env: Env, m: int) -> str:
     return "last" if env.rollouts_last and m >= env.rollouts_last else "first"
 
 
-def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, *,
+def rollouts(env, policy, theta, sigma, horizons, keys, env_params, reducer=None, *,
              rollout_axis: str = "first", **static):
     """``m`` rollouts, one per ``(horizons[i], keys[i])``: :func:`rollout`'s numbers, every
     step vmapped over the batch, which sits on ``rollout_axis`` (``"first"`` or ``"last"``)
@@ -254,8 +258,10 @@ def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, *,
         raise ValueError(f"rollout_axis must be one of {tuple(ROLLOUT_AXES)}, "
                          f"got {rollout_axis!r}")
     axis = ROLLOUT_AXES[rollout_axis]
-    stats, traj = _run(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, axis,
-                       **static)
+    if static.get("eps") is not None and axis == -1:
+        static["eps"] = jnp.moveaxis(static["eps"], 0, -1)
+    stats, traj = _run(env, policy, theta, sigma, horizons, keys, env_params,
+                       _default(reducer, env, theta), axis, **static)
     # the scan stacks the steps on a new axis 0: a trajectory's batch sits at 1 (or last)
     first = lambda a: lambda x: jnp.moveaxis(x, a, 0)
     return (jax.tree.map(first(axis), stats),
@@ -264,13 +270,12 @@ def rollouts(env, policy, theta, sigma, horizons, keys, env_params, b0, rho, *,
 
 def candidates(env: Env, policy: Policy, params, keys, env_params, *, T: int):
     """Candidate ``k``'s parameters ``params[k]`` flown once for ``T`` steps without
-    exploration, with ``keys[k]`` (the black-box methods' fitness): ``RolloutStats``
+    exploration, with ``keys[k]`` (the black-box methods' fitness): their ``Returns``
     ``(K, ...)``. One key (``keys.shape == ()``) is every candidate's: common random numbers,
     drawn once for the batch (the same numbers as that key broadcast to every candidate, whose
     fused derivation XLA:CPU compiles for many seconds)."""
-    one = jnp.ones((), jnp.result_type(params))
     fly = lambda th, k: rollout(env, policy, th, jnp.zeros_like(th), jnp.int32(T - 1), k,
-                                env_params, one, one, T_max=T, explore=False)[0]
+                                env_params, T_max=T, explore=False)[0]
     return jax.vmap(fly, in_axes=(0, 0 if keys.shape else None))(params, keys)
 
 
@@ -282,7 +287,6 @@ def evaluate(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int
     """
     keys = jax.random.split(key, n)
     horizons = jnp.full((n,), T - 1, jnp.int32)
-    one = jnp.ones((), jnp.result_type(theta))
     stats, _ = rollouts(env, policy, theta, jnp.zeros_like(theta), horizons, keys, env_params,
-                        one, one, T_max=T, explore=False, rollout_axis=rollout_axis)
+                        T_max=T, explore=False, rollout_axis=rollout_axis)
     return jnp.mean(stats.score), stats

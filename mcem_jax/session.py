@@ -51,6 +51,7 @@ import numpy as np
 from mcem_jax.base import LinePlan, Plan, Results
 from mcem_jax.checkpoint import from_named, named_leaves
 from mcem_jax.config import ConfigError, load_runs
+from mcem_jax.driver import line_metrics
 from mcem_jax.experiment import Run, identity
 from mcem_jax.files import atomic
 from mcem_jax.train import iteration_keys, seed_keys
@@ -161,14 +162,14 @@ class Session:
         it = int(self.pending.iteration)
         if isinstance(self.pending, LinePlan):
             returns = self.check_returns(results)
+            theta_k = self.state.theta
             self.state, extra = self._tell_line(self.state, self.told, self.pending, returns,
                                                 self.hp)
-            row = dict(self.told_row, **{k: float(np.asarray(v)) for k, v in extra.items()})
-            # the line search's rollouts and steps count, as in the compiled update (each of
-            # its evaluations flown for ls_steps steps)
-            row["rollouts"] = row.get("rollouts", 0.0) + row["ls_rollouts"]
-            row["env_steps"] = row.get("env_steps", 0.0) + row["ls_rollouts"] * int(
-                self.pending.steps)
+            # the line search's rollouts and steps count, as in the compiled update (the file
+            # gives mean returns only: each evaluation is counted at ls_steps steps)
+            steps = int(extra["ls_rollouts"]) * int(self.pending.steps)
+            row = {k: v if k == "theta_k" else float(np.asarray(v)) for k, v in
+                   line_metrics(self.told_row, extra, steps, theta_k, self.state.theta).items()}
             self.told, self.told_row = None, {}
         else:
             res = self.check(results)
@@ -183,7 +184,8 @@ class Session:
                 return dict(row, line_search="pending")
             self.state = told
         theta_k = np.asarray(row.pop("theta_k"))
-        row["step_norm"] = float(np.linalg.norm(np.asarray(self.state.theta) - theta_k))
+        if "ls_multiple" not in row:        # the EM step, taken (with a line search: set above)
+            row["step_norm"] = float(np.linalg.norm(np.asarray(self.state.theta) - theta_k))
         row["theta"] = " ".join(f"{v:.9g}" for v in np.asarray(self.state.theta))
         self.pending = None
         self._write_row(row, theta_k)   # first: a crash before save() re-tells, replacing it

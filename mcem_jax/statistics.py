@@ -21,6 +21,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mcem_jax.base import Reducer, Step
+
 
 class RolloutStats(NamedTuple):
     """What one rollout contributes to the M-step, whatever its length."""
@@ -43,6 +45,30 @@ def init_stats(d: int, K: int, dtype=jnp.float32) -> RolloutStats:
         finite=jnp.ones((), bool))
 
 
+class Returns(NamedTuple):
+    """What one rollout earned, without the M-step's sums: an evaluation's or a black-box
+    candidate's record (:func:`returns_reducer`); the same fields as :class:`RolloutStats`."""
+
+    ret: jax.Array        # (K,)
+    score: jax.Array      # ()
+    steps: jax.Array      # ()
+    min_reward: jax.Array  # ()
+    finite: jax.Array     # ()
+
+
+def _earned(acc, reward, mask, obs_finite, score):
+    """The fields of :class:`Returns` after one more step (``score`` ``None``: the rewards'
+    sum), for :func:`accumulate` and :func:`returns_reducer` alike."""
+    finite = jnp.all(jnp.isfinite(reward)) & obs_finite
+    r = jnp.where(mask, reward, 0.0)
+    return r, dict(
+        ret=acc.ret + r,
+        score=acc.score + jnp.where(mask, jnp.sum(reward) if score is None else score, 0.0),
+        steps=acc.steps + mask.astype(jnp.int32),
+        min_reward=jnp.minimum(acc.min_reward, jnp.where(mask, jnp.min(reward), jnp.inf)),
+        finite=acc.finite & jnp.where(mask, finite, True))
+
+
 def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_param, obs_finite=True,
                cum_eps2=None, score=None):
     """Add step ``t`` (reward vector ``(K,)``, cumulative exploration ``E_t``) if ``mask``.
@@ -50,20 +76,44 @@ def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_pa
     ``cum_eps2`` (``sum_{t'<=t} eps_t'^2``), when given, feeds ``num2``; ``score``
     (default: the sum of the rewards) feeds ``score``.
     """
-    finite = jnp.all(jnp.isfinite(reward)) & obs_finite
-    r = jnp.where(mask, reward, 0.0)
+    r, earned = _earned(stats, reward, mask, obs_finite, score)
     w = b_t * r
     channel = jnp.asarray(channel_of_param)
     return RolloutStats(
         num=stats.num + w[channel] * cum_eps,
         num2=stats.num2 if cum_eps2 is None else stats.num2 + w[channel] * cum_eps2,
         den=stats.den + w * (t + 1).astype(w.dtype),
-        ret=stats.ret + r,
-        score=stats.score + jnp.where(mask, jnp.sum(reward) if score is None else score, 0.0),
-        steps=stats.steps + mask.astype(jnp.int32),
-        min_reward=jnp.minimum(stats.min_reward, jnp.where(mask, jnp.min(reward), jnp.inf)),
-        finite=stats.finite & jnp.where(mask, finite, True),
-    )
+        **earned)
+
+
+def em_reducer(b0, rho, channel_of_param, d: int, K: int, dtype, *,
+               second_moment: bool = False) -> Reducer:
+    """The E-step's :class:`~mcem_jax.base.Reducer`: a rollout's :class:`RolloutStats`, with
+    ``E_t = sum_{t'<=t} eps_t'`` carried and ``b(t) = b0 rho^t`` (thesis eqs 2.23-2.24);
+    ``second_moment`` also carries ``sum_{t'<=t} eps_t'^2`` for ``num2``."""
+    def init():
+        zeros = jnp.zeros((d,), dtype)
+        return zeros, zeros if second_moment else None, init_stats(d, K, dtype)
+
+    def step(carry, s: Step):
+        cum_eps, cum_eps2, stats = carry
+        cum_eps = cum_eps + s.eps
+        cum_eps2 = cum_eps2 + s.eps * s.eps if second_moment else None
+        b_t = b0 * rho ** s.t.astype(dtype)
+        return cum_eps, cum_eps2, accumulate(stats, s.t, s.reward, cum_eps, b_t, s.mask,
+                                             channel_of_param, s.obs_finite, cum_eps2, s.score)
+    return Reducer(init, step, lambda carry: carry[2])
+
+
+def returns_reducer(K: int, dtype) -> Reducer:
+    """A rollout's :class:`Returns`: the reducer of evaluations and black-box candidates."""
+    def init():
+        return Returns(ret=jnp.zeros((K,), dtype), score=jnp.zeros((), dtype),
+                       steps=jnp.zeros((), jnp.int32), min_reward=jnp.full((), jnp.inf, dtype),
+                       finite=jnp.ones((), bool))
+
+    return Reducer(init, lambda acc, s: Returns(**_earned(acc, s.reward, s.mask, s.obs_finite,
+                                                          s.score)[1]))
 
 
 def taken_and_failed(results, m: int, T: int):
@@ -74,40 +124,45 @@ def taken_and_failed(results, m: int, T: int):
     return taken, failed
 
 
-def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, *,
-                     second_moment: bool = False) -> RolloutStats:
-    """Per-rollout statistics of rollouts flown elsewhere (``mcem_jax.base.Results``), by the
-    same :func:`accumulate` the rollout loop runs, step by step: ``eps`` ``(m, T, d)`` (or
-    ``(m, 1, d)``: one draw per rollout), ``horizons`` ``(m,)``. A step counts where
-    ``results.mask`` (default: all) and ``t <= horizons[i]``; a rollout marked
-    ``results.failed`` is left out (``finite`` false, its rewards zeroed)."""
+def reduce_steps(reducer: Reducer, eps, horizons, results, dtype):
+    """``reducer`` run over the recorded steps of rollouts flown elsewhere
+    (``mcem_jax.base.Results``): the file flyer of the loop the compiled rollouts run.
+    ``eps`` ``(m, T, d)`` (or ``(m, 1, d)``: one draw per rollout), ``horizons`` ``(m,)``. A
+    step counts where ``results.mask`` (default: all) and ``t <= horizons[i]``; a rollout
+    marked ``results.failed`` has its rewards zeroed and ``finite`` false (when its record
+    has one). Returns the per-rollout outputs, stacked."""
     rewards = jnp.asarray(results.rewards)
     m, T = rewards.shape[:2]
     rewards = rewards.reshape(m, T, -1)
-    if rewards.shape[-1] != K:
-        raise ValueError(f"results.rewards must have {K} reward channel(s) per step, got "
-                         f"shape {rewards.shape}")
-    dtype = eps.dtype
     mask, failed = taken_and_failed(results, m, T)
     eps = jnp.broadcast_to(eps, (m, T, eps.shape[-1])) if eps.shape[1] == 1 else eps[:, :T]
-    d = eps.shape[-1]
 
     def one(eps_i, r_i, mask_i, horizon, bad):
         def step(carry, x):
-            stats, cum, cum2, t = carry
+            acc, t = carry
             e, r, mk = x
-            cum = cum + e
-            cum2 = cum2 + e * e if second_moment else None
             live = mk & (t <= horizon) & ~bad
-            stats = accumulate(stats, t, jnp.where(bad, 0.0, r.astype(dtype)), cum,
-                               b0 * rho ** t.astype(dtype), live, channel_of_param, True, cum2)
-            return (stats, cum, cum2, t + 1), None
-        zeros = jnp.zeros((d,), dtype)
-        carry = (init_stats(d, K, dtype), zeros, zeros if second_moment else None,
-                 jnp.zeros((), jnp.int32))
-        stats = jax.lax.scan(step, carry, (eps_i, r_i, mask_i))[0][0]
-        return stats._replace(finite=stats.finite & ~bad)
+            acc = reducer.step(acc, Step(t, None, None, e, jnp.where(bad, 0.0, r.astype(dtype)),
+                                         live, jnp.ones((), bool), None))
+            return (acc, t + 1), None
+        out = reducer.done(jax.lax.scan(step, (reducer.init(), jnp.zeros((), jnp.int32)),
+                                        (eps_i, r_i, mask_i))[0][0])
+        return out._replace(finite=out.finite & ~bad) if hasattr(out, "finite") else out
     return jax.vmap(one)(eps, rewards, mask, horizons, failed)
+
+
+def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, *,
+                     second_moment: bool = False) -> RolloutStats:
+    """Per-rollout :class:`RolloutStats` of rollouts flown elsewhere: :func:`em_reducer` over
+    their recorded steps (:func:`reduce_steps`), the numbers the rollout loop streams."""
+    rewards = jnp.asarray(results.rewards)
+    got = rewards.reshape(rewards.shape[:2] + (-1,)).shape[-1]
+    if got != K:
+        raise ValueError(f"results.rewards must have {K} reward channel(s) per step, got "
+                         f"shape {rewards.shape}")
+    reducer = em_reducer(b0, rho, channel_of_param, eps.shape[-1], K, eps.dtype,
+                         second_moment=second_moment)
+    return reduce_steps(reducer, eps, horizons, results, eps.dtype)
 
 
 class StepReturns(NamedTuple):

@@ -17,7 +17,7 @@ from __future__ import annotations
 import functools
 import sys
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.extend.core as jax_core
@@ -277,27 +277,26 @@ def _save(checkpoint, runs, it: int, state, rows, M: int) -> None:
         checkpoint.save(checkpoint_name(runs), runs, it, host, rows)
 
 
-def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=None,
-           checkpoint=None):
-    """Every (run, seed) pair is one *member* of a flat batch axis, sharded over ``devices``.
+class _Members(NamedTuple):
+    """The (run, seed) members of a training program, placed on the devices: member ``p * S
+    + s`` is run ``p``'s seed ``s``, the axis padded to a multiple of the device count."""
 
-    Member ``p * S + s`` is run ``p``'s seed ``s``; each member carries its own key, hparams
-    and ``theta0``, so one ``vmap`` over members covers both the run and the seed axes. The
-    axis is padded (with copies of member 0, dropped afterwards) to a multiple of the device
-    count and laid out with a ``NamedSharding`` over a 1-D mesh: members are independent, so
-    the program has no communication until the host reads the metrics.
-    """
+    keys: Any          # (M_pad,) typed keys
+    hp: Any            # hyperparameters, (M_pad, ...) per leaf
+    theta0: Any        # (M_pad, d)
+    sharding: Any      # the member axis over a 1-D mesh of the devices
+    replicated: Any    # the iteration number's
+    M: int             # members before padding
+
+
+def _place(runs: list[Run], devices, label: str, sizes) -> _Members:
+    """Every member's key, hyperparameters and ``theta0`` on the devices (host memory checked
+    first): members are independent, so the program has no communication until the host
+    reads the metrics."""
     run = runs[0]
-    if run.env.external is not None:
-        return _train_external(runs, progress, watch, checkpoint)
-    alg, step = make_step(run)
     P, S = len(runs), run.seeds
-    devices = list(jax.devices() if devices is None else devices)
     M = P * S
     M_pad = -(-M // len(devices)) * len(devices)
-    label = run.label if not batched else f"{P} point" + ("s" if P != 1 else "")
-    sizes = resources.Sizes(run.config, run.seeds, run.method.steps,
-                            " or the points per piece (--chunk)" if batched else "")
     leaves = jax.tree.leaves(run.hparams) + [run.theta0]
     resources.check_host(M_pad * (32 + sum(8 * np.size(x) for x in leaves)),
                          f"[{label}] the seeds' keys and hyperparameters", sizes)
@@ -312,100 +311,135 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
     sharding = NamedSharding(Mesh(np.asarray(devices), ("members",)), PartitionSpec("members"))
     placed = jax.tree.map(lambda x: jax.make_array_from_callback(x.shape, sharding,
                                                                  lambda i, x=x: x[i]), host)
-    hp = placed["hp"]
     wrap = lambda d: jax.random.wrap_key_data(d, impl=prng.impl(run.prng))
     keys = jax.jit(jax.vmap(wrap), out_shardings=sharding)(placed["key"])
-    # every leaf of the state, keys, hparams and metrics has the member axis first; the
-    # iteration number is replicated. Fixed shardings let one compiled (AOT) program take its
-    # own outputs back as inputs.
-    replicated = NamedSharding(sharding.mesh, PartitionSpec())
-    iteration = lambda k: jax.device_put(np.int32(k), replicated)
-    state = resources.compile_checked(jax.jit(jax.vmap(alg.init), in_shardings=sharding,
-                                              out_shardings=sharding), (placed["theta0"],),
-                                      f"[{label}] the method's state", sizes,
-                                      devices)(placed["theta0"])
-    # (M_pad, ...) on the devices -> per run (S, ...) on the host
-    split = lambda tree: [jax.tree.map(lambda x: x[p * S:(p + 1) * S], tree)
-                          for p in range(P)]
+    return _Members(keys, placed["hp"], placed["theta0"], sharding,
+                    NamedSharding(sharding.mesh, PartitionSpec()), M)
 
-    rows: list[list[dict]] = []
+
+def _compiled(alg, step, members: _Members, K: int, label: str, sizes, devices):
+    """``(state0, chunk)``: the members' initial state and the one compiled program of up to
+    ``K`` iterations (:func:`_iterations`), its memory checked before it runs. Every leaf of
+    the state, keys, hparams and metrics has the member axis first; the iteration number is
+    replicated. Fixed shardings let the (AOT) program take its own outputs back as inputs."""
+    sharding, replicated = members.sharding, members.replicated
+    state = resources.compile_checked(jax.jit(jax.vmap(alg.init), in_shardings=sharding,
+                                              out_shardings=sharding), (members.theta0,),
+                                      f"[{label}] the method's state", sizes,
+                                      devices)(members.theta0)
+    chunk_jit = jax.jit(jax.vmap(_iterations(step, K), in_axes=(0, 0, None, None, 0)),
+                        in_shardings=(sharding, sharding, replicated, replicated, sharding),
+                        out_shardings=sharding)
+    it = jax.device_put(np.int32(0), replicated)
+    chunk = resources.compile_checked(chunk_jit, (state, members.keys, it, it, members.hp),
+                                      f"[{label}] the update", sizes, devices)
+    return state, chunk
+
+
+def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=None,
+           checkpoint=None):
+    """Every (run, seed) pair is one *member* of a flat batch axis, sharded over ``devices``
+    (:func:`_place`); one compiled program runs chunks of iterations (:func:`_compiled`) and
+    this thin host loop checks, shows and checkpoints each iteration's metrics
+    (:func:`_host_loop`), then evaluates the final parameters."""
+    run = runs[0]
+    if run.env.external is not None:
+        return _train_external(runs, progress, watch, checkpoint)
+    alg, step = make_step(run)
+    P = len(runs)
+    devices = list(jax.devices() if devices is None else devices)
+    label = run.label if not batched else f"{P} point" + ("s" if P != 1 else "")
+    sizes = resources.Sizes(run.config, run.seeds, run.method.steps,
+                            " or the points per piece (--chunk)" if batched else "")
+    members = _place(runs, devices, label, sizes)
     t0 = time.perf_counter()
-    compile_s = 0.0
     N = run.iterations
     K = max(1, min(N, MAX_ITERATIONS_PER_DISPATCH))
     bar = tqdm(total=N, desc=label, disable=None if progress else True, leave=False)
     with resources.Heartbeat(f"[{label}]", enabled=progress,
                              write=lambda line: tqdm.write(line, file=sys.stderr)) as beat:
         beat.phase("compiling the update")
-        chunk_jit = jax.jit(jax.vmap(_iterations(step, K), in_axes=(0, 0, None, None, 0)),
-                            in_shardings=(sharding, sharding, replicated, replicated, sharding),
-                            out_shardings=sharding)
-        chunk_fn = resources.compile_checked(chunk_jit,
-                                             (state, keys, iteration(0), iteration(1), hp),
-                                             f"[{label}] the update", sizes, devices)
+        state, chunk_fn = _compiled(alg, step, members, K, label, sizes, devices)
         compile_s = time.perf_counter() - t0
-        beat.note = _time_notice(run, label, M_pad, devices, progress, sizes)
-        lines = resources.ProgressLines(f"[{label}]", N, run.progress_every,
-                                        enabled=progress and bar.disable,
-                                        write=lambda line: tqdm.write(line, file=sys.stderr))
-        it, state, rows = _restore(checkpoint, runs, state, M, sharding)
-        if it:
-            bar.update(it)
-            beat.note = ""
-            _replay(watch, rows)
-        k = 1                           # one iteration first: it times an iteration
-        while it < N:
-            k = min(k, N - it)
-            t_it = time.perf_counter()
-            beat.phase(f"iteration {it + 1} of {N} running" if k == 1 else
-                       f"iterations {it + 1}-{it + k} of {N} running")
-            state, metrics = chunk_fn(state, keys, iteration(it), iteration(k), hp)
-            chunk = fetch(metrics)                                   # (M_pad, K, ...)
-            elapsed = time.perf_counter() - t_it
-            if it == 0:
-                compile_s += elapsed
-            for j in range(k):
-                per = split(jax.tree.map(lambda x: x[:, j], chunk))
-                for p, (r, m) in enumerate(zip(runs, per)):
-                    _check(r, it + j, m)
-                    if watch is not None:
-                        watch(p, it + j, m)
-                rows.append(per)
-            it += k
-            bar.update(k)
-            shown = float(np.mean(rows[-1][0]['eval_return']))
-            bar.set_postfix(eval_return=f"{shown:.3g}")
-            lines.update(it, shown)
-            if _saving(checkpoint):
-                _save(checkpoint, runs, it, state, rows, M)
-            signals.check()
-            # as many iterations per dispatch as fit in DISPATCH_SECONDS (the bar moves);
-            # every process dispatches process 0's choice
-            k = _same_on_every_process(int(max(1, min(K, DISPATCH_SECONDS * k
-                                                      / max(elapsed, 1e-9)))))
+        beat.note = _time_notice(run, label, members.keys.shape[0], devices, progress, sizes)
+        state, rows, first_s = _host_loop(runs, chunk_fn, state, members, K, bar, beat, progress,
+                                          label, watch, checkpoint)
+        compile_s += first_s
         bar.close()
         # theta_N's evaluation is iteration N's, by the loop's own program: one update more,
         # discarded and unchecked, instead of a second program compiled for it
         beat.phase("evaluating the final parameters")
-        last = chunk_fn(state, keys, iteration(N), iteration(1), hp)[1]["eval_return"]
-        last_return = split(fetch(last)[:, 0])
-    last_theta = split(fetch(state.theta))
+        at = lambda k: jax.device_put(np.int32(k), members.replicated)
+        last = chunk_fn(state, members.keys, at(N), at(1), members.hp)[1]["eval_return"]
+        last_return = _per_run(fetch(last)[:, 0], P, run.seeds)
+    last_theta = _per_run(fetch(state.theta), P, run.seeds)
     wall_s = time.perf_counter() - t0
     return [_result(r, [row[p] for row in rows], last_return[p], last_theta[p], wall_s, compile_s)
             for p, r in enumerate(runs)]
 
 
-def _host_seed(key) -> int:
-    """A gymnasium seed from a key."""
-    return int(jax.random.randint(key, (), 0, 2 ** 31 - 1))
+def _per_run(tree, P: int, S: int) -> list:
+    """``(M_pad, ...)`` on the host -> one ``(S, ...)`` per run."""
+    return [jax.tree.map(lambda x: x[p * S:(p + 1) * S], tree) for p in range(P)]
+
+
+def _host_loop(runs, chunk_fn, state, members: _Members, K: int, bar, beat, progress: bool,
+               label: str, watch, checkpoint):
+    """Chunks of iterations until ``run.iterations``, resumed from ``checkpoint``: each
+    iteration's metrics checked (:func:`_check`), shown to ``watch`` and the progress bar or
+    lines, a checkpoint saved when due, a signal obeyed. The first chunk is one iteration,
+    timed; then as many per dispatch as fit in ``DISPATCH_SECONDS``. Returns ``(state, rows,
+    seconds of the first iteration)``."""
+    run = runs[0]
+    P, N, M = len(runs), run.iterations, members.M
+    at = lambda k: jax.device_put(np.int32(k), members.replicated)
+    lines = resources.ProgressLines(f"[{label}]", N, run.progress_every,
+                                    enabled=progress and bar.disable,
+                                    write=lambda line: tqdm.write(line, file=sys.stderr))
+    it, state, rows = _restore(checkpoint, runs, state, M, members.sharding)
+    if it:
+        bar.update(it)
+        beat.note = ""
+        _replay(watch, rows)
+    first_s, k = 0.0, 1
+    while it < N:
+        k = min(k, N - it)
+        t_it = time.perf_counter()
+        beat.phase(f"iteration {it + 1} of {N} running" if k == 1 else
+                   f"iterations {it + 1}-{it + k} of {N} running")
+        state, metrics = chunk_fn(state, members.keys, at(it), at(k), members.hp)
+        chunk = fetch(metrics)                                   # (M_pad, K, ...)
+        elapsed = time.perf_counter() - t_it
+        if it == 0:
+            first_s = elapsed
+        for j in range(k):
+            per = _per_run(jax.tree.map(lambda x: x[:, j], chunk), P, run.seeds)
+            for p, (r, m) in enumerate(zip(runs, per)):
+                _check(r, it + j, m)
+                if watch is not None:
+                    watch(p, it + j, m)
+            rows.append(per)
+        it += k
+        bar.update(k)
+        shown = float(np.mean(rows[-1][0]['eval_return']))
+        bar.set_postfix(eval_return=f"{shown:.3g}")
+        lines.update(it, shown)
+        if _saving(checkpoint):
+            _save(checkpoint, runs, it, state, rows, M)
+        signals.check()
+        # as many iterations per dispatch as fit in DISPATCH_SECONDS (the bar moves);
+        # every process dispatches process 0's choice
+        k = _same_on_every_process(int(max(1, min(K, DISPATCH_SECONDS * k
+                                                  / max(elapsed, 1e-9)))))
+    return state, rows, first_s
 
 
 def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None):
     """Training on an environment flown outside JAX (``Env.external``): every (run, seed)
-    member through the method's compiled ``ask``/``tell`` (and ``ask_line``/``tell_line``),
-    its rollouts and evaluations flown on the host. The keys are those of the compiled loop:
-    iteration ``k``'s ``fold_in(seed_key, k)`` split into an evaluation and an update key."""
-    from mcem_jax.base import Results
+    member through :func:`mcem_jax.driver.iterate` (the method's compiled ``ask``/``tell``
+    and line search), its rollouts and evaluations flown on the host. The keys are those of
+    the compiled loop (:func:`iteration_keys`)."""
+    from mcem_jax.driver import ExternalFlyer, iterate
 
     run = runs[0]
     alg = run.method.make(run.env, run.policy, run.config)
@@ -413,11 +447,10 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
         raise TrainingError(f"[{run.name}] environment '{run.env.name}' runs outside JAX, which "
                             f"needs a method with ask/tell; '{run.method.name}' "
                             "has none")
-    ext = run.env.external
-    ask, tell = jax.jit(alg.ask), jax.jit(alg.tell)
-    ask_line = jax.jit(alg.ask_line) if alg.ask_line is not None else None
-    tell_line = jax.jit(alg.tell_line) if alg.tell_line is not None else None
-    act = jax.jit(jax.vmap(run.policy.apply))
+    jitted = lambda f: None if f is None else jax.jit(f)
+    alg = alg._replace(ask=jitted(alg.ask), tell=jitted(alg.tell),
+                       ask_line=jitted(alg.ask_line), tell_line=jitted(alg.tell_line))
+    flyer = ExternalFlyer(run.env, run.policy)
     t0 = time.perf_counter()
     members = []
     for r in runs:
@@ -438,8 +471,8 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
                     for i in range(sum(len(m) for m in members))]
             members = [[(key, hp, flat.pop(0)) for key, hp, _ in mine] for mine in members]
             _replay(watch, rows)
-    host_evaluate = lambda theta, n, T, key, hp: ext.evaluate(act, theta, n, T, _host_seed(key),
-                                                              hp.env)
+    evaluated = lambda r, key, hp, theta: flyer.evaluate(theta, r.eval_rollouts, r.eval_steps,
+                                                         key, hp)[0]
     bar = tqdm(range(it0, run.iterations), desc=run.label, disable=None if progress else True,
                leave=False)
     lines = resources.ProgressLines(f"[{run.label}]", run.iterations, run.progress_every,
@@ -452,23 +485,8 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
             out = []
             for s, (key, hp, state) in enumerate(members[p]):
                 k_eval, k_update = iteration_keys(key, it)
-                eval_return = host_evaluate(state.theta, r.eval_rollouts, r.eval_steps, k_eval,
-                                            hp)
-                plan = ask(state, k_update, hp)
-                rewards, mask, _ = ext.fly(act, plan.parameters(), plan.horizons, int(plan.steps),
-                                           _host_seed(plan.keys[0]), hp.env)
-                told, metrics = tell(state, plan, Results(jnp.asarray(rewards, state.theta.dtype),
-                                                          jnp.asarray(mask)), hp)
-                m = metrics.as_dict()
-                if ask_line is not None:
-                    line = ask_line(state, told, k_update, hp)
-                    returns = [host_evaluate(pt, int(line.rollouts), int(line.steps), k, hp)
-                               for pt, k in zip(line.points, line.keys)]
-                    told, extra = tell_line(state, told, line, jnp.asarray(returns), hp)
-                    m.update(extra)
-                    m["rollouts"] = m["rollouts"] + extra["ls_rollouts"]
-                    # the step taken, not the EM step's (as the compiled update reports it)
-                    m["step_norm"] = jnp.linalg.norm(told.theta - state.theta)
+                eval_return = evaluated(r, k_eval, hp, state.theta)
+                told, m = iterate(alg, state, k_update, hp, flyer)
                 out.append(dict(jax.device_get(m), eval_return=np.float32(eval_return),
                                 theta=np.asarray(state.theta)))
                 members[p][s] = (key, hp, told)
@@ -488,8 +506,7 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
         signals.check()
     results = []
     for p, r in enumerate(runs):
-        last = np.array([host_evaluate(st.theta, r.eval_rollouts, r.eval_steps,
-                                  iteration_keys(key, r.iterations)[0], hp)
+        last = np.array([evaluated(r, iteration_keys(key, r.iterations)[0], hp, st.theta)
                          for key, hp, st in members[p]], np.float32)
         theta = np.stack([np.asarray(st.theta) for _, _, st in members[p]])
         results.append((r, last, theta))

@@ -436,6 +436,7 @@ def bench_profile(args, rec):
     fn, fargs, run = synthetic_update(m)
     _, full_s, _, _ = jax_timing(fn, fargs, args.repeats)
     from mcem_jax.rollout import rollouts
+    from mcem_jax.statistics import em_reducer
 
     state, key, hp = fargs
     horizons = jnp.full((m,), T - 1, jnp.int32)
@@ -443,7 +444,9 @@ def bench_profile(args, rec):
     def only_rollouts(theta, key, hp):
         keys = jax.random.split(key, m)
         stats, _ = rollouts(run.env, run.policy, theta, hp.sigma, horizons, keys, hp.env,
-                            jnp.float32(1), jnp.float32(0.99), T_max=T)
+                            em_reducer(jnp.float32(1), jnp.float32(0.99),
+                                       run.policy.channel_of_param, run.policy.n_params,
+                                       run.env.num_rewards, jnp.float32), T_max=T)
         return stats
 
     _, roll_s, _, _ = jax_timing(only_rollouts, (state.theta, key, hp), args.repeats)

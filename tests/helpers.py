@@ -86,3 +86,11 @@ def reward_to_go(rewards, horizons, b):
     live = np.arange(T)[None] <= np.asarray(horizons)[:, None]
     w = np.where(live, b[None] * rewards, 0.0)
     return np.cumsum(w[:, ::-1], axis=1)[:, ::-1]
+
+
+def em_stats(env, policy, b0, rho, dtype=jnp.float32, second_moment=False):
+    """The E-step's reducer for ``rollout(s)``: per-rollout ``RolloutStats`` with weights
+    ``b(t) = b0 rho^t``."""
+    from mcem_jax.statistics import em_reducer
+    return em_reducer(jnp.asarray(b0, dtype), jnp.asarray(rho, dtype), policy.channel_of_param,
+                      policy.n_params, env.num_rewards, dtype, second_moment=second_moment)

@@ -14,7 +14,7 @@ from mcem_jax.policies import linear
 from mcem_jax.registry import get_env, get_policy
 from mcem_jax.rollout import evaluate, rollouts
 
-from helpers import QUAD_ENV, QuadParams, direct_update, reward_to_go
+from helpers import QUAD_ENV, QuadParams, direct_update, em_stats, reward_to_go
 
 QUAD_POLICY = linear(1, 1)
 SYN = get_env("synthetic")
@@ -156,8 +156,9 @@ def _recorded(theta, key, m=6, T=30, noise=0.01, gamma=0.9, delta=0.99):
     b0, rho = geometric_weights(gamma, delta)
     horizons = sample_horizons(jax.random.fold_in(key, 1), m, delta, T, "renormalise")
     stats, traj = rollouts(SYN, SYN_POLICY, theta, jnp.ones(2), horizons, jax.random.split(key, m),
-                           SYN.make_params(noise=noise), b0, rho, T_max=T, trajectory=True,
-                           second_moment=True)
+                           SYN.make_params(noise=noise),
+                           em_stats(SYN, SYN_POLICY, b0, rho, jnp.result_type(theta), True),
+                           T_max=T, trajectory=True)
     b = np.asarray(b0 * rho ** np.arange(T))
     return stats, traj, horizons, b
 
@@ -224,9 +225,8 @@ def test_buffer_keeps_the_best_rollouts_of_all_iterations():
     for i in range(4):
         key = jax.random.key(10 + i)
         _, k_r = jax.random.split(key)
-        b0, rho = 1.0 / H, 1.0
         stats, _ = rollouts(SYN, SYN_POLICY, state.theta, jnp.ones(2), jnp.full((m,), H - 1),
-                            jax.random.split(k_r, m), hp.env, jnp.float32(b0), jnp.float32(rho),
+                            jax.random.split(k_r, m), hp.env,
                             T_max=H, rng_block=cfg.resolved().rng_block)
         seen += [(float(r), np.asarray(state.theta)) for r in np.asarray(stats.ret[:, 0])]
         state, _ = jax.jit(alg.update)(state, key, hp)

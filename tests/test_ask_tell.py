@@ -21,7 +21,7 @@ def fly(alg, cfg, state, plan, hp):
     """The plan's rollouts in JAX, step by step, as an outside program would report them."""
     c = cfg.resolved()
     _, traj = rollouts(SYN, SYN_POLICY, state.theta, hp.sigma * state.sigma_scale,
-                       plan.horizons, plan.keys, hp.env, jnp.float32(1.0), jnp.float32(1.0),
+                       plan.horizons, plan.keys, hp.env,
                        T_max=c.T_max, per_episode=c.exploration == "episode",
                        rng_block=c.rng_block, trajectory=True)
     return traj
@@ -120,6 +120,48 @@ def test_line_search_through_ask_line_and_tell_line_is_the_updates(form):
     assert max(multiples) > 0            # the search moved somewhere: not a no-op equality
 
 
+@pytest.mark.parametrize("form", ["batch", pytest.param("sequential", marks=pytest.mark.slow)])
+def test_one_iteration_through_the_driver_is_the_update_with_a_line_search(form):
+    """mcem_jax.driver.iterate (the gymnasium loop's and a session's sequence) against a flyer
+    that flies as the compiled update does: its theta and its counts, line search included
+    (the batch form's evaluations: every multiple), and step_norm the step taken."""
+    from mcem_jax.driver import iterate
+    from mcem_jax.rollout import evaluate
+
+    cfg = EMConfig(algo="mcem", rollouts=16, T_max=30, line_search=form, ls_rollouts=4,
+                   ls_max=5)
+    alg = make_em(SYN, SYN_POLICY, cfg)
+    jitted = alg._replace(**{f: jax.jit(getattr(alg, f))
+                             for f in ("ask", "tell", "ask_line", "tell_line")})
+    value = jax.jit(lambda th, k: evaluate(SYN, SYN_POLICY, th, k, HP.env, n=4, T=30))
+
+    class Flyer:
+        def fly(self, plan, hp):
+            return Results(*fly(alg, cfg, state, plan, hp)[3:5])
+
+        def returns(self, line, hp):
+            got = [value(p, k) for p, k in zip(line.points, line.keys)]
+            return jnp.stack([v for v, _ in got]), sum(int(jnp.sum(st.steps)) for _, st in got)
+
+    state = alg.init(jnp.array([-4.0, 2.0]))
+    for i in range(3):
+        key = jax.random.fold_in(jax.random.key(3), i)
+        want, wm = jax.jit(alg.update)(state, key, HP)
+        got, gm = iterate(jitted, state, key, HP, Flyer())
+        np.testing.assert_allclose(np.asarray(got.theta), np.asarray(want.theta), rtol=1e-6,
+                                   atol=1e-6)
+        assert int(gm["ls_multiple"]) == int(wm.extra["ls_multiple"])
+        np.testing.assert_allclose(float(gm["step_norm"]), float(wm.step_norm), rtol=1e-5,
+                                   atol=1e-7)
+        assert int(gm["rollouts"]) == 16 + 6 * 4 and int(gm["ls_rollouts"]) == 6 * 4
+        if form == "batch":                 # the compiled update evaluates every multiple too
+            assert (int(gm["rollouts"]), int(gm["env_steps"])) == (int(wm.rollouts),
+                                                                   int(wm.env_steps))
+        else:                               # it stops at the first decrease
+            assert int(gm["rollouts"]) >= int(wm.rollouts)
+        state = want
+
+
 # ---------------------------------------------------------------------------------------------
 # every method: the gradient methods, finite differences, CEM and evosax's strategies
 
@@ -134,10 +176,9 @@ def _make(name, **algo):
 
 def _fly_exploring(plan, hp, per_episode):
     """A gradient method's plan flown as its update flies it (exploration from the keys)."""
-    one = jnp.float32(1.0)
     sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, jnp.float32), plan.theta.shape)
     _, traj = rollouts(SYN, SYN_POLICY, plan.theta, sigma, plan.horizons, plan.keys, hp.env,
-                       one, one, T_max=int(plan.steps), per_episode=per_episode,
+                       T_max=int(plan.steps), per_episode=per_episode,
                        trajectory=True)
     np.testing.assert_array_equal(np.asarray(traj.eps),
                                   np.broadcast_to(np.asarray(plan.eps), traj.eps.shape))
@@ -149,9 +190,9 @@ def _fly_candidates(plan, hp):
     once, without exploration, step by step."""
     from mcem_jax.rollout import rollout
 
-    one, T = jnp.float32(1.0), int(plan.steps)
+    T = int(plan.steps)
     fly = lambda th, k: rollout(SYN, SYN_POLICY, th, jnp.zeros_like(th), jnp.int32(T - 1), k,
-                                hp.env, one, one, T_max=T, explore=False, trajectory=True)[1]
+                                hp.env, T_max=T, explore=False, trajectory=True)[1]
     traj = jax.vmap(fly)(jnp.asarray(plan.parameters()[:, 0]), plan.keys)
     return Results(traj.reward, traj.mask)
 

@@ -24,10 +24,9 @@ from mcem_jax.train import train
 def explore(env, policy, theta, sigma, key, env_params, m, H, per_episode):
     """``m`` exploring rollouts of ``H`` steps, as the gradient methods' update flies them:
     ``(stats, trajectory, live, rewards, good)``."""
-    one = jnp.ones((), theta.dtype)
     horizons = jnp.full((m,), H - 1, jnp.int32)
     stats, traj = rollouts(env, policy, theta, sigma, horizons, jax.random.split(key, m),
-                           env_params, one, one, T_max=H, per_episode=per_episode,
+                           env_params, T_max=H, per_episode=per_episode,
                            trajectory=True)
     got = returns_from_steps(Results(traj.reward, traj.mask, ~stats.finite), horizons)
     return stats, traj, got.live.astype(theta.dtype), got.rewards, got.good

@@ -44,6 +44,23 @@ def test_no_import_runs_between_the_method_packages_or_up_from_them():
                    for i in imports_of(ROOT / "base.py"))
 
 
+def test_imports_run_one_way_between_the_engine_and_the_environments():
+    """The engine (mcem_jax/) imports nothing from envs/ (it finds environments by name:
+    registry.BUILTIN_ENVS, ENV_FAMILIES); envs/ import the engine's protocols and policy
+    families only, never a layer that trains or configures."""
+    for f in ROOT.rglob("*.py"):
+        assert not any(i == "mcem_jax.envs" or i.startswith("mcem_jax.envs.")
+                       for i in imports_of(f)), (f, imports_of(f))
+    protocols = ("mcem_jax.environment", "mcem_jax.policies", "mcem_jax.envs.")
+    envs = sorted((ROOT.parent / "envs").glob("*.py"))
+    assert len(envs) > 5
+    for f in envs:
+        engine = {i for i in imports_of(f) if i.startswith("mcem_jax")}
+        assert all(i.startswith(protocols) for i in engine), (f, engine)
+    assert not any(i.startswith("mcem_jax") and i != "mcem_jax.base"
+                   for i in imports_of(ROOT / "policies.py") | imports_of(ROOT / "environment.py"))
+
+
 def test_the_config_reader_holds_no_method_specific_key():
     tree = ast.parse((ROOT / "config.py").read_text())
     strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)

@@ -174,9 +174,8 @@ def test_reward_channels_score_and_crash_masking():
         pol = helicopter_blocks()
         params = HELICOPTER_CHANNELS.make_params()
         T = 300
-        one = jnp.ones(())
         stats, traj = rollout(HELICOPTER, helicopter_blocks(False), jnp.zeros(12), jnp.zeros(12),
-                              jnp.int32(T - 1), jax.random.key(0), params, one, one, T_max=T,
+                              jnp.int32(T - 1), jax.random.key(0), params, T_max=T,
                               explore=False, trajectory=True)
         crash = int(stats.steps)
         assert 2 < crash < T and np.all(np.asarray(traj.mask)[:crash]) and not np.any(np.asarray(traj.mask)[crash:])
@@ -185,7 +184,7 @@ def test_reward_channels_score_and_crash_masking():
         np.testing.assert_allclose(float(stats.score), comp.sum(), rtol=1e-12)
         # the channel env: same flight, rewards >= 0, 0 on the crash step, same score
         stats_c, traj_c = rollout(HELICOPTER_CHANNELS, pol, jnp.zeros(12), jnp.zeros(12),
-                                  jnp.int32(T - 1), jax.random.key(0), params, one, one, T_max=T,
+                                  jnp.int32(T - 1), jax.random.key(0), params, T_max=T,
                                   explore=False, trajectory=True)
         r = np.asarray(traj_c.reward)
         assert int(stats_c.steps) == crash and np.all(r[:crash] >= 0) and np.all(r[crash - 1] == 0)

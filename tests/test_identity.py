@@ -95,7 +95,7 @@ def test_mcem_with_fixed_horizon_and_constant_b_is_power_real_rollouts(explorati
         # the same rollouts, recorded step by step, and PoWER's update computed directly
         _, k_r = jax.random.split(key)
         _, traj = rollouts(env, policy, theta, hp.sigma, jnp.full((m,), H - 1), jax.random.split(k_r, m),
-                           hp.env, 1.0, 1.0, T_max=H, per_episode=exploration == "episode",
+                           hp.env, T_max=H, per_episode=exploration == "episode",
                            rng_block=cfg.resolved().rng_block, trajectory=True)
         want = power_update(theta, traj.eps, traj.reward[..., 0])
         assert np.all(np.asarray(traj.mask))

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import em_stats
 from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
 from mcem_jax.config import ConfigError, load_runs
 from mcem_jax.envs import scale_rewards
@@ -41,9 +42,8 @@ def test_without_per_step_randomness_blocks_change_nothing():
 
 
 def test_blocked_trajectory_is_cut_to_t_max_and_masked():
-    one = jnp.ones((), jnp.float32)
     stats, traj = rollout(ENV, POLICY, jnp.array([-10.0, 3.0]), jnp.ones(2), jnp.int32(29),
-                          jax.random.key(1), ENV.make_params(), one, one, T_max=30,
+                          jax.random.key(1), ENV.make_params(), T_max=30,
                           trajectory=True, rng_block=8)
     assert traj.obs.shape == (30, 2) and traj.eps.shape == (30, 2)
     assert int(stats.steps) == 30 and int(traj.mask.sum()) == 30
@@ -53,11 +53,10 @@ def test_blocked_trajectory_is_cut_to_t_max_and_masked():
 def test_blocked_random_numbers_have_the_per_step_distribution():
     params = ENV.make_params(noise=0.01)
     keys = jax.random.split(jax.random.key(3), 4000)
-    one = jnp.ones((), jnp.float32)
 
     def returns(block):
         fn = lambda k: rollout(ENV, POLICY, jnp.array([-10.0, 3.0]), jnp.ones(2), jnp.int32(59), k,
-                               params, one, one, T_max=60, rng_block=block)[0].ret[0]
+                               params, T_max=60, rng_block=block)[0].ret[0]
         return np.asarray(jax.jit(jax.vmap(fn))(keys))
 
     a, b = returns(0), returns(20)
@@ -100,13 +99,13 @@ def _quiet_step_env():
 
 
 def test_blocked_rollout_takes_the_noise_from_the_batch_draw_not_the_step():
-    one = jnp.ones((), jnp.float32)
     params = ENV.make_params(noise=0.05)
     theta = jnp.array([-10.0, 3.0])
 
     def run(env, block):
         return rollout(env, POLICY, theta, 0.3 * jnp.ones(2), jnp.int32(39), jax.random.key(2),
-                       params, one, one, T_max=40, trajectory=True, rng_block=block)
+                       params, em_stats(ENV, POLICY, 0.05, 0.95), T_max=40, trajectory=True,
+                       rng_block=block)
 
     stats, traj = run(_quiet_step_env(), 8)
     with pytest.raises(AssertionError, match="called env.step"):

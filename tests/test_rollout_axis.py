@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import em_stats
 from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
 from mcem_jax.envs import Env
 from mcem_jax.policies import linear
@@ -18,15 +19,16 @@ from mcem_jax.rollout import rollout, rollouts
 M, T = 6, 40
 
 
-def run_all(env, policy, theta, **static):
+def run_all(env, policy, theta, second_moment=False, **static):
     keys = jax.random.split(jax.random.key(5), M)
     horizons = jnp.array([0, 3, 17, 25, 39, 39], jnp.int32)      # the last one is T_max - 1
     b0, rho = jnp.float32(1.0), jnp.float32(0.97)
     sigma = 0.2 * jnp.ones_like(theta)
     params = env.default_params()
-    one = jax.jit(jax.vmap(lambda h, k: rollout(env, policy, theta, sigma, h, k, params, b0, rho,
+    red = em_stats(env, policy, b0, rho, second_moment=second_moment)
+    one = jax.jit(jax.vmap(lambda h, k: rollout(env, policy, theta, sigma, h, k, params, red,
                                                  T_max=T, **static)))(horizons, keys)
-    out = {axis: jax.jit(lambda h, k: rollouts(env, policy, theta, sigma, h, k, params, b0, rho,
+    out = {axis: jax.jit(lambda h, k: rollouts(env, policy, theta, sigma, h, k, params, red,
                                                 T_max=T, rollout_axis=axis, **static))(horizons, keys)
            for axis in ("first", "last")}
     return one, out["first"], out["last"]
@@ -98,5 +100,5 @@ def test_rollout_axis_is_validated():
     env = get_env("synthetic")
     with pytest.raises(ValueError, match="rollout_axis must be one of"):
         rollouts(env, get_policy(env), jnp.zeros(2), jnp.ones(2), jnp.zeros(2, jnp.int32),
-                 jax.random.split(jax.random.key(0), 2), env.default_params(), 1.0, 1.0,
+                 jax.random.split(jax.random.key(0), 2), env.default_params(),
                  T_max=3, rollout_axis="middle")

@@ -43,7 +43,7 @@ def results_of(run, session, plan):
     """The plan's rollouts flown in JAX from its keys, reported as a robot would (ragged)."""
     sigma = session.hp.sigma * session.state.sigma_scale
     _, traj = rollouts(run.env, run.policy, plan.theta, jnp.broadcast_to(sigma, plan.theta.shape),
-                       plan.horizons, plan.keys, session.hp.env, jnp.float32(1), jnp.float32(1),
+                       plan.horizons, plan.keys, session.hp.env,
                        T_max=int(plan.steps), rng_block=run.config.resolved().rng_block,
                        trajectory=True)
     r = np.asarray(traj.reward)[..., 0]

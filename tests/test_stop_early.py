@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import em_stats
 from mcem_jax.envs.base import Env
 from mcem_jax.horizons import geometric_weights, sample_horizons
 from mcem_jax.registry import get_env, get_policy
@@ -36,11 +37,13 @@ FALL = Env(name="fall", reset=_fall_reset, step=_fall_step, params_type=FallPara
            action_size=1)
 
 
-def _both(env, policy, theta, sigma, horizons, key, params, T_max, **kw):
+def _both(env, policy, theta, sigma, horizons, key, params, T_max, second_moment=False,
+          **kw):
     b0, rho = geometric_weights(0.9, 0.99)
     run = lambda stop: jax.jit(lambda k: rollouts(
         env, policy, theta, sigma, horizons, jax.random.split(k, horizons.shape[0]), params,
-        jnp.float32(b0), jnp.float32(rho), T_max=T_max, stop_early=stop, **kw)[0])(key)
+        em_stats(env, policy, b0, rho, second_moment=second_moment), T_max=T_max,
+        stop_early=stop, **kw)[0])(key)
     return run(True), run(False)
 
 
@@ -91,7 +94,7 @@ def test_the_loop_computes_only_up_to_the_longest_live_rollout():
         jax.block_until_ready(rollouts(
             env, policy, jnp.zeros(2), jnp.zeros(2), jnp.full((4,), horizon, jnp.int32),
             jax.random.split(jax.random.key(0), 4), env.make_params(limit=1e9),
-            jnp.float32(b0), jnp.float32(rho), T_max=200, stop_early=stop)[0])
+            em_stats(env, policy, b0, rho), T_max=200, stop_early=stop)[0])
         jax.effects_barrier()
         return len(calls)
 

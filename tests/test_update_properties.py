@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import em_stats
 from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
 from mcem_jax.envs import scale_rewards
 from mcem_jax.horizons import horizon_probabilities, sample_horizons
@@ -67,8 +68,8 @@ def test_rollout_contributes_nothing_after_its_horizon():
     b0, rho = 0.05, 0.95
 
     def stats(T_max, horizon, params):
-        s, _ = rollout(COUNT_ENV, policy, jnp.zeros(2), sigma, horizon, key, params, b0, rho,
-                       T_max=T_max)
+        s, _ = rollout(COUNT_ENV, policy, jnp.zeros(2), sigma, horizon, key, params,
+                       em_stats(COUNT_ENV, policy, b0, rho), T_max=T_max)
         return s
 
     short = stats(6, 5, CountParams())                      # exactly 6 steps: t = 0..5

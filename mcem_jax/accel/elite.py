@@ -26,6 +26,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from mcem_jax.accel.base import EStep, Transform
 from mcem_jax.base import Option, in_range, positive_int
 
 RULES = ("return", "per_step", "detrended")
@@ -62,6 +63,29 @@ def elite_mask(s, k: int):
     _, idx = jax.lax.top_k(s.T, k)                      # (K, k)
     mask = jnp.zeros((K, m), s.dtype).at[jnp.arange(K)[:, None], idx].set(1.0)
     return mask.T
+
+
+def mstep_weights(stats, horizons, *, elite: int, elite_rule: str, valid=None):
+    """Per-rollout, per-channel weights ``w_i = 1{i elite} / (T_i + 1)`` ``(n, K)`` and usability.
+
+    A rollout is usable when ``valid`` (a filled slot) and all its statistics are finite.
+    """
+    finite = (stats.finite & jnp.all(jnp.isfinite(stats.num), -1)
+              & jnp.all(jnp.isfinite(stats.num2), -1) & jnp.all(jnp.isfinite(stats.den), -1))
+    usable = finite if valid is None else finite & valid
+    s = scores(stats.ret, horizons, usable, elite_rule)
+    mask = elite_mask(s, elite) * usable[:, None]
+    w = mask / (horizons + 1).astype(stats.den.dtype)[:, None]
+    return w, usable
+
+
+def transform(k: int, rule: str) -> Transform:
+    """Selection as a transform: the M-step's weights on the pool, the best ``k`` per channel
+    by ``rule`` (``k = 0``: every usable rollout)."""
+    def before(e: EStep) -> EStep:
+        w, usable = mstep_weights(e.pool, e.pool_h, elite=k, elite_rule=rule, valid=e.valid)
+        return e._replace(w=w, usable=usable)
+    return Transform(before)
 
 
 def selection_options():

@@ -28,6 +28,8 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mcem_jax.accel.base import EStep, Transform
+
 MODES = ("off", "sequential", "batch")
 
 
@@ -91,3 +93,25 @@ def line_search(evaluate: Callable, theta, direction, key, *, max_multiple: int,
     init = (zero, zero, nothing, jnp.zeros((), bool), zero, zero, nothing)
     _, best, value, _, evals, steps, v0 = jax.lax.while_loop(cond, body, init)
     return LineSearchResult(point(best), best, value, v0, evals, steps)
+
+
+def transform(mode: str, evaluate: Callable, *, max_multiple: int, rollouts: int) -> Transform:
+    """The line search as a transform, last: ``theta_{k+1}`` the first local maximum of
+    ``R(j)`` along the EM step, its evaluations (``rollouts`` each, ``evaluate(theta, key,
+    hp) -> (mean return, steps)``) counted in the rollouts and steps used. Off (``"off"``),
+    or with rollouts told from outside (no key: ``ask_line``/``tell_line``), the identity."""
+    if mode == "off":
+        return Transform()
+
+    def after(e: EStep) -> EStep:
+        if e.ls_key is None:
+            return e
+        res = line_search(lambda th, k: evaluate(th, k, e.hp), e.state.theta,
+                          e.theta_em - e.state.theta, e.ls_key, max_multiple=max_multiple,
+                          mode=mode)
+        used = res.evaluations * rollouts
+        return e._replace(theta=res.theta, rollouts=e.rollouts + used,
+                          env_steps=e.env_steps + res.steps,
+                          extra=dict(e.extra, ls_multiple=res.multiple, ls_rollouts=used,
+                                     ls_gain=res.value - res.start_value))
+    return Transform(after=after)

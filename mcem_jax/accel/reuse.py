@@ -26,6 +26,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mcem_jax.accel.base import EStep, Transform
+from mcem_jax.accel.elite import scores
 from mcem_jax.statistics import RolloutStats, init_stats
 
 
@@ -76,3 +78,22 @@ def refill(pooled: Buffer, score, N: int) -> Buffer:
     _, idx = jax.lax.top_k(score, N)
     best = jax.tree.map(lambda x: x[idx], pooled)
     return best._replace(valid=best.valid & jnp.isfinite(score[idx]))
+
+
+def transform(N: int, channel_of_param, rule: str) -> Transform:
+    """Reuse as a transform: the pool gains the re-centred buffer before the M-step, and the
+    buffer becomes the pool's best ``N`` by the selection score (``rule``) after it."""
+    if not N:
+        return Transform()
+
+    def before(e: EStep) -> EStep:
+        centred, pooled = pool(e.stats, e.horizons, e.state.theta, e.state.buffer,
+                               channel_of_param)
+        return e._replace(pool=centred, pool_h=pooled.horizon, valid=pooled.valid,
+                          pooled=pooled)
+
+    def after(e: EStep) -> EStep:
+        score = jnp.sum(scores(e.pool.ret, e.pool_h, e.usable, rule), -1)
+        buffer = refill(e.pooled, score, N)
+        return e._replace(buffer=buffer, extra=dict(e.extra, buffer_fill=jnp.sum(buffer.valid)))
+    return Transform(before, after)

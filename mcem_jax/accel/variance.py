@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from mcem_jax.accel.base import EStep, Transform
+
 MODES = ("constant", "schedule", "adapt")
 DEFAULT_DECAY = 1.0
 DEFAULT_BAND = (0.1, 10.0)
@@ -45,3 +47,17 @@ def next_scale(mode: str, scale, iteration, sigma, weights, num2, den, channel_o
         var = top / jnp.where(ok, bottom, 1.0)
         return jnp.where(ok, jnp.clip(jnp.sqrt(var) / sigma, lo, hi), scale)
     raise ValueError(f"variance mode must be one of {MODES}, got {mode!r}")
+
+
+def transform(mode: str, channel_of_param) -> Transform:
+    """Variance as a transform: the next state's scale ``s_{k+1}`` from the M-step's weights
+    and the pool's usable statistics (``"constant"``: the scale kept)."""
+    def after(e: EStep) -> EStep:
+        band = DEFAULT_BAND if e.hp.sigma_band is None else e.hp.sigma_band
+        decay = DEFAULT_DECAY if e.hp.sigma_decay is None else e.hp.sigma_decay
+        zero = lambda x: jnp.where(e.usable[:, None], x, 0.0)
+        scale = next_scale(mode, e.state.sigma_scale, e.state.iteration + 1, e.sigma0, e.w,
+                           zero(e.pool.num2), zero(e.pool.den), channel_of_param, decay,
+                           (band[0], band[1]))
+        return e._replace(scale=scale)
+    return Transform(after=after)

@@ -39,10 +39,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax.envs.base import Env
+from mcem_jax.environment import Env
+from mcem_jax.accel import elite, reuse, variance
 from mcem_jax.accel import line_search as ls
-from mcem_jax.accel import reuse, variance
-from mcem_jax.accel.elite import RULES, selection_options, elite_mask, resolve_elite, scores
+from mcem_jax.accel.base import EStep, chain
+from mcem_jax.accel.elite import RULES, mstep_weights, resolve_elite, selection_options
 from mcem_jax.base import (Algorithm, BuildContext, LinePlan, Method, Metrics, Option, Plan,
                            Results, check_range, concrete, param_vector, positive_int,
                            register_method, validated)
@@ -50,7 +51,7 @@ from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, u
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import (ROLLOUT_AXES, auto_axis, auto_block, evaluate, exploration,
                               rollouts)
-from mcem_jax.statistics import RolloutStats, stats_from_steps
+from mcem_jax.statistics import RolloutStats, em_reducer, stats_from_steps
 
 ALGORITHMS = ("mcem", "power")
 EXPLORATIONS = ("step", "episode")
@@ -218,20 +219,6 @@ def check_config(cfg: EMConfig | PoWERConfig) -> None:
         bad(f"algo.score must be one of {RULES}, got {r.elite_rule!r}")
 
 
-def mstep_weights(stats: RolloutStats, horizons, *, elite: int, elite_rule: str, valid=None):
-    """Per-rollout, per-channel weights ``w_i = 1{i elite} / (T_i + 1)`` ``(n, K)`` and usability.
-
-    A rollout is usable when ``valid`` (a filled slot) and all its statistics are finite.
-    """
-    finite = (stats.finite & jnp.all(jnp.isfinite(stats.num), -1)
-              & jnp.all(jnp.isfinite(stats.num2), -1) & jnp.all(jnp.isfinite(stats.den), -1))
-    usable = finite if valid is None else finite & valid
-    s = scores(stats.ret, horizons, usable, elite_rule)
-    mask = elite_mask(s, elite) * usable[:, None]
-    w = mask / (horizons + 1).astype(stats.den.dtype)[:, None]
-    return w, usable
-
-
 def m_step(theta, stats: RolloutStats, horizons, *, elite: int, elite_rule: str,
            channel_of_param, valid=None, weights=None):
     """The M-step on per-rollout statistics: ``theta + sum_i w_i num_i / sum_i w_i den_i``.
@@ -296,7 +283,7 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
                        reuse.empty(N, d, K, theta.dtype))
 
     def prepare(state: EMState, key, hp: EMHParams):
-        """The iteration's horizons, reward weights, exploration std and rollout keys."""
+        """The iteration's horizons, exploration std and rollout keys."""
         k_h, k_r = jax.random.split(key)
         if cfg.horizon == "fixed":
             horizons = jnp.full((m,), T_max - 1, jnp.int32)
@@ -306,7 +293,7 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         if rollout_sharding is not None:
             keys = jax.lax.with_sharding_constraint(keys, rollout_sharding)
             horizons = jax.lax.with_sharding_constraint(horizons, rollout_sharding)
-        return horizons, reward_weights(hp, state.theta.dtype), base_sigma(state, hp), keys
+        return horizons, base_sigma(state, hp), keys
 
     def base_sigma(state: EMState, hp: EMHParams):
         """``hparams.sigma`` as one std per parameter (the scale ``sigma_scale`` multiplies)."""
@@ -320,79 +307,61 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
             b0, rho = geometric_weights(hp.gamma, hp.delta)
         return jnp.asarray(b0, dtype), jnp.asarray(rho, dtype)
 
+    def evaluate_point(th, k, hp):
+        """A line-search point's mean return and steps (``ls_rollouts`` of ``ls_steps``)."""
+        v, st = evaluate(env, policy, th, k, hp.env, n=cfg.ls_rollouts, T=cfg.ls_steps,
+                         rollout_axis=cfg.rollout_axis)
+        return v, jnp.sum(st.steps)
+
+    # the accelerations, composed onto the EM step (mcem_jax.accel.base)
+    accel = chain(reuse.transform(N, ch, cfg.elite_rule),
+                  elite.transform(cfg.elite, cfg.elite_rule),
+                  variance.transform(cfg.variance, ch),
+                  ls.transform(cfg.line_search, evaluate_point, max_multiple=cfg.ls_max,
+                               rollouts=cfg.ls_rollouts))
+
     def finish(state: EMState, stats, horizons, sigma0, hp: EMHParams, ls_key):
-        """From the rollouts' statistics to the next state: the pool with the reuse buffer,
-        selection, the M-step, the buffer's refill, the exploration scale, the line search
-        (when ``ls_key`` is given) and the metrics."""
-        theta = state.theta
-        sigma = sigma0 * state.sigma_scale
-        # The M-step's pool: this iteration's rollouts, plus the re-centred buffer.
-        if N:
-            pool_stats, pooled = reuse.pool(stats, horizons, theta, state.buffer, ch)
-            pool_h, valid = pooled.horizon, pooled.valid
-        else:
-            pool_stats, pool_h, valid = stats, horizons, None
-        sel = dict(elite=cfg.elite, elite_rule=cfg.elite_rule)
-        w, usable = mstep_weights(pool_stats, pool_h, valid=valid, **sel)
-        theta_em, info = m_step(theta, pool_stats, pool_h, channel_of_param=ch, valid=valid,
-                                weights=(w, usable), **sel)
-
-        if N:
-            score = jnp.sum(scores(pool_stats.ret, pool_h, usable, cfg.elite_rule), -1)
-            buffer = reuse.refill(pooled, score, N)
-        else:
-            buffer = state.buffer
-        band = variance.DEFAULT_BAND if hp.sigma_band is None else hp.sigma_band
-        decay = variance.DEFAULT_DECAY if hp.sigma_decay is None else hp.sigma_decay
-        zero = lambda x: jnp.where(usable[:, None], x, 0.0)
-        scale = variance.next_scale(cfg.variance, state.sigma_scale, state.iteration + 1, sigma0,
-                                    w, zero(pool_stats.num2), zero(pool_stats.den), ch, decay,
-                                    (band[0], band[1]))
-
-        used_rollouts = jnp.asarray(m, jnp.int32)
-        env_steps = jnp.sum(stats.steps)
-        extra = {}
-        if cfg.line_search != "off" and ls_key is not None:
-            def value(th, k):
-                v, st = evaluate(env, policy, th, k, hp.env, n=cfg.ls_rollouts, T=cfg.ls_steps,
-                                 rollout_axis=cfg.rollout_axis)
-                return v, jnp.sum(st.steps)
-            res = ls.line_search(value, theta, theta_em - theta, ls_key,
-                                 max_multiple=cfg.ls_max, mode=cfg.line_search)
-            theta_new = res.theta
-            used_rollouts = used_rollouts + res.evaluations * cfg.ls_rollouts
-            env_steps = env_steps + res.steps
-            extra = dict(ls_multiple=res.multiple, ls_rollouts=res.evaluations * cfg.ls_rollouts,
-                         ls_gain=res.value - res.start_value)
-        else:
-            theta_new = theta_em
-
+        """From the rollouts' statistics to the next state: the accelerations' ``before``
+        (the pool and its weights), the M-step, their ``after`` (the buffer's refill, the
+        exploration scale, the line search when ``ls_key`` is given) and the metrics."""
+        e = accel.before(EStep(state, hp, stats, horizons, sigma0, ls_key, pool=stats,
+                               pool_h=horizons))
+        theta_em, info = m_step(state.theta, e.pool, e.pool_h, channel_of_param=ch,
+                                valid=e.valid, weights=(e.w, e.usable), elite=cfg.elite,
+                                elite_rule=cfg.elite_rule)
+        e = accel.after(e._replace(theta_em=theta_em, info=info, theta=theta_em,
+                                   buffer=state.buffer, scale=state.sigma_scale,
+                                   rollouts=jnp.asarray(m, jnp.int32),
+                                   env_steps=jnp.sum(stats.steps), extra={}))
         good = stats.finite
         explore_return = (jnp.sum(jnp.where(good, jnp.sum(stats.ret, -1), 0.0))
                           / jnp.maximum(jnp.sum(good), 1))
-        extra["mean_horizon"] = jnp.mean(horizons + 1.0)
-        if N:
-            extra["buffer_fill"] = jnp.sum(buffer.valid)
-        metrics = Metrics(explore_return=explore_return, rollouts=used_rollouts,
-                          env_steps=env_steps, step_norm=jnp.linalg.norm(theta_new - theta),
-                          sigma=jnp.mean(sigma), negative_reward=info["negative_reward"],
-                          no_reward=info["no_reward"],
+        metrics = Metrics(explore_return=explore_return, rollouts=e.rollouts,
+                          env_steps=e.env_steps, step_norm=jnp.linalg.norm(e.theta - state.theta),
+                          sigma=jnp.mean(sigma0 * state.sigma_scale),
+                          negative_reward=info["negative_reward"], no_reward=info["no_reward"],
                           nonfinite_rollouts=info["nonfinite_rollouts"],
-                          extra=dict(extra, em_step_norm=info["step_norm"]))
-        return EMState(theta_new, state.iteration + 1, scale, buffer), metrics
+                          extra=dict(e.extra, mean_horizon=jnp.mean(horizons + 1.0),
+                                     em_step_norm=info["step_norm"]))
+        return EMState(e.theta, state.iteration + 1, e.scale, e.buffer), metrics
+
+    def reducer(state: EMState, hp: EMHParams):
+        """What a rollout is folded into: its E-step statistics (mcem_jax.statistics)."""
+        b0, rho = reward_weights(hp, state.theta.dtype)
+        return em_reducer(b0, rho, ch, d, K, state.theta.dtype,
+                          second_moment=cfg.variance == "adapt")
 
     def update(state: EMState, key, hp: EMHParams):
-        horizons, (b0, rho), sigma0, keys = prepare(state, key, hp)
+        horizons, sigma0, keys = prepare(state, key, hp)
         stats, _ = rollouts(env, policy, state.theta, sigma0 * state.sigma_scale, horizons, keys,
-                            hp.env, b0, rho, T_max=T_max,
-                            per_episode=cfg.exploration == "episode",
-                            second_moment=cfg.variance == "adapt", rng_block=cfg.rng_block,
+                            hp.env, reducer(state, hp), T_max=T_max,
+                            per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block,
                             rollout_axis=cfg.rollout_axis)
         return finish(state, stats, horizons, sigma0, hp, jax.random.fold_in(key, 1))
 
     def ask(state: EMState, key, hp: EMHParams) -> Plan:
         """The rollouts ``update(state, key, hp)`` would fly, as arrays (:class:`Plan`)."""
-        horizons, _, sigma0, keys = prepare(state, key, hp)
+        horizons, sigma0, keys = prepare(state, key, hp)
         eps = exploration(keys, sigma0 * state.sigma_scale, T_max=T_max,
                           per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block)
         return Plan(iteration=state.iteration, theta=state.theta, horizons=horizons, eps=eps,
@@ -429,7 +398,8 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
 
     return Algorithm(init, update, given, ask=ask, tell=tell,
                      ask_line=ask_line if cfg.line_search != "off" else None,
-                     tell_line=tell_line if cfg.line_search != "off" else None)
+                     tell_line=tell_line if cfg.line_search != "off" else None,
+                     reducer=reducer)
 
 
 # ---------------------------------------------------------------------------------------------

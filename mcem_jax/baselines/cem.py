@@ -25,7 +25,7 @@ from mcem_jax.accel.elite import selection_options, resolve_elite
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, Plan,
                            check_range, param_vector, positive_int, register_method, validated)
 from mcem_jax.baselines.black_box import Proposal, make_black_box, per_parameter
-from mcem_jax.envs.base import Env
+from mcem_jax.environment import Env
 from mcem_jax.policies import Policy
 
 

@@ -35,7 +35,7 @@ import optax
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, NameError_, Option, Plan,
                            check_range, param_vector, positive_int, register_method_family,
                            strong, validated)
-from mcem_jax.envs.base import Env
+from mcem_jax.environment import Env
 from mcem_jax.policies import Policy
 from mcem_jax.baselines.black_box import Proposal, make_black_box, per_parameter
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mcem_jax.envs.base import Env
+from mcem_jax.environment import Env
 from mcem_jax.policies import Policy
 from mcem_jax.base import Algorithm, Method, Plan, register_method
 from mcem_jax.baselines.black_box import Proposal, make_black_box, per_parameter

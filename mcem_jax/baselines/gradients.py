@@ -33,7 +33,7 @@ import numpy as np
 
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, Plan, Results,
                            check_range, param_vector, positive_int, register_method, validated)
-from mcem_jax.envs.base import Env
+from mcem_jax.environment import Env
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import exploration, rollouts
 from mcem_jax.statistics import returns_from_steps
@@ -146,9 +146,8 @@ def make_pg(env: Env, policy: Policy, config: PGConfig = PGConfig()) -> Algorith
         """``tell(ask(...))`` on the plan's rollouts flown here (with their trajectories:
         O(m H d) memory)."""
         plan = ask(state, key, hp)
-        one = jnp.ones((), state.theta.dtype)
         stats, traj = rollouts(env, policy, state.theta, sigma_of(state, hp), plan.horizons,
-                               plan.keys, hp.env, one, one, T_max=H, per_episode=per_episode,
+                               plan.keys, hp.env, T_max=H, per_episode=per_episode,
                                trajectory=True)
         return tell(state, plan, Results(traj.reward, traj.mask, ~stats.finite), hp)
 
