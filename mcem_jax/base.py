@@ -98,19 +98,22 @@ class Plan(NamedTuple):
     keys: jax.Array          # (m,) typed keys
     steps: int
     key: jax.Array | None = None   # () typed key: ask's
+    models: Any = None             # per rollout its model, the env params stacked (m, ...)
+                                   # when [env.randomize] draws them (mcem_jax.randomize)
 
     def parameters(self):
         """``theta + eps``: the parameters to fly, ``(m, T, d)`` or ``(m, 1, d)``."""
         return np.asarray(self.theta)[None, None] + np.asarray(self.eps)
 
     @classmethod
-    def of_candidates(cls, iteration, theta, offsets, keys, steps: int, key) -> "Plan":
+    def of_candidates(cls, iteration, theta, offsets, keys, steps: int, key,
+                      models=None) -> "Plan":
         """A black-box method's plan: candidate ``i`` is ``theta + offsets[i]`` (``offsets``
         ``(m, d)``), flown once for ``steps`` steps without exploration, with ``keys[i]``."""
         m = offsets.shape[0]
         return cls(iteration=iteration, theta=theta,
                    horizons=jnp.full((m,), steps - 1, jnp.int32), eps=offsets[:, None],
-                   keys=keys, steps=steps, key=key)
+                   keys=keys, steps=steps, key=key, models=models)
 
 
 class Step(NamedTuple):

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
+from mcem_jax.randomize import nominal
 from mcem_jax.config import ConfigError, load_landscape, load_runs
 from mcem_jax.experiment import plain, resolved_table
 from mcem_jax.files import OutputError, atomic, forget_created, keep_created, output_folder
@@ -277,7 +278,7 @@ def cmd_flights(args) -> int:
         if metrics is not None:
             thetas += [(f"learned, seed {run.seed + s}", th)
                        for s, th in enumerate(learned[run.name])]
-        env_params = jax.tree.map(jnp.asarray, run.hparams.env)
+        env_params = jax.tree.map(jnp.asarray, nominal(run.hparams.env))
         fly = jax.jit(lambda th, k: flights(run.env, run.policy, th, k, env_params, n=args.flights,
                                             T=args.steps))
         fly = compile_checked(fly, (jnp.asarray(run.theta0), jax.random.key(args.seed)),

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from mcem_jax import randomize
 from mcem_jax.base import BuildContext, Method, NameError_, get_method, registered_methods
 from mcem_jax.environment import Env, ParamError
 from mcem_jax.experiment import LOGS, ON_NONFINITE, PRNGS, Run, check_policy, make_run
@@ -59,6 +60,8 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "log": ("str", "none"),      # or "tensorboard": event files under OUT/tb/
         "progress_every": ("float", 30.0),   # seconds between progress lines off a terminal
         "checkpoint_every": ("float", 60.0), # seconds between checkpoints of `run`
+        # evaluate on models drawn as [env.randomize] draws them (default: the nominal model)
+        "eval_randomized": ("bool", False),
     },
 }
 # keys whose default is the environment's own when it declares one (Env.episode_length)
@@ -275,6 +278,7 @@ def resolve_env(table: dict) -> tuple[Env, Any, dict]:
     """``[env]`` -> ``(env, params, resolved table)``: the name, then its parameters."""
     name = table.pop("name", "synthetic")
     backend = table.pop("backend", None)
+    drawn = table.pop("randomize", None)
     if not isinstance(name, str):
         raise ConfigError(f"env.name must be a string, got {name!r}")
     if backend is not None and not isinstance(backend, str):
@@ -294,6 +298,12 @@ def resolve_env(table: dict) -> tuple[Env, Any, dict]:
         raise ConfigError(str(e) if isinstance(e, ParamError) else f"env: {e}") from None
     plain = {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)
              for k, v in params._asdict().items()}
+    if drawn is not None:               # models drawn per rollout (mcem_jax/randomize.py)
+        try:
+            params = randomize.parse(drawn, env, params)
+        except randomize.RandomizeError as e:
+            raise ConfigError(str(e)) from None
+        plain["randomize"] = randomize.table(params)
     return env, params, {"name": name, **({"backend": backend} if backend else {}), **plain}
 
 

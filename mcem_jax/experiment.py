@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mcem_jax.randomize import is_randomized, nominal
+from mcem_jax.randomize import table as randomize_table
 from mcem_jax.base import Method, method_of
 from mcem_jax.environment import Env
 from mcem_jax.policies import Policy
@@ -59,6 +61,7 @@ class Run:
     progress_every: float = 30.0
     checkpoint_every: float = 60.0
     from_env: tuple[str, ...] = ()   # config keys whose values the environment gave
+    eval_randomized: bool = False    # evaluate on models drawn per rollout, not the nominal
 
 
 def resolved_table(run: Run) -> dict:
@@ -193,7 +196,7 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
              seeds: int = 10, seed: int = 0, eval_rollouts: int = 10,
              eval_steps: int | None = None, on_nonfinite: str = "error", prng: str = "hash",
              log: str = "none", progress_every: float = 30.0, checkpoint_every: float = 60.0,
-             resolved: dict | None = None) -> Run:
+             eval_randomized: bool = False, resolved: dict | None = None) -> Run:
     """A validated :class:`Run` from objects (``ValueError`` naming what is wrong).
 
     ``theta0`` defaults to the policy's default start (else zeros); ``eval_steps`` to the
@@ -202,7 +205,7 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
     objects when not given."""
     spec = method_of(config, method)
     check_policy(env, policy)
-    check_env(env, hparams.env)
+    check_env(env, nominal(hparams.env))
     spec.make(env, policy, config)          # the method's static checks
     d = policy.n_params
     theta0 = np.asarray(policy.default_theta or [0.0] * d if theta0 is None else theta0,
@@ -222,21 +225,27 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
                          f"{on_nonfinite!r}")
     if prng not in PRNGS:
         raise ValueError(f"train.prng must be one of {list(PRNGS)}, got {prng!r}")
+    if eval_randomized and not is_randomized(hparams.env):
+        raise ValueError("train.eval_randomized = true needs models to draw: give "
+                         "[env.randomize]")
     if log not in LOGS:
         raise ValueError(f"train.log must be one of {list(LOGS)}, got {log!r}")
     if resolved is None:
         hp = {k: v for k, v in hparams._asdict().items() if k != "env"}
-        resolved = {"title": "", "env": {"name": env.name, **plain(hparams.env, "none")},
+        drawn = {"randomize": randomize_table(hparams.env)} if is_randomized(hparams.env) else {}
+        resolved = {"title": "", "env": {"name": env.name, **plain(nominal(hparams.env), "none"),
+                                         **drawn},
                     "policy": {"name": policy.name, "theta0": theta0.tolist()},
                     "algo": {"name": spec.name, **plain(config, "none"), **plain(hp, "none")},
                     "train": dict(iterations=iterations, seeds=seeds, seed=seed,
                                   eval_rollouts=eval_rollouts, eval_steps=eval_steps,
                                   on_nonfinite=on_nonfinite, prng=prng, log=log,
                                   progress_every=progress_every,
-                                  checkpoint_every=checkpoint_every)}
+                                  checkpoint_every=checkpoint_every,
+                                  eval_randomized=eval_randomized)}
     return Run(name=name, label=label or name, env=env, policy=policy, method=spec,
                config=config, hparams=hparams, theta0=theta0, iterations=int(iterations),
                seeds=int(seeds), seed=int(seed), eval_rollouts=int(eval_rollouts),
                eval_steps=int(eval_steps), on_nonfinite=on_nonfinite, resolved=resolved,
                prng=prng, log=log, progress_every=float(progress_every),
-               checkpoint_every=float(checkpoint_every))
+               checkpoint_every=float(checkpoint_every), eval_randomized=bool(eval_randomized))

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from mcem_jax.environment import Env, as_reward_vector
 from .policies import Policy
 from .base import Reducer, Step
+from .randomize import draw, is_randomized, model_key
 from .statistics import returns_reducer
 
 
@@ -116,15 +117,17 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
     d, K = policy.n_params, env.num_rewards
     dtype = jnp.result_type(theta)
     B = min(rng_block, T_max) if rng_block and eps is None else 0
+    drawn_models = is_randomized(env_params)   # a model per rollout (mcem_jax.randomize)
     early = stop_early and not trajectory
     L = B or (min(STOP_CHECK, T_max) if early else T_max)     # steps per block
     n_blocks = -(-T_max // L)
 
     def start(key, given):
         k_reset, k_eps, k_steps = _rollout_keys(key)
-        state, obs = env.reset(k_reset, env_params)
+        params = draw(model_key(key), env_params) if drawn_models else None
+        state, obs = env.reset(k_reset, params if drawn_models else env_params)
         eps_episode = _eps(k_eps, sigma, (), d, dtype) if given is None else given
-        return (state, obs, jnp.ones((), bool), reducer.init()), k_steps, eps_episode
+        return (state, obs, jnp.ones((), bool), reducer.init()), k_steps, eps_episode, params
 
     def explore_eps(k_explore, eps_episode, shape=(), t=None):
         if eps is not None:             # a plan's exploration, step t's (or the episode's)
@@ -135,15 +138,16 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
             return jnp.broadcast_to(eps_episode, shape + (d,))
         return _eps(k_explore, sigma, shape, d, dtype)
 
-    def block_draws(keys, eps_episode):
+    def block_draws(keys, eps_episode, params):
         k_e, k_s = keys
         drawn, noise = explore_eps(k_e, eps_episode, (B,)), jax.random.split(k_s, B)
         if env.noise is not None:       # the block's noise in one batch: no draw left in a step
-            noise = jax.vmap(env.noise, (0, None))(noise, env_params)
+            noise = jax.vmap(env.noise, (0, None))(noise, params if drawn_models else env_params)
         return drawn, noise
 
-    def body(carry, t, horizon, k_steps, eps_episode, drawn):
+    def body(carry, t, horizon, k_steps, eps_episode, drawn, params):
         state, obs, alive, acc = carry
+        params = params if drawn_models else env_params
         if drawn is None:
             k_explore, k_env = _step_keys(k_steps, t)
             e = explore_eps(k_explore, eps_episode, t=t)
@@ -151,35 +155,35 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
             e, k_env = drawn          # a key, or with env.noise that key's draws
         action = policy.apply(theta + e, obs)
         step = env.step_noise if drawn is not None and env.noise is not None else env.step
-        state, next_obs, reward, done = step(state, action, k_env, env_params)
+        state, next_obs, reward, done = step(state, action, k_env, params)
         reward = as_reward_vector(reward, K)
         mask = alive & (t <= horizon) & (t < T_max)      # blocks may pad past T_max
         acc = reducer.step(acc, Step(t, obs, action, e, reward, mask,
                                      jnp.all(jnp.isfinite(next_obs)),
-                                     env.step_score(state, reward, env_params)))
+                                     env.step_score(state, reward, params)))
         alive = alive & ~(mask & done)
         out = Trajectory(obs, action, e, reward, mask) if trajectory else None
         return (state, next_obs, alive, acc), out
 
-    carry, k_steps, eps_episode = bmap(start, (True, True))(key, eps)
-    step_fn = bmap(body, (True, False, True, True, True, B > 0))
+    carry, k_steps, eps_episode, models = bmap(start, (True, True))(key, eps)
+    step_fn = bmap(body, (True, False, True, True, True, B > 0, True))
 
     # the step index rides in the carry (``xs=None``): an ``arange(T_max)`` of inputs would be
     # the one buffer that grows with the horizon
     def counted(c, drawn):
         inner, t = c
-        inner, out = step_fn(inner, t, horizon, k_steps, eps_episode, drawn)
+        inner, out = step_fn(inner, t, horizon, k_steps, eps_episode, drawn, models)
         return (inner, t + 1), out
 
     next_keys = bmap(_block_keys, (True, False))
     # a block's draws have its B steps first, for the inner scan to slice them
-    draws = bmap(block_draws, (True, True), out_axis=1 if axis == 0 else -1)
+    draws = bmap(block_draws, (True, True, True), out_axis=1 if axis == 0 else -1)
 
     # block j's keys ride in the carry, computed at the end of block j - 1: a loop carry is
     # materialised, so XLA cannot fuse (and recompute) their derivation into every draw
     def block(c, _):
         (carry, keys), j = c
-        xs = draws(keys, eps_episode) if B else None
+        xs = draws(keys, eps_episode, models) if B else None
         (carry, _), out = jax.lax.scan(counted, (carry, j * L), xs, length=L)
         return ((carry, next_keys(k_steps, j + 1) if B else None), j + 1), out
 

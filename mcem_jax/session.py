@@ -317,6 +317,9 @@ class Session:
                     exploration="episode" if params.shape[1] == 1 else "step",
                     theta=np.asarray(p.theta).tolist(),
                     horizons=np.asarray(p.horizons).tolist(), params=params.tolist())
+        if p.models is not None:        # [env.randomize]: the model each rollout must fly
+            plan["models"] = {name: np.asarray(getattr(p.models, name)).tolist()
+                              for name in sorted(self.hp.env.dists)}
         with atomic(self.folder / "plan.json") as f:
             json.dump(plan, f)
 

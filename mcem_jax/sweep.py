@@ -416,6 +416,9 @@ def export(result: SweepResult, log=print) -> list[str]:
             w.writerows(result_rows(run.name, run.seed, row["result"],
                                     [point[a] for a in axes], per_update=False))
     written = ["sweep.sqlite", "points.csv", "metrics.csv"]
+    # a list value of an axis ([lo, hi] of a distribution) as a tuple: the plots group by value
+    done = [(row, {a: tuple(v) if isinstance(v, list) else v for a, v in point.items()}, run)
+            for row, point, run in done]
     if done:
         from mcem_jax.plots import heatmap, sweep_curves
 

@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 from mcem_jax import prng, resources, signals
 from mcem_jax.base import Metrics
 from mcem_jax.experiment import Run
+from mcem_jax.randomize import kinds, nominal
 from mcem_jax.rollout import evaluate
 
 
@@ -50,7 +51,8 @@ def make_step(run: Run):
 
     def step(state, seed_key, iteration, hp):
         k_eval, k_update = iteration_keys(seed_key, iteration)
-        eval_return, _ = evaluate(run.env, run.policy, state.theta, k_eval, hp.env,
+        models = hp.env if run.eval_randomized else nominal(hp.env)
+        eval_return, _ = evaluate(run.env, run.policy, state.theta, k_eval, models,
                                   n=run.eval_rollouts, T=run.eval_steps)
         new_state, metrics = alg.update(state, k_update, hp)
         if not isinstance(metrics, Metrics):
@@ -140,7 +142,7 @@ def _check(run: Run, it: int, metrics: dict):
 
 
 STATIC_FIELDS = ("config", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
-                 "on_nonfinite", "prng")
+                 "on_nonfinite", "prng", "eval_randomized")
 
 
 def train(run: Run, progress: bool = True, devices=None, watch=None,
@@ -204,7 +206,8 @@ def padded(runs: list[Run], pad_to: int | None) -> list[Run]:
 def static_settings(run: Run) -> dict[str, Any]:
     """What must agree for runs to share one compiled program (see :func:`train_batch`)."""
     return {"env.name": run.env.name, "policy": (run.policy.name, run.policy.n_params),
-            "method": run.method.name, **{f: getattr(run, f) for f in STATIC_FIELDS}}
+            "method": run.method.name, "env.randomize": kinds(run.hparams.env),
+            **{f: getattr(run, f) for f in STATIC_FIELDS}}
 
 
 def static_key(run: Run):

@@ -48,6 +48,7 @@ from mcem_jax.base import (Algorithm, BuildContext, LinePlan, Method, Metrics, O
                            Results, check_range, concrete, param_vector, positive_int,
                            register_method, validated)
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
+from mcem_jax.randomize import models
 from mcem_jax.policies import Policy
 from mcem_jax.rollout import (ROLLOUT_AXES, auto_axis, auto_block, evaluate, exploration,
                               rollouts)
@@ -365,7 +366,7 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         eps = exploration(keys, sigma0 * state.sigma_scale, T_max=T_max,
                           per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block)
         return Plan(iteration=state.iteration, theta=state.theta, horizons=horizons, eps=eps,
-                    keys=keys, steps=T_max, key=key)
+                    keys=keys, steps=T_max, key=key, models=models(keys, hp.env))
 
     def tell(state: EMState, plan: Plan, results: Results, hp: EMHParams):
         """``update``'s second half on rollouts flown elsewhere: ``(state, Metrics)``; with a

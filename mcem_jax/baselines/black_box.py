@@ -24,6 +24,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from mcem_jax.randomize import models
 from mcem_jax.base import Algorithm, Plan, Results
 from mcem_jax.rollout import candidates
 from mcem_jax.statistics import returns_from_steps, returns_of
@@ -46,13 +47,14 @@ def make_black_box(env, policy, config, steps: int, init: Callable,
     """The :class:`~mcem_jax.base.Algorithm` of a black-box method (the module docstring):
     each candidate flown once, without exploration, for ``steps`` steps."""
 
-    def plan_of(state, p: Proposal, key) -> Plan:
+    def plan_of(state, p: Proposal, key, hp) -> Plan:
         K = p.offsets.shape[0]
         keys = p.keys if p.keys.ndim else jnp.broadcast_to(p.keys, (K,))
-        return Plan.of_candidates(state.iteration, state.theta, p.offsets, keys, steps, key)
+        return Plan.of_candidates(state.iteration, state.theta, p.offsets, keys, steps, key,
+                                  models(keys, hp.env))
 
     def ask(state, key, hp) -> Plan:
-        return plan_of(state, propose(state, key, hp), key)
+        return plan_of(state, propose(state, key, hp), key, hp)
 
     def tell(state, plan: Plan, results: Results, hp):
         aux = propose(state, plan.key, hp).aux
@@ -61,6 +63,6 @@ def make_black_box(env, policy, config, steps: int, init: Callable,
     def update(state, key, hp):
         p = propose(state, key, hp)
         stats = candidates(env, policy, p.cands, p.keys, hp.env, T=steps)
-        return refit(state, plan_of(state, p, key), p.aux, returns_of(stats), hp)
+        return refit(state, plan_of(state, p, key, hp), p.aux, returns_of(stats), hp)
 
     return Algorithm(init, update, config, ask=ask, tell=tell)

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mcem_jax.randomize import models
 from mcem_jax.base import (Algorithm, BuildContext, Method, Metrics, Option, Plan, Results,
                            check_range, param_vector, positive_int, register_method, validated)
 from mcem_jax.environment import Env
@@ -132,7 +133,7 @@ def make_pg(env: Env, policy: Policy, config: PGConfig = PGConfig()) -> Algorith
         eps = exploration(keys, sigma_of(state, hp), T_max=H, per_episode=per_episode)
         return Plan(iteration=state.iteration, theta=state.theta,
                     horizons=jnp.full((m,), H - 1, jnp.int32), eps=eps, keys=keys, steps=H,
-                    key=key)
+                    key=key, models=models(keys, hp.env))
 
     def tell(state: PGState, plan: Plan, results: Results, hp: PGHParams):
         """The gradient step from the rewards the plan's rollouts earned."""

@@ -1,0 +1,238 @@
+"""Models drawn per rollout (domain randomisation): an environment's traced parameters, some
+of them drawn from distributions, each rollout its own model.
+
+A config's ``[env.randomize]`` table gives, per parameter, one distribution as an inline table:
+
+    wind_north = { uniform = [-5.0, 5.0] }                     # lo + (hi - lo) U
+    body_mass = { normal = [1.8, 0.1], bounds = [1.5, 2.1] }   # N(mu, sd^2) cut to the bounds
+    R_m = { loguniform = [1.8, 2.6] }                          # exp(U(log lo, log hi))
+    counts = { choice = [32.0, 64.0] }                         # one of the values, alike
+
+The environment's parameters become a :class:`Randomized` pytree: the nominal parameters and
+the distributions, whose numbers are traced (a sweep over a bound is one compiled program)
+and whose kinds are static. The rollout loop (:mod:`mcem_jax.rollout`) draws rollout ``i``'s
+model from ``model_key(keys[i])`` (a key the rollout's other draws never use, so the
+nominal model's numbers are those of a run without randomisation), and ``ask``'s plan carries
+the draws (``Plan.models``) for a simulator outside JAX to fly. An environment needs nothing
+beyond its params NamedTuple.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+KINDS = ("uniform", "normal", "loguniform", "choice")
+# the tag folded into a rollout's key for its model (any constant the other draws never use)
+MODEL_TAG = 0x6D6F6465   # "mode"
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Dist:
+    """One parameter's distribution: ``kind`` static, its numbers traced (``a``, ``b``: the
+    two numbers of the kind, or for ``choice`` ``a`` the values; ``lo``, ``hi``: a normal's
+    bounds)."""
+
+    a: Any
+    b: Any = 0.0
+    lo: Any = -math.inf
+    hi: Any = math.inf
+    kind: str = dataclasses.field(default="uniform", metadata=dict(static=True))
+
+    def sample(self, key, dtype):
+        """One draw (thesis-free: the sim-to-real practice of domain randomisation)."""
+        a, b = jnp.asarray(self.a, dtype), jnp.asarray(self.b, dtype)
+        if self.kind == "uniform":
+            return a + (b - a) * jax.random.uniform(key, (), dtype)
+        if self.kind == "loguniform":
+            return jnp.exp(jnp.log(a) + (jnp.log(b) - jnp.log(a))
+                           * jax.random.uniform(key, (), dtype))
+        if self.kind == "normal":
+            lo = (jnp.asarray(self.lo, dtype) - a) / b
+            hi = (jnp.asarray(self.hi, dtype) - a) / b
+            return a + b * jax.random.truncated_normal(key, lo, hi, (), dtype)
+        if self.kind == "choice":
+            return a[jax.random.randint(key, (), 0, a.shape[0])]
+        raise ValueError(f"distribution must be one of {KINDS}, got {self.kind!r}")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Randomized:
+    """An environment's parameters with some drawn per rollout: ``nominal`` (the params
+    NamedTuple) and ``dists`` (field name -> :class:`Dist`)."""
+
+    nominal: Any
+    dists: dict
+
+
+def is_randomized(params) -> bool:
+    return isinstance(params, Randomized)
+
+
+def nominal(params):
+    """The nominal model of ``params`` (``params`` itself when nothing is randomised)."""
+    return params.nominal if isinstance(params, Randomized) else params
+
+
+def model_key(key):
+    """The key of a rollout's model, from the rollout's key."""
+    return jax.random.fold_in(key, MODEL_TAG)
+
+
+def draw(key, params):
+    """One model: the nominal parameters with each randomised field drawn from its
+    distribution (field ``j`` of the sorted names with ``fold_in(key, j)``)."""
+    if not isinstance(params, Randomized):
+        return params
+    values = {}
+    for j, name in enumerate(sorted(params.dists)):
+        like = jnp.asarray(getattr(params.nominal, name))
+        value = params.dists[name].sample(jax.random.fold_in(key, j),
+                                          jnp.result_type(like.dtype, float))
+        values[name] = value.astype(like.dtype)      # an integer or boolean field stays one
+    return params.nominal._replace(**values)
+
+
+def models(keys, params):
+    """The models of the rollouts with these ``keys`` (``(m,)``), stacked, as the rollout
+    loop draws them; ``None`` when nothing is randomised (a plan's ``models``)."""
+    if not isinstance(params, Randomized):
+        return None
+    return jax.vmap(lambda k: draw(model_key(k), params))(keys)
+
+
+def kinds(params) -> tuple:
+    """The static part: ``((field, kind), ...)``, or ``()`` (runs batch together only with
+    the same kinds)."""
+    if not isinstance(params, Randomized):
+        return ()
+    return tuple((name, params.dists[name].kind) for name in sorted(params.dists))
+
+
+# ---------------------------------------------------------------------------------------------
+# From a config table
+
+
+class RandomizeError(ValueError):
+    """A bad ``[env.randomize]`` entry (the message names it)."""
+
+
+def _numbers(path: str, value, n: int | None) -> list[float]:
+    ok = (isinstance(value, list) and (n is None or len(value) == n) and value
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                  and math.isfinite(v) for v in value))
+    if not ok:
+        want = f"a list of {n} finite numbers" if n else "a non-empty list of finite numbers"
+        raise RandomizeError(f"{path} must be {want}, got {value!r}")
+    return [float(v) for v in value]
+
+
+def parse(table: dict, env, nominal_params) -> Randomized:
+    """``[env.randomize]`` -> :class:`Randomized` over ``nominal_params``. One error line per
+    bad entry: an unknown parameter or one that is not traced, an unknown or malformed
+    distribution, an empty or reversed range, a range outside the parameter's valid range
+    (``env.check_params`` at its ends), a distribution an integer or boolean field cannot
+    take."""
+    if not isinstance(table, dict):
+        raise RandomizeError(f"env.randomize must be a table of parameters, got {table!r}")
+    if env.external is not None:
+        raise RandomizeError(f"env.randomize: environment '{env.name}' runs outside JAX; its "
+                             "parameters are not traced, so they cannot be drawn per rollout")
+    fields = env.params_type._fields
+    dists = {}
+    for name, spec in table.items():
+        path = f"env.randomize.{name}"
+        if name not in fields:
+            hint = (" (a brax environment keeps its parameters to itself: none is traced)"
+                    if env.name.startswith("brax:") else f"; known: {list(fields)}")
+            raise RandomizeError(f"{path}: environment '{env.name}' has no parameter "
+                                 f"{name!r}{hint}")
+        if not isinstance(spec, dict):
+            raise RandomizeError(f"{path} must be an inline table such as "
+                                 f"{{ uniform = [lo, hi] }}, got {spec!r}")
+        given = [k for k in spec if k in KINDS]
+        extra = sorted(set(spec) - set(KINDS) - {"bounds"})
+        if len(given) != 1 or extra:
+            raise RandomizeError(f"{path} must give one of {list(KINDS)} (and bounds for "
+                                 f"normal), got keys {sorted(spec)}")
+        kind = given[0]
+        default = getattr(nominal_params, name)
+        if isinstance(default, bool) and kind != "choice":
+            raise RandomizeError(f"{path}: a boolean parameter takes choice = [false, true] "
+                                 f"only, not {kind}")
+        if isinstance(default, int) and not isinstance(default, bool) and kind != "choice":
+            raise RandomizeError(f"{path}: an integer parameter takes choice = [...] of "
+                                 f"integers only, not {kind}")
+        if np.ndim(default) != 0:
+            raise RandomizeError(f"{path}: only scalar parameters can be drawn, "
+                                 f"{name!r} has shape {np.shape(default)}")
+        if kind == "choice":
+            raw = spec["choice"]
+            if isinstance(default, bool):
+                if not (isinstance(raw, list) and raw and all(isinstance(v, bool) for v in raw)):
+                    raise RandomizeError(f"{path}.choice must be a list of true/false, got "
+                                         f"{raw!r}")
+                values = [float(v) for v in raw]
+            elif isinstance(default, int):
+                if not (isinstance(raw, list) and raw and all(
+                        isinstance(v, int) and not isinstance(v, bool) for v in raw)):
+                    raise RandomizeError(f"{path}.choice must be a list of integers, got "
+                                         f"{raw!r}")
+                values = [float(v) for v in raw]
+            else:
+                values = _numbers(f"{path}.choice", raw, None)
+            ends = [min(values), max(values)]
+            dist = Dist(np.asarray(values), kind="choice")
+        else:
+            a, b = _numbers(f"{path}.{kind}", spec[kind], 2)
+            if kind == "normal":
+                if "bounds" not in spec:
+                    raise RandomizeError(f"{path}: a normal needs bounds = [lo, hi] (a model "
+                                         "outside them may be no model at all)")
+                lo, hi = _numbers(f"{path}.bounds", spec["bounds"], 2)
+                if b <= 0:
+                    raise RandomizeError(f"{path}.normal: the std must be > 0, got {b}")
+                if not lo < hi:
+                    raise RandomizeError(f"{path}.bounds must be [lo, hi] with lo < hi, got "
+                                         f"{[lo, hi]}")
+                ends, dist = [lo, hi], Dist(a, b, lo, hi, kind="normal")
+            else:
+                if "bounds" in spec:
+                    raise RandomizeError(f"{path}: bounds apply to normal only")
+                if not a < b:
+                    raise RandomizeError(f"{path}.{kind} must be [lo, hi] with lo < hi, got "
+                                         f"{[a, b]}")
+                if kind == "loguniform" and a <= 0:
+                    raise RandomizeError(f"{path}.loguniform needs lo > 0, got {a}")
+                ends, dist = [a, b], Dist(a, b, kind=kind)
+        for end in ends:
+            value = bool(end) if isinstance(default, bool) else (
+                int(end) if isinstance(default, int) else end)
+            try:
+                env.check_params(nominal_params._replace(**{name: value}))
+            except ValueError as e:
+                raise RandomizeError(f"{path} reaches {end:g}, outside the parameter's valid "
+                                     f"range ({e})") from None
+        dists[name] = dist
+    return Randomized(nominal_params, dists)
+
+
+def table(params) -> dict:
+    """A :class:`Randomized`'s distributions as a config table (``config.toml``)."""
+    out = {}
+    for name in sorted(params.dists):
+        d = params.dists[name]
+        if d.kind == "choice":
+            out[name] = {"choice": np.asarray(d.a).tolist()}
+        elif d.kind == "normal":
+            out[name] = {"normal": [float(d.a), float(d.b)], "bounds": [float(d.lo), float(d.hi)]}
+        else:
+            out[name] = {d.kind: [float(d.a), float(d.b)]}
+    return out
