@@ -22,11 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax.randomize import is_randomized, nominal
-from mcem_jax.randomize import table as randomize_table
 from mcem_jax.base import Method, method_of
 from mcem_jax.environment import Env
 from mcem_jax.policies import Policy
+from mcem_jax.randomize import is_randomized, nominal
+from mcem_jax.randomize import table as randomize_table
 
 ON_NONFINITE = ("error", "drop")
 PRNGS = ("threefry", "hash")

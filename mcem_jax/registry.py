@@ -14,12 +14,12 @@ Errors are :class:`mcem_jax.base.NameError_` naming the field.
 
 from __future__ import annotations
 
-import inspect
-
 import importlib
+import inspect
 
 from mcem_jax.base import NameError_, import_object
 from mcem_jax.environment import Env, ParamError, registered_envs
+from mcem_jax.policies import Policy, linear, sigmoid_linear
 
 # The built-in environments and the environment families, found by module name: importing
 # BUILTIN_ENVS registers the built-ins, and ENV_FAMILIES[prefix] makes ``PREFIX:NAME``. The
@@ -32,7 +32,6 @@ ENV_FAMILIES = {"brax": "mcem_jax.envs.brax_adapter:brax_env",
 def _family(prefix: str):
     module, _, attr = ENV_FAMILIES[prefix].partition(":")
     return getattr(importlib.import_module(module), attr)
-from mcem_jax.policies import Policy, linear, sigmoid_linear
 
 
 def _linear(env: Env, clip: float | None = None) -> Policy:

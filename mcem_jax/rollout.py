@@ -118,6 +118,7 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
     dtype = jnp.result_type(theta)
     B = min(rng_block, T_max) if rng_block and eps is None else 0
     drawn_models = is_randomized(env_params)   # a model per rollout (mcem_jax.randomize)
+    model = lambda params: params if drawn_models else env_params   # the rollout's model
     early = stop_early and not trajectory
     L = B or (min(STOP_CHECK, T_max) if early else T_max)     # steps per block
     n_blocks = -(-T_max // L)
@@ -125,7 +126,7 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
     def start(key, given):
         k_reset, k_eps, k_steps = _rollout_keys(key)
         params = draw(model_key(key), env_params) if drawn_models else None
-        state, obs = env.reset(k_reset, params if drawn_models else env_params)
+        state, obs = env.reset(k_reset, model(params))
         eps_episode = _eps(k_eps, sigma, (), d, dtype) if given is None else given
         return (state, obs, jnp.ones((), bool), reducer.init()), k_steps, eps_episode, params
 
@@ -142,12 +143,12 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
         k_e, k_s = keys
         drawn, noise = explore_eps(k_e, eps_episode, (B,)), jax.random.split(k_s, B)
         if env.noise is not None:       # the block's noise in one batch: no draw left in a step
-            noise = jax.vmap(env.noise, (0, None))(noise, params if drawn_models else env_params)
+            noise = jax.vmap(env.noise, (0, None))(noise, model(params))
         return drawn, noise
 
     def body(carry, t, horizon, k_steps, eps_episode, drawn, params):
         state, obs, alive, acc = carry
-        params = params if drawn_models else env_params
+        params = model(params)
         if drawn is None:
             k_explore, k_env = _step_keys(k_steps, t)
             e = explore_eps(k_explore, eps_episode, t=t)

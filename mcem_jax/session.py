@@ -160,7 +160,8 @@ class Session:
         if self.pending is None:
             raise SessionError("no plan is pending: run ask first")
         it = int(self.pending.iteration)
-        if isinstance(self.pending, LinePlan):
+        searched = isinstance(self.pending, LinePlan)   # line_metrics gives its step_norm
+        if searched:
             returns = self.check_returns(results)
             theta_k = self.state.theta
             self.state, extra = self._tell_line(self.state, self.told, self.pending, returns,
@@ -184,7 +185,7 @@ class Session:
                 return dict(row, line_search="pending")
             self.state = told
         theta_k = np.asarray(row.pop("theta_k"))
-        if "ls_multiple" not in row:        # the EM step, taken (with a line search: set above)
+        if not searched:                    # the EM step, taken
             row["step_norm"] = float(np.linalg.norm(np.asarray(self.state.theta) - theta_k))
         row["theta"] = " ".join(f"{v:.9g}" for v in np.asarray(self.state.theta))
         self.pending = None

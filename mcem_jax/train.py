@@ -291,6 +291,10 @@ class _Members(NamedTuple):
     replicated: Any    # the iteration number's
     M: int             # members before padding
 
+    def at(self, k: int):
+        """An iteration number, replicated (the compiled program's scalar argument)."""
+        return jax.device_put(np.int32(k), self.replicated)
+
 
 def _place(runs: list[Run], devices, label: str, sizes) -> _Members:
     """Every member's key, hyperparameters and ``theta0`` on the devices (host memory checked
@@ -333,7 +337,7 @@ def _compiled(alg, step, members: _Members, K: int, label: str, sizes, devices):
     chunk_jit = jax.jit(jax.vmap(_iterations(step, K), in_axes=(0, 0, None, None, 0)),
                         in_shardings=(sharding, sharding, replicated, replicated, sharding),
                         out_shardings=sharding)
-    it = jax.device_put(np.int32(0), replicated)
+    it = members.at(0)
     chunk = resources.compile_checked(chunk_jit, (state, members.keys, it, it, members.hp),
                                       f"[{label}] the update", sizes, devices)
     return state, chunk
@@ -372,8 +376,8 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
         # theta_N's evaluation is iteration N's, by the loop's own program: one update more,
         # discarded and unchecked, instead of a second program compiled for it
         beat.phase("evaluating the final parameters")
-        at = lambda k: jax.device_put(np.int32(k), members.replicated)
-        last = chunk_fn(state, members.keys, at(N), at(1), members.hp)[1]["eval_return"]
+        last = chunk_fn(state, members.keys, members.at(N), members.at(1),
+                        members.hp)[1]["eval_return"]
         last_return = _per_run(fetch(last)[:, 0], P, run.seeds)
     last_theta = _per_run(fetch(state.theta), P, run.seeds)
     wall_s = time.perf_counter() - t0
@@ -395,7 +399,6 @@ def _host_loop(runs, chunk_fn, state, members: _Members, K: int, bar, beat, prog
     seconds of the first iteration)``."""
     run = runs[0]
     P, N, M = len(runs), run.iterations, members.M
-    at = lambda k: jax.device_put(np.int32(k), members.replicated)
     lines = resources.ProgressLines(f"[{label}]", N, run.progress_every,
                                     enabled=progress and bar.disable,
                                     write=lambda line: tqdm.write(line, file=sys.stderr))
@@ -410,7 +413,7 @@ def _host_loop(runs, chunk_fn, state, members: _Members, K: int, bar, beat, prog
         t_it = time.perf_counter()
         beat.phase(f"iteration {it + 1} of {N} running" if k == 1 else
                    f"iterations {it + 1}-{it + k} of {N} running")
-        state, metrics = chunk_fn(state, members.keys, at(it), at(k), members.hp)
+        state, metrics = chunk_fn(state, members.keys, members.at(it), members.at(k), members.hp)
         chunk = fetch(metrics)                                   # (M_pad, K, ...)
         elapsed = time.perf_counter() - t_it
         if it == 0:
