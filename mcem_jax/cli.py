@@ -6,6 +6,7 @@
     mcem-jax sweep CONFIG --grid section.key=v1,v2 [--grid ...] [--seeds N] [--set ...] [--out DIR]
     mcem-jax ask SESSION [--config CONFIG] [--set ...]
     mcem-jax tell SESSION RESULTS
+    mcem-jax test RUN --models FILE [--episodes N] [--steps T] [--seed S] [--out DIR]
     mcem-jax export RUN [--out DIR]
 
 ``run`` writes ``config.toml`` (the resolved config of every variant),
@@ -24,6 +25,8 @@ programs, storing each finished point in ``OUT/sweep.sqlite`` (default
 ``runs/sweep-<config>-<time>``, new for each command; rerunning the same command resumes
 its folder), and exports
 ``points.csv`` (one row per point) and ``metrics.csv`` (every iteration).
+``test`` flies every learned controller of a run on a table of held-out models and writes
+``test.csv``, ``test.json`` and ``test.png`` (:mod:`mcem_jax.testset`).
 ``export`` writes a run's final parameters per variant and seed with the policy's description
 (``controllers.json``, ``controllers.npz``) and ``mcem_controller.py``, a NumPy-only loader
 (:mod:`mcem_jax.export`). ``ask`` and ``tell`` drive a learning session from outside (:mod:`mcem_jax.session`): ``ask``
@@ -407,6 +410,45 @@ def cmd_tell(args) -> int:
     return 0
 
 
+def cmd_test(args) -> int:
+    from mcem_jax import testset
+    from mcem_jax.export import read_run
+    from mcem_jax.randomize import RandomizeError, read_models
+
+    for name, value in (("--episodes", args.episodes), ("--steps", args.steps)):
+        if value is not None and not 1 <= value < 2 ** 31:
+            raise ConfigError(f"{name} must be in 1..{2 ** 31 - 1}, got {value}")
+    if not -2 ** 63 <= args.seed < 2 ** 63:
+        raise ConfigError(f"--seed must fit in 64 bits, got {args.seed}")
+    learned = read_run(args.run)
+    _jax_environments_only([run for run, _ in learned], "test")
+    try:                                     # every variant's table, before anything flies
+        tables = [read_models(args.models, run.env, nominal(run.hparams.env))
+                  for run, _ in learned]
+    except RandomizeError as e:
+        raise ConfigError(str(e)) from None
+    out = output_folder(args.out or str(Path(args.run) / f"test-{Path(args.models).stem}"), "",
+                        overwrite=args.overwrite)
+    tested = []
+    for (run, thetas), models in zip(learned, tables):
+        steps = args.steps or run.eval_steps
+        k = len(next(iter(models.values())))
+        note = time_notice(run.env, run.policy, run.theta0, nominal(run.hparams.env),
+                           steps=len(thetas) * k * args.episodes * steps,
+                           batch=len(thetas) * k * args.episodes, label=f"[{run.name}]",
+                           lower="--episodes or --steps",
+                           what=f"flying {len(thetas)} controller(s) on {k} models")
+        with Heartbeat(f"[{run.name}]", note=note) as beat:
+            beat.phase(f"{len(thetas)} controller(s) x {k} models x {args.episodes} "
+                       f"episode(s) of {steps} steps")
+            tested.append(testset.fly_controllers(run, thetas, models, episodes=args.episodes,
+                                                   steps=steps, seed=args.seed))
+        print(testset.summary_line(tested[-1]), flush=True)
+    names = testset.write(out, tested, args.models)
+    print(f"wrote {out}/{', '.join(names)}")
+    return 0
+
+
 def cmd_export(args) -> int:
     from mcem_jax.export import export_run
 
@@ -495,6 +537,23 @@ def build_parser() -> argparse.ArgumentParser:
     tl.add_argument("session", help="the session folder")
     tl.add_argument("results", help="the results file")
     tl.set_defaults(func=cmd_tell)
+    te = sub.add_parser("test", help="fly a finished run's learned controllers on held-out "
+                        "models (a CSV or TOML table): return, crashes and the worst model per "
+                        "controller, a table and a picture")
+    te.add_argument("run", help="a `mcem-jax run` output folder")
+    te.add_argument("--models", required=True, metavar="FILE",
+                    help="the test set: a .csv (a header of parameter names, a model per row) "
+                    "or a .toml ([models] lists of one length, or a [grid] of axes)")
+    te.add_argument("--episodes", type=int, default=10,
+                    help="deterministic episodes per controller and model (10)")
+    te.add_argument("--steps", type=int, help="steps per episode (default: the run's "
+                    "train.eval_steps)")
+    te.add_argument("--seed", type=int, default=0, help="key of the episodes' noise, the same "
+                    "for every controller and model (0)")
+    te.add_argument("--out", help="output folder (default RUN/test-<models file name>)")
+    te.add_argument("--overwrite", action="store_true",
+                    help="write into a non-empty --out, replacing the files this command writes")
+    te.set_defaults(func=cmd_test)
     ex = sub.add_parser("export", help="a finished run's controllers (final parameters and "
                         "policy, JSON and NPZ) with a NumPy-only loader, for the robot")
     ex.add_argument("run", help="a `mcem-jax run` output folder")

@@ -447,10 +447,24 @@ def _read(source: str | Path | dict) -> dict:
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: not valid TOML: {e}") from None
         importable(path.resolve().parent)
+        _files_beside(raw, path.resolve().parent)
     for key in raw:
         if key not in TOP_LEVEL:
             raise _unknown(key, TOP_LEVEL, "")
     return raw
+
+
+def _files_beside(raw: dict, folder: Path) -> None:
+    """A config's ``env.randomize.models = "FILE"`` (its own and its variants') names a file
+    beside the config, whatever the working directory (a ``--set`` one is the shell's)."""
+    tables = [raw] + [v for v in (raw.get("variants") or {}).values() if isinstance(v, dict)]
+    for table in tables:
+        drawn = (table.get("env") or {}).get("randomize") if isinstance(
+            table.get("env"), dict) else None
+        if isinstance(drawn, dict) and isinstance(drawn.get("models"), str):
+            given = Path(drawn["models"])
+            if not given.is_absolute():
+                drawn["models"] = str(folder / given)
 
 
 def importable(folder: Path) -> None:

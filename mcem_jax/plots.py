@@ -236,3 +236,54 @@ def sweep_curves(items, panel_axis: str | None, path: str | Path, title: str = "
         ax.legend(fontsize=7)
     axes[0][0].set_ylabel(ylabel)
     return _save(fig, path, title)
+
+
+def test_set(panels, path: str | Path, title: str = ""):
+    """Return per held-out model, a panel per variant: ``[(label, models, means, crashed)]``
+    with ``models`` ``{name: (K,)}``, ``means`` ``(S, K)`` (each seed's mean per model) and
+    ``crashed`` ``(K,)`` (any flight on the model ended early, drawn as a red x).
+
+    Two varied parameters: the models over their plane, coloured by the mean over seeds (one
+    colour scale for all panels). One: the mean over seeds with a band of one sd, along it.
+    Otherwise: the same per model index."""
+    models = panels[0][1]
+    varied = [n for n, v in models.items() if np.unique(np.asarray(v)).size > 1]
+    if len(varied) == 2:
+        fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels) + 1.2, 4.0),
+                                 squeeze=False, sharey=True)
+        allm = np.concatenate([np.asarray(m).mean(axis=0) for _, _, m, _ in panels])
+        vmin, vmax = np.percentile(allm, 5), allm.max()
+        x, y = (np.asarray(models[n], float) for n in varied)
+        for ax, (label, _, means, crashed) in zip(axes[0], panels):
+            sc = ax.scatter(x, y, c=np.clip(np.asarray(means).mean(axis=0), vmin, vmax),
+                            vmin=vmin, vmax=vmax, cmap="viridis", s=36)
+            crashed = np.asarray(crashed, bool)
+            ax.scatter(x[crashed], y[crashed], marker="x", c="red", s=60,
+                       label=f"a flight ended early ({int(crashed.sum())})")
+            ax.set_title(textwrap.fill(label, 40), fontsize=10)
+            ax.set_xlabel(varied[0])
+            ax.grid(alpha=0.3)
+            if crashed.any():
+                ax.legend(fontsize=7, loc="upper right")
+        axes[0][0].set_ylabel(varied[1])
+        fig.colorbar(sc, ax=list(axes[0]), label=f"mean return over seeds (clipped at the "
+                     f"5th percentile, {vmin:.4g})")
+        return _save(fig, path, title, tight=False)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    if len(varied) == 1:
+        xs, xlabel = np.asarray(models[varied[0]], float), varied[0]
+    else:
+        xs, xlabel = np.arange(len(next(iter(models.values())))), "model"
+    order = np.argsort(xs, kind="stable")
+    for label, _, means, crashed in panels:
+        means = np.asarray(means)
+        mu, sd = means.mean(axis=0)[order], means.std(axis=0)[order]
+        line, = ax.plot(xs[order], mu, marker="o", ms=3, label=label)
+        ax.fill_between(xs[order], mu - sd, mu + sd, color=line.get_color(), alpha=0.2)
+        bad = np.asarray(crashed, bool)[order]
+        ax.scatter(xs[order][bad], mu[bad], marker="x", c="red", s=50, zorder=3)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("mean return (band: sd over seeds; x: a flight ended early)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path, title)

@@ -7,6 +7,11 @@ A config's ``[env.randomize]`` table gives, per parameter, one distribution as a
     body_mass = { normal = [1.8, 0.1], bounds = [1.5, 2.1] }   # N(mu, sd^2) cut to the bounds
     R_m = { loguniform = [1.8, 2.6] }                          # exp(U(log lo, log hi))
     counts = { choice = [32.0, 64.0] }                         # one of the values, alike
+    models = "winds.csv"        # one row of a table of models, alike (its columns together)
+
+A table of models (a CSV file with a header of parameter names, a TOML file with ``[models]``
+lists or a ``[grid]`` of axes: :func:`read_models`) is also what ``mcem-jax test RUN --models
+FILE`` flies the learned controllers on (:mod:`mcem_jax.testset`).
 
 The environment's parameters become a :class:`Randomized` pytree: the nominal parameters and
 the distributions, whose numbers are traced (a sweep over a bound is one compiled program)
@@ -19,8 +24,12 @@ beyond its params NamedTuple.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import itertools
 import math
+import tomllib
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -30,6 +39,7 @@ import numpy as np
 KINDS = ("uniform", "normal", "loguniform", "choice")
 # the tag folded into a rollout's key for its model (any constant the other draws never use)
 MODEL_TAG = 0x6D6F6465   # "mode"
+ROWS_TAG = 0x726F7773    # "rows": the key of the row of a table of models
 
 
 @jax.tree_util.register_dataclass
@@ -66,10 +76,12 @@ class Dist:
 @dataclasses.dataclass(frozen=True)
 class Randomized:
     """An environment's parameters with some drawn per rollout: ``nominal`` (the params
-    NamedTuple) and ``dists`` (field name -> :class:`Dist`)."""
+    NamedTuple), ``dists`` (field name -> :class:`Dist`) and ``rows`` (field name -> ``(k,)``
+    values: a table of ``k`` models, one row drawn per rollout, its fields together)."""
 
     nominal: Any
     dists: dict
+    rows: dict = dataclasses.field(default_factory=dict)
 
 
 def is_randomized(params) -> bool:
@@ -88,10 +100,16 @@ def model_key(key):
 
 def draw(key, params):
     """One model: the nominal parameters with each randomised field drawn from its
-    distribution (field ``j`` of the sorted names with ``fold_in(key, j)``)."""
+    distribution (field ``j`` of the sorted names with ``fold_in(key, j)``), and the fields
+    of ``rows`` from one row, alike (``randint(fold_in(key, ROWS_TAG), 0, k)``)."""
     if not isinstance(params, Randomized):
         return params
     values = {}
+    if params.rows:
+        k = next(iter(params.rows.values())).shape[0]
+        row = jax.random.randint(jax.random.fold_in(key, ROWS_TAG), (), 0, k)
+        for name, column in params.rows.items():
+            values[name] = jnp.asarray(column)[row].astype(jnp.asarray(getattr(params.nominal, name)).dtype)
     for j, name in enumerate(sorted(params.dists)):
         like = jnp.asarray(getattr(params.nominal, name))
         value = params.dists[name].sample(jax.random.fold_in(key, j),
@@ -109,11 +127,12 @@ def models(keys, params):
 
 
 def kinds(params) -> tuple:
-    """The static part: ``((field, kind), ...)``, or ``()`` (runs batch together only with
-    the same kinds)."""
+    """The static part: ``((field, kind), ...)`` (a table of models: ``(field, "rows k")``),
+    or ``()`` (runs batch together only with the same kinds)."""
     if not isinstance(params, Randomized):
         return ()
-    return tuple((name, params.dists[name].kind) for name in sorted(params.dists))
+    rows = tuple((name, f"rows {np.shape(v)[0]}") for name, v in sorted(params.rows.items()))
+    return tuple((name, params.dists[name].kind) for name in sorted(params.dists)) + rows
 
 
 # ---------------------------------------------------------------------------------------------
@@ -146,9 +165,16 @@ def parse(table: dict, env, nominal_params) -> Randomized:
         raise RandomizeError(f"env.randomize: environment '{env.name}' runs outside JAX; its "
                              "parameters are not traced, so they cannot be drawn per rollout")
     fields = env.params_type._fields
-    dists = {}
+    dists, rows = {}, {}
+    if "models" in table and "models" not in fields:     # a table of models, one row each
+        rows = read_models(table["models"], env, nominal_params, what="env.randomize.models")
     for name, spec in table.items():
         path = f"env.randomize.{name}"
+        if rows and name == "models":
+            continue
+        if name in rows:
+            raise RandomizeError(f"{path}: drawn both from a distribution and from "
+                                 "env.randomize.models; give it one of them")
         if name not in fields:
             hint = (" (a brax environment keeps its parameters to itself: none is traced)"
                     if env.name.startswith("brax:") else f"; known: {list(fields)}")
@@ -221,7 +247,7 @@ def parse(table: dict, env, nominal_params) -> Randomized:
                 raise RandomizeError(f"{path} reaches {end:g}, outside the parameter's valid "
                                      f"range ({e})") from None
         dists[name] = dist
-    return Randomized(nominal_params, dists)
+    return Randomized(nominal_params, dists, rows)
 
 
 def table(params) -> dict:
@@ -235,4 +261,136 @@ def table(params) -> dict:
             out[name] = {"normal": [float(d.a), float(d.b)], "bounds": [float(d.lo), float(d.hi)]}
         else:
             out[name] = {d.kind: [float(d.a), float(d.b)]}
+    if params.rows:
+        out["models"] = {name: np.asarray(v).tolist() for name, v in params.rows.items()}
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables of models (a test set, or env.randomize.models)
+
+
+def read_models(source, env, nominal_params, what: str = "--models") -> dict[str, np.ndarray]:
+    """A table of models: ``{field: (k,) values}``, one column per parameter given. ``source``
+    is a file, or a table as a TOML file's content:
+
+    - ``.csv``: a header of parameter names, then one model per row;
+    - ``.toml``: ``[models]`` (parameter = list, all of one length: model ``i`` is entry ``i``
+      of each) or ``[grid]`` (parameter = list: every combination, the first parameter
+      slowest);
+    - a dict: a ``[models]`` table itself, or ``{"models": ...}`` / ``{"grid": ...}``.
+
+    Every model is checked as the environment checks its parameters; one
+    :class:`RandomizeError` line names the file, the column or the model that is wrong."""
+    if env.external is not None:
+        raise RandomizeError(f"{what}: environment '{env.name}' runs outside JAX; its "
+                             "parameters are not traced, so it cannot fly a table of models")
+    where = what
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        where = f"{what} {path}"
+        if not path.is_file():
+            raise RandomizeError(f"{where}: no such file")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise RandomizeError(f"{where}: cannot be read ({e})") from None
+        if path.suffix == ".csv":
+            raw = _csv_columns(text, where)
+        elif path.suffix == ".toml":
+            try:
+                source = tomllib.loads(text)
+            except tomllib.TOMLDecodeError as e:
+                raise RandomizeError(f"{where}: not valid TOML: {e}") from None
+        else:
+            raise RandomizeError(f"{where}: a table of models is a .csv or a .toml file")
+    if isinstance(source, dict):
+        raw = _toml_columns(source, where)
+    elif not isinstance(source, (str, Path)):
+        raise RandomizeError(f"{where} must be a file (.csv or .toml) or a table of "
+                             f"parameter = [values], got {source!r}")
+    fields = env.params_type._fields
+    columns = {}
+    for name, values in raw.items():
+        if name not in fields:
+            raise RandomizeError(f"{where}: environment '{env.name}' has no parameter {name!r}; "
+                                 f"known: {list(fields)}")
+        default = getattr(nominal_params, name)
+        if np.ndim(default) != 0:
+            raise RandomizeError(f"{where}: only scalar parameters can be listed, {name!r} "
+                                 f"has shape {np.shape(default)}")
+        if isinstance(default, (bool, int)) and any(v != round(v) for v in values):
+            raise RandomizeError(f"{where}: {name!r} is an integer or boolean parameter, its "
+                                 "values must be whole numbers")
+        if isinstance(default, bool) and any(v not in (0.0, 1.0) for v in values):
+            raise RandomizeError(f"{where}: {name!r} is a boolean parameter, its values must "
+                                 "be true/false (1/0)")
+        columns[name] = np.asarray(values, np.float64)
+    if not columns:
+        raise RandomizeError(f"{where}: no parameters given")
+    for i in range(len(next(iter(columns.values())))):
+        row = {}
+        for name, column in columns.items():
+            default = getattr(nominal_params, name)
+            row[name] = (bool(column[i]) if isinstance(default, bool) else
+                         int(column[i]) if isinstance(default, int) else float(column[i]))
+        try:
+            env.check_params(nominal_params._replace(**row))
+        except ValueError as e:
+            raise RandomizeError(f"{where}: model {i} ({row}) is outside the parameters' "
+                                 f"valid range ({e})") from None
+    return columns
+
+
+def _finite_list(where: str, name: str, values) -> list[float]:
+    ok = (isinstance(values, list) and values and all(
+        isinstance(v, (int, float)) and math.isfinite(v) for v in values))
+    if not ok:
+        raise RandomizeError(f"{where}: {name} must be a non-empty list of finite numbers, "
+                             f"got {values!r}")
+    return [float(v) for v in values]
+
+
+def _toml_columns(table: dict, where: str) -> dict[str, list[float]]:
+    if set(table) in ({"models"}, {"grid"}):
+        (kind, body), = table.items()
+    else:
+        kind, body = "models", table
+    if not isinstance(body, dict) or not body:
+        raise RandomizeError(f"{where}: [{kind}] must be a table of parameter = [values]")
+    columns = {name: _finite_list(where, f"{kind}.{name}", v) for name, v in body.items()}
+    if kind == "grid":
+        combos = list(itertools.product(*columns.values()))
+        return {name: [c[j] for c in combos] for j, name in enumerate(columns)}
+    lengths = {len(v) for v in columns.values()}
+    if len(lengths) != 1:
+        raise RandomizeError(f"{where}: the [models] lists must be of one length (model i is "
+                             f"entry i of each), got lengths "
+                             f"{ {n: len(v) for n, v in columns.items()} }")
+    return columns
+
+
+def _csv_columns(text: str, where: str) -> dict[str, list[float]]:
+    rows = [r for r in csv.reader(line for line in text.splitlines()
+                                  if line.strip() and not line.lstrip().startswith("#"))]
+    if len(rows) < 2:
+        raise RandomizeError(f"{where}: a header of parameter names and at least one model "
+                             "are needed")
+    header = [h.strip() for h in rows[0]]
+    if len(set(header)) != len(header) or not all(header):
+        raise RandomizeError(f"{where}: the header must name each parameter once, got {header}")
+    columns = {name: [] for name in header}
+    for line, row in enumerate(rows[1:], start=2):
+        if len(row) != len(header):
+            raise RandomizeError(f"{where}: model row {line - 1} has {len(row)} values, the "
+                                 f"header {len(header)}")
+        for name, cell in zip(header, row):
+            try:
+                value = float(cell)
+            except ValueError:
+                value = math.nan
+            if not math.isfinite(value):
+                raise RandomizeError(f"{where}: model row {line - 1}, {name}: not a finite "
+                                     f"number: {cell.strip()!r}")
+            columns[name].append(value)
+    return columns
