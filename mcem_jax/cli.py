@@ -6,7 +6,7 @@
     mcem-jax sweep CONFIG --grid section.key=v1,v2 [--grid ...] [--seeds N] [--set ...] [--out DIR]
     mcem-jax ask SESSION [--config CONFIG] [--set ...]
     mcem-jax tell SESSION RESULTS
-    mcem-jax test RUN --models FILE [--episodes N] [--steps T] [--seed S] [--out DIR]
+    mcem-jax test RUN --models FILE [--episodes N] [--steps T] [--seed S] [--env NAME] [--out DIR]
     mcem-jax export RUN [--out DIR]
 
 ``run`` writes ``config.toml`` (the resolved config of every variant),
@@ -420,15 +420,16 @@ def cmd_test(args) -> int:
             raise ConfigError(f"{name} must be in 1..{2 ** 31 - 1}, got {value}")
     if not -2 ** 63 <= args.seed < 2 ** 63:
         raise ConfigError(f"--seed must fit in 64 bits, got {args.seed}")
-    learned = read_run(args.run)
+    learned = read_run(args.run, testset.on_env(args.env))
     _jax_environments_only([run for run, _ in learned], "test")
     try:                                     # every variant's table, before anything flies
         tables = [read_models(args.models, run.env, nominal(run.hparams.env))
                   for run, _ in learned]
     except RandomizeError as e:
         raise ConfigError(str(e)) from None
-    out = output_folder(args.out or str(Path(args.run) / f"test-{Path(args.models).stem}"), "",
-                        overwrite=args.overwrite)
+    stem = f"test-{Path(args.models).stem}" + (f"-{args.env.replace(':', '_')}" if args.env
+                                                 else "")
+    out = output_folder(args.out or str(Path(args.run) / stem), "", overwrite=args.overwrite)
     tested = []
     for (run, thetas), models in zip(learned, tables):
         steps = args.steps or run.eval_steps
@@ -550,6 +551,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "train.eval_steps)")
     te.add_argument("--seed", type=int, default=0, help="key of the episodes' noise, the same "
                     "for every controller and model (0)")
+    te.add_argument("--env", help="fly them on this environment instead of the run's (its "
+                    "other [env] values kept), e.g. --env robba_mjx for a run on robba")
     te.add_argument("--out", help="output folder (default RUN/test-<models file name>)")
     te.add_argument("--overwrite", action="store_true",
                     help="write into a non-empty --out, replacing the files this command writes")

@@ -40,16 +40,17 @@ def final_thetas(metrics_csv: Path, variant: str) -> dict[int, np.ndarray]:
     return {int(r["seed"]): np.array([float(r[k]) for k in keys]) for r in rows}
 
 
-def read_run(folder) -> list[tuple[object, dict[int, np.ndarray]]]:
-    """``[(run, {seed: theta})]`` of every variant of a ``mcem-jax run`` folder, or one
-    :class:`ConfigError` line naming the file that is missing or unreadable."""
+def read_run(folder, overrides=()) -> list[tuple[object, dict[int, np.ndarray]]]:
+    """``[(run, {seed: theta})]`` of every variant of a ``mcem-jax run`` folder (its config with
+    ``overrides``, such as another ``env.name``), or one :class:`ConfigError` line naming the
+    file that is missing or unreadable."""
     folder = Path(folder)
     config, metrics = folder / "config.toml", folder / "metrics.csv"
     for path in (config, metrics):
         if not path.is_file():
             raise ConfigError(f"{folder}: no {path.name} there (not a `mcem-jax run` folder, or "
                               "one whose run has not finished)")
-    return [(run, thetas_of(metrics, run)) for run in load_runs(config)]
+    return [(run, thetas_of(metrics, run)) for run in load_runs(config, list(overrides))]
 
 
 def thetas_of(metrics: Path, run) -> dict[int, np.ndarray]:

@@ -118,13 +118,20 @@ def fly_controllers(run, thetas: dict, models, *, episodes: int = 10, steps: int
     return Tested(run, seeds, models, score, crashed)
 
 
-def fly_run(folder, models, *, episodes: int = 10, steps: int | None = None,
-             seed: int = 0) -> list[Tested]:
-    """Every variant of a finished ``mcem-jax run`` folder on a test set."""
+def fly_run(folder, models, *, episodes: int = 10, steps: int | None = None, seed: int = 0,
+            env: str | None = None) -> list[Tested]:
+    """Every variant of a finished ``mcem-jax run`` folder on a test set; ``env``: on another
+    environment instead (the run's config with that ``env.name``, its other ``[env]`` values
+    kept: a controller learned on an analytic model flown on the MJX robot)."""
     from mcem_jax.export import read_run
 
     return [fly_controllers(run, thetas, models, episodes=episodes, steps=steps, seed=seed)
-            for run, thetas in read_run(folder)]
+            for run, thetas in read_run(folder, on_env(env))]
+
+
+def on_env(env: str | None) -> list[str]:
+    """The overrides that fly a run on environment ``env`` (none for ``None``)."""
+    return [] if env is None else [f"env.name={json.dumps(env)}"]
 
 
 # ---------------------------------------------------------------------------------------------

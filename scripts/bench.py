@@ -935,13 +935,56 @@ def bench_coldpath(args, rec):
     rec["coldpath"] = rows
 
 
+RANDOMIZE_CASES = [
+    # (case, config, variant, the overrides of both, the randomised run's own)
+    ("helicopter, PoWER m = 100, T = 600, the 10 training winds", "helicopter.toml", "power",
+     ["algo.line_search=\"off\"", "algo.elite=0"],
+     [f"env.randomize.models=\"{ROOT / 'configs' / 'winds' / 'helicopter_train.csv'}\""]),
+    ("helicopter, PoWER m = 100, T = 600, winds uniform", "helicopter.toml", "power",
+     ["algo.line_search=\"off\"", "algo.elite=0"],
+     ["env.randomize={ wind_north = { uniform = [-5.0, 5.0] }, "
+      "wind_east = { uniform = [-5.0, 5.0] } }"]),
+    ("synthetic, MCEM m = 1024, T = 100, noise uniform", "synthetic.toml", None,
+     ["algo.rollouts=1024"], ["env.randomize.noise={ uniform = [0.0, 0.01] }"]),
+]
+
+
+def bench_randomize(args, rec):
+    """Models drawn per rollout against the nominal model: the compiled update at the same
+    rollouts, timed in alternating rounds (the issue's target: at most 1.2x)."""
+    rows = []
+    for case, config, variant, common, drawn in RANDOMIZE_CASES:
+        fns = []
+        for extra in ([], drawn):
+            runs = load_runs(ROOT / "configs" / config, common + extra)
+            run = next(r for r in runs if variant in (None, r.name))
+            alg = run.method.make(run.env, run.policy, run.config)
+            state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+            hp = jax.tree.map(jnp.asarray, run.hparams)
+            compile_s, _, _, compiled = jax_timing(alg.update, (state, prng.key(0, run.prng), hp), 1)
+            fns.append((compile_s, compiled, (state, prng.key(0, run.prng), hp)))
+        times = ([], [])
+        for _ in range(max(3, args.repeats)):
+            for j, (_, compiled, fargs) in enumerate(fns):
+                t = time.perf_counter()
+                jax.block_until_ready(compiled(*fargs))
+                times[j].append(time.perf_counter() - t)
+        nominal_s, drawn_s = (float(np.median(t)) for t in times)
+        ratio = float(np.median(np.array(times[1]) / np.array(times[0])))
+        rows.append(dict(case=case, nominal_s=nominal_s, drawn_s=drawn_s, ratio=ratio,
+                         nominal_compile_s=fns[0][0], drawn_compile_s=fns[1][0]))
+        print(f"randomize {case}: nominal {nominal_s * 1e3:.1f} ms, drawn {drawn_s * 1e3:.1f} ms, "
+              f"{ratio:.2f}x (compile {fns[0][0]:.1f} / {fns[1][0]:.1f} s)", flush=True)
+    rec["randomize"] = rows
+
+
 SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_steady,
             "synthetic": bench_synthetic, "sharded": bench_cores,
             "profile": bench_profile, "overhead": bench_overhead, "layout": bench_layout,
             "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
             "latency": bench_latency,
             "devices": bench_devices, "early": bench_early, "compile": bench_compile,
-            "coldpath": bench_coldpath}
+            "coldpath": bench_coldpath, "randomize": bench_randomize}
 
 
 def cpu_name() -> str:
@@ -1020,6 +1063,9 @@ def target_rows(rec) -> list[tuple[str, str, bool]]:
         x = mem[-1]["peak_bytes"] / mem[0]["peak_bytes"] - 1
         rows.append((f"peak memory flat in T_max ({mem[0]['T_max']} to {mem[-1]['T_max']}, "
                      "at most +10%)", f"{x:+.1%}", x <= 0.10))
+    for q in rec.get("randomize", []):
+        rows.append((f"{q['case']}: the update with models drawn per rollout <= 1.2x the "
+                     "nominal one", f"{q['ratio']:.2f}x", q["ratio"] <= 1.2))
     lat = rec.get("latency")
     if lat:
         rows.append(("`mcem-jax run configs/synthetic.toml`, cold: first iteration < 2 s",
@@ -1212,6 +1258,18 @@ def tables(rec) -> str:
                 "|---|---|---|"]
         for label, r in rec["latency"].items():
             out.append(f"| {label} | {r['wall_s']:.2f} s | {r['first_iteration_s']:.2f} s |")
+        out.append("")
+    if "randomize" in rec:
+        out += ["### Models drawn per rollout (`[env.randomize]`) against the nominal model",
+                "", section_stamp(rec, "randomize"),
+                "The compiled update at the same rollouts, nominal and randomised timed in "
+                "alternating calls; the ratio is the median of the calls' ratios.", "",
+                "| case | nominal | drawn | ratio | compile, nominal / drawn |",
+                "|---|---|---|---|---|"]
+        for r in rec["randomize"]:
+            out.append(f"| {r['case']} | {r['nominal_s'] * 1e3:.1f} ms | "
+                       f"{r['drawn_s'] * 1e3:.1f} ms | {r['ratio']:.2f}x | "
+                       f"{r['nominal_compile_s']:.1f} / {r['drawn_compile_s']:.1f} s |")
         out.append("")
     if "early" in rec:
         out += ["### No steps for finished episodes (an update against the same update run for "

@@ -3,6 +3,7 @@ drawn per rollout (env.randomize.models): each model's score is that model's, ev
 controller and model flies the same keys, the three file forms give one table, the outputs
 are whole and never overwritten unasked, and every bad file is one line with exit code 2."""
 
+import dataclasses
 import json
 
 import jax
@@ -232,3 +233,24 @@ def test_a_parameter_in_the_table_and_a_distribution_is_refused(learned):
     run = read_run(learned / "out")[0][0]
     with pytest.raises(RandomizeError, match="no parameter 'nope'"):
         read_models({"nope": [1.0]}, run.env, run.hparams.env)
+
+
+def test_another_environment_flies_the_same_controllers(learned, capsys):
+    import sys
+
+    sys.path.insert(0, str(learned))
+    import target_env
+
+    target_env.SHIFTED = dataclasses.replace(target_env.ENV, name="shifted", step=lambda s, a, k, p:
+                                             target_env.step(s, a, k, p._replace(
+                                                 target=p.target + 0.5)))
+    table = {"target": np.array([-0.5, 0.0])}
+    moved = fly_run(learned / "out", table, episodes=2, steps=4, env="target_env:SHIFTED")
+    plain = fly_run(learned / "out", {"target": table["target"] + 0.5}, episodes=2, steps=4)
+    assert moved[0].run.env.name == "shifted" and plain[0].run.env.name == "target"
+    for a, b in zip(moved, plain):
+        np.testing.assert_allclose(a.score, b.score, rtol=1e-6)
+    assert main(["test", str(learned / "out"), "--models", str(learned / "winds.toml"),
+                 "--env", "no_such_env", "--out", str(learned / "o2")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no_such_env" in err[0]
