@@ -20,6 +20,7 @@ along one, or per model index).
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 from pathlib import Path
@@ -85,6 +86,19 @@ class Tested(NamedTuple):
                     models_with_crashes=int(self.crashed.any(axis=(0, 2)).sum()))
 
 
+@functools.lru_cache(maxsize=32)
+def _program(env, policy, episodes: int, steps: int):
+    """The compiled test of one variant: seeds x models x episodes (kept, so the variants of a
+    run and the calls of a script compile it once per shape)."""
+
+    def one(theta, row, base, key):
+        out = flights(env, policy, theta, key, base._replace(**row), n=episodes, T=steps)
+        return out.score, out.crashed
+
+    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, None, None)),
+                            in_axes=(0, None, None, None)))
+
+
 def _scores(run, thetas, models: dict, *, episodes: int, steps: int, seed: int = 0):
     """``(score, crashed)``, each ``(S, K, n)``: controllers ``thetas`` ``(S, d)`` flying
     ``episodes`` deterministic episodes of ``steps`` steps on each of the ``K`` models (the
@@ -92,15 +106,9 @@ def _scores(run, thetas, models: dict, *, episodes: int, steps: int, seed: int =
     base = jax.tree.map(jnp.asarray, nominal(run.hparams.env))
     columns = {name: jnp.asarray(v).astype(jnp.asarray(getattr(base, name)).dtype)
                for name, v in models.items()}
-    key = jax.random.key(seed)
-
-    def one(theta, row):
-        out = flights(run.env, run.policy, theta, key, base._replace(**row), n=episodes,
-                      T=steps)
-        return out.score, out.crashed
-
-    fly = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None)))
-    score, crashed = fly(jnp.asarray(thetas, jnp.result_type(float)), columns)
+    fly = _program(run.env, run.policy, int(episodes), int(steps))
+    score, crashed = fly(jnp.asarray(thetas, jnp.result_type(float)), columns, base,
+                         jax.random.key(seed))
     return np.asarray(score), np.asarray(crashed)
 
 

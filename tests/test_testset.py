@@ -254,3 +254,13 @@ def test_another_environment_flies_the_same_controllers(learned, capsys):
                  "--env", "no_such_env", "--out", str(learned / "o2")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no_such_env" in err[0]
+
+
+def test_a_runs_variants_share_one_compiled_test(learned):
+    from mcem_jax.testset import _program
+
+    _program.cache_clear()
+    tested = fly_run(learned / "out", {"target": np.array([0.0, 0.3, 0.6])}, episodes=2, steps=4)
+    assert len(tested) == 2
+    program = _program(tested[0].run.env, tested[0].run.policy, 2, 4)
+    assert _program.cache_info().currsize == 1 and program._cache_size() == 1
