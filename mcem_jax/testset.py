@@ -20,7 +20,6 @@ along one, or per model index).
 from __future__ import annotations
 
 import csv
-import functools
 import io
 import json
 from pathlib import Path
@@ -86,17 +85,26 @@ class Tested(NamedTuple):
                     models_with_crashes=int(self.crashed.any(axis=(0, 2)).sum()))
 
 
-@functools.lru_cache(maxsize=32)
+_PROGRAMS: dict = {}
+
+
 def _program(env, policy, episodes: int, steps: int):
-    """The compiled test of one variant: seeds x models x episodes (kept, so the variants of a
-    run and the calls of a script compile it once per shape)."""
+    """The compiled test of one variant: seeds x models x episodes, kept per environment and
+    policy (a policy with a ``spec`` is known by it: each config builds its own object), so
+    the variants of a run and the calls of a script compile it once per shape."""
+    same = (policy.name, policy.n_params, policy.channel_of_param, policy.spec)
+    key = (env, same if policy.spec is not None else policy, episodes, steps)
+    if key not in _PROGRAMS:
+        if len(_PROGRAMS) >= 32:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
 
-    def one(theta, row, base, key):
-        out = flights(env, policy, theta, key, base._replace(**row), n=episodes, T=steps)
-        return out.score, out.crashed
+        def one(theta, row, base, key):
+            out = flights(env, policy, theta, key, base._replace(**row), n=episodes, T=steps)
+            return out.score, out.crashed
 
-    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, None, None)),
-                            in_axes=(0, None, None, None)))
+        _PROGRAMS[key] = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, None, None)),
+                                          in_axes=(0, None, None, None)))
+    return _PROGRAMS[key]
 
 
 def _scores(run, thetas, models: dict, *, episodes: int, steps: int, seed: int = 0):

@@ -257,10 +257,10 @@ def test_another_environment_flies_the_same_controllers(learned, capsys):
 
 
 def test_a_runs_variants_share_one_compiled_test(learned):
-    from mcem_jax.testset import _program
+    from mcem_jax.testset import _PROGRAMS, _program
 
-    _program.cache_clear()
+    _PROGRAMS.clear()
     tested = fly_run(learned / "out", {"target": np.array([0.0, 0.3, 0.6])}, episodes=2, steps=4)
-    assert len(tested) == 2
-    program = _program(tested[0].run.env, tested[0].run.policy, 2, 4)
-    assert _program.cache_info().currsize == 1 and program._cache_size() == 1
+    assert len(tested) == 2 and tested[0].run.policy is not tested[1].run.policy
+    program = _program(tested[1].run.env, tested[1].run.policy, 2, 4)
+    assert len(_PROGRAMS) == 1 and program._cache_size() == 1        # traced once
