@@ -249,24 +249,30 @@ def test_set(panels, path: str | Path, title: str = ""):
     models = panels[0][1]
     varied = [n for n, v in models.items() if np.unique(np.asarray(v)).size > 1]
     if len(varied) == 2:
-        fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels) + 1.2, 4.0),
-                                 squeeze=False, sharey=True)
+        cols = min(4, len(panels))
+        rows = -(-len(panels) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols + 1.2, 3.8 * rows),
+                                 squeeze=False, sharex=True, sharey=True)
         allm = np.concatenate([np.asarray(m).mean(axis=0) for _, _, m, _ in panels])
         vmin, vmax = np.percentile(allm, 5), allm.max()
         x, y = (np.asarray(models[n], float) for n in varied)
-        for ax, (label, _, means, crashed) in zip(axes[0], panels):
+        for ax in axes.flat[len(panels):]:
+            ax.set_visible(False)
+        for ax, (label, _, means, crashed) in zip(axes.flat, panels):
             sc = ax.scatter(x, y, c=np.clip(np.asarray(means).mean(axis=0), vmin, vmax),
                             vmin=vmin, vmax=vmax, cmap="viridis", s=36)
             crashed = np.asarray(crashed, bool)
             ax.scatter(x[crashed], y[crashed], marker="x", c="red", s=60,
                        label=f"a flight ended early ({int(crashed.sum())})")
             ax.set_title(textwrap.fill(label, 40), fontsize=10)
-            ax.set_xlabel(varied[0])
             ax.grid(alpha=0.3)
             if crashed.any():
                 ax.legend(fontsize=7, loc="upper right")
-        axes[0][0].set_ylabel(varied[1])
-        fig.colorbar(sc, ax=list(axes[0]), label=f"mean return over seeds (clipped at the "
+        for ax in axes[-1]:
+            ax.set_xlabel(varied[0])
+        for ax in axes[:, 0]:
+            ax.set_ylabel(varied[1])
+        fig.colorbar(sc, ax=list(axes.flat), label=f"mean return over seeds (clipped at the "
                      f"5th percentile, {vmin:.4g})")
         return _save(fig, path, title, tight=False)
     fig, ax = plt.subplots(figsize=(8, 4))

@@ -74,6 +74,8 @@ def main():
     ap.add_argument("--only", nargs="*", help="variants to (re)train (default: all)")
     ap.add_argument("--set", action="append", default=[], help="a config override (testing)")
     ap.add_argument("--draw-winds", metavar="FOLDER", help="write the wind files and stop")
+    ap.add_argument("--page-only", action="store_true",
+                    help="rewrite the page and pictures from OUT/generalized_results.json")
     args = ap.parse_args()
     if args.draw_winds:
         draw_winds(Path(args.draw_winds))
@@ -82,6 +84,9 @@ def main():
     (out / "img").mkdir(parents=True, exist_ok=True)
     runs = load_runs(CONFIG, [f"train.seeds={args.seeds}", *args.set])
     test = read_models(WINDS / "helicopter_test.csv", runs[0].env, nominal(runs[0].hparams.env))
+    if args.page_only:
+        write_page(out, runs, json.loads((out / "generalized_results.json").read_text()), test)
+        return
     calm = {"wind_north": np.zeros(1), "wind_east": np.zeros(1)}
     json_path = out / "generalized_results.json"
     record = json.loads(json_path.read_text()) if json_path.is_file() else {}
@@ -131,7 +136,8 @@ def write_page(out: Path, runs, record: dict, test: dict) -> None:
                     f"crashed) | {s['mean']:.0f} +- {s['sd_over_seeds']:.0f} | "
                     f"{w['mean']:.0f} at ({w['wind_north']:+.1f}, {w['wind_east']:+.1f}) | "
                     f"{s['crashes']}/{s['flights']} | {s['models_with_crashes']} | "
-                    f"{np.mean(v['env_steps']) / 1e6:.1f}M | {v['wall_s']:.0f} s |")
+                    f"{np.mean(v['env_steps']) / 1e6:.1f}M | {v['wall_s']:.0f} s | "
+                    f"{growth(v['theta'], runs[0].theta0):.1f}x |")
     verdicts = []
     if {"power_calm", "power_winds"} <= set(variants):
         c, r = variants["power_calm"], variants["power_winds"]
@@ -170,8 +176,12 @@ def write_page(out: Path, runs, record: dict, test: dict) -> None:
         f"Weak baseline (the start of every run): {b['mean']:.0f} on the test winds, "
         f"{b['crashes']}/{b['flights']} crashed, worst wind {b['worst_model']['mean']:.0f}.", "",
         "| variant | trained on | calm air | test winds (mean +- sd over seeds) | worst wind "
-        "(N, E) | crashed flights | winds with a crash | env steps per seed | training wall |",
-        "|---|---|---|---|---|---|---|---|---|", *rows, "", *verdicts, "",
+        "(N, E) | crashed flights | winds with a crash | env steps per seed | training wall | "
+        "gains grown |", "|---|---|---|---|---|---|---|---|---|---|", *rows, "", *verdicts, "",
+        "'Gains grown': the median over the 12 weights of |learned / baseline| (mean over "
+        "seeds of the learned weights). A fixed linear controller cannot sense the wind; a "
+        "stiffer one holds the hover closer against it, and that is what the column shows "
+        "the best test-wind scores to have.", "",
         "Mean score per test wind, a panel per variant (red x: a flight crashed there): "
         "![test winds](img/generalized_test.png)", "",
         "Learning curves (calm-air evaluation): ![curves](img/generalized.png)", ""]
@@ -183,6 +193,14 @@ def write_page(out: Path, runs, record: dict, test: dict) -> None:
     curves([(variants[n]["label"], np.array(variants[n]["eval_curve"])) for n in names],
            out / "img" / "generalized.png")
     print(f"wrote {out / 'generalized_results.md'}")
+
+
+def growth(thetas, theta0) -> float:
+    """How far a variant's gains grew from the baseline: the median over weights of
+    ``|mean over seeds of theta / theta0|`` (weights of the baseline at 0 left out)."""
+    theta0 = np.asarray(theta0, float)
+    keep = np.abs(theta0) > 1e-9
+    return float(np.median(np.abs(np.mean(thetas, axis=0)[keep] / theta0[keep])))
 
 
 def curves(items, path):
