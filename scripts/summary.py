@@ -6,7 +6,9 @@
 Every number in the block comes from a file another script wrote: ``comparison_results.json``
 (``compare_methods.py``), ``optimum.json`` (``optimum.py``), ``helicopter_results.json``
 (``reproduce_helicopter.py``), ``gymnasium_results.json`` (``reproduce_gymnasium.py``),
-``ablations_results.json`` (``mcem_ablations.py``) and ``bench_results.json`` (``bench.py``). Each of those pages
+``ablations_results.json`` (``mcem_ablations.py``), ``generalized_results.json``
+(``reproduce_generalized.py``), ``robba_transfer_results.json`` (``reproduce_robba_transfer.py``)
+and ``bench_results.json`` (``bench.py``). Each of those pages
 names its command and commit.
 """
 
@@ -83,6 +85,7 @@ def block(docs: Path = ROOT / "docs") -> str:
     lines.append(f"| gymnasium CartPole-v1 (at most 500), flown outside JAX | {pm(mc)} "
                  f"(long horizons) | {pm(pw)} | "
                  f"{'CEM: ' + pm(cem) if cem else 'not run'} |")
+    lines += held_out_rows(docs)
     med = lambda key: statistics.median(r[key] for r in bench["rounds"])
     # ratios as the benchmark's targets table takes them: the median over rounds of each
     # round's ratio (the two sides of a ratio share a round's load)
@@ -97,6 +100,37 @@ def block(docs: Path = ROOT / "docs") -> str:
               f"{pw['iteration_s'] / gym['jax_iteration_s']:.0f}x a JAX environment's iteration "
               "of the same size.", END]
     return "\n".join(lines)
+
+
+def held_out_rows(docs: Path) -> list[str]:
+    """The held-out models' rows (issue 32), from ``generalized_results.json``
+    (``reproduce_generalized.py``) and ``robba_transfer_results.json``
+    (``reproduce_robba_transfer.py``), when they are there."""
+    rows = []
+    if (docs / "generalized_results.json").is_file():
+        v = _load(docs, "generalized_results.json")["variants"]
+
+        def pair(method):
+            calm, wind = v.get(f"{method}_calm"), v.get(f"{method}_winds")
+            if not (calm and wind):
+                return "not run"
+            c, w = calm["summary"], wind["summary"]
+            return (f"{c['mean']:.0f} calm-trained, {w['mean']:.0f} wind-trained "
+                    f"({c['crashes'] + w['crashes']} crashes)")
+        rows.append("| helicopter, 100 held-out winds ([generalized](docs/generalized_results.md))"
+                    f", score per flight | {pair('mcem')} | {pair('power')} | CMA-ES: "
+                    f"{pair('cmaes')} |")
+    if (docs / "robba_transfer_results.json").is_file():
+        got = {(r.get("config"), r.get("variant")): r["tests"]
+               for r in _load(docs, "robba_transfer_results.json")["rows"]}
+        nom, rnd = got.get(("robba.toml", "main")), got.get(("robba_randomized.toml", "tuned"))
+        if nom and rnd:
+            cell = lambda t: (f"MJX {t['mjx']['falls']}/{t['mjx']['episodes']}, perturbed "
+                              f"{t['perturbed']['falls']}/{t['perturbed']['episodes']}")
+            rows.append("| RobBa falls, analytic to MJX and 100 perturbed models "
+                        "([transfer](docs/robba_transfer_results.md)) | nominal-trained: "
+                        f"{cell(nom)}; randomised: {cell(rnd)} | not run | not run |")
+    return rows
 
 
 def main(argv=None) -> int:

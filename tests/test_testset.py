@@ -264,3 +264,44 @@ def test_a_runs_variants_share_one_compiled_test(learned):
     assert len(tested) == 2 and tested[0].run.policy is not tested[1].run.policy
     program = _program(tested[1].run.env, tested[1].run.policy, 2, 4)
     assert len(_PROGRAMS) == 1 and program._cache_size() == 1        # traced once
+
+
+@pytest.mark.parametrize("script, argv, kept", [
+    ("reproduce_generalized.py", ["--draw-winds", "{tmp}"],
+     ["configs/winds/helicopter_train.csv", "configs/winds/helicopter_test.csv"]),
+    ("reproduce_robba_transfer.py", ["--draw-models", "{tmp}/test.csv"],
+     ["configs/robba_models/test.csv"]),
+])
+def test_the_kept_test_models_are_the_scripts_draws(tmp_path, script, argv, kept):
+    """The repository's training and test models are what the scripts draw with their fixed
+    seeds (kept, so that every reader tests on the same ones)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, str(root / "scripts" / script),
+                    *[a.format(tmp=tmp_path) for a in argv]], check=True, cwd=root / "scripts",
+                   capture_output=True)
+    for path in kept:
+        assert (tmp_path / Path(path).name).read_text() == (root / path).read_text()
+
+
+@pytest.mark.slow
+def test_the_generalized_helicopter_script_runs_and_its_verdicts_are_its_numbers(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, str(root / "scripts" / "reproduce_generalized.py"),
+                    "--seeds", "1", "--out", str(tmp_path), "--set", "train.iterations=1",
+                    "--set", "train.eval_rollouts=1", "--set", "train.eval_steps=50"],
+                   check=True, cwd=root / "scripts", capture_output=True)
+    record = json.loads((tmp_path / "generalized_results.json").read_text())
+    page = (tmp_path / "generalized_results.md").read_text()
+    assert len(record["variants"]) == 7 and (tmp_path / "img" / "generalized_test.png").is_file()
+    calm, wind = record["variants"]["power_calm"], record["variants"]["power_winds"]
+    met = wind["summary"]["crashes"] == 0 and wind["summary"]["mean"] > calm["summary"]["mean"]
+    assert ("): met.**" if met else "): not met.**") in page
+    assert f"{wind['summary']['mean']:.0f}" in page and len(wind["by_model"]) == 100
