@@ -61,8 +61,43 @@ def _helicopter_blocks(spec, theta, obs):
                      wz * z + ww * w + tc], axis=-1)
 
 
+_ACT = {"tanh": np.tanh, "relu": lambda x: np.maximum(x, 0.0),
+        "elu": lambda x: np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))}
+
+
+def _mlp(spec, theta, obs):
+    """``h_l = act(W_l h_{l-1} + b_l)``, ``u = g(W_L h + b_L)``; ``theta`` is each layer's
+    ``W_l`` (row-major, ``(out, in)``) then ``b_l``."""
+    sizes = [int(spec["n_features"]), *map(int, spec["hidden"]), int(spec["n_actions"])]
+    h, k = obs, 0
+    for j in range(len(sizes) - 1):
+        o, i = sizes[j + 1], sizes[j]
+        W, b = theta[k:k + o * i].reshape(o, i), theta[k + o * i:k + o * i + o]
+        k += o * i + o
+        h = h @ W.T + b
+        if j < len(sizes) - 2:
+            h = _ACT[spec["activation"]](h)
+    bound = float(spec["bound"])
+    if spec["squash"] == "tanh":
+        return bound * np.tanh(h)
+    return np.clip(h, -bound, bound) if spec["squash"] == "clip" else h
+
+
+def _rbf(spec, theta, obs):
+    """``u = W phi(obs)``, ``phi_c = exp(-sum_i ((obs_i - c_i) / w_i)^2 / 2)`` (normalised:
+    over their sum), a constant 1 last with ``bias``."""
+    C, w = np.asarray(spec["centres"], float), np.asarray(spec["widths"], float)
+    z = (obs[..., None, :] - C) / w
+    phi = np.exp(-0.5 * np.sum(z * z, axis=-1))
+    if spec["normalize"]:
+        phi = phi / (phi.sum(axis=-1, keepdims=True) + 1e-12)
+    if spec["bias"]:
+        phi = np.concatenate([phi, np.ones(phi.shape[:-1] + (1,))], axis=-1)
+    return phi @ theta.reshape(int(spec["n_actions"]), phi.shape[-1]).T
+
+
 FAMILIES = {"linear": _linear, "sigmoid_linear": _sigmoid_linear,
-            "helicopter_blocks": _helicopter_blocks}
+            "helicopter_blocks": _helicopter_blocks, "mlp": _mlp, "rbf": _rbf}
 
 
 class Controller:

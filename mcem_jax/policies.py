@@ -103,3 +103,98 @@ def helicopter_blocks(channels: bool = True) -> Policy:
 
     return Policy("helicopter_blocks", 12, apply, _HELI_CHANNEL_OF if channels else (0,) * 12,
                   HELICOPTER_BASELINE, spec=(("family", "helicopter_blocks"),))
+
+
+# --- beyond linear: a neural network and radial features ---------------------------------------
+
+ACTIVATIONS = {"tanh": jnp.tanh, "relu": jax.nn.relu, "elu": jax.nn.elu}
+SQUASHES = ("none", "tanh", "clip")
+
+
+def mlp_shapes(n_features: int, n_actions: int, hidden: tuple[int, ...]):
+    """The layers' ``(out, in)`` shapes, input to output."""
+    sizes = (n_features, *hidden, n_actions)
+    return tuple((sizes[i + 1], sizes[i]) for i in range(len(sizes) - 1))
+
+
+def mlp(n_features: int, n_actions: int = 1, hidden: tuple[int, ...] = (16,),
+        activation: str = "tanh", squash: str = "none", bound: float = 1.0,
+        init_scale: float = 1.0, seed: int = 0) -> Policy:
+    """A multilayer perceptron, ``u = g(W_L h_{L-1} + b_L)``, ``h_l = act(W_l h_{l-1} + b_l)``,
+    ``h_0 = x``; ``g`` is ``bound tanh(.)``, ``clip(., -bound, bound)`` or nothing. ``theta``
+    is one flat vector, each layer's ``W_l`` (row-major, ``(out, in)``) then ``b_l``, so every
+    method explores and updates it as it does a linear policy's. The default start: hidden
+    weights ``N(0, init_scale^2 / in)`` from ``seed``, biases 0, the output layer 0 (the
+    policy starts at ``u = g(0)``)."""
+    import numpy as np
+
+    shapes = mlp_shapes(n_features, n_actions, tuple(hidden))
+    act = ACTIVATIONS[activation]
+    sizes = [o * i + o for o, i in shapes]
+    n = sum(sizes)
+
+    def apply(theta, obs):
+        h, k = obs, 0
+        for j, (o, i) in enumerate(shapes):
+            W = theta[k:k + o * i].reshape(o, i)
+            b = theta[k + o * i:k + o * i + o]
+            k += o * i + o
+            h = W @ h + b
+            if j < len(shapes) - 1:
+                h = act(h)
+        if squash == "tanh":
+            return bound * jnp.tanh(h)
+        return jnp.clip(h, -bound, bound) if squash == "clip" else h
+
+    rng = np.random.default_rng(seed)
+    start = []
+    for j, (o, i) in enumerate(shapes):
+        last = j == len(shapes) - 1
+        start += ([0.0] * (o * i) if last else
+                  (rng.standard_normal(o * i) * init_scale / np.sqrt(i)).tolist())
+        start += [0.0] * o
+    spec = (("family", "mlp"), ("n_features", n_features), ("n_actions", n_actions),
+            ("hidden", tuple(int(h) for h in hidden)), ("activation", activation),
+            ("squash", squash), ("bound", float(bound)))
+    return Policy("mlp", n, apply, (0,) * n, tuple(float(v) for v in start), spec=spec)
+
+
+def rbf_centres(low, high, n: int, kind: str = "grid", seed: int = 0):
+    """Centres over the box ``[low, high]`` (per feature): a grid of ``n`` per feature
+    (``n^d`` centres) or ``n`` drawn uniformly with ``seed``. ``(C, d)`` NumPy array."""
+    import numpy as np
+
+    low, high = np.asarray(low, float), np.asarray(high, float)
+    if kind == "grid":
+        axes = [np.linspace(lo, hi, n) if n > 1 else np.array([(lo + hi) / 2])
+                for lo, hi in zip(low, high)]
+        return np.stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")], axis=1)
+    return np.random.default_rng(seed).uniform(low, high, (n, low.size))
+
+
+def rbf(n_features: int, n_actions: int, centres, widths, normalize: bool = False,
+        bias: bool = True) -> Policy:
+    """Radial features, ``u = W phi(x)``: ``phi_c(x) = exp(-sum_i ((x_i - c_i) / w_i)^2 / 2)``
+    for each centre ``c`` (``normalize``: divided by their sum), and a constant 1 with
+    ``bias``. ``W = theta.reshape(n_actions, C (+ 1))``."""
+    import numpy as np
+
+    C = np.asarray(centres, float).reshape(-1, n_features)
+    w = np.broadcast_to(np.asarray(widths, float), (n_features,))
+    n_phi = C.shape[0] + int(bias)
+    Cj, wj = jnp.asarray(C), jnp.asarray(w)
+
+    def apply(theta, obs):
+        z = (obs[None, :] - Cj.astype(obs.dtype)) / wj.astype(obs.dtype)
+        phi = jnp.exp(-0.5 * jnp.sum(z * z, axis=1))
+        if normalize:
+            phi = phi / (jnp.sum(phi) + 1e-12)
+        if bias:
+            phi = jnp.concatenate([phi, jnp.ones((1,), phi.dtype)])
+        return theta.reshape(n_actions, n_phi) @ phi
+
+    spec = (("family", "rbf"), ("n_features", n_features), ("n_actions", n_actions),
+            ("centres", tuple(tuple(float(v) for v in c) for c in C)),
+            ("widths", tuple(float(v) for v in w)), ("normalize", bool(normalize)),
+            ("bias", bool(bias)))
+    return Policy("rbf", n_actions * n_phi, apply, (0,) * (n_actions * n_phi), spec=spec)

@@ -5,7 +5,8 @@
   outside JAX: :mod:`mcem_jax.envs.gymnasium_adapter`) or ``"package.module:ATTR"`` (an
   ``Env``, or a callable returning one);
 * ``policy.name``: ``"default"`` (the environment's own, ``Env.policy``), a policy family
-  (:data:`POLICY_FAMILIES`: ``"linear"``, ``"sigmoid_linear"``) or ``"package.module:ATTR"``
+  (:data:`POLICY_FAMILIES`: ``"linear"``, ``"sigmoid_linear"``, ``"mlp"``, ``"rbf"``) or
+  ``"package.module:ATTR"``
   (a ``Policy``, or a callable ``(env, **options) -> Policy``); the other ``[policy]`` keys
   but ``theta0`` are the options of the family or callable.
 
@@ -19,7 +20,8 @@ import inspect
 
 from mcem_jax.base import NameError_, import_object
 from mcem_jax.environment import Env, ParamError, registered_envs
-from mcem_jax.policies import Policy, linear, sigmoid_linear
+from mcem_jax.policies import (ACTIVATIONS, SQUASHES, Policy, linear, mlp, rbf,
+                               rbf_centres, sigmoid_linear)
 
 # The built-in environments and the environment families, found by module name: importing
 # BUILTIN_ENVS registers the built-ins, and ENV_FAMILIES[prefix] makes ``PREFIX:NAME``. The
@@ -44,8 +46,83 @@ def _sigmoid_linear(env: Env) -> Policy:
     return sigmoid_linear(env.obs_size)
 
 
+def _positive(name: str, value, integer: bool = False):
+    ok = (isinstance(value, int) if integer else isinstance(value, (int, float))) \
+        and not isinstance(value, bool) and value > 0 and value == value and value != float("inf")
+    if not ok:
+        raise NameError_(f"policy.{name} must be a positive {'integer' if integer else 'number'}"
+                         f", got {value!r}")
+    return value
+
+
+def _choice(name: str, value, allowed) -> str:
+    if value not in allowed:
+        raise NameError_(f"policy.{name} must be one of {list(allowed)}, got {value!r}")
+    return value
+
+
+def _mlp(env: Env, hidden=(16,), activation: str = "tanh", squash: str = "none",
+         bound: float = 1.0, init_scale: float = 1.0, seed: int = 0) -> Policy:
+    """A multilayer perceptron from the observation to the action
+    (:func:`mcem_jax.policies.mlp`)."""
+    if isinstance(hidden, int) and not isinstance(hidden, bool):
+        hidden = [hidden]
+    if not (isinstance(hidden, (list, tuple)) and hidden):
+        raise NameError_(f"policy.hidden must be a non-empty list of layer sizes, got {hidden!r}")
+    for h in hidden:
+        _positive("hidden", h, integer=True)
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise NameError_(f"policy.seed must be an integer, got {seed!r}")
+    return mlp(env.obs_size, env.action_size, tuple(hidden),
+               _choice("activation", activation, sorted(ACTIVATIONS)),
+               _choice("squash", squash, SQUASHES), float(_positive("bound", bound)),
+               float(_positive("init_scale", init_scale)), seed)
+
+
+def _box(name: str, value, d: int) -> list[float]:
+    values = [value] * d if isinstance(value, (int, float)) and not isinstance(value, bool) \
+        else value
+    if not (isinstance(values, (list, tuple)) and len(values) == d and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) < float("inf")
+            for v in values)):
+        raise NameError_(f"policy.{name} must be a number or a list of {d} (one per "
+                         f"observation), got {value!r}")
+    return [float(v) for v in values]
+
+
+def _rbf(env: Env, n: int = 5, centres: str = "grid", low=-1.0, high=1.0, width=None,
+         normalize: bool = False, bias: bool = True, seed: int = 0) -> Policy:
+    """Radial features over the observation box ``[low, high]`` (:func:`mcem_jax.policies.rbf`):
+    a grid of ``n`` centres per observation (``centres = "grid"``, ``n^d`` in all) or ``n``
+    drawn uniformly (``"random"``); ``width`` per observation defaults to the grid's spacing
+    (the box over ``n^(1/d)`` for random centres)."""
+    d = env.obs_size
+    _positive("n", n, integer=True)
+    _choice("centres", centres, ("grid", "random"))
+    lo, hi = _box("low", low, d), _box("high", high, d)
+    if not all(a < b for a, b in zip(lo, hi)):
+        raise NameError_(f"policy.low must be below policy.high in every observation, got "
+                         f"{lo} and {hi}")
+    count = n ** d if centres == "grid" else n
+    if count > 100_000:
+        raise NameError_(f"policy.n = {n}: a grid of {n}^{d} = {count} centres is too many; "
+                         "use centres = \"random\" with n centres")
+    for name, value in (("normalize", normalize), ("bias", bias)):
+        if not isinstance(value, bool):
+            raise NameError_(f"policy.{name} must be true or false, got {value!r}")
+    per = n if centres == "grid" else max(n ** (1.0 / d), 1.0)
+    if width is None:
+        width = [(b - a) / max(per - 1, 1) for a, b in zip(lo, hi)]
+    width = _box("width", width, d)
+    for w in width:
+        _positive("width", w)
+    return rbf(d, env.action_size, rbf_centres(lo, hi, n, centres, seed), width, normalize,
+               bias)
+
+
 # policy families by name: ``(env, **options) -> Policy``
-POLICY_FAMILIES = {"linear": _linear, "sigmoid_linear": _sigmoid_linear}
+POLICY_FAMILIES = {"linear": _linear, "sigmoid_linear": _sigmoid_linear, "mlp": _mlp,
+                   "rbf": _rbf}
 
 
 def get_env(name: str, backend: str | None = None) -> Env:

@@ -975,6 +975,23 @@ def bench_randomize(args, rec):
                          nominal_compile_s=fns[0][0], drawn_compile_s=fns[1][0]))
         print(f"randomize {case}: nominal {nominal_s * 1e3:.1f} ms, drawn {drawn_s * 1e3:.1f} ms, "
               f"{ratio:.2f}x (compile {fns[0][0]:.1f} / {fns[1][0]:.1f} s)", flush=True)
+    from mcem_jax.train import train
+
+    # a whole run (the training loop and its calm-air evaluation), after its first iteration
+    case, config, variant, common, drawn = RANDOMIZE_CASES[0]
+    runs = [next(r for r in load_runs(ROOT / "configs" / config, common + extra + [
+        "train.iterations=10", "train.seeds=2", "train.eval_rollouts=2"]) if r.name == variant)
+        for extra in ([], drawn)]
+    walls = ([], [])
+    for _ in range(3):
+        for j, run in enumerate(runs):
+            res = train(run, progress=False)
+            walls[j].append(float(res["wall_s"] - res["first_iteration_s"]))
+    ratio = float(np.median(np.array(walls[1]) / np.array(walls[0])))
+    rows.append(dict(case=case.replace("PoWER", "PoWER run, 10 iterations x 2 seeds,"),
+                     nominal_s=float(np.median(walls[0])), drawn_s=float(np.median(walls[1])),
+                     ratio=ratio, nominal_compile_s=None, drawn_compile_s=None, whole_run=True))
+    print(f"randomize, whole run: {ratio:.2f}x", flush=True)
     rec["randomize"] = rows
 
 
@@ -1064,7 +1081,7 @@ def target_rows(rec) -> list[tuple[str, str, bool]]:
         rows.append((f"peak memory flat in T_max ({mem[0]['T_max']} to {mem[-1]['T_max']}, "
                      "at most +10%)", f"{x:+.1%}", x <= 0.10))
     for q in rec.get("randomize", []):
-        rows.append((f"{q['case']}: the update with models drawn per rollout <= 1.2x the "
+        rows.append((f"{q['case']}: with models drawn per rollout <= 1.2x the "
                      "nominal one", f"{q['ratio']:.2f}x", q["ratio"] <= 1.2))
     lat = rec.get("latency")
     if lat:
@@ -1263,13 +1280,15 @@ def tables(rec) -> str:
         out += ["### Models drawn per rollout (`[env.randomize]`) against the nominal model",
                 "", section_stamp(rec, "randomize"),
                 "The compiled update at the same rollouts, nominal and randomised timed in "
-                "alternating calls; the ratio is the median of the calls' ratios.", "",
+                "alternating calls, and a whole training run in alternating runs (3); the ratio "
+                "is the median of the pairs' ratios.", "",
                 "| case | nominal | drawn | ratio | compile, nominal / drawn |",
                 "|---|---|---|---|---|"]
         for r in rec["randomize"]:
+            compile_cell = ("(its first iteration left out)" if r.get("whole_run") else
+                            f"{r['nominal_compile_s']:.1f} / {r['drawn_compile_s']:.1f} s")
             out.append(f"| {r['case']} | {r['nominal_s'] * 1e3:.1f} ms | "
-                       f"{r['drawn_s'] * 1e3:.1f} ms | {r['ratio']:.2f}x | "
-                       f"{r['nominal_compile_s']:.1f} / {r['drawn_compile_s']:.1f} s |")
+                       f"{r['drawn_s'] * 1e3:.1f} ms | {r['ratio']:.2f}x | {compile_cell} |")
         out.append("")
     if "early" in rec:
         out += ["### No steps for finished episodes (an update against the same update run for "

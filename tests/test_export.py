@@ -28,6 +28,16 @@ CASES = [
       "algo": {"name": "power"}}, 1.0),                                        # threshold
     ({"env": {"name": "gymnasium:Acrobot-v1"}, "algo": {"name": "power"}}, 1.0),   # argmax
     ({"env": {"name": "gymnasium:Pendulum-v1"}, "algo": {"name": "power"}}, 3.0),  # box
+    ({"env": {"name": "robba"}, "policy": {"name": "mlp", "hidden": [8, 5],
+                                           "activation": "relu"}}, 1.0),
+    ({"env": {"name": "helicopter"}, "policy": {"name": "mlp", "hidden": 6, "activation": "elu",
+                                                "squash": "tanh", "bound": 0.7}}, 2.0),
+    ({"env": {"name": "synthetic"}, "policy": {"name": "mlp", "squash": "clip",
+                                               "bound": 0.2}}, 2.0),
+    ({"env": {"name": "synthetic"}, "policy": {"name": "rbf", "n": 4}}, 1.0),
+    ({"env": {"name": "robba"}, "policy": {"name": "rbf", "n": 30, "centres": "random",
+                                           "normalize": True, "bias": False,
+                                           "low": [-0.5, -2.0, -1.0, -1.0], "high": 0.5}}, 0.5),
 ]
 
 
