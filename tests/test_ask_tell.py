@@ -204,12 +204,13 @@ OTHER_METHODS = {
     "enac": dict(rollouts=20, H=30, sigma=0.5, lr=0.3, optimizer="adam"),
     "fd": dict(rollouts=8, H=30, sigma=0.3, lr=0.01),
     "cem": dict(rollouts=20, H=30, sigma=1.0, elite=5, cem_alpha=0.7, cem_noise=0.05),
+    "ars": dict(rollouts=16, H=30, sigma=0.3, lr=0.5, top=4),
     "evosax:SimpleES": dict(rollouts=20, H=30, sigma=1.0),
     "evosax:CMA_ES": dict(rollouts=20, H=30, sigma=1.0),
 }
 
 
-@pytest.mark.parametrize("label", [pytest.param(n, marks=[] if n in ("gpomdp episode", "cem")
+@pytest.mark.parametrize("label", [pytest.param(n, marks=[] if n in ("gpomdp episode", "cem", "ars")
                                                 else [pytest.mark.slow])
                                    for n in OTHER_METHODS])
 def test_every_method_tell_on_its_updates_rollouts_is_its_update(label):
