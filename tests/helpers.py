@@ -94,3 +94,23 @@ def em_stats(env, policy, b0, rho, dtype=jnp.float32, second_moment=False):
     from mcem_jax.statistics import em_reducer
     return em_reducer(jnp.asarray(b0, dtype), jnp.asarray(rho, dtype), policy.channel_of_param,
                       policy.n_params, env.num_rewards, dtype, second_moment=second_moment)
+
+
+def assert_one_line_refusal(cfg: dict, message: str, tmp_path, capsys) -> None:
+    """``cfg`` (a config table) is refused by ``load_runs`` with ``message``, and by ``mcem-jax
+    run`` with exit code 2 and one line on stderr that holds ``message``."""
+    import re
+
+    import pytest
+    import tomli_w
+
+    from mcem_jax.cli import main
+    from mcem_jax.config import ConfigError, load_runs
+
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_runs(cfg)
+    path = tmp_path / "bad.toml"
+    path.write_text(tomli_w.dumps(cfg))
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err

@@ -6,9 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import assert_one_line_refusal
 from mcem_jax.baselines.ars import ars_step
-from mcem_jax.cli import main
-from mcem_jax.config import ConfigError, load_runs
+from mcem_jax.config import load_runs
 from mcem_jax.train import train
 
 
@@ -60,12 +60,4 @@ def test_ars_learns_the_synthetic_problem():
 ])
 def test_bad_settings_are_one_line(tmp_path, capsys, algo, message):
     cfg = {"env": {"name": "synthetic"}, "algo": {"name": "ars", **algo}}
-    with pytest.raises(ConfigError, match=message.replace("(", r"\(")):
-        load_runs(cfg)
-    import tomli_w
-
-    path = tmp_path / "bad.toml"
-    path.write_text(tomli_w.dumps(cfg))
-    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1
+    assert_one_line_refusal(cfg, message, tmp_path, capsys)

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcem_jax.cli import main
-from mcem_jax.config import ConfigError, load_runs
+from helpers import assert_one_line_refusal
+from mcem_jax.config import load_runs
 from mcem_jax.policies import mlp, mlp_shapes, rbf, rbf_centres
 from mcem_jax.train import train
 
@@ -100,15 +100,7 @@ def test_an_mlp_of_ten_thousand_parameters_updates_in_one_program():
 ])
 def test_bad_options_are_one_line_and_exit_2(tmp_path, capsys, policy, message):
     cfg = {"env": {"name": "synthetic"}, "policy": policy}
-    with pytest.raises(ConfigError, match=message.replace("(", r"\(")):
-        load_runs(cfg)
-    import tomli_w
-
-    path = tmp_path / "bad.toml"
-    path.write_text(tomli_w.dumps(cfg))
-    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and message in err[0]
+    assert_one_line_refusal(cfg, message, tmp_path, capsys)
 
 
 def test_the_policies_are_pure_and_jit_and_vmap_over_parameters():
