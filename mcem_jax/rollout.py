@@ -240,12 +240,15 @@ ROLLOUT_AXES = {"first": 0, "last": -1}
 
 BLOCK = 50                 # the engine's block of random draws, in steps (docs/benchmarks.md)
 BLOCK_VALUES = 1 << 21     # ... at most this many rollout-steps in one block
+BLOCK_EPS = 1 << 24        # ... and at most this many exploration values (64 MiB of float32)
 
 
-def auto_block(T_max: int, m: int) -> int:
+def auto_block(T_max: int, m: int, d: int = 1) -> int:
     """The engine's ``rng_block``: ``min(T_max, 50)`` steps, fewer when ``m`` rollouts of that
-    many steps would exceed ``2^21`` rollout-steps (the block's draws are held at once)."""
-    return max(1, min(T_max, BLOCK, BLOCK_VALUES // max(m, 1)))
+    many steps would exceed ``2^21`` rollout-steps or their exploration of ``d`` parameters
+    ``2^24`` values (the block's draws are held at once; the second bound binds only for large
+    policies: ``d = 12``, ``m = 4096`` still take 50)."""
+    return max(1, min(T_max, BLOCK, BLOCK_VALUES // max(m, 1), BLOCK_EPS // max(m * d, 1)))
 
 
 def auto_axis(env: Env, m: int) -> str:

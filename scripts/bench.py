@@ -656,6 +656,35 @@ def bench_memory(args, rec):
     rec["memory"] = rows
 
 
+SCALING_HIDDEN = [2, 25, 250, 2500]      # an mlp of 4 h + 1 parameters on the synthetic problem
+
+
+def bench_scaling(args, rec):
+    """The update's time, peak memory and compile time against the number of parameters ``d``
+    (an ``mlp`` policy, one hidden layer of ``h``: ``d = 4 h + 1``) and of rollouts ``m``:
+    MCEM with exploration per step, 100 steps, on the synthetic problem."""
+    rows = []
+    ms = [64, 256, 1024, 4096] if not args.quick else [64, 256]
+    for h in SCALING_HIDDEN if not args.quick else SCALING_HIDDEN[:2]:
+        for m in ms:
+            run = load_runs({"env": {"name": "synthetic"},
+                             "policy": {"name": "mlp", "hidden": [h]},
+                             "algo": {"name": "mcem", "rollouts": m, "T_max": T,
+                                      "sigma": 0.05}})[0]
+            alg = run.method.make(run.env, run.policy, run.config)
+            state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+            hp = jax.tree.map(jnp.asarray, run.hparams)
+            fargs = (state, prng.key(0, run.prng), hp)
+            reps = 3 if h * m >= 2500 * 1024 else max(3, args.repeats)
+            compile_s, s_, times, _ = jax_timing(alg.update, fargs, reps)
+            total, _ = peak_bytes(alg.update, fargs)
+            rows.append(dict(d=run.policy.n_params, m=m, update_s=s_, times=times,
+                             compile_s=compile_s, peak_bytes=total))
+            print(f"scaling d={run.policy.n_params} m={m}: {s_ * 1e3:.1f} ms, compile "
+                  f"{compile_s:.2f} s, peak {total / 2 ** 20:.1f} MiB", flush=True)
+    rec["scaling"] = dict(rows=rows, device=jax.default_backend())
+
+
 def bench_latency(args, rec):
     """``mcem-jax run configs/synthetic.toml`` whole, cold and warm (medians of
     ``--processes`` pairs of fresh processes)."""
@@ -1001,7 +1030,8 @@ SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_st
             "helicopter": bench_helicopter, "robba": bench_robba, "memory": bench_memory,
             "latency": bench_latency,
             "devices": bench_devices, "early": bench_early, "compile": bench_compile,
-            "coldpath": bench_coldpath, "randomize": bench_randomize}
+            "coldpath": bench_coldpath, "randomize": bench_randomize,
+            "scaling": bench_scaling}
 
 
 def cpu_name() -> str:
@@ -1083,6 +1113,17 @@ def target_rows(rec) -> list[tuple[str, str, bool]]:
     for q in rec.get("randomize", []):
         rows.append((f"{q['case']}: with models drawn per rollout <= 1.2x the "
                      "nominal one", f"{q['ratio']:.2f}x", q["ratio"] <= 1.2))
+    sc = rec.get("scaling")
+    if sc:
+        rows_ = sc["rows"]
+        top_m = max(r["m"] for r in rows_)
+        at = sorted((r for r in rows_ if r["m"] == min(1024, top_m)), key=lambda r: r["d"])
+        if len(at) >= 2:
+            a, b = at[-2], at[-1]
+            x = (b["update_s"] / a["update_s"]) / (b["d"] / a["d"])
+            rows.append((f"the update at d = {b['d']}, m = {b['m']}: time grows at most "
+                         f"linearly in d (time ratio / d ratio from d = {a['d']})", f"{x:.2f}",
+                         x <= 1.0))
     lat = rec.get("latency")
     if lat:
         rows.append(("`mcem-jax run configs/synthetic.toml`, cold: first iteration < 2 s",
@@ -1275,6 +1316,25 @@ def tables(rec) -> str:
                 "|---|---|---|"]
         for label, r in rec["latency"].items():
             out.append(f"| {label} | {r['wall_s']:.2f} s | {r['first_iteration_s']:.2f} s |")
+        out.append("")
+    if "scaling" in rec:
+        sc = rec["scaling"]
+        ds = sorted({r["d"] for r in sc["rows"]})
+        ms = sorted({r["m"] for r in sc["rows"]})
+        cell = {(r["d"], r["m"]): r for r in sc["rows"]}
+        out += [f"### The update against the number of parameters ({sc['device']})", "",
+                section_stamp(rec, "scaling"),
+                "MCEM with exploration per step, 100 steps of the synthetic problem, an `mlp` "
+                "policy of one hidden layer (`d = 4 h + 1` parameters). Each cell: the update's "
+                "median time, its peak memory (XLA's buffers) and compile time. A GPU table "
+                "needs a GPU: not measured here.", "",
+                "| d | " + " | ".join(f"m = {m}" for m in ms) + " |",
+                "|---|" + "---|" * len(ms)]
+        for d in ds:
+            out.append(f"| {d} | " + " | ".join(
+                f"{cell[d, m]['update_s'] * 1e3:.1f} ms, {cell[d, m]['peak_bytes'] / 2 ** 20:.1f} "
+                f"MiB, {cell[d, m]['compile_s']:.1f} s" if (d, m) in cell else "" for m in ms)
+                + " |")
         out.append("")
     if "randomize" in rec:
         out += ["### Models drawn per rollout (`[env.randomize]`) against the nominal model",

@@ -110,3 +110,12 @@ def test_the_policies_are_pure_and_jit_and_vmap_over_parameters():
     assert out.shape == (5, 1)
     np.testing.assert_allclose(np.asarray(out[2]), np.asarray(pol.apply(thetas[2], jnp.ones(4))),
                                rtol=1e-5)
+
+
+def test_the_default_block_of_draws_shrinks_for_large_policies_only():
+    from mcem_jax.rollout import auto_block
+
+    assert auto_block(100, 4096, 12) == auto_block(100, 4096) == 50     # the thesis's sizes
+    assert auto_block(100, 64, 2) == 50 and auto_block(100, 2 ** 16, 2) == 32
+    assert auto_block(100, 1024, 10_001) == 1                           # 40 MB a step, not 2 GB
+    assert auto_block(100, 64, 10_001) == 26

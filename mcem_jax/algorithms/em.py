@@ -81,14 +81,16 @@ class EMConfig(NamedTuple):
     rollout_axis: str = "auto"      # where the rollouts sit in a step's arrays: "first" | "last"
                                     # | "auto" (the env's, rollout.auto_axis; speed only)
 
-    def resolved(self) -> "EMConfig":
+    def resolved(self, d: int = 1) -> "EMConfig":
+        """The settings left to the engine filled in (``d``: the policy's parameters, which
+        bound the default ``rng_block``)."""
         mcem = self.algo == "mcem"
         return self._replace(
             horizon=self.horizon or ("geometric" if mcem else "fixed"),
             weights=self.weights or ("geometric" if mcem else "uniform"),
             elite_rule=self.elite_rule or ("per_step" if mcem else "return"),
             ls_steps=self.ls_steps or self.T_max,
-            rng_block=(auto_block(self.T_max, self.rollouts) if self.rng_block is None
+            rng_block=(auto_block(self.T_max, self.rollouts, d) if self.rng_block is None
                        else self.rng_block))
 
 
@@ -270,7 +272,7 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
     if policy.num_channels != env.num_rewards:
         raise ValueError(f"policy '{policy.name}' has {policy.num_channels} reward channel(s), "
                          f"environment '{env.name}' gives {env.num_rewards}")
-    cfg = config.resolved()
+    cfg = config.resolved(policy.n_params)
     if cfg.rollout_axis == "auto":
         cfg = cfg._replace(rollout_axis=auto_axis(env, cfg.rollouts))
     m, T_max, N = cfg.rollouts, cfg.T_max, cfg.reuse
