@@ -5,7 +5,10 @@ rollouts: its :class:`Env` carries an ``external`` object instead, and the train
 (:mod:`mcem_jax.train`) drives the method through ``ask``/``tell``. Each iteration's ``m``
 rollouts run in one of gymnasium's synchronous vector environments of ``m`` copies, the
 policy applied to every copy's observation at once; a copy that terminates or is truncated
-stops counting (its later steps are masked).
+stops counting (its later steps are masked). With ``env.workers = W > 1`` the copies are split
+into ``W`` contiguous parts, each stepped by a vector environment in its own process (the
+policy still acts on all ``m`` observations at once, here): the same seeds per copy, so the
+same numbers as one process, on ``W`` cores.
 
 Actions: a ``Discrete(2)`` space takes one output, ``u > 0`` (a threshold, e.g. CartPole's push
 right); ``Discrete(n)`` takes ``n`` outputs and their argmax; a ``Box`` space takes its shape's
@@ -25,6 +28,7 @@ asked: a negative reward reaching MCEM or PoWER is the usual one-line error.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 from typing import Any, NamedTuple
 
@@ -36,17 +40,107 @@ from mcem_jax.envs.base import Env, ParamError
 class GymParams(NamedTuple):
     reward_shift: float = 0.0
     reward_exp: float = 0.0
+    workers: int = 1               # processes that step the copies (1: this one)
 
 
 def _check(params: GymParams) -> None:
     if float(params.reward_exp) < 0:
         raise ParamError(f"env.reward_exp must be >= 0 (0: off), got {params.reward_exp}")
+    if not 1 <= int(params.workers) <= 256:
+        raise ParamError(f"env.workers must be in 1..256 (processes), got {params.workers}")
 
 
 def _not_in_jax(*_):
     raise ParamError("a gymnasium environment runs outside JAX: it trains through the "
                       "methods' ask/tell (mcem-jax run, sweep); landscape and flights need a "
                       "JAX environment")
+
+
+def serve() -> None:
+    """A worker process (``python -c <this function's source> ENV_ID N``): ``N`` copies of ``ENV_ID`` in a
+    synchronous vector environment, reset and stepped on request. Requests and replies are
+    pickled over stdin and a private copy of stdout (what anything prints goes to stderr):
+    ``("reset", seed) -> obs``, ``("step", actions) -> (obs, r, terminated, truncated)``,
+    ``None`` or the end of stdin: stop."""
+    import os
+    import pickle
+    import sys
+
+    import gymnasium as gym
+
+    env_id, n = sys.argv[1], int(sys.argv[2])
+    out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    vec = gym.make_vec(env_id, num_envs=n, vectorization_mode="sync")
+    try:
+        while True:
+            try:
+                msg = pickle.load(sys.stdin.buffer)
+            except EOFError:
+                break
+            if msg is None:
+                break
+            kind, arg = msg
+            if kind == "reset":
+                reply = vec.reset(seed=arg)[0]
+            else:
+                obs, r, terminated, truncated, _ = vec.step(arg)
+                reply = (obs, r, terminated, truncated)
+            pickle.dump(reply, out, protocol=pickle.HIGHEST_PROTOCOL)
+            out.flush()
+    finally:
+        vec.close()
+
+
+class _Workers:
+    """``m`` copies split over ``W`` worker processes (:func:`serve`), with a vector
+    environment's ``reset`` and ``step``: copy ``i`` is seeded ``seed + i``, as in one
+    synchronous vector environment, so the numbers are one process's. Plain subprocesses, not
+    ``multiprocessing``: nothing of the parent (its ``__main__``, JAX's threads) is re-run or
+    forked."""
+
+    def __init__(self, env_id: str, m: int, W: int):
+        import subprocess
+        import sys
+
+        edges = np.linspace(0, m, min(W, m) + 1).round().astype(int)
+        self.parts = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+        # the worker runs serve's own source: it imports gymnasium, not this package (JAX)
+        code = inspect.getsource(serve) + "\nserve()\n"
+        self.procs = [subprocess.Popen([sys.executable, "-c", code, env_id, str(b - a)],
+                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+                      for a, b in self.parts]
+
+    def _ask(self, requests):
+        import pickle
+
+        for proc, req in zip(self.procs, requests):
+            pickle.dump(req, proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            proc.stdin.flush()
+        try:
+            return [pickle.load(proc.stdout) for proc in self.procs]
+        except EOFError:
+            raise RuntimeError("a gymnasium worker process ended (its error is above, on "
+                               "stderr)") from None
+
+    def reset(self, seed: int):
+        return np.concatenate(self._ask([("reset", seed + a) for a, _ in self.parts])), {}
+
+    def step(self, actions):
+        got = self._ask([("step", actions[a:b]) for a, b in self.parts])
+        return tuple(np.concatenate([g[j] for g in got]) for j in range(4)) + ({},)
+
+    def close(self):
+        for proc in self.procs:
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+        for proc in self.procs:
+            try:
+                proc.wait(timeout=10)
+            except Exception:      # noqa: BLE001 - a worker that does not stop is killed
+                proc.kill()
 
 
 @dataclasses.dataclass
@@ -59,11 +153,22 @@ class GymnasiumRollouts:
     high: Any = None
     _vectors: dict = dataclasses.field(default_factory=dict)
 
-    def _vector(self, n: int):
-        if n not in self._vectors:
-            import gymnasium as gym
-            self._vectors[n] = gym.make_vec(self.env_id, num_envs=n, vectorization_mode="sync")
-        return self._vectors[n]
+    def _vector(self, n: int, workers: int = 1):
+        key = (n, min(int(workers), n))
+        if key not in self._vectors:
+            if key[1] > 1:
+                self._vectors[key] = _Workers(self.env_id, n, key[1])
+            else:
+                import gymnasium as gym
+                self._vectors[key] = gym.make_vec(self.env_id, num_envs=n,
+                                                  vectorization_mode="sync")
+        return self._vectors[key]
+
+    def close(self) -> None:
+        """Close every vector environment and stop the worker processes."""
+        for vec in self._vectors.values():
+            vec.close()
+        self._vectors.clear()
 
     def _actions(self, u: np.ndarray):
         if self.kind == "threshold":
@@ -79,7 +184,7 @@ class GymnasiumRollouts:
         raw returns (m,))``, rewards transformed."""
         params = np.asarray(params)
         m = params.shape[0]
-        vec = self._vector(m)
+        vec = self._vector(m, int(env_params.workers))
         obs, _ = vec.reset(seed=seed)
         rewards, mask = np.zeros((m, T, 1)), np.zeros((m, T), bool)
         raw = np.zeros(m)

@@ -656,6 +656,36 @@ def bench_memory(args, rec):
     rec["memory"] = rows
 
 
+def bench_gym_workers(args, rec):
+    """gymnasium rollouts (Swimmer-v5, a linear policy, 40 rollouts x 500 steps) flown by one
+    process against ``env.workers = 2`` processes, alternating, 3 rounds: steps per second."""
+    from mcem_jax.envs.gymnasium_adapter import GymParams
+    from mcem_jax.registry import get_env
+
+    env = get_env("gymnasium:Swimmer-v5")
+    ext, m, T = env.external, 40, 500 if not args.quick else 100
+    rng = np.random.default_rng(0)
+    params = 0.3 * rng.normal(size=(m, 1, env.obs_size * env.action_size))
+    shape = (m, env.action_size, env.obs_size)
+    act = lambda th, obs: np.einsum("mao,mo->ma", th.reshape(shape), obs)
+    rates = {1: [], 2: []}
+    try:
+        for W in (1, 2):                                  # start the workers, warm up
+            ext.fly(act, params, np.full(m, T - 1), 10, 0, GymParams(workers=W))
+        for _ in range(3):
+            for W in (1, 2):
+                t = time.perf_counter()
+                _, mask, _ = ext.fly(act, params, np.full(m, T - 1), T, 0, GymParams(workers=W))
+                rates[W].append(float(mask.sum()) / (time.perf_counter() - t))
+    finally:
+        ext.close()
+    ratio = float(np.median(np.array(rates[2]) / np.array(rates[1])))
+    rec["gym_workers"] = dict(env="Swimmer-v5", m=m, T=T, serial=rates[1], workers2=rates[2],
+                              ratio=ratio)
+    print(f"gymnasium workers: {np.median(rates[1]):.0f} -> {np.median(rates[2]):.0f} steps/s, "
+          f"{ratio:.2f}x", flush=True)
+
+
 SCALING_HIDDEN = [2, 25, 250, 2500]      # an mlp of 4 h + 1 parameters on the synthetic problem
 
 
@@ -1031,7 +1061,7 @@ SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_st
             "latency": bench_latency,
             "devices": bench_devices, "early": bench_early, "compile": bench_compile,
             "coldpath": bench_coldpath, "randomize": bench_randomize,
-            "scaling": bench_scaling}
+            "scaling": bench_scaling, "gym_workers": bench_gym_workers}
 
 
 def cpu_name() -> str:
@@ -1113,6 +1143,10 @@ def target_rows(rec) -> list[tuple[str, str, bool]]:
     for q in rec.get("randomize", []):
         rows.append((f"{q['case']}: with models drawn per rollout <= 1.2x the "
                      "nominal one", f"{q['ratio']:.2f}x", q["ratio"] <= 1.2))
+    gw = rec.get("gym_workers")
+    if gw:
+        rows.append((f"gymnasium {gw['env']}, 2 worker processes: >= 1.6x one process's "
+                     "environment steps per second", f"{gw['ratio']:.2f}x", gw["ratio"] >= 1.6))
     sc = rec.get("scaling")
     if sc:
         rows_ = sc["rows"]
@@ -1317,6 +1351,16 @@ def tables(rec) -> str:
         for label, r in rec["latency"].items():
             out.append(f"| {label} | {r['wall_s']:.2f} s | {r['first_iteration_s']:.2f} s |")
         out.append("")
+    if "gym_workers" in rec:
+        gw = rec["gym_workers"]
+        out += ["### gymnasium rollouts over worker processes (`env.workers`)", "",
+                section_stamp(rec, "gym_workers"),
+                f"{gw['env']}, {gw['m']} rollouts x {gw['T']} steps of a linear policy, one "
+                "process against two worker processes (the same numbers, bit for bit), "
+                "alternating, 3 rounds.", "",
+                "| one process | 2 workers | ratio (median of the rounds') |", "|---|---|---|",
+                f"| {np.median(gw['serial']):.0f} steps/s | {np.median(gw['workers2']):.0f} "
+                f"steps/s | {gw['ratio']:.2f}x |", ""]
     if "scaling" in rec:
         sc = rec["scaling"]
         ds = sorted({r["d"] for r in sc["rows"]})

@@ -67,6 +67,7 @@ def test_run_and_sweep_commands_write_what_they_write_for_jax_environments(tmp_p
     (['env.name="gymnasium:Pendulum-v1"'], "negative reward"),
     (['env.name="gymnasium:Pendulum-v1"', "env.reward_exp=-1.0"], "env.reward_exp must be >= 0"),
     (["env.reward_scale=2.0"], "reward_scale"),
+    (["env.workers=0"], "env.workers must be in 1..256"),
 ])
 def test_bad_gymnasium_configs_are_one_line(tmp_path, capsys, sets, fragment):
     (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 1"))
@@ -126,3 +127,36 @@ def test_cem_and_gradient_methods_take_a_gymnasiums_raw_negative_rewards(tmp_pat
     out = train(runs[0], progress=False)
     assert np.all(out["eval_return"] < 0) and np.all(np.isfinite(out["eval_return"]))
     assert np.all(out["theta"][:, -1] != out["theta"][:, 0])        # it took steps
+
+
+def test_worker_processes_fly_the_numbers_of_one_process():
+    """env.workers = W splits the copies over W processes, each seeded as in one vector
+    environment: the same rewards, masks and returns, bit for bit."""
+    from mcem_jax.envs.gymnasium_adapter import GymParams
+    from mcem_jax.registry import get_env
+
+    ext = get_env("gymnasium:CartPole-v1").external
+    rng = np.random.default_rng(1)
+    m, T = 7, 60
+    params = rng.normal(size=(m, T, 4))
+    horizons = rng.integers(10, T, m)
+    act = lambda th, obs: np.einsum("md,md->m", th, obs)[:, None]
+    try:
+        one = ext.fly(act, params, horizons, T, 3, GymParams())
+        for W in (2, 3):
+            got = ext.fly(act, params, horizons, T, 3, GymParams(workers=W))
+            for a, b in zip(one, got):
+                np.testing.assert_array_equal(a, b)
+        assert len(ext._vectors[(m, 3)].procs) == 3
+    finally:
+        ext.close()
+    assert not ext._vectors
+
+
+@pytest.mark.slow
+def test_a_run_with_workers_is_the_run_without(tmp_path):
+    (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 2"))
+    one = train(load_runs(tmp_path / "cp.toml")[0], progress=False)
+    two = train(load_runs(tmp_path / "cp.toml", ["env.workers=2"])[0], progress=False)
+    for key in ("theta", "eval_return", "env_steps"):
+        np.testing.assert_array_equal(one[key], two[key])
