@@ -57,8 +57,8 @@ def _not_in_jax(*_):
 
 
 def serve() -> None:
-    """A worker process (``python -c <this function's source> ENV_ID N``): ``N`` copies of ``ENV_ID`` in a
-    synchronous vector environment, reset and stepped on request. Requests and replies are
+    """A worker process (``python -c <this function's source> ENV_ID N``): ``N`` copies of
+    ``ENV_ID`` in a synchronous vector environment, reset and stepped on request. Requests and replies are
     pickled over stdin and a private copy of stdout (what anything prints goes to stderr):
     ``("reset", seed) -> obs``, ``("step", actions) -> (obs, r, terminated, truncated)``,
     ``None`` or the end of stdin: stop."""

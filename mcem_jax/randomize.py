@@ -109,7 +109,8 @@ def draw(key, params):
         k = next(iter(params.rows.values())).shape[0]
         row = jax.random.randint(jax.random.fold_in(key, ROWS_TAG), (), 0, k)
         for name, column in params.rows.items():
-            values[name] = jnp.asarray(column)[row].astype(jnp.asarray(getattr(params.nominal, name)).dtype)
+            like = jnp.asarray(getattr(params.nominal, name))
+            values[name] = jnp.asarray(column)[row].astype(like.dtype)
     for j, name in enumerate(sorted(params.dists)):
         like = jnp.asarray(getattr(params.nominal, name))
         value = params.dists[name].sample(jax.random.fold_in(key, j),

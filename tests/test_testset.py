@@ -18,8 +18,8 @@ from mcem_jax.export import read_run
 from mcem_jax.randomize import RandomizeError, kinds, models, read_models
 from mcem_jax.testset import fly_controllers, fly_run
 
-TARGET = '''"""A 1-D target: act a = theta, earn exp(-(a - target + noise N(0,1))^2) a step; fall when
-|a - target| > limit."""
+TARGET = '''"""A 1-D target: act a = theta, earn exp(-(a - target + noise N(0,1))^2) a
+step; fall when |a - target| > limit."""
 from typing import NamedTuple
 
 import jax
@@ -77,7 +77,8 @@ def learned(tmp_path_factory):
     """A finished run of two variants (two seeds each) of the target problem."""
     folder = tmp_path_factory.mktemp("target")
     (folder / "target_env.py").write_text(TARGET)
-    (folder / "run.toml").write_text(CONFIG + '[variants.a]\n[variants.b]\npolicy.theta0 = [-0.4]\n')
+    (folder / "run.toml").write_text(CONFIG + "[variants.a]\n[variants.b]\n"
+                                     "policy.theta0 = [-0.4]\n")
     assert main(["run", str(folder / "run.toml"), "--out", str(folder / "out"), "--quiet"]) == 0
     return folder
 
@@ -93,7 +94,8 @@ def test_each_models_score_is_that_models_and_falls_are_counted(learned):
         for k, target in enumerate(table["target"]):
             fell = abs(theta - target) > 1.0
             assert bool(a.crashed[s, k].all()) == fell and bool(a.crashed[s, k].any()) == fell
-            want = np.exp(-(theta - target) ** 2) * (1 if fell else 7)      # a fall ends the first step
+            # a fall ends the first step
+            want = np.exp(-(theta - target) ** 2) * (1 if fell else 7)
             np.testing.assert_allclose(a.score[s, k], want, rtol=1e-5)
     summary = a.summary()
     assert summary["crashes"] == int(a.crashed.sum()) and summary["flights"] == 2 * 5 * 3

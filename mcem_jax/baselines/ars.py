@@ -1,7 +1,7 @@
 """Augmented Random Search (Mania, Guy & Recht, NeurIPS 2018, Algorithm 1, V1 and V1-t).
 
-Each iteration draws ``N`` directions ``delta_k ~ N(0, I)`` (``N = algo.rollouts / 2``) and flies the
-antithetic pair ``theta +- nu delta_k`` of each once, without exploration (``nu``:
+Each iteration draws ``N`` directions ``delta_k ~ N(0, I)`` (``N = algo.rollouts / 2``) and
+flies the antithetic pair ``theta +- nu delta_k`` of each once, without exploration (``nu``:
 ``algo.sigma``, traced). The pair shares its environment key, so the difference of its returns
 sees one noise. With the ``b`` best directions by ``max(r_k+, r_k-)`` (``algo.top``; 0: all
 ``N``, which is V1),
