@@ -35,6 +35,9 @@ nav:
       - Helicopter tables: helicopter_results.md
       - RobBa: robba.md
       - RobBa tables: robba_results.md
+      - Robust controllers: robustness.md
+      - Generalized helicopter tables: generalized_results.md
+      - RobBa transfer tables: robba_transfer_results.md
       - brax inverted pendulum: brax_results.md
       - gymnasium environments: gymnasium_results.md
       - Comparison: comparison.md
