@@ -459,8 +459,8 @@ def _files_beside(raw: dict, folder: Path) -> None:
     beside the config, whatever the working directory (a ``--set`` one is the shell's)."""
     tables = [raw] + [v for v in (raw.get("variants") or {}).values() if isinstance(v, dict)]
     for table in tables:
-        drawn = (table.get("env") or {}).get("randomize") if isinstance(
-            table.get("env"), dict) else None
+        env = table.get("env")
+        drawn = env.get("randomize") if isinstance(env, dict) else None
         if isinstance(drawn, dict) and isinstance(drawn.get("models"), str):
             given = Path(drawn["models"])
             if not given.is_absolute():

@@ -144,9 +144,11 @@ class RandomizeError(ValueError):
     """A bad ``[env.randomize]`` entry (the message names it)."""
 
 
-def _numbers(path: str, value, n: int | None) -> list[float]:
+def _numbers(path: str, value, n: int | None, booleans: bool = False) -> list[float]:
+    """``value`` as floats: a list of ``n`` (``None``: any, not none) finite numbers, and
+    with ``booleans`` true/false among them (as 1/0)."""
     ok = (isinstance(value, list) and (n is None or len(value) == n) and value
-          and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+          and all(isinstance(v, (int, float)) and (booleans or not isinstance(v, bool))
                   and math.isfinite(v) for v in value))
     if not ok:
         want = f"a list of {n} finite numbers" if n else "a non-empty list of finite numbers"
@@ -343,15 +345,6 @@ def read_models(source, env, nominal_params, what: str = "--models") -> dict[str
     return columns
 
 
-def _finite_list(where: str, name: str, values) -> list[float]:
-    ok = (isinstance(values, list) and values and all(
-        isinstance(v, (int, float)) and math.isfinite(v) for v in values))
-    if not ok:
-        raise RandomizeError(f"{where}: {name} must be a non-empty list of finite numbers, "
-                             f"got {values!r}")
-    return [float(v) for v in values]
-
-
 def _toml_columns(table: dict, where: str) -> dict[str, list[float]]:
     if set(table) in ({"models"}, {"grid"}):
         (kind, body), = table.items()
@@ -359,7 +352,8 @@ def _toml_columns(table: dict, where: str) -> dict[str, list[float]]:
         kind, body = "models", table
     if not isinstance(body, dict) or not body:
         raise RandomizeError(f"{where}: [{kind}] must be a table of parameter = [values]")
-    columns = {name: _finite_list(where, f"{kind}.{name}", v) for name, v in body.items()}
+    columns = {name: _numbers(f"{where}: {kind}.{name}", v, None, booleans=True)
+               for name, v in body.items()}
     if kind == "grid":
         combos = list(itertools.product(*columns.values()))
         return {name: [c[j] for c in combos] for j, name in enumerate(columns)}

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import math
 
 from mcem_jax.base import NameError_, import_object
 from mcem_jax.environment import Env, ParamError, registered_envs
@@ -48,7 +49,7 @@ def _sigmoid_linear(env: Env) -> Policy:
 
 def _positive(name: str, value, integer: bool = False):
     ok = (isinstance(value, int) if integer else isinstance(value, (int, float))) \
-        and not isinstance(value, bool) and value > 0 and value == value and value != float("inf")
+        and not isinstance(value, bool) and math.isfinite(value) and value > 0
     if not ok:
         raise NameError_(f"policy.{name} must be a positive {'integer' if integer else 'number'}"
                          f", got {value!r}")

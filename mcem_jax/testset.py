@@ -121,7 +121,7 @@ def _scores(run, thetas, models: dict, *, episodes: int, steps: int, seed: int =
 
 
 def fly_controllers(run, thetas: dict, models, *, episodes: int = 10, steps: int | None = None,
-                     seed: int = 0) -> Tested:
+                    seed: int = 0) -> Tested:
     """One variant's controllers ``{seed: theta}`` on a test set (a file or a table, see
     :func:`mcem_jax.randomize.read_models`); ``steps`` defaults to the run's
     ``train.eval_steps``."""
@@ -130,7 +130,7 @@ def fly_controllers(run, thetas: dict, models, *, episodes: int = 10, steps: int
         models = read_models(models, run.env, nominal(run.hparams.env))
     seeds = np.array(sorted(thetas))
     score, crashed = _scores(run, np.stack([thetas[s] for s in seeds]), models,
-                                episodes=episodes, steps=steps or run.eval_steps, seed=seed)
+                             episodes=episodes, steps=steps or run.eval_steps, seed=seed)
     return Tested(run, seeds, models, score, crashed)
 
 

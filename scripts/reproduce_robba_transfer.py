@@ -36,7 +36,8 @@ import numpy as np
 from mcem_jax.config import load_runs
 from mcem_jax.plots import test_set
 from mcem_jax.randomize import nominal, read_models
-from mcem_jax.testset import fly_controllers
+from mcem_jax.envs.robba import lqr_gains
+from mcem_jax.testset import fly_controllers, on_env
 from mcem_jax.train import train
 from provenance import git_commit, machine
 
@@ -121,21 +122,22 @@ def main():
              f"{''.join(' --set ' + s for s in args.set)}` at commit `{git_commit()}` on "
              f"{time.strftime('%Y-%m-%d')} ({machine()})")
     record = {"stamp": stamp, "rows": []}
-    from mcem_jax.envs.robba import lqr_gains
+
+    def on_mjx(config, run):
+        """``run`` (a variant of ``config``) on the MJX robot, its other settings kept."""
+        return next(r for r in load_runs(CONFIGS / config, sets + on_env("robba_mjx"))
+                    if r.name == run.name)
 
     start = trained[0][0]
-    mjx_of = lambda config: next(iter(load_runs(CONFIGS / config, sets + ['env.name="robba_mjx"'])))
     for label, theta in (("start: LQR x 0.65", start.theta0), ("LQR", lqr_gains())):
-        got = tests(start, mjx_of("robba.toml"), {0: np.asarray(theta, float)}, models)
+        got = tests(start, on_mjx("robba.toml", start), {0: np.asarray(theta, float)}, models)
         record["rows"].append(dict(label=label, trained_on="(not learned)", tests=got))
         print(f"{label:44s} {summary(got)}", flush=True)
     for run, config, kind in trained:
         t0 = time.perf_counter()
         res = train(run, progress=False)
         thetas = {run.seed + s: th for s, th in enumerate(res["theta"][:, -1])}
-        mjx_run = next(r for r in load_runs(CONFIGS / config, sets + ['env.name="robba_mjx"'])
-                       if r.name == run.name)
-        got = tests(run, mjx_run, thetas, models)
+        got = tests(run, on_mjx(config, run), thetas, models)
         label = {"robba.toml": "tuned (gamma 0.99, delta 0.999), nominal",
                  "fig3_15.toml": "fig 3.15 (gamma 0.95, delta 0.99), nominal"}.get(config,
                                                                                   run.label)
