@@ -301,6 +301,21 @@ def auto_block(T_max: int, m: int, d: int = 1) -> int:
     return max(1, min(T_max, BLOCK, BLOCK_VALUES // max(m, 1), BLOCK_EPS // max(m * d, 1)))
 
 
+CHUNK_VALUES = 1 << 19     # a chunk of rollouts holds at most this many values of d (2 MiB)
+
+
+def auto_chunk(m: int, d: int, backend: str | None = None) -> int:
+    """The engine's ``chunk`` for ``m`` rollouts of a ``d``-parameter policy: on a CPU,
+    batches of at most ``max(8, 2^19 // d)`` rollouts when ``m`` is more, so that a step's
+    ``(rollouts, d)`` arrays (exploration, parameters, sums) stay in cache; else ``0`` (one
+    batch). Policies of the thesis's sizes are never chunked (``d = 12``: up to 43690
+    rollouts in one batch). docs/bench_results.md's scaling table has one batch beside."""
+    if (backend or jax.default_backend()) != "cpu":
+        return 0
+    c = max(8, CHUNK_VALUES // max(d, 1))
+    return c if c < m else 0
+
+
 def steps_per_iteration(env: Env, m: int) -> int:
     """The steps an iteration of the loop over a block's steps runs for a batch of ``m``:
     ``env.unroll`` from ``env.unroll_from`` rollouts on, else 1."""
@@ -313,14 +328,37 @@ def auto_axis(env: Env, m: int) -> str:
 
 
 def rollouts(env, policy, theta, sigma, horizons, keys, env_params, reducer=None, *,
-             rollout_axis: str = "first", **static):
+             rollout_axis: str = "first", chunk: int = 0, **static):
     """``m`` rollouts, one per ``(horizons[i], keys[i])``: :func:`rollout`'s numbers, every
     step vmapped over the batch, which sits on ``rollout_axis`` (``"first"`` or ``"last"``)
     of the arrays inside the loop. Results have the rollouts first (``(m, ...)``), like
-    ``vmap(rollout)``."""
+    ``vmap(rollout)``.
+
+    ``chunk`` (``0 < chunk < m``): the batch flown as ``ceil(m / chunk)`` batches of at most
+    ``chunk`` rollouts one after another (a ``lax.map``; the last padded with rollouts that
+    take no step), so a step's arrays stay small enough for the CPU's caches (:func:`auto_chunk`).
+    Each rollout's numbers depend only on its key, so they are the same to float rounding."""
     if rollout_axis not in ROLLOUT_AXES:
         raise ValueError(f"rollout_axis must be one of {tuple(ROLLOUT_AXES)}, "
                          f"got {rollout_axis!r}")
+    m = horizons.shape[0]
+    if 0 < chunk < m:
+        n = -(-m // chunk)
+        c = -(-m // n)                               # n batches of c, padding < n rollouts
+        pad = n * c - m
+
+        def batches(x, fill=None):
+            if pad:
+                extra = x[:pad] if fill is None else jnp.full((pad,) + x.shape[1:], fill, x.dtype)
+                x = jnp.concatenate([x, extra])
+            return x.reshape((n, c) + x.shape[1:])
+
+        eps = static.pop("eps", None)
+        xs = (batches(horizons, -1), batches(keys), None if eps is None else batches(eps))
+        one = lambda x: rollouts(env, policy, theta, sigma, x[0], x[1], env_params, reducer,
+                                 rollout_axis=rollout_axis, eps=x[2], **static)
+        out = jax.lax.map(one, xs)
+        return jax.tree.map(lambda x: x.reshape((n * c,) + x.shape[2:])[:m], out)
     axis = ROLLOUT_AXES[rollout_axis]
     if static.get("eps") is not None and axis == -1:
         static["eps"] = jnp.moveaxis(static["eps"], 0, -1)

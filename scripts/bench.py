@@ -86,6 +86,7 @@ from mcem_jax import prng
 from mcem_jax.algorithms.em import make_em
 from mcem_jax.config import load_runs
 from mcem_jax.files import atomic
+from mcem_jax.rollout import auto_chunk
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "reference"))
 import numpy_helicopter  # noqa: E402
@@ -768,29 +769,54 @@ def bench_gym_workers(args, rec):
 SCALING_HIDDEN = [2, 25, 250, 2500]      # an mlp of 4 h + 1 parameters on the synthetic problem
 
 
+def _scaling_cell(h: int, m: int, repeats: int, chunk: int | None = None) -> dict:
+    """One cell of the scaling table: the update's median time, compile time and peak memory
+    (XLA's buffers), and the chunk it flew its rollouts in."""
+    algo = {"name": "mcem", "rollouts": m, "T_max": T, "sigma": 0.05}
+    if chunk is not None:
+        algo["chunk"] = chunk
+    run = load_runs({"env": {"name": "synthetic"}, "policy": {"name": "mlp", "hidden": [h]},
+                     "algo": algo})[0]
+    alg = run.method.make(run.env, run.policy, run.config)
+    state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+    hp = jax.tree.map(jnp.asarray, run.hparams)
+    fargs = (state, prng.key(0, run.prng), hp)
+    compile_s, s_, times, compiled = jax_timing(alg.update, fargs, repeats)
+    mem = compiled.memory_analysis()
+    total = (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+             - mem.alias_size_in_bytes)
+    d = run.policy.n_params
+    return dict(d=d, m=m, update_s=s_, times=times, compile_s=compile_s, peak_bytes=total,
+                chunk=auto_chunk(m, d) if chunk is None else chunk)
+
+
+# cells the engine chunks are timed as one batch too, up to this many rollout-parameters
+SCALING_ONE_BATCH = 1 << 24
+
+
 def bench_scaling(args, rec):
     """The update's time, peak memory and compile time against the number of parameters ``d``
     (an ``mlp`` policy, one hidden layer of ``h``: ``d = 4 h + 1``) and of rollouts ``m``:
-    MCEM with exploration per step, 100 steps, on the synthetic problem."""
+    MCEM with exploration per step, 100 steps, on the synthetic problem; where the engine
+    flies the rollouts in chunks (``rollout.auto_chunk``), the same update as one batch
+    (``algo.chunk = 0``) beside, up to ``m d = 2^24``."""
     rows = []
     ms = [64, 256, 1024, 4096] if not args.quick else [64, 256]
     for h in SCALING_HIDDEN if not args.quick else SCALING_HIDDEN[:2]:
         for m in ms:
-            run = load_runs({"env": {"name": "synthetic"},
-                             "policy": {"name": "mlp", "hidden": [h]},
-                             "algo": {"name": "mcem", "rollouts": m, "T_max": T,
-                                      "sigma": 0.05}})[0]
-            alg = run.method.make(run.env, run.policy, run.config)
-            state = alg.init(jnp.asarray(run.theta0, jnp.float32))
-            hp = jax.tree.map(jnp.asarray, run.hparams)
-            fargs = (state, prng.key(0, run.prng), hp)
             reps = 3 if h * m >= 2500 * 1024 else max(3, args.repeats)
-            compile_s, s_, times, _ = jax_timing(alg.update, fargs, reps)
-            total, _ = peak_bytes(alg.update, fargs)
-            rows.append(dict(d=run.policy.n_params, m=m, update_s=s_, times=times,
-                             compile_s=compile_s, peak_bytes=total))
-            print(f"scaling d={run.policy.n_params} m={m}: {s_ * 1e3:.1f} ms, compile "
-                  f"{compile_s:.2f} s, peak {total / 2 ** 20:.1f} MiB", flush=True)
+            row = _scaling_cell(h, m, reps)
+            if row["chunk"] and row["d"] * m <= SCALING_ONE_BATCH:
+                one = _scaling_cell(h, m, 3, chunk=0)
+                row["one_batch"] = {k: one[k] for k in ("update_s", "times", "compile_s",
+                                                        "peak_bytes")}
+            rows.append(row)
+            print(f"scaling d={row['d']} m={m} (chunk {row['chunk']}): "
+                  f"{row['update_s'] * 1e3:.1f} ms, compile {row['compile_s']:.2f} s, peak "
+                  f"{row['peak_bytes'] / 2 ** 20:.1f} MiB" + (
+                      f"; one batch {row['one_batch']['update_s'] * 1e3:.1f} ms, compile "
+                      f"{row['one_batch']['compile_s']:.2f} s" if "one_batch" in row else ""),
+                  flush=True)
     rec["scaling"] = dict(rows=rows, device=jax.default_backend())
 
 
@@ -1494,6 +1520,25 @@ def tables(rec) -> str:
                 f"MiB, {cell[d, m]['compile_s']:.1f} s" if (d, m) in cell else "" for m in ms)
                 + " |")
         out.append("")
+        chunked = [r for r in sc["rows"] if r.get("chunk")]
+        if chunked:
+            out += ["Where the engine flies the rollouts in chunks (on a CPU, batches of at "
+                    "most 2^19 / d rollouts one after another, `rollout.auto_chunk`), the same "
+                    "update as one batch (`algo.chunk = 0`) beside, up to m d = 2^24. The same "
+                    "numbers to float rounding (tests/test_chunk.py).", "",
+                    "| d | m | chunk | update | one batch | one batch / chunked | compile | "
+                    "compile, one batch | memory | memory, one batch |",
+                    "|---|---|---|---|---|---|---|---|---|---|"]
+            for r in chunked:
+                o = r.get("one_batch")
+                out.append(
+                    f"| {r['d']} | {r['m']} | {r['chunk']} | {r['update_s'] * 1e3:.1f} ms | "
+                    + (f"{o['update_s'] * 1e3:.1f} ms | {o['update_s'] / r['update_s']:.2f}x | "
+                       if o else "not measured | | ")
+                    + f"{r['compile_s']:.1f} s | " + (f"{o['compile_s']:.1f} s | " if o else "| ")
+                    + f"{r['peak_bytes'] / 2 ** 20:.1f} MiB | "
+                    + (f"{o['peak_bytes'] / 2 ** 20:.1f} MiB |" if o else " |"))
+            out.append("")
     if "randomize" in rec:
         out += ["### Models drawn per rollout (`[env.randomize]`) against the nominal model",
                 "", section_stamp(rec, "randomize"),

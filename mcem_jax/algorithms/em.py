@@ -50,7 +50,7 @@ from mcem_jax.base import (Algorithm, BuildContext, LinePlan, Method, Metrics, O
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.randomize import models
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import (ROLLOUT_AXES, auto_axis, auto_block, evaluate, exploration,
+from mcem_jax.rollout import (ROLLOUT_AXES, auto_axis, auto_block, auto_chunk, evaluate, exploration,
                               rollouts)
 from mcem_jax.statistics import RolloutStats, em_reducer, stats_from_steps
 
@@ -82,6 +82,9 @@ class EMConfig(NamedTuple):
                                     # | "auto" (the env's, rollout.auto_axis; speed only)
     narrow: bool = False            # the last live rollouts go on in a narrower batch (speed
                                     # only; rollout._run)
+    chunk: int | None = None        # rollouts flown in batches of at most this many, one after
+                                    # another (None: the engine's, rollout.auto_chunk; 0: one
+                                    # batch; speed only)
 
     def resolved(self, d: int = 1) -> "EMConfig":
         """The settings left to the engine filled in (``d``: the policy's parameters, which
@@ -171,6 +174,7 @@ class PoWERConfig(NamedTuple):
     rng_block: int | None = None
     rollout_axis: str = "auto"
     narrow: bool = False
+    chunk: int | None = None
     elite_rule: str | None = None   # override: "return" (PoWER) | "per_step" | "detrended"
 
     def em_config(self) -> EMConfig:
@@ -207,6 +211,8 @@ def check_config(cfg: EMConfig | PoWERConfig) -> None:
         bad(f"algo.reuse must be >= 0, got {cfg.reuse}")
     if cfg.rng_block is not None and cfg.rng_block < 0:
         bad(f"algo.rng_block must be >= 0 (0: random numbers per step), got {cfg.rng_block}")
+    if cfg.chunk is not None and cfg.chunk < 0:
+        bad(f"algo.chunk must be >= 0 (0: all rollouts in one batch), got {cfg.chunk}")
     if cfg.rollout_axis != "auto" and cfg.rollout_axis not in ROLLOUT_AXES:
         bad(f"algo.rollout_axis must be one of {('auto',) + tuple(ROLLOUT_AXES)}, got "
             f"{cfg.rollout_axis!r}")
@@ -278,6 +284,9 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
     cfg = config.resolved(policy.n_params)
     if cfg.rollout_axis == "auto":
         cfg = cfg._replace(rollout_axis=auto_axis(env, cfg.rollouts))
+    if cfg.chunk is None:        # rollouts sharded over devices are not chunked unasked
+        cfg = cfg._replace(chunk=0 if rollout_sharding is not None else
+                           auto_chunk(cfg.rollouts, policy.n_params))
     m, T_max, N = cfg.rollouts, cfg.T_max, cfg.reuse
     d, K, ch = policy.n_params, env.num_rewards, policy.channel_of_param
 
@@ -362,7 +371,7 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         stats, _ = rollouts(env, policy, state.theta, sigma0 * state.sigma_scale, horizons, keys,
                             hp.env, reducer(state, hp), T_max=T_max,
                             per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block,
-                            rollout_axis=cfg.rollout_axis, narrow=cfg.narrow)
+                            rollout_axis=cfg.rollout_axis, narrow=cfg.narrow, chunk=cfg.chunk)
         return finish(state, stats, horizons, sigma0, hp, jax.random.fold_in(key, 1))
 
     def ask(state: EMState, key, hp: EMHParams) -> Plan:
@@ -448,6 +457,10 @@ def _shared_options() -> dict[str, Option]:
         "narrow": Option("bool", False, "once at most a quarter of the rollouts are live, they "
                          "go on in a narrower batch (pays when most rollouts end long before "
                          "T_max; a second rollout loop to compile)"),
+        "chunk": Option("int", None, "fly the rollouts in batches of at most this many, one "
+                        "after another (0: one batch; unset: the engine's, batches of at most "
+                        "2^19 / d rollouts on a CPU; speed only)",
+                        check=lambda v: v is None or positive_int("algo.chunk", 0)(v)),
     }
 
 
@@ -478,7 +491,7 @@ def _power_options() -> dict[str, Option]:
 
 def _statics(v: dict, elite: int) -> dict:
     keys = ("rollouts", "exploration", "line_search", "ls_rollouts", "ls_max", "ls_steps",
-            "reuse", "variance", "rng_block", "rollout_axis", "narrow")
+            "reuse", "variance", "rng_block", "rollout_axis", "narrow", "chunk")
     return dict({k: v[k] for k in keys}, elite=elite,
                 elite_rule=None if v["score"] == "auto" else v["score"])
 
