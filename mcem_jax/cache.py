@@ -1,20 +1,42 @@
-"""The persistent compilation cache: a second invocation loads its programs instead of
-compiling them.
+"""Two caches, so that a second invocation loads its programs instead of compiling them.
 
-The command line enables it before anything compiles. It lives in ``$MCEM_JAX_CACHE_DIR``, or
-``$XDG_CACHE_HOME/mcem-jax/xla`` (default ``~/.cache/mcem-jax/xla``); ``MCEM_JAX_CACHE_DIR=off``
-turns it off. Every program is cached, however small or quick to compile (JAX's defaults skip
-programs that compile in under a second, which is most CPU programs here). The cache is keyed
-by the program, the JAX version and the device, so a stale entry is never used; deleting the
-folder is always safe. Library users call :func:`enable_compilation_cache` themselves.
+- **The compilation cache** (JAX's persistent one): every XLA program, however small or quick
+  to compile (JAX's defaults skip programs that compile in under a second, which is most CPU
+  programs here). It skips XLA's compile, not the tracing and lowering before it.
+- **The program cache**: the training loop's compiled program itself (the one program a run's
+  iterations and evaluations run, ``mcem_jax/train.py``), serialised with
+  ``jax.experimental.serialize_executable``, so that a second run of the same config traces,
+  lowers and compiles nothing. Its key is everything that decides the program: the run's
+  whole resolved config (so any change of the config, a traced value too, is a new entry), the
+  contents of files the config names, the arguments' shapes and shardings, every file of the
+  installed engine (:func:`source_digest`), the versions of the packages traced into it, JAX's
+  configuration, ``XLA_FLAGS``, the devices and the host's CPU model and flags. It keeps only
+  runs whose environment, policy and method are the engine's own (a user's module may change
+  under its name), and nothing in a multi-process run. An entry that cannot be read is a miss.
+
+The command line enables both before anything compiles. They live in
+``$MCEM_JAX_CACHE_DIR`` (the program cache in its ``programs`` folder), or
+``$XDG_CACHE_HOME/mcem-jax/xla`` (default ``~/.cache/mcem-jax/xla``);
+``MCEM_JAX_CACHE_DIR=off`` turns both off. Nothing evicts entries (about a megabyte a
+program); deleting the folder is always safe. An entry is a pickle, read only from the
+user's own cache folder. Library users call :func:`enable_compilation_cache` and
+:func:`enable_program_cache` themselves.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import hashlib
+import importlib.metadata
+import json
 import os
+import pickle
+import platform
 from pathlib import Path
 
 import jax
+from jax.experimental import serialize_executable
 
 
 def cache_dir() -> Path | None:
@@ -37,3 +59,119 @@ def enable_compilation_cache(path: str | Path | None = None) -> Path | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return folder
+
+
+# ---- the training loop's programs, compiled and kept ----------------------------------------
+# The compilation cache above skips XLA's compile, not the tracing and lowering before it (most
+# of a warm first iteration). A program cache entry is the compiled executable itself
+# (``jax.experimental.serialize_executable``), keyed on everything that decides it, so a second
+# run loads it without tracing, lowering or compiling anything.
+
+_programs: Path | None = None
+
+
+def enable_program_cache(path: str | Path | None = None) -> Path | None:
+    """Keep the training loop's compiled programs in ``path`` (default ``cache_dir() /
+    "programs"``); returns the folder, or ``None`` if the cache is off."""
+    global _programs
+    folder = Path(path).expanduser() if path is not None else cache_dir()
+    if folder is not None and path is None:
+        folder = folder / "programs"
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+    _programs = folder
+    return folder
+
+
+def disable_program_cache() -> None:
+    global _programs
+    _programs = None
+
+
+# what else decides a compiled program: the packages whose code is traced into it
+_TRACED_PACKAGES = ("jax", "jaxlib", "numpy", "brax", "mujoco", "mujoco-mjx", "optax", "evosax",
+                    "flax")
+
+
+@functools.cache
+def source_digest() -> str:
+    """A digest of every file of the installed engine (``mcem_jax``, its environments
+    included) and the versions of the packages traced into its programs."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for folder, dirs, files in sorted(os.walk(root, followlinks=True)):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        for name in sorted(files):
+            if name.endswith((".pyc", ".pyo")):
+                continue
+            p = Path(folder) / name
+            h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
+    for pkg in _TRACED_PACKAGES:
+        try:
+            h.update(f"{pkg}={importlib.metadata.version(pkg)};".encode())
+        except importlib.metadata.PackageNotFoundError:
+            h.update(f"{pkg}=-;".encode())
+    return h.hexdigest()
+
+
+@functools.cache
+def _host() -> str:
+    """The CPU a program was compiled for (XLA:CPU uses its instruction set): machine, model
+    and feature flags, so that a cache shared between machines never loads a foreign one."""
+    text = ""
+    with contextlib.suppress(OSError):
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        text = "\n".join(dict.fromkeys(ln for ln in lines
+                                       if ln.split(":")[0].strip() in ("model name", "flags")))
+    return f"{platform.machine()} {platform.processor()} {text}"
+
+
+def program_path(parts: dict) -> Path | None:
+    """Where the program that ``parts`` (a JSON-able description of everything static: the
+    caller's settings, the arguments' tree, shapes, dtypes and shardings) is kept, or ``None``
+    when the program cache is off. The key adds :func:`source_digest`, JAX's configuration,
+    ``XLA_FLAGS``, the devices and the host's CPU."""
+    if _programs is None or jax.process_count() > 1:      # one process's executables only
+        return None
+    config = {k: v for k, v in jax.config.values.items()
+              if isinstance(v, (bool, int, float, str, type(None)))}
+    backend = jax.devices()[0].client
+    key = json.dumps(dict(parts, source=source_digest(), jax_config=config,
+                          xla_flags=os.environ.get("XLA_FLAGS", ""), host=_host(),
+                          platform=(backend.platform, backend.platform_version),
+                          devices=[(d.platform, d.device_kind, d.id) for d in jax.devices()]),
+                     sort_keys=True, default=str)
+    return _programs / (hashlib.sha256(key.encode()).hexdigest()[:32] + ".program")
+
+
+def describe_args(args) -> list:
+    """``args``' tree and every leaf's ``(shape, dtype, sharding)``: the part of a program's
+    key its arguments decide."""
+    leaves, tree = jax.tree.flatten(args)
+    return [str(tree)] + [(tuple(x.shape), str(x.dtype), str(getattr(x, "sharding", None)))
+                          for x in leaves]
+
+
+def load_program(path: Path):
+    """The compiled program kept at ``path``, loaded onto the devices, or ``None`` when there
+    is none or it cannot be read (a miss: the caller compiles and keeps it anew)."""
+    try:
+        with open(path, "rb") as f:
+            payload, in_tree, out_tree = pickle.load(f)
+        return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+    except Exception:
+        return None
+
+
+def save_program(path: Path, compiled) -> bool:
+    """Keep ``compiled`` (a ``jax.stages.Compiled``) at ``path``, whole or not at all;
+    ``False`` when it cannot be serialised or written (the cache is then no cache)."""
+    from mcem_jax.files import OutputError, atomic
+
+    try:
+        blob = pickle.dumps(serialize_executable.serialize(compiled))
+        with atomic(path, "wb") as f:
+            f.write(blob)
+    except (Exception, OutputError):
+        return False
+    return True

@@ -638,7 +638,7 @@ def main(argv=None) -> int:
         sys.stdout = _QuietPipe(sys.stdout)
     ok = False
     try:
-        from mcem_jax.cache import enable_compilation_cache
+        from mcem_jax.cache import enable_compilation_cache, enable_program_cache
         from mcem_jax.distributed import initialize
 
         if getattr(args, "coordinator", None) is not None:
@@ -650,7 +650,8 @@ def main(argv=None) -> int:
                 raise ConfigError(f"--process-id must be in 0..{args.num_processes - 1}, "
                                   f"got {args.process_id}")
             initialize(args.coordinator, args.num_processes, args.process_id)
-        enable_compilation_cache()
+        if enable_compilation_cache() is not None:
+            enable_program_cache()
         code = args.func(args)
         ok = True
         return code

@@ -14,9 +14,12 @@ run compiles one program for its iterations and evaluations.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import hashlib
 import sys
 import time
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
@@ -26,9 +29,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from mcem_jax import prng, resources, signals
+from mcem_jax import cache, prng, resources, signals
 from mcem_jax.base import Metrics
-from mcem_jax.experiment import Run
+from mcem_jax.experiment import Run, identity
 from mcem_jax.normalize import flown_params, norm_of, stacked_norm
 from mcem_jax.randomize import kinds, nominal
 from mcem_jax.rollout import evaluate
@@ -326,7 +329,7 @@ def _place(runs: list[Run], devices, label: str, sizes) -> _Members:
                     NamedSharding(sharding.mesh, PartitionSpec()), M)
 
 
-def _compiled(alg, step, members: _Members, K: int, label: str, sizes, devices):
+def _compiled(runs, alg, step, members: _Members, K: int, label: str, sizes, devices):
     """``(state0, chunk)``: the members' initial state and the one compiled program of up to
     ``K`` iterations (:func:`_iterations`), its memory checked before it runs. Every leaf of
     the state, keys, hparams and metrics has the member axis first; the iteration number is
@@ -339,10 +342,53 @@ def _compiled(alg, step, members: _Members, K: int, label: str, sizes, devices):
     chunk_jit = jax.jit(jax.vmap(_iterations(step, K), in_axes=(0, 0, None, None, 0)),
                         in_shardings=(sharding, sharding, replicated, replicated, sharding),
                         out_shardings=sharding)
-    it = members.at(0)
-    chunk = resources.compile_checked(chunk_jit, (state, members.keys, it, it, members.hp),
-                                      f"[{label}] the update", sizes, devices)
+    args = (state, members.keys, members.at(0), members.at(0), members.hp)
+    what = f"[{label}] the update"
+    # a program kept by an earlier run of the same settings is loaded, not traced (cache.py)
+    path = cache.program_path(program_parts(runs, K, args)) if built_in(runs[0]) else None
+    chunk = None if path is None else cache.load_program(path)
+    if chunk is not None:
+        resources.check_memory(chunk, devices, what, sizes)
+        return state, chunk
+    chunk = resources.compile_checked(chunk_jit, args, what, sizes, devices)
+    if path is not None:
+        cache.save_program(path, chunk)
     return state, chunk
+
+
+def built_in(run: Run) -> bool:
+    """Whether every piece of ``run`` (environment, policy, method) is the engine's own, so
+    that :func:`mcem_jax.cache.source_digest` covers its code (the program cache keeps only
+    those programs: a user's module may change under the same name)."""
+    pieces = [getattr(run.env, f.name) for f in dataclasses.fields(run.env)]
+    pieces += [run.policy.apply, run.method.make, run.method.build]
+    for f in pieces:
+        f = getattr(f, "func", f)                        # functools.partial
+        if callable(f) and not getattr(f, "__module__", "").startswith("mcem_jax"):
+            return False
+    return True
+
+
+def program_parts(runs: list[Run], K: int, args) -> dict:
+    """What decides the training loop's program beside the engine's code: the runs' static
+    settings and whole resolved configs (the first run's; a batch's runs share the rest), the
+    contents of files the config names, the runs' count, ``K`` and the arguments."""
+    run = runs[0]
+    named = sorted({v for v in _strings(run.resolved) if len(v) < 4096 and Path(v).is_file()})
+    return dict(program="train", static=repr(static_key(run)), resolved=identity(run.resolved),
+                files={p: hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in named},
+                runs=len(runs), K=K, args=cache.describe_args(args))
+
+
+def _strings(tree):
+    if isinstance(tree, str):
+        yield tree
+    elif isinstance(tree, dict):
+        for v in tree.values():
+            yield from _strings(v)
+    elif isinstance(tree, (list, tuple)):
+        for v in tree:
+            yield from _strings(v)
 
 
 def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=None,
@@ -368,7 +414,7 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
     with resources.Heartbeat(f"[{label}]", enabled=progress,
                              write=lambda line: tqdm.write(line, file=sys.stderr)) as beat:
         beat.phase("compiling the update")
-        state, chunk_fn = _compiled(alg, step, members, K, label, sizes, devices)
+        state, chunk_fn = _compiled(runs, alg, step, members, K, label, sizes, devices)
         compile_s = time.perf_counter() - t0
         beat.note = _time_notice(run, label, members.keys.shape[0], devices, progress, sizes)
         state, rows, first_s = _host_loop(runs, chunk_fn, state, members, K, bar, beat, progress,

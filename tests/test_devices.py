@@ -124,9 +124,12 @@ def test_the_compilation_cache_is_filled_once_and_then_read(tmp_path):
     assert first.wait(timeout=300) == 0
     entries = sorted(p.name for p in cache.iterdir())
     assert any(name.startswith("jit_steps") for name in entries), entries   # the update
+    kept = sorted(p.name for p in (cache / "programs").iterdir())
+    assert len(kept) == 1 and kept[0].endswith(".program")     # its program, for the next run
     second = cli(["run", str(cfg), "--out", str(tmp_path / "b"), "--quiet"], env=env)
     assert second.wait(timeout=300) == 0
     assert sorted(p.name for p in cache.iterdir()) == entries   # every program was a cache hit
+    assert sorted(p.name for p in (cache / "programs").iterdir()) == kept
     assert (tmp_path / "a" / "metrics.csv").read_text() == (tmp_path / "b" / "metrics.csv").read_text()
     os.environ["MCEM_JAX_CACHE_DIR"], old = "off", os.environ["MCEM_JAX_CACHE_DIR"]
     try:

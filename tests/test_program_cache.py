@@ -1,0 +1,132 @@
+"""The program cache (mcem_jax/cache.py): a second run of the same config loads the training
+loop's compiled program instead of tracing and compiling it, with the same numbers; anything
+that decides the program is in its key; a user's own code and unreadable entries are never
+loaded."""
+
+import jax
+import numpy as np
+import pytest
+
+from mcem_jax import cache, resources
+from mcem_jax.config import load_runs
+from mcem_jax.train import train, train_batch
+
+SMALL = ["train.iterations=3", "train.seeds=2", "algo.rollouts=12"]
+
+
+@pytest.fixture
+def programs(tmp_path, monkeypatch):
+    """The program cache on in a folder of its own, and a count of the update's compiles."""
+    folder = cache.enable_program_cache(tmp_path / "programs")
+    compiles = []
+    real = resources.compile_checked
+
+    def counted(jitted, args, what, lower, devices=None):
+        if what.endswith("the update"):
+            compiles.append(what)
+        return real(jitted, args, what, lower, devices)
+    monkeypatch.setattr(resources, "compile_checked", counted)
+    yield folder, compiles
+    cache.disable_program_cache()
+
+
+def _kept(folder):
+    return sorted(p.name for p in folder.iterdir() if p.suffix == ".program")
+
+
+def _same(a, b):
+    for k in ("eval_return", "explore_return", "theta", "env_steps", "step_norm"):
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+
+
+def test_a_second_run_loads_the_program_and_gets_the_same_numbers(programs):
+    folder, compiles = programs
+    run = load_runs("configs/synthetic.toml", SMALL)[0]
+    first = train(run, progress=False)
+    assert len(compiles) == 1 and len(_kept(folder)) == 1
+    second = train(run, progress=False)
+    assert len(compiles) == 1                                   # loaded, not compiled
+    assert len(_kept(folder)) == 1
+    _same(first, second)
+
+
+def test_a_sweeps_batch_is_kept_too(programs):
+    folder, compiles = programs
+    runs = [load_runs("configs/synthetic.toml", SMALL + [f"algo.gamma={g}"])[0]
+            for g in (0.9, 0.95)]
+    first = train_batch(runs, progress=False)
+    second = train_batch(runs, progress=False)
+    assert len(compiles) == 1 and len(_kept(folder)) == 1
+    for a, b in zip(first, second):
+        _same(a, b)
+
+
+def test_what_decides_the_program_is_in_its_key(programs, monkeypatch):
+    """A static setting, a policy option with the same parameter count, the engine's code:
+    each is another program. So is a traced value (the key is the whole resolved config)."""
+    folder, compiles = programs
+    for extra in ([], ["algo.rollouts=10"], ["algo.gamma=0.9"]):
+        train(load_runs("configs/synthetic.toml", SMALL + extra)[0], progress=False)
+    assert len(_kept(folder)) == len(compiles) == 3
+    mlp = lambda act: load_runs({"env": {"name": "synthetic"},
+                                 "policy": {"name": "mlp", "hidden": [3], "activation": act},
+                                 "algo": {"name": "mcem", "rollouts": 8, "T_max": 20},
+                                 "train": {"iterations": 2, "seeds": 1}})[0]
+    for act in ("tanh", "relu"):
+        train(mlp(act), progress=False)
+    assert len(_kept(folder)) == len(compiles) == 5
+    monkeypatch.setattr(cache, "source_digest", lambda: "another engine")
+    train(load_runs("configs/synthetic.toml", SMALL)[0], progress=False)
+    assert len(_kept(folder)) == len(compiles) == 6
+
+
+def test_a_users_own_environment_is_not_kept(programs):
+    """``quad`` is registered by the tests (tests/helpers.py), not the engine: its module may
+    change under the same name, so its programs are compiled every time."""
+    folder, compiles = programs
+    run = load_runs({"env": {"name": "quad"}, "algo": {"name": "mcem", "rollouts": 8,
+                                                      "T_max": 20},
+                     "train": {"iterations": 2, "seeds": 1}})[0]
+    train(run, progress=False)
+    train(run, progress=False)
+    assert len(compiles) == 2 and _kept(folder) == []
+
+
+def test_an_unreadable_entry_is_a_miss_and_is_written_anew(programs):
+    folder, compiles = programs
+    run = load_runs("configs/synthetic.toml", SMALL)[0]
+    first = train(run, progress=False)
+    (entry,) = folder.iterdir()
+    entry.write_bytes(b"not a program")
+    second = train(run, progress=False)
+    assert len(compiles) == 2
+    _same(first, second)
+    assert entry.stat().st_size > 1000                          # a whole program again
+    train(run, progress=False)
+    assert len(compiles) == 2
+
+
+def test_a_folder_that_cannot_be_written_is_no_cache(programs, tmp_path, monkeypatch):
+    """The cache's folder is under a file: nothing can be kept, and runs go on compiling."""
+    folder, compiles = programs
+    (tmp_path / "a file").write_text("")
+    monkeypatch.setattr(cache, "_programs", tmp_path / "a file" / "programs")
+    run = load_runs("configs/synthetic.toml", SMALL)[0]
+    first = train(run, progress=False)
+    second = train(run, progress=False)
+    assert len(compiles) == 2
+    _same(first, second)
+
+
+def test_off_means_no_program_cache(monkeypatch, tmp_path):
+    monkeypatch.setenv("MCEM_JAX_CACHE_DIR", "off")
+    assert cache.enable_program_cache() is None
+    assert cache.program_path({"program": "train"}) is None
+    monkeypatch.setenv("MCEM_JAX_CACHE_DIR", str(tmp_path / "c"))
+    try:
+        assert cache.enable_program_cache() == tmp_path / "c" / "programs"
+        assert cache.program_path({"program": "train"}).parent == tmp_path / "c" / "programs"
+        assert cache.program_path({"program": "train"}) != cache.program_path({"program": "x"})
+    finally:
+        cache.disable_program_cache()
+    assert jax.process_count() == 1
