@@ -152,6 +152,25 @@ def describe_args(args) -> list:
                           for x in leaves]
 
 
+_hits = [0]
+
+
+def _count_hit(event: str, **_):
+    if event == "/jax/compilation_cache/cache_hits":
+        _hits[0] += 1
+
+
+jax.monitoring.register_event_listener(_count_hit)
+
+
+def compilation_cache_hits() -> int:
+    """How many programs this process has loaded from the compilation cache so far. An
+    executable loaded from there does not serialise whole (XLA:CPU's kernels are missing from
+    its copy: running one loaded back fails), so :func:`save_program` is only given programs
+    compiled in this process."""
+    return _hits[0]
+
+
 def load_program(path: Path):
     """The compiled program kept at ``path``, loaded onto the devices, or ``None`` when there
     is none or it cannot be read (a miss: the caller compiles and keeps it anew)."""

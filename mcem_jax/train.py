@@ -350,8 +350,9 @@ def _compiled(runs, alg, step, members: _Members, K: int, label: str, sizes, dev
     if chunk is not None:
         resources.check_memory(chunk, devices, what, sizes)
         return state, chunk
+    hits = cache.compilation_cache_hits()
     chunk = resources.compile_checked(chunk_jit, args, what, sizes, devices)
-    if path is not None:
+    if path is not None and cache.compilation_cache_hits() == hits:   # compiled, not loaded
         cache.save_program(path, chunk)
     return state, chunk
 

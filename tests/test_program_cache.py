@@ -11,12 +11,21 @@ from mcem_jax import cache, resources
 from mcem_jax.config import load_runs
 from mcem_jax.train import train, train_batch
 
-SMALL = ["train.iterations=3", "train.seeds=2", "algo.rollouts=12"]
+SMALL = ["train.iterations=3", "train.seeds=2"]
+
+
+def small(rollouts: int, *extra: str):
+    """The default config, small. Each test compiles programs of its own sizes: the suite's
+    compilation cache may already hold another test's, and a program loaded from there is not
+    kept."""
+    return load_runs("configs/synthetic.toml", SMALL + [f"algo.rollouts={rollouts}", *extra])[0]
 
 
 @pytest.fixture
 def programs(tmp_path, monkeypatch):
-    """The program cache on in a folder of its own, and a count of the update's compiles."""
+    """The program cache on in a folder of its own (the compilation cache on, as the command
+    line has it), and a count of the update's compiles."""
+    cache.enable_compilation_cache()
     folder = cache.enable_program_cache(tmp_path / "programs")
     compiles = []
     real = resources.compile_checked
@@ -41,7 +50,7 @@ def _same(a, b):
 
 def test_a_second_run_loads_the_program_and_gets_the_same_numbers(programs):
     folder, compiles = programs
-    run = load_runs("configs/synthetic.toml", SMALL)[0]
+    run = small(11)
     first = train(run, progress=False)
     assert len(compiles) == 1 and len(_kept(folder)) == 1
     second = train(run, progress=False)
@@ -52,8 +61,7 @@ def test_a_second_run_loads_the_program_and_gets_the_same_numbers(programs):
 
 def test_a_sweeps_batch_is_kept_too(programs):
     folder, compiles = programs
-    runs = [load_runs("configs/synthetic.toml", SMALL + [f"algo.gamma={g}"])[0]
-            for g in (0.9, 0.95)]
+    runs = [small(13, f"algo.gamma={g}") for g in (0.9, 0.95)]
     first = train_batch(runs, progress=False)
     second = train_batch(runs, progress=False)
     assert len(compiles) == 1 and len(_kept(folder)) == 1
@@ -62,22 +70,38 @@ def test_a_sweeps_batch_is_kept_too(programs):
 
 
 def test_what_decides_the_program_is_in_its_key(programs, monkeypatch):
-    """A static setting, a policy option with the same parameter count, the engine's code:
-    each is another program. So is a traced value (the key is the whole resolved config)."""
+    """A static setting, a policy option with the same parameter count, the engine's code,
+    a traced value (the key is the whole resolved config): each misses. A miss whose program
+    XLA's compilation cache had (the traced value's, the engine's) is not kept."""
     folder, compiles = programs
-    for extra in ([], ["algo.rollouts=10"], ["algo.gamma=0.9"]):
-        train(load_runs("configs/synthetic.toml", SMALL + extra)[0], progress=False)
-    assert len(_kept(folder)) == len(compiles) == 3
+    for extra in ([], ["algo.T_max=30"], ["algo.gamma=0.9"]):
+        train(small(17, *extra), progress=False)
+    assert len(compiles) == 3 and len(_kept(folder)) == 2
     mlp = lambda act: load_runs({"env": {"name": "synthetic"},
                                  "policy": {"name": "mlp", "hidden": [3], "activation": act},
-                                 "algo": {"name": "mcem", "rollouts": 8, "T_max": 20},
+                                 "algo": {"name": "mcem", "rollouts": 17, "T_max": 20},
                                  "train": {"iterations": 2, "seeds": 1}})[0]
     for act in ("tanh", "relu"):
         train(mlp(act), progress=False)
-    assert len(_kept(folder)) == len(compiles) == 5
+    assert len(compiles) == 5 and len(_kept(folder)) == 4
     monkeypatch.setattr(cache, "source_digest", lambda: "another engine")
-    train(load_runs("configs/synthetic.toml", SMALL)[0], progress=False)
-    assert len(_kept(folder)) == len(compiles) == 6
+    train(small(17), progress=False)
+    assert len(compiles) == 6 and len(_kept(folder)) == 4
+
+
+def test_a_program_from_the_compilation_cache_is_not_kept(programs):
+    """Its executable does not serialise whole: kept, the next run would load a program whose
+    kernels are missing. So the next run compiles (from the compilation cache) again."""
+    folder, compiles = programs
+    run = small(19)
+    cache.disable_program_cache()
+    first = train(run, progress=False)                      # fills the compilation cache only
+    cache.enable_program_cache(folder)
+    second = train(run, progress=False)
+    third = train(run, progress=False)
+    assert len(compiles) == 3 and _kept(folder) == []
+    _same(first, second)
+    _same(first, third)
 
 
 def test_a_users_own_environment_is_not_kept(programs):
@@ -92,18 +116,15 @@ def test_a_users_own_environment_is_not_kept(programs):
     assert len(compiles) == 2 and _kept(folder) == []
 
 
-def test_an_unreadable_entry_is_a_miss_and_is_written_anew(programs):
+def test_an_unreadable_entry_is_a_miss(programs):
     folder, compiles = programs
-    run = load_runs("configs/synthetic.toml", SMALL)[0]
+    run = small(23)
     first = train(run, progress=False)
     (entry,) = folder.iterdir()
     entry.write_bytes(b"not a program")
     second = train(run, progress=False)
     assert len(compiles) == 2
     _same(first, second)
-    assert entry.stat().st_size > 1000                          # a whole program again
-    train(run, progress=False)
-    assert len(compiles) == 2
 
 
 def test_a_folder_that_cannot_be_written_is_no_cache(programs, tmp_path, monkeypatch):
@@ -111,7 +132,7 @@ def test_a_folder_that_cannot_be_written_is_no_cache(programs, tmp_path, monkeyp
     folder, compiles = programs
     (tmp_path / "a file").write_text("")
     monkeypatch.setattr(cache, "_programs", tmp_path / "a file" / "programs")
-    run = load_runs("configs/synthetic.toml", SMALL)[0]
+    run = small(29)
     first = train(run, progress=False)
     second = train(run, progress=False)
     assert len(compiles) == 2
