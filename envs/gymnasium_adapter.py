@@ -21,6 +21,12 @@ probabilities and needs them ``>= 0``:
 * ``reward_shift`` (default 0): ``r' = r + shift``;
 * ``reward_exp`` (default 0: off): with ``s > 0``, ``r' = exp((r + shift) / s)``, e.g. for a
   cost ``-c``: ``exp(-c / s)``.
+* ``return_exp`` (default 0: off): with ``s > 0``, the episode's return instead, as one reward
+  at its last counted step: ``exp((R_i - max_j R_j) / s)``, ``R_i = sum_t (r_it + shift)``,
+  zero at the steps before; the batch's best rollout scores 1 (EM's update is a ratio, so the
+  common factor ``exp(max_j R_j / s)`` changes nothing and nothing overflows). The episodic
+  reward of reward-weighted regression, ``p(success | tau) ~ exp(R(tau) / s)``: a per-step
+  transform lets a few steps' spikes decide a rollout's weight.
 
 Evaluation (learning curves, line search) sums the raw reward. Nothing is transformed unless
 asked: a negative reward reaching MCEM or PoWER is the usual one-line error.
@@ -41,12 +47,18 @@ from mcem_jax.envs.base import Env, ParamError
 class GymParams(NamedTuple):
     reward_shift: float = 0.0
     reward_exp: float = 0.0
+    return_exp: float = 0.0
     workers: int = 1               # processes that step the copies (1: this one)
 
 
 def _check(params: GymParams) -> None:
     if float(params.reward_exp) < 0:
         raise ParamError(f"env.reward_exp must be >= 0 (0: off), got {params.reward_exp}")
+    if float(params.return_exp) < 0:
+        raise ParamError(f"env.return_exp must be >= 0 (0: off), got {params.return_exp}")
+    if float(params.return_exp) > 0 and float(params.reward_exp) > 0:
+        raise ParamError("env.reward_exp and env.return_exp are two transforms of the reward: "
+                         "set one")
     if not 1 <= int(params.workers) <= 256:
         raise ParamError(f"env.workers must be in 1..256 (processes), got {params.workers}")
 
@@ -220,6 +232,8 @@ class GymnasiumRollouts:
             rewards[:, t, 0] = np.exp(r / scale) if scale > 0 else r
             mask[:, t] = live
             alive &= ~(np.asarray(terminated) | np.asarray(truncated))
+        if float(env_params.return_exp) > 0:
+            rewards = episodic(rewards, mask, float(env_params.return_exp))
         return rewards, mask, raw, seen
 
     def flown(self, act, theta, n: int, T: int, seed: int, env_params) -> tuple[float, int]:
@@ -232,6 +246,19 @@ class GymnasiumRollouts:
     def evaluate(self, act, theta, n: int, T: int, seed: int, env_params) -> float:
         """The mean raw return of ``n`` rollouts of ``T`` steps of ``theta`` (no exploration)."""
         return self.flown(act, theta, n, T, seed, env_params)[0]
+
+
+def episodic(rewards, mask, s: float):
+    """``env.return_exp``: each rollout's return ``R_i`` (its counted steps' rewards) as one
+    reward ``exp((R_i - max_j R_j) / s)`` at its last counted step, zero elsewhere."""
+    counted = np.where(mask[..., None], rewards, 0.0)
+    R = counted.sum(axis=(1, 2))
+    out = np.zeros_like(rewards)
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size:
+        last = mask.shape[1] - 1 - np.argmax(mask[rows, ::-1], axis=1)
+        out[rows, last, 0] = np.exp((R[rows] - R[rows].max()) / s)
+    return out
 
 
 def gymnasium_env(env_id: str) -> Env:

@@ -8,7 +8,7 @@ one MLP row; every method with ARS V2's observation normalisation) for the same 
 16 rollouts of up to 1000 steps, on ``env.workers = 2`` processes. Per task it sets the
 environment's name, ARS's reward shift for Hopper (``env.reward_shift = -1``: the survival
 bonus taken out while learning, as the ARS code does) and the scale of EM's
-``exp(r / reward_exp)``; every return reported is the raw one. It writes, per task and
+exponentiated reward (per task, ``TASKS``); every return reported is the raw one. It writes, per task and
 variant as each finishes (a killed script keeps the finished ones and skips them when run
 again), ``OUT/locomotion_results.json``, then ``OUT/locomotion_results.md`` (final return,
 environment steps used, episodes to the ARS paper's threshold where reached, wall time,
@@ -35,10 +35,16 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "locomotion.toml"
 # The reward thresholds of Mania, Guy & Recht (2018), Table 1 (their -v1 tasks); the -v5 tasks
 # differ in details (contact model, observation ranges), so a threshold is a landmark here.
+# ``em``: the reward EM learns from (envs/gymnasium_adapter.py): on Swimmer the episode's return,
+# exp((R - max R) / 10) (the one scale tried: its rollouts' returns differ by tens); elsewhere
+# each step's, exp(r / 1).
 TASKS = {
-    "Swimmer-v5": dict(threshold=325.0, reward_exp=0.1, reward_shift=0.0, iterations=25),
-    "Hopper-v5": dict(threshold=3120.0, reward_exp=1.0, reward_shift=-1.0, iterations=12),
-    "HalfCheetah-v5": dict(threshold=3430.0, reward_exp=1.0, reward_shift=0.0, iterations=12),
+    "Swimmer-v5": dict(threshold=325.0, em=dict(return_exp=10.0, reward_exp=0.0),
+                       reward_shift=0.0, iterations=25),
+    "Hopper-v5": dict(threshold=3120.0, em=dict(reward_exp=1.0, return_exp=0.0),
+                      reward_shift=-1.0, iterations=12),
+    "HalfCheetah-v5": dict(threshold=3430.0, em=dict(reward_exp=1.0, return_exp=0.0),
+                           reward_shift=0.0, iterations=12),
 }
 EM = ("power", "mcem")
 # MCEM's rollouts stop at geometric horizons (delta = 0.999 over T_max = 1000: about a third of
@@ -54,10 +60,10 @@ def task_runs(task: str, seeds: int, iterations: int):
     sets = [f'env.name="gymnasium:{task}"', f"env.reward_shift={t['reward_shift']}",
             f"train.seeds={seeds}", f"train.iterations={iterations}"]
     for v in EM:
-        raw["variants"][v].setdefault("env", {})["reward_exp"] = t["reward_exp"]
+        raw["variants"][v].setdefault("env", {}).update(t["em"])
     raw["variants"]["mcem"].setdefault("train", {})["iterations"] = MCEM_ITERATIONS * iterations
-    shown = sets + [f"variants.{v}.env.reward_exp={t['reward_exp']}" for v in EM] + [
-        f"variants.mcem.train.iterations={MCEM_ITERATIONS * iterations}"]
+    shown = sets + [f"variants.{v}.env.{k}={x}" for v in EM for k, x in t["em"].items()
+                    if x] + [f"variants.mcem.train.iterations={MCEM_ITERATIONS * iterations}"]
     return load_runs(apply_overrides(raw, sets)), shown
 
 
@@ -119,7 +125,10 @@ def page(report: dict) -> str:
           "same environment steps), through gymnasium on 2 worker processes "
           "(`env.workers = 2`), each with ARS V2's observation normalisation "
           "(`algo.normalize_obs`). The return is the deterministic policy's over 2 "
-          "evaluation episodes, raw (PoWER and MCEM learn from `exp(r / reward_exp)`). "
+          "evaluation episodes, raw (PoWER and MCEM learn from an exponentiated reward, "
+          "named per task in its overrides: `env.return_exp`, the episode's return "
+          "`exp((R - max R) / s)` over the batch, or `env.reward_exp`, each step's "
+          "`exp(r / s)`). "
           "Episodes to the threshold: the median over the seeds that reached the ARS paper's "
           "threshold (Mania, Guy & Recht 2018, Table 1, on the -v1 tasks), of the rollouts "
           "used to reach it. Wall times are of a shared 2-core machine and move with its "
@@ -139,11 +148,18 @@ def page(report: dict) -> str:
             hit = (f"{r['episodes_to_threshold']:.0f} ({r['reached']} of {r['seeds']})"
                    if r["episodes_to_threshold"] is not None else f"not reached (0 of "
                    f"{r['seeds']})")
-            md.append(f"| {r['label']} | {r['params']} | {r['final_mean']:.1f} +- "
+            later = (f" (commit {r['commit']})" if r.get("commit") not in (None, report["commit"])
+                     else "")
+            md.append(f"| {r['label']}{later} | {r['params']} | {r['final_mean']:.1f} +- "
                       f"{r['final_sd']:.1f} | {r['env_steps']:.0f} | {hit} | "
                       f"{r['wall_s']:.0f} | {r['steps_per_s']:.0f} |")
         v = verdict(rows) if task == "Swimmer-v5" else None
-        md += [""] + ([v, ""] if v else []) + [
+        earlier = got.get("earlier", [])
+        md += [""] + ([v, ""] if v else []) + ([
+            "Measured before with other settings: " + "; ".join(
+                f"{r['label']} at commit {r['commit']} (`{' '.join(x for x in r['sets'] if 'variants.' + r['variant'] + '.' in x)}`): "
+                f"{r['final_mean']:.1f} +- {r['final_sd']:.1f}" for r in earlier) + ".", ""]
+            if earlier else []) + [
             "How the curves end: " + "; ".join(trend(r) for r in rows) + ".", "",
             f"![{task}](img/locomotion_{task}.png)", ""]
     return "\n".join(md)
@@ -156,6 +172,9 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=None,
                     help="per task (default: the task's own, see TASKS)")
     ap.add_argument("--variants", default=None, help="comma-separated (default: all)")
+    ap.add_argument("--rerun", default=None,
+                    help="comma-separated variants to measure again: their rows move to the "
+                         "task's earlier rows, shown with the commit and settings they had")
     ap.add_argument("--out", default=str(ROOT / "docs"))
     ap.add_argument("--page-only", action="store_true",
                     help="rewrite the page from OUT/locomotion_results.json")
@@ -172,7 +191,10 @@ def main() -> None:
         raise SystemExit(f"--tasks: unknown {unknown}; known: {list(TASKS)}")
     command = ("python scripts/compare_locomotion.py" + (f" --seeds {args.seeds}")
                + (f" --iterations {args.iterations}" if args.iterations else ""))
-    if args.page_only:      # the page of the measured run: its provenance, not today's
+    partial = bool(args.variants or args.rerun) or set(tasks) != set(TASKS)
+    if args.page_only or (partial and "commit" in report):
+        # the page of the measured run: its provenance, not today's (rows measured later by a
+        # partial run carry their own commit)
         report.setdefault("command", command)
     else:
         report.update(commit=git_commit(), machine=machine(), date=time.strftime("%Y-%m-%d"),
@@ -188,12 +210,20 @@ def main() -> None:
             if not got or (got["iterations"], got["seeds"]) != (iterations, args.seeds):
                 got = dict(iterations=iterations, seeds=args.seeds, sets=sets, rows=[],
                            results={})
+            for v in (args.rerun or "").split(","):
+                old = [r for r in got["rows"] if r["variant"] == v]
+                if old:
+                    got.setdefault("earlier", []).extend(
+                        dict(r, commit=report.get("commit"), sets=got["sets"]) for r in old)
+                    got["rows"] = [r for r in got["rows"] if r["variant"] != v]
+                    got["results"].pop(v, None)
+            got["sets"] = sets
             for run in runs:
                 if (keep is not None and run.name not in keep) or any(
                         r["variant"] == run.name for r in got["rows"]):
                     continue
                 res = train(run, progress=False)
-                got["rows"].append(summarise(task, run, res))
+                got["rows"].append(dict(summarise(task, run, res), commit=git_commit()))
                 got["results"][run.name] = {k: np.asarray(res[k]).tolist() for k in
                                             ("eval_return", "env_steps", "rollouts",
                                              "iteration")} | {"wall_s": res["wall_s"]}
