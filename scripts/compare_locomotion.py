@@ -40,7 +40,11 @@ CONFIG = ROOT / "configs" / "locomotion.toml"
 # each step's, exp(r / 1).
 TASKS = {
     "Swimmer-v5": dict(threshold=325.0, em=dict(return_exp=10.0, reward_exp=0.0),
-                       reward_shift=0.0, iterations=25),
+                       reward_shift=0.0, iterations=25,
+                       note="EM's transform here, `env.return_exp = 10`, is the one scale "
+                            "tried (Swimmer's rollouts' returns differ by tens), chosen after the "
+                            "per-step transform of the earlier rows had left both EM methods "
+                            "flat; every other setting is the earlier rows'."),
     "Hopper-v5": dict(threshold=3120.0, em=dict(reward_exp=1.0, return_exp=0.0),
                       reward_shift=-1.0, iterations=12),
     "HalfCheetah-v5": dict(threshold=3430.0, em=dict(reward_exp=1.0, return_exp=0.0),
@@ -155,7 +159,7 @@ def page(report: dict) -> str:
                       f"{r['wall_s']:.0f} | {r['steps_per_s']:.0f} |")
         v = verdict(rows) if task == "Swimmer-v5" else None
         earlier = got.get("earlier", [])
-        md += [""] + ([v, ""] if v else []) + ([
+        md += [""] + ([v, ""] if v else []) + ([t["note"], ""] if t.get("note") else []) + ([
             "Measured before with other settings: " + "; ".join(
                 f"{r['label']} at commit {r['commit']} (`{' '.join(x for x in r['sets'] if 'variants.' + r['variant'] + '.' in x)}`): "
                 f"{r['final_mean']:.1f} +- {r['final_sd']:.1f}" for r in earlier) + ".", ""]

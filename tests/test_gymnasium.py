@@ -68,6 +68,8 @@ def test_run_and_sweep_commands_write_what_they_write_for_jax_environments(tmp_p
     (['env.name="gymnasium:Pendulum-v1"', "env.reward_exp=-1.0"], "env.reward_exp must be >= 0"),
     (["env.reward_scale=2.0"], "reward_scale"),
     (["env.workers=0"], "env.workers must be in 1..256"),
+    (["env.return_exp=-2.0"], "env.return_exp must be >= 0"),
+    (["env.return_exp=2.0", "env.reward_exp=1.0"], "set one"),
 ])
 def test_bad_gymnasium_configs_are_one_line(tmp_path, capsys, sets, fragment):
     (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 1"))
@@ -192,3 +194,46 @@ def test_a_short_locomotion_run_of_every_variant(tmp_path):
                     "tasks": {"Swimmer-v5": dict(iterations=2, seeds=1, sets=[], rows=rows,
                                                  results={})}})
     assert all(r["label"] in md for r in rows) and "Target" in md
+
+
+def test_an_episodes_return_is_one_reward_at_its_last_step():
+    """``env.return_exp = s``: ``exp((R_i - max_j R_j) / s)`` at rollout i's last counted step,
+    ``R_i`` summed over its counted steps; zero elsewhere, and for a rollout with none."""
+    from mcem_jax.envs.gymnasium_adapter import episodic
+
+    rewards = np.array([[1.0, 2.0, 3.0, 9.0], [0.5, 0.5, 0.0, 0.0], [4.0, 4.0, 4.0, 4.0],
+                        [7.0, 7.0, 7.0, 7.0]])[..., None]
+    mask = np.array([[1, 1, 1, 0], [1, 1, 0, 0], [1, 1, 1, 1], [0, 0, 0, 0]], bool)
+    out = episodic(rewards, mask, 2.0)
+    R = np.array([6.0, 1.0, 16.0])                      # step 3 of rollout 0 does not count
+    want = np.zeros_like(rewards)
+    want[0, 2, 0], want[1, 1, 0], want[2, 3, 0] = np.exp((R - 16.0) / 2.0)
+    np.testing.assert_allclose(out, want)
+    assert out.max() == 1.0                             # the batch's best scores 1
+
+
+def test_power_on_an_episodic_reward_is_reward_weighted_regression():
+    """PoWER with one exploration a rollout, its return's transform at the last step: the
+    update is ``sum_i w_i eps_i / sum_i w_i`` with ``w_i = exp((R_i - max R) / s)``."""
+    import jax
+    import jax.numpy as jnp
+
+    from mcem_jax.base import Results
+    from mcem_jax.envs.gymnasium_adapter import episodic
+
+    run = load_runs({"env": {"name": "synthetic"},
+                     "algo": {"name": "power", "rollouts": 6, "H": 5, "exploration": "episode",
+                              "sigma": 0.3}})[0]
+    alg = run.method.make(run.env, run.policy, run.config)
+    hp = jax.tree.map(jnp.asarray, run.hparams)
+    state = alg.init(jnp.asarray([0.2, -0.1], jnp.float32))
+    plan = alg.ask(state, jax.random.key(3), hp)
+    raw = np.random.default_rng(0).normal(size=(6, 5, 1)) * 3
+    mask = np.ones((6, 5), bool)
+    rewards = episodic(raw, mask, 4.0)
+    new, _ = alg.tell(state, plan, Results(jnp.asarray(rewards, jnp.float32),
+                                           jnp.asarray(mask)), hp)
+    w = np.exp((raw.sum((1, 2)) - raw.sum((1, 2)).max()) / 4.0)
+    eps = np.asarray(plan.eps)[:, 0]
+    want = np.asarray(state.theta) + (w[:, None] * eps).sum(0) / w.sum()
+    np.testing.assert_allclose(np.asarray(new.theta), want, rtol=1e-5, atol=1e-6)
