@@ -96,19 +96,29 @@ def summarise(task: str, run, res: dict) -> dict:
                 curve_steps=steps.mean(0).tolist())
 
 
+def at_budget(res: dict, budget: float) -> tuple[float, float, int]:
+    """``(mean, sd, short)`` over seeds of the return at the last iteration whose environment
+    steps are within ``budget``; ``short``: the seeds whose run ended with fewer steps (read at
+    their end, under the budget)."""
+    y, steps = np.asarray(res["eval_return"], float), np.asarray(res["env_steps"], float)
+    idx = [int(np.flatnonzero(steps[s] <= budget)[-1]) for s in range(y.shape[0])]
+    got = np.array([y[s, i] for s, i in enumerate(idx)])
+    return float(got.mean()), float(got.std()), int(np.sum(steps[:, -1] < budget))
+
+
 def verdict(rows: list[dict]) -> str | None:
     """Swimmer's target: the best of PoWER and MCEM reaches ARS's final return (its mean at
     least ARS's mean less one sd over seeds)."""
     by = {r["variant"]: r for r in rows}
     if "ars" not in by or not any(v in by for v in EM):
         return None
-    best = max((by[v] for v in EM if v in by), key=lambda r: r["final_mean"])
-    ars = by["ars"]
-    met = best["final_mean"] >= ars["final_mean"] - ars["final_sd"]
-    return (f"**Target {'met' if met else 'not met'}**: the best of PoWER and MCEM "
-            f"({best['label']}) ends at {best['final_mean']:.1f} +- {best['final_sd']:.1f}, "
-            f"ARS V2-t at {ars['final_mean']:.1f} +- {ars['final_sd']:.1f} (reaching it: at "
-            "least ARS's mean less one sd).")
+    at = lambda r: (r.get("budget_mean", r["final_mean"]), r.get("budget_sd", r["final_sd"]))
+    best = max((by[v] for v in EM if v in by), key=lambda r: at(r)[0])
+    (bm, bs), (am, asd) = at(best), at(by["ars"])
+    met = bm >= am - asd
+    return (f"**Target {'met' if met else 'not met'}**: at the step budget, the best of PoWER "
+            f"and MCEM ({best['label']}) is at {bm:.1f} +- {bs:.1f}, ARS V2-t at {am:.1f} +- "
+            f"{asd:.1f} (reaching it: at least ARS's mean less one sd).")
 
 
 def trend(r: dict) -> str:
@@ -145,17 +155,25 @@ def page(report: dict) -> str:
                f"{got['iterations'] * 16} episodes (at most {got['iterations'] * 16000} "
                f"environment steps); threshold {t.get('threshold', float('nan')):g}; "
                f"{got['seeds']} seeds. Overrides: `{' '.join(got['sets'])}`.", "",
+               f"The return at the budget of {got['iterations'] * 16000} environment steps is "
+               "each seed's at its last iteration within it (a method whose episodes end "
+               "early, or whose geometric horizons are shorter, uses fewer steps an iteration: "
+               "its seeds that ended under the budget are counted, read at their end).", "",
                "| variant | parameters | final return (mean +- sd) | env steps used | "
-               "episodes to threshold (seeds) | wall s | env steps / s |",
-               "|---|---:|---|---:|---|---:|---:|"]
+               "return at the step budget | episodes to threshold (seeds) | wall s | "
+               "env steps / s |",
+               "|---|---:|---|---:|---|---|---:|---:|"]
         for r in rows:
             hit = (f"{r['episodes_to_threshold']:.0f} ({r['reached']} of {r['seeds']})"
                    if r["episodes_to_threshold"] is not None else f"not reached (0 of "
                    f"{r['seeds']})")
             later = (f" (commit {r['commit']})" if r.get("commit") not in (None, report["commit"])
                      else "")
+            budget = "-" if "budget_mean" not in r else (
+                f"{r['budget_mean']:.1f} +- {r['budget_sd']:.1f}"
+                + (f" ({r['budget_short']} of {r['seeds']} under it)" if r["budget_short"] else ""))
             md.append(f"| {r['label']}{later} | {r['params']} | {r['final_mean']:.1f} +- "
-                      f"{r['final_sd']:.1f} | {r['env_steps']:.0f} | {hit} | "
+                      f"{r['final_sd']:.1f} | {r['env_steps']:.0f} | {budget} | {hit} | "
                       f"{r['wall_s']:.0f} | {r['steps_per_s']:.0f} |")
         v = verdict(rows) if task == "Swimmer-v5" else None
         earlier = got.get("earlier", [])
@@ -235,6 +253,12 @@ def main() -> None:
                 write_text(path, json.dumps(report, indent=1))
                 print(f"{task} {run.label}: {got['rows'][-1]['final_mean']:.1f} +- "
                       f"{got['rows'][-1]['final_sd']:.1f} in {res['wall_s']:.0f} s", flush=True)
+    for got in report["tasks"].values():       # every row read at the step budget too
+        for r in got["rows"]:
+            if r["variant"] in got["results"]:
+                r["budget_mean"], r["budget_sd"], r["budget_short"] = at_budget(
+                    got["results"][r["variant"]], got["iterations"] * 16000)
+    write_text(path, json.dumps(report, indent=1))
     for task, got in report["tasks"].items():
         labels = {r["variant"]: r["label"] for r in got["rows"]}
         curves = [(labels[v], {k: np.asarray(x) for k, x in res.items()})

@@ -140,15 +140,19 @@ def locomotion_rows(docs: Path) -> list[str]:
     (``compare_locomotion.py``) and the engine's ARS against brax's from
     ``brax_ars_results.json`` (``compare_brax_ars.py``), when they are there."""
     rows = []
-    pm = lambda r: f"{r['final_mean']:.0f} +- {r['final_sd']:.0f}"
+    # at the step budget (compare_locomotion.py reads each seed there; MCEM's 3x iterations
+    # can use more steps than the others' budget)
+    pm = lambda r: (f"{r.get('budget_mean', r['final_mean']):.0f} +- "
+                    f"{r.get('budget_sd', r['final_sd']):.0f}")
     if (docs / "locomotion_results.json").is_file():
         for task, got in _load(docs, "locomotion_results.json")["tasks"].items():
             by = {r["variant"]: r for r in got["rows"]}
             others = [by[v] for v in ("ars", "cmaes", "ars_mlp") if v in by]
-            best = max(others, key=lambda r: r["final_mean"]) if others else None
+            best = (max(others, key=lambda r: r.get("budget_mean", r["final_mean"]))
+                    if others else None)
             cell = lambda v: pm(by[v]) if v in by else "not run"
             rows.append(f"| MuJoCo {task} ([locomotion](docs/locomotion_results.md)), "
-                        f"{got['iterations'] * 16} episodes | {cell('mcem')} | {cell('power')} | "
+                        f"{got['iterations'] * 16} episodes or {got['iterations'] * 16000} steps | {cell('mcem')} | {cell('power')} | "
                         + (f"{best['label']}: {pm(best)} |" if best else "not run |"))
     if (docs / "brax_ars_results.json").is_file():
         got = _load(docs, "brax_ars_results.json")
