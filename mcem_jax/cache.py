@@ -33,6 +33,7 @@ import json
 import os
 import pickle
 import platform
+import re
 from pathlib import Path
 
 import jax
@@ -182,12 +183,26 @@ def load_program(path: Path):
         return None
 
 
+# custom calls whose kernels a serialised executable carries: XLA's own. Any other (LAPACK's
+# FFI handlers, e.g. CMA-ES's eigh) is called through an address of this process, and a program
+# loaded by another process crashed (a segfault) on it, so such programs are not kept
+KEPT_CUSTOM_CALLS = frozenset({"TopK"})
+
+
+def custom_calls(compiled) -> set[str]:
+    """The custom-call targets of a compiled program (its optimised HLO)."""
+    return set(re.findall(r'custom_call_target="([^"]+)"', compiled.as_text()))
+
+
 def save_program(path: Path, compiled) -> bool:
     """Keep ``compiled`` (a ``jax.stages.Compiled``) at ``path``, whole or not at all;
-    ``False`` when it cannot be serialised or written (the cache is then no cache)."""
+    ``False`` when it has a custom call outside :data:`KEPT_CUSTOM_CALLS` or cannot be
+    serialised or written (the cache is then no cache)."""
     from mcem_jax.files import OutputError, atomic
 
     try:
+        if not custom_calls(compiled) <= KEPT_CUSTOM_CALLS:
+            return False
         blob = pickle.dumps(serialize_executable.serialize(compiled))
         with atomic(path, "wb") as f:
             f.write(blob)

@@ -151,3 +151,52 @@ def test_off_means_no_program_cache(monkeypatch, tmp_path):
     finally:
         cache.disable_program_cache()
     assert jax.process_count() == 1
+
+
+TWO = """
+[env]
+name = "synthetic"
+[algo]
+rollouts = 12
+[train]
+iterations = 2
+seeds = 2
+[variants.power]
+algo = { name = "power", H = 20, elite = 3 }
+[variants.cmaes]
+algo = { name = "evosax:CMA_ES", H = 20 }
+"""
+
+
+def test_a_fresh_process_loads_what_another_kept_and_foreign_custom_calls_are_not_kept(
+        tmp_path):
+    """Two commands in fresh processes: the second loads PoWER's program (XLA's own ``TopK``
+    inside) and gets the same metrics; CMA-ES's (LAPACK's ``eigh``, a custom call through an
+    address of the first process, which crashed a process that loaded it) is not kept."""
+    import os
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "two.toml"
+    cfg.write_text(TWO)
+    env = {**os.environ, "MCEM_JAX_CACHE_DIR": str(tmp_path / "cache")}
+    for out in ("a", "b"):
+        done = subprocess.run([sys.executable, "-m", "mcem_jax.cli", "run", str(cfg), "--out",
+                               str(tmp_path / out), "--quiet"], env=env, capture_output=True,
+                              text=True, timeout=600)
+        assert done.returncode == 0, done.stderr[-500:]
+        assert len(list((tmp_path / "cache" / "programs").glob("*.program"))) == 1
+    for name in ("metrics.csv",):
+        assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
+
+
+def test_a_program_with_lapack_inside_is_not_kept(tmp_path):
+    f = jax.jit(lambda a: jax.numpy.linalg.eigh(a @ a.T)[0])
+    compiled = f.lower(jax.numpy.eye(3)).compile()
+    assert any("lapack" in c for c in cache.custom_calls(compiled))
+    assert not cache.save_program(tmp_path / "x.program", compiled)
+    assert not (tmp_path / "x.program").exists()
+    plain = jax.jit(lambda a: a * 2).lower(jax.numpy.eye(3)).compile()
+    assert cache.custom_calls(plain) == set()
+    assert cache.save_program(tmp_path / "y.program", plain)
+    assert cache.load_program(tmp_path / "y.program") is not None
