@@ -12,7 +12,10 @@
   installed engine (:func:`source_digest`), the versions of the packages traced into it, JAX's
   configuration, ``XLA_FLAGS``, the devices and the host's CPU model and flags. It keeps only
   runs whose environment, policy and method are the engine's own (a user's module may change
-  under its name), and nothing in a multi-process run. An entry that cannot be read is a miss.
+  under its name), nothing in a multi-process run, no program loaded from the compilation cache
+  (it does not serialise whole) and none with a custom call other than XLA's own (LAPACK's,
+  e.g. CMA-ES's ``eigh``, is called through an address of the compiling process: loaded by
+  another, it crashed). An entry that cannot be read is a miss.
 
 The command line enables both before anything compiles. They live in
 ``$MCEM_JAX_CACHE_DIR`` (the program cache in its ``programs`` folder), or

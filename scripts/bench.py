@@ -1281,7 +1281,7 @@ def target_rows(rec) -> list[tuple[str, str, bool]]:
         rows.append(("`mcem-jax run configs/synthetic.toml`, cold: first iteration < 2 s",
                      f"{lat['cold']['first_iteration_s']:.2f} s",
                      lat["cold"]["first_iteration_s"] < 2))
-        rows.append(("... warm (compilation cache filled): first iteration < 0.5 s",
+        rows.append(("... warm (the caches the cold run filled): first iteration < 0.5 s",
                      f"{lat['warm']['first_iteration_s']:.2f} s",
                      lat["warm"]["first_iteration_s"] < 0.5))
         rows.append(("... its whole wall time, cold (`time mcem-jax run configs/synthetic.toml`; "
@@ -1485,8 +1485,10 @@ def tables(rec) -> str:
         out += ["### First call of `mcem-jax run configs/synthetic.toml` (a fresh process)", "",
                 section_stamp(rec, "latency"),
                 _medians_of(rec["latency"].values()) + "each pair with a cache of its own, "
-                "cold then warm.", "",
-                "| compilation cache | wall | first iteration (compile + 1 step) |",
+                "cold then warm. Warm: the compilation cache and the program cache "
+                "(`mcem_jax/cache.py`: the training loop's compiled program, loaded without "
+                "tracing) that the cold run filled.", "",
+                "| caches | wall | first iteration (compile + 1 step) |",
                 "|---|---|---|"]
         for label, r in rec["latency"].items():
             out.append(f"| {label} | {r['wall_s']:.2f} s | {r['first_iteration_s']:.2f} s |")
@@ -1568,8 +1570,10 @@ def tables(rec) -> str:
     if "compile" in rec:
         out += ["### First iteration of every config and method (compile + one iteration, a "
                 "fresh process)", "", section_stamp(rec, "compile"),
-                "Cold: an empty compilation cache; warm: the cache the cold run filled. The "
-                "slowest variant of a config is shown. "
+                "Cold: empty caches; warm: the compilation and program caches the cold run "
+                "filled (a program that calls LAPACK, or whose compile was a compilation-cache "
+                "hit of another variant's, is not kept: those start as before, from tracing). "
+                "The slowest variant of a config is shown. "
                 + _medians_of(r["cold"] for r in rec["compile"] if r.get("cold")) + "each "
                 "pair with a cache of its own.", "",
                 "| config | variants | cold | warm | cold wall (process) |", "|---|---|---|---|---|"]
