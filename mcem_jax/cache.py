@@ -102,14 +102,13 @@ def source_digest() -> str:
     """A digest of every file of the installed engine (``mcem_jax``, its environments
     included) and the versions of the packages traced into its programs."""
     root = Path(__file__).resolve().parent
+    paths = []
+    for folder, dirs, files in os.walk(root, followlinks=True):
+        dirs[:] = [d for d in dirs if d != "__pycache__"]
+        paths += [Path(folder) / f for f in files if not f.endswith((".pyc", ".pyo"))]
     h = hashlib.sha256()
-    for folder, dirs, files in sorted(os.walk(root, followlinks=True)):
-        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
-        for name in sorted(files):
-            if name.endswith((".pyc", ".pyo")):
-                continue
-            p = Path(folder) / name
-            h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
+    for p in sorted(paths):
+        h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
     for pkg in _TRACED_PACKAGES:
         try:
             h.update(f"{pkg}={importlib.metadata.version(pkg)};".encode())
