@@ -78,9 +78,11 @@ def enable_program_cache(path: str | Path | None = None) -> Path | None:
     """Keep the training loop's compiled programs in ``path`` (default ``cache_dir() /
     "programs"``); returns the folder, or ``None`` if the cache is off."""
     global _programs
-    folder = Path(path).expanduser() if path is not None else cache_dir()
-    if folder is not None and path is None:
-        folder = folder / "programs"
+    if path is not None:
+        folder = Path(path).expanduser()
+    else:
+        base = cache_dir()
+        folder = None if base is None else base / "programs"
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
     _programs = folder
@@ -166,14 +168,6 @@ def _count_hit(event: str, **_):
 jax.monitoring.register_event_listener(_count_hit)
 
 
-def compilation_cache_hits() -> int:
-    """How many programs this process has loaded from the compilation cache so far. An
-    executable loaded from there does not serialise whole (XLA:CPU's kernels are missing from
-    its copy: running one loaded back fails), so :func:`save_program` is only given programs
-    compiled in this process."""
-    return _hits[0]
-
-
 def load_program(path: Path):
     """The compiled program kept at ``path``, loaded onto the devices, or ``None`` when there
     is none or it cannot be read (a miss: the caller compiles and keeps it anew)."""
@@ -200,14 +194,26 @@ def save_program(path: Path, compiled) -> bool:
     """Keep ``compiled`` (a ``jax.stages.Compiled``) at ``path``, whole or not at all;
     ``False`` when it has a custom call outside :data:`KEPT_CUSTOM_CALLS` or cannot be
     serialised or written (the cache is then no cache)."""
-    from mcem_jax.files import OutputError, atomic
+    from mcem_jax.files import atomic
 
     try:
         if not custom_calls(compiled) <= KEPT_CUSTOM_CALLS:
             return False
         blob = pickle.dumps(serialize_executable.serialize(compiled))
-        with atomic(path, "wb") as f:
+        with atomic(path, "wb") as f:            # a failed write is an OutputError
             f.write(blob)
-    except (Exception, OutputError):
+    except Exception:
         return False
     return True
+
+
+def compile_and_keep(path: Path | None, compile):
+    """``compile()``'s program, kept at ``path`` (unless ``None``) when this process compiled
+    it: an executable loaded from the compilation cache does not serialise whole (XLA:CPU's
+    kernels are missing from its copy, and running one loaded back failed), so a compile that
+    was a compilation-cache hit keeps nothing."""
+    hits = _hits[0]
+    compiled = compile()
+    if path is not None and _hits[0] == hits:
+        save_program(path, compiled)
+    return compiled

@@ -349,7 +349,8 @@ def rollouts(env, policy, theta, sigma, horizons, keys, env_params, reducer=None
 
         def batches(x, fill=None):
             if pad:
-                extra = x[:pad] if fill is None else jnp.full((pad,) + x.shape[1:], fill, x.dtype)
+                extra = (x[:pad] if fill is None
+                         else jnp.full((pad,) + x.shape[1:], fill, x.dtype))
                 x = jnp.concatenate([x, extra])
             return x.reshape((n, c) + x.shape[1:])
 

@@ -350,11 +350,8 @@ def _compiled(runs, alg, step, members: _Members, K: int, label: str, sizes, dev
     if chunk is not None:
         resources.check_memory(chunk, devices, what, sizes)
         return state, chunk
-    hits = cache.compilation_cache_hits()
-    chunk = resources.compile_checked(chunk_jit, args, what, sizes, devices)
-    if path is not None and cache.compilation_cache_hits() == hits:   # compiled, not loaded
-        cache.save_program(path, chunk)
-    return state, chunk
+    return state, cache.compile_and_keep(
+        path, lambda: resources.compile_checked(chunk_jit, args, what, sizes, devices))
 
 
 def built_in(run: Run) -> bool:
@@ -375,21 +372,12 @@ def program_parts(runs: list[Run], K: int, args) -> dict:
     settings and whole resolved configs (the first run's; a batch's runs share the rest), the
     contents of files the config names, the runs' count, ``K`` and the arguments."""
     run = runs[0]
-    named = sorted({v for v in _strings(run.resolved) if len(v) < 4096 and Path(v).is_file()})
+    named = sorted({v for v in jax.tree.leaves(run.resolved)         # a dict's strings too
+                    if isinstance(v, str) and len(v) < 4096 and Path(v).is_file()})
     return dict(program="train", static=repr(static_key(run)), resolved=identity(run.resolved),
                 files={p: hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in named},
                 runs=len(runs), K=K, args=cache.describe_args(args))
 
-
-def _strings(tree):
-    if isinstance(tree, str):
-        yield tree
-    elif isinstance(tree, dict):
-        for v in tree.values():
-            yield from _strings(v)
-    elif isinstance(tree, (list, tuple)):
-        for v in tree:
-            yield from _strings(v)
 
 
 def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=None,

@@ -51,6 +51,12 @@ TASKS = {
                            reward_shift=0.0, iterations=12),
 }
 EM = ("power", "mcem")
+ROLLOUTS, EPISODE = 16, 1000   # every variant's rollouts an iteration, and an episode's steps
+
+
+def budget_steps(got: dict) -> int:
+    """A task's budget of environment steps: its iterations of full episodes."""
+    return got["iterations"] * ROLLOUTS * EPISODE
 # MCEM's rollouts stop at geometric horizons (delta = 0.999 over T_max = 1000: about a third of
 # the steps of a full episode), so it runs this many times the iterations for the same steps
 MCEM_ITERATIONS = 3
@@ -121,6 +127,15 @@ def verdict(rows: list[dict]) -> str | None:
             f"{asd:.1f} (reaching it: at least ARS's mean less one sd).")
 
 
+def earlier_line(earlier: list[dict]) -> str:
+    """The rows a ``--rerun`` replaced: each with its commit and its own overrides."""
+    def own(r):
+        return " ".join(x for x in r["sets"] if f"variants.{r['variant']}." in x)
+    return "Measured before with other settings: " + "; ".join(
+        f"{r['label']} at commit {r['commit']} (`{own(r)}`): {r['final_mean']:.1f} +- "
+        f"{r['final_sd']:.1f}" for r in earlier) + "."
+
+
 def trend(r: dict) -> str:
     s = r["slope_per_1e5_steps"]
     spread = max(r["final_sd"], 1.0)
@@ -151,11 +166,11 @@ def page(report: dict) -> str:
         rows = got["rows"]
         t = TASKS.get(task, {})
         md += [f"## {task}", "",
-               f"Budget: {got['iterations']} iterations x 16 rollouts = "
-               f"{got['iterations'] * 16} episodes (at most {got['iterations'] * 16000} "
+               f"Budget: {got['iterations']} iterations x {ROLLOUTS} rollouts = "
+               f"{got['iterations'] * ROLLOUTS} episodes (at most {budget_steps(got)} "
                f"environment steps); threshold {t.get('threshold', float('nan')):g}; "
                f"{got['seeds']} seeds. Overrides: `{' '.join(got['sets'])}`.", "",
-               f"The return at the budget of {got['iterations'] * 16000} environment steps is "
+               f"The return at the budget of {budget_steps(got)} environment steps is "
                "each seed's at its last iteration within it (a method whose episodes end "
                "early, or whose geometric horizons are shorter, uses fewer steps an iteration: "
                "its seeds that ended under the budget are counted, read at their end).", "",
@@ -177,11 +192,8 @@ def page(report: dict) -> str:
                       f"{r['wall_s']:.0f} | {r['steps_per_s']:.0f} |")
         v = verdict(rows) if task == "Swimmer-v5" else None
         earlier = got.get("earlier", [])
-        md += [""] + ([v, ""] if v else []) + ([t["note"], ""] if t.get("note") else []) + ([
-            "Measured before with other settings: " + "; ".join(
-                f"{r['label']} at commit {r['commit']} (`{' '.join(x for x in r['sets'] if 'variants.' + r['variant'] + '.' in x)}`): "
-                f"{r['final_mean']:.1f} +- {r['final_sd']:.1f}" for r in earlier) + ".", ""]
-            if earlier else []) + [
+        md += [""] + ([v, ""] if v else []) + ([t["note"], ""] if t.get("note") else []) + (
+            [earlier_line(earlier), ""] if earlier else []) + [
             "How the curves end: " + "; ".join(trend(r) for r in rows) + ".", "",
             f"![{task}](img/locomotion_{task}.png)", ""]
     return "\n".join(md)
@@ -254,10 +266,11 @@ def main() -> None:
                 print(f"{task} {run.label}: {got['rows'][-1]['final_mean']:.1f} +- "
                       f"{got['rows'][-1]['final_sd']:.1f} in {res['wall_s']:.0f} s", flush=True)
     for got in report["tasks"].values():       # every row read at the step budget too
+        got["budget_steps"] = budget_steps(got)
         for r in got["rows"]:
             if r["variant"] in got["results"]:
                 r["budget_mean"], r["budget_sd"], r["budget_short"] = at_budget(
-                    got["results"][r["variant"]], got["iterations"] * 16000)
+                    got["results"][r["variant"]], got["budget_steps"])
     write_text(path, json.dumps(report, indent=1))
     for task, got in report["tasks"].items():
         labels = {r["variant"]: r["label"] for r in got["rows"]}

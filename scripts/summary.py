@@ -152,7 +152,8 @@ def locomotion_rows(docs: Path) -> list[str]:
                     if others else None)
             cell = lambda v: pm(by[v]) if v in by else "not run"
             rows.append(f"| MuJoCo {task} ([locomotion](docs/locomotion_results.md)), "
-                        f"{got['iterations'] * 16} episodes or {got['iterations'] * 16000} steps | {cell('mcem')} | {cell('power')} | "
+                        f"{got['iterations'] * 16} episodes or {got['budget_steps']} steps | "
+                        f"{cell('mcem')} | {cell('power')} | "
                         + (f"{best['label']}: {pm(best)} |" if best else "not run |"))
     if (docs / "brax_ars_results.json").is_file():
         got = _load(docs, "brax_ars_results.json")

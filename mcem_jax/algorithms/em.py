@@ -50,8 +50,8 @@ from mcem_jax.base import (Algorithm, BuildContext, LinePlan, Method, Metrics, O
 from mcem_jax.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.randomize import models
 from mcem_jax.policies import Policy
-from mcem_jax.rollout import (ROLLOUT_AXES, auto_axis, auto_block, auto_chunk, evaluate, exploration,
-                              rollouts)
+from mcem_jax.rollout import (ROLLOUT_AXES, auto_axis, auto_block, auto_chunk, evaluate,
+                              exploration, rollouts)
 from mcem_jax.statistics import RolloutStats, em_reducer, stats_from_steps
 
 ALGORITHMS = ("mcem", "power")
