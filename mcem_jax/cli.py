@@ -75,7 +75,8 @@ def summary_line(run, res) -> str:
     y = res["eval_return"]
     return (f"{run.label:<28s} return {y[:, 0].mean():8.3f} -> {y[:, -1].mean():8.3f} "
             f"+- {y[:, -1].std():.3f} (mean +- sd over {y.shape[0]} seeds, "
-            f"{run.iterations} iterations, {int(res['rollouts'][:, -1].mean())} rollouts); "
+            f"{int(res['iteration'][-1])} iterations, {int(res['rollouts'][:, -1].mean())} "
+            f"rollouts, {int(res['env_steps'][:, -1].mean())} environment steps); "
             f"{res['wall_s']:.1f} s, first iteration (compile) {res['first_iteration_s']:.1f} s")
 
 

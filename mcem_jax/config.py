@@ -12,7 +12,8 @@ drawn on one plot::
                (any method: observations normalised, mcem_jax.normalize); the other keys are
                that method's (each method declares them, with defaults and checks:
                mcem_jax.base)
-    [train]    iterations, seeds, seed, eval_rollouts, eval_steps, on_nonfinite, prng; and
+    [train]    iterations, seeds, seed, eval_rollouts, eval_steps, on_nonfinite, prng,
+               eval_randomized, env_steps (a budget of environment steps); and
                log ("none" | "tensorboard" | ...), progress_every and checkpoint_every
                (seconds), which change no number
     [variants.NAME]                            a partial config merged over the base;
@@ -65,6 +66,9 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "checkpoint_every": ("float", 60.0), # seconds between checkpoints of `run`
         # evaluate on models drawn as [env.randomize] draws them (default: the nominal model)
         "eval_randomized": ("bool", False),
+        # a budget of environment steps: stop after the first iteration at which every seed
+        # has used this many (evaluation not counted); 0: run every iteration
+        "env_steps": ("int", 0),
     },
 }
 # keys whose default is the environment's own when it declares one (Env.episode_length)

@@ -62,6 +62,7 @@ class Run:
     checkpoint_every: float = 60.0
     from_env: tuple[str, ...] = ()   # config keys whose values the environment gave
     eval_randomized: bool = False    # evaluate on models drawn per rollout, not the nominal
+    env_steps: int = 0               # stop once every seed used this many steps (0: never)
 
 
 def resolved_table(run: Run) -> dict:
@@ -196,13 +197,15 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
              seeds: int = 10, seed: int = 0, eval_rollouts: int = 10,
              eval_steps: int | None = None, on_nonfinite: str = "error", prng: str = "hash",
              log: str = "none", progress_every: float = 30.0, checkpoint_every: float = 60.0,
-             eval_randomized: bool = False, resolved: dict | None = None) -> Run:
+             eval_randomized: bool = False, env_steps: int = 0,
+             resolved: dict | None = None) -> Run:
     """A validated :class:`Run` from objects (``ValueError`` naming what is wrong).
 
     ``theta0`` defaults to the policy's default start (else zeros); ``eval_steps`` to the
     environment's ``episode_length`` (else 100); ``method`` is found from ``config``'s type
-    when not given. ``resolved`` (the config table) is built from the
-    objects when not given."""
+    when not given. ``env_steps`` > 0 is a budget: training stops after the first iteration
+    at which every seed has used that many environment steps (``iterations`` the most it
+    runs). ``resolved`` (the config table) is built from the objects when not given."""
     spec = method_of(config, method)
     check_policy(env, policy)
     check_env(env, nominal(hparams.env))
@@ -215,7 +218,8 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
         raise ValueError(f"policy.theta0 must be {d} finite numbers, got {theta0.tolist()!r}")
     eval_steps = env.episode_length or 100 if eval_steps is None else eval_steps
     for key, value, lo in (("iterations", iterations, 0), ("seeds", seeds, 1), ("seed", seed, 0),
-                           ("eval_rollouts", eval_rollouts, 1), ("eval_steps", eval_steps, 1)):
+                           ("eval_rollouts", eval_rollouts, 1), ("eval_steps", eval_steps, 1),
+                           ("env_steps", env_steps, 0)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
             raise ValueError(f"train.{key} must be an integer >= {lo}, got {value!r}")
     if seed + seeds > 2 ** 32:
@@ -242,10 +246,11 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
                                   on_nonfinite=on_nonfinite, prng=prng, log=log,
                                   progress_every=progress_every,
                                   checkpoint_every=checkpoint_every,
-                                  eval_randomized=eval_randomized)}
+                                  eval_randomized=eval_randomized, env_steps=env_steps)}
     return Run(name=name, label=label or name, env=env, policy=policy, method=spec,
                config=config, hparams=hparams, theta0=theta0, iterations=int(iterations),
                seeds=int(seeds), seed=int(seed), eval_rollouts=int(eval_rollouts),
                eval_steps=int(eval_steps), on_nonfinite=on_nonfinite, resolved=resolved,
                prng=prng, log=log, progress_every=float(progress_every),
-               checkpoint_every=float(checkpoint_every), eval_randomized=bool(eval_randomized))
+               checkpoint_every=float(checkpoint_every), eval_randomized=bool(eval_randomized),
+               env_steps=int(env_steps))

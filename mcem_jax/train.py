@@ -147,7 +147,36 @@ def _check(run: Run, it: int, metrics: dict):
 
 
 STATIC_FIELDS = ("config", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
-                 "on_nonfinite", "prng", "eval_randomized")
+                 "on_nonfinite", "prng", "eval_randomized", "env_steps")
+
+
+def least_used(rows) -> int:
+    """The fewest environment steps any member has used over ``rows`` (each iteration's
+    metrics, one dict per run); 0 before the first."""
+    if not rows:
+        return 0
+    return int(min(np.sum([np.asarray(m["env_steps"], np.int64) for m in col], 0).min()
+                   for col in zip(*rows)))
+
+
+def spent(run: Run, rows) -> bool:
+    """Whether ``train.env_steps``, the budget, is spent: every member has used at least that
+    many environment steps (never with no budget)."""
+    return run.env_steps > 0 and least_used(rows) >= run.env_steps
+
+
+def within_budget(run: Run, rows, k: int) -> int:
+    """``k`` iterations a dispatch, fewer near the budget: at most ``ceil(left / most)``, where
+    ``left`` is the budget's steps the least-used member has still to use and ``most`` the
+    method's most steps an update (``Method.steps``), so that no dispatch runs past the
+    iteration at which the budget is spent, whatever the dispatch sizes (one a dispatch for a
+    method that declares no bound)."""
+    if run.env_steps <= 0:
+        return k
+    most = run.method.steps(run.config) if run.method.steps is not None else None
+    if not most:
+        return 1
+    return max(1, min(k, -(-(run.env_steps - least_used(rows)) // most)))
 
 
 def train(run: Run, progress: bool = True, devices=None, watch=None,
@@ -413,7 +442,7 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
         # theta_N's evaluation is iteration N's, by the loop's own program: one update more,
         # discarded and unchecked, instead of a second program compiled for it
         beat.phase("evaluating the final parameters")
-        last = chunk_fn(state, members.keys, members.at(N), members.at(1),
+        last = chunk_fn(state, members.keys, members.at(len(rows)), members.at(1),
                         members.hp)[1]["eval_return"]
         last_return = _per_run(fetch(last)[:, 0], P, run.seeds)
     last_theta = _per_run(fetch(state.theta), P, run.seeds)
@@ -447,8 +476,8 @@ def _host_loop(runs, chunk_fn, state, members: _Members, K: int, bar, beat, prog
         beat.note = ""
         _replay(watch, rows)
     first_s, k = 0.0, 1
-    while it < N:
-        k = min(k, N - it)
+    while it < N and not spent(run, rows):
+        k = within_budget(run, rows, min(k, N - it))
         t_it = time.perf_counter()
         beat.phase(f"iteration {it + 1} of {N} running" if k == 1 else
                    f"iterations {it + 1}-{it + k} of {N} running")
@@ -525,6 +554,8 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
                                     enabled=progress and bar.disable,
                                     write=lambda line: tqdm.write(line, file=sys.stderr))
     for it in bar:
+        if spent(run, rows):
+            break
         t_it = time.perf_counter()
         per = []
         for p, r in enumerate(runs):
@@ -552,7 +583,7 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
         signals.check()
     results = []
     for p, r in enumerate(runs):
-        last = np.array([evaluated(r, iteration_keys(key, r.iterations)[0], hp, st)
+        last = np.array([evaluated(r, iteration_keys(key, len(rows))[0], hp, st)
                          for key, hp, st in members[p]], np.float32)
         theta = np.stack([np.asarray(st.theta) for _, _, st in members[p]])
         norm = stacked_norm(jax.tree.map(lambda *x: jnp.stack(x),
@@ -596,7 +627,7 @@ def _result(run: Run, rows, last_return, last_theta, wall_s, compile_s, norm=Non
     """One run's result arrays; ``norm``: the final observation normaliser per seed,
     ``(shift (S, n), scale (S, n))``, saved as ``obs_shift`` / ``obs_scale``
     (``algo.normalize_obs``; the learned controller is theta with it)."""
-    S, N = run.seeds, run.iterations
+    S, N = run.seeds, len(rows)            # fewer than run.iterations when the budget stopped it
     def stack(name, last):
         if not rows:
             return last[:, None]

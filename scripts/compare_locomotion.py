@@ -45,8 +45,11 @@ TASKS = {
                             "tried (Swimmer's rollouts' returns differ by tens), chosen after the "
                             "per-step transform of the earlier rows had left both EM methods "
                             "flat; every other setting is the earlier rows'."),
+    # Hopper's early-ending episodes leave every method far under 12 iterations' full episodes:
+    # each variant trains until every seed has used them (``train.env_steps``), at most ``cap``
+    # iterations
     "Hopper-v5": dict(threshold=3120.0, em=dict(reward_exp=1.0, return_exp=0.0),
-                      reward_shift=-1.0, iterations=12),
+                      reward_shift=-1.0, iterations=12, cap=400),
     "HalfCheetah-v5": dict(threshold=3430.0, em=dict(reward_exp=1.0, return_exp=0.0),
                            reward_shift=0.0, iterations=12),
 }
@@ -67,13 +70,18 @@ def task_runs(task: str, seeds: int, iterations: int):
     them; a variant's own are set in its table)."""
     t = TASKS[task]
     raw = tomllib.loads(CONFIG.read_text(encoding="utf-8"))
+    cap = t.get("cap")
     sets = [f'env.name="gymnasium:{task}"', f"env.reward_shift={t['reward_shift']}",
-            f"train.seeds={seeds}", f"train.iterations={iterations}"]
+            f"train.seeds={seeds}"] + (
+        [f"train.iterations={iterations}"] if cap is None else
+        [f"train.iterations={cap}", f"train.env_steps={iterations * ROLLOUTS * EPISODE}"])
     for v in EM:
         raw["variants"][v].setdefault("env", {}).update(t["em"])
-    raw["variants"]["mcem"].setdefault("train", {})["iterations"] = MCEM_ITERATIONS * iterations
+    mcem = [] if cap else [f"variants.mcem.train.iterations={MCEM_ITERATIONS * iterations}"]
+    if mcem:
+        raw["variants"]["mcem"].setdefault("train", {})["iterations"] = MCEM_ITERATIONS * iterations
     shown = sets + [f"variants.{v}.env.{k}={x}" for v in EM for k, x in t["em"].items()
-                    if x] + [f"variants.mcem.train.iterations={MCEM_ITERATIONS * iterations}"]
+                    if x] + mcem
     return load_runs(apply_overrides(raw, sets)), shown
 
 
@@ -127,10 +135,12 @@ def verdict(rows: list[dict]) -> str | None:
             f"{asd:.1f} (reaching it: at least ARS's mean less one sd).")
 
 
-def earlier_line(earlier: list[dict]) -> str:
-    """The rows a ``--rerun`` replaced: each with its commit and its own overrides."""
+def earlier_line(earlier: list[dict], sets: list[str]) -> str:
+    """The rows a ``--rerun`` replaced: each with its commit and its overrides that are not
+    among today's ``sets`` (the task's and its own)."""
     def own(r):
-        return " ".join(x for x in r["sets"] if f"variants.{r['variant']}." in x)
+        return " ".join(x for x in r["sets"] if x not in sets and (
+            not x.startswith("variants.") or f"variants.{r['variant']}." in x))
     return "Measured before with other settings: " + "; ".join(
         f"{r['label']} at commit {r['commit']} (`{own(r)}`): {r['final_mean']:.1f} +- "
         f"{r['final_sd']:.1f}" for r in earlier) + "."
@@ -151,7 +161,8 @@ def page(report: dict) -> str:
           "Every method flies 16 rollouts of up to 1000 steps an iteration, the same "
           "iterations per task (the budget below; MCEM, whose geometric horizons stop its "
           f"rollouts at about a third of an episode, {MCEM_ITERATIONS}x as many, for about the "
-          "same environment steps), through gymnasium on 2 worker processes "
+          "same environment steps) or, where a task's budget says so, as many as use its "
+          "environment steps, through gymnasium on 2 worker processes "
           "(`env.workers = 2`), each with ARS V2's observation normalisation "
           "(`algo.normalize_obs`). The return is the deterministic policy's over 2 "
           "evaluation episodes, raw (PoWER and MCEM learn from an exponentiated reward, "
@@ -165,10 +176,16 @@ def page(report: dict) -> str:
     for task, got in report["tasks"].items():
         rows = got["rows"]
         t = TASKS.get(task, {})
+        to_budget = any(x.startswith("train.env_steps=") for x in got["sets"])
+        budget = (f"Budget: {budget_steps(got)} environment steps, {got['iterations']} "
+                  f"iterations of {ROLLOUTS} full episodes; every variant trains until each "
+                  f"seed has used them (`train.env_steps`), at most {t.get('cap')} iterations"
+                  if to_budget else
+                  f"Budget: {got['iterations']} iterations x {ROLLOUTS} rollouts = "
+                  f"{got['iterations'] * ROLLOUTS} episodes (at most {budget_steps(got)} "
+                  "environment steps)")
         md += [f"## {task}", "",
-               f"Budget: {got['iterations']} iterations x {ROLLOUTS} rollouts = "
-               f"{got['iterations'] * ROLLOUTS} episodes (at most {budget_steps(got)} "
-               f"environment steps); threshold {t.get('threshold', float('nan')):g}; "
+               f"{budget}; threshold {t.get('threshold', float('nan')):g}; "
                f"{got['seeds']} seeds. Overrides: `{' '.join(got['sets'])}`.", "",
                f"The return at the budget of {budget_steps(got)} environment steps is "
                "each seed's at its last iteration within it (a method whose episodes end "
@@ -193,7 +210,7 @@ def page(report: dict) -> str:
         v = verdict(rows) if task == "Swimmer-v5" else None
         earlier = got.get("earlier", [])
         md += [""] + ([v, ""] if v else []) + ([t["note"], ""] if t.get("note") else []) + (
-            [earlier_line(earlier), ""] if earlier else []) + [
+            [earlier_line(earlier, got["sets"]), ""] if earlier else []) + [
             "How the curves end: " + "; ".join(trend(r) for r in rows) + ".", "",
             f"![{task}](img/locomotion_{task}.png)", ""]
     return "\n".join(md)
@@ -248,7 +265,7 @@ def main() -> None:
                 old = [r for r in got["rows"] if r["variant"] == v]
                 if old:
                     got.setdefault("earlier", []).extend(
-                        dict(r, commit=report.get("commit"), sets=got["sets"]) for r in old)
+                        dict(r, commit=r.get("commit") or report.get("commit"), sets=got["sets"]) for r in old)
                     got["rows"] = [r for r in got["rows"] if r["variant"] != v]
                     got["results"].pop(v, None)
             got["sets"] = sets

@@ -200,3 +200,43 @@ def test_the_final_evaluation_is_the_loops_own_program(monkeypatch):
         direct = evaluate(run.env, run.policy, jnp.asarray(res["theta"][s, -1]), k_eval,
                           jax.tree.map(jnp.asarray, run.hparams.env), n=3, T=20)[0]
         np.testing.assert_allclose(res["eval_return"][s, -1], direct, rtol=1e-6)
+
+
+def test_a_budget_of_environment_steps_stops_at_the_iteration_that_spends_it(monkeypatch):
+    """``train.env_steps``: training stops after the first iteration at which every seed has
+    used the budget (MCEM's geometric horizons make the steps an iteration vary), whatever the
+    dispatch sizes; the iterations it ran are the unbudgeted run's, bit for bit, and its last
+    return is that run's evaluation of the same theta."""
+    import sys
+
+    T = sys.modules["mcem_jax.train"]
+    cfg = small(rollouts=8, T_max=40, gamma=0.9, delta=0.96)
+    cfg["train"].update(iterations=40, seeds=2, eval_steps=20, eval_rollouts=2)
+    full = train(load_runs(cfg)[0], progress=False)
+    budget = int(np.min(full["env_steps"][:, 10]))  # spent mid-dispatch (1, then 16 a dispatch)
+    cfg["train"]["env_steps"] = budget
+    run = load_runs(cfg)[0]
+    assert run.resolved["train"]["env_steps"] == budget
+    monkeypatch.setattr(T, "DISPATCH_SECONDS", 1e9)          # dispatches as long as allowed
+    monkeypatch.setattr(T, "MAX_ITERATIONS_PER_DISPATCH", 16)
+    got = train(run, progress=False)
+    n = got["iteration"][-1]
+    used = got["env_steps"]
+    assert used[:, n].min() >= budget > used[:, n - 1].min()
+    assert n < run.iterations and got["eval_return"].shape == (2, n + 1)
+    for k in ("theta", "eval_return", "env_steps", "rollouts"):
+        np.testing.assert_array_equal(got[k], full[k][:, :n + 1], err_msg=k)
+    # the last entry has no update after it (NaN)
+    np.testing.assert_array_equal(got["explore_return"][:, :n], full["explore_return"][:, :n])
+    # a budget the iterations never reach: every iteration runs
+    cfg["train"]["env_steps"] = int(full["env_steps"][:, -1].max()) + 1
+    assert train(load_runs(cfg)[0], progress=False)["iteration"][-1] == 40
+
+
+def test_a_budget_must_be_a_whole_number_of_steps():
+    from mcem_jax.config import ConfigError
+
+    cfg = small()
+    cfg["train"]["env_steps"] = -5
+    with pytest.raises(ConfigError, match="train.env_steps must be an integer >= 0"):
+        load_runs(cfg)
