@@ -15,7 +15,10 @@
   under its name), nothing in a multi-process run, no program loaded from the compilation cache
   (it does not serialise whole) and none with a custom call other than XLA's own (LAPACK's,
   e.g. CMA-ES's ``eigh``, is called through an address of the compiling process: loaded by
-  another, it crashed). An entry that cannot be read is a miss.
+  another, it crashed). An entry that cannot be read is a miss. A key's file names an
+  executable kept under its lowering's digest, so that a miss whose program lowers as a kept
+  one's (a variant that differs only in traced values) loads that one instead of compiling,
+  and its next run skips the tracing too.
 
 The command line enables both before anything compiles. They live in
 ``$MCEM_JAX_CACHE_DIR`` (the program cache in its ``programs`` folder), or
@@ -131,22 +134,37 @@ def _host() -> str:
     return f"{platform.machine()} {platform.processor()} {text}"
 
 
-def program_path(parts: dict) -> Path | None:
-    """Where the program that ``parts`` (a JSON-able description of everything static: the
-    caller's settings, the arguments' tree, shapes, dtypes and shardings) is kept, or ``None``
-    when the program cache is off. The key adds :func:`source_digest`, JAX's configuration,
-    ``XLA_FLAGS``, the devices and the host's CPU."""
-    if _programs is None or jax.process_count() > 1:      # one process's executables only
-        return None
+def _context() -> dict:
+    """What decides a compiled program beside its caller's settings or its lowering:
+    :func:`source_digest`, JAX's configuration, ``XLA_FLAGS``, the devices and the host's CPU."""
     config = {k: v for k, v in jax.config.values.items()
               if isinstance(v, (bool, int, float, str, type(None)))}
     backend = jax.devices()[0].client
-    key = json.dumps(dict(parts, source=source_digest(), jax_config=config,
-                          xla_flags=os.environ.get("XLA_FLAGS", ""), host=_host(),
-                          platform=(backend.platform, backend.platform_version),
-                          devices=[(d.platform, d.device_kind, d.id) for d in jax.devices()]),
-                     sort_keys=True, default=str)
-    return _programs / (hashlib.sha256(key.encode()).hexdigest()[:32] + ".program")
+    return dict(source=source_digest(), jax_config=config,
+                xla_flags=os.environ.get("XLA_FLAGS", ""), host=_host(),
+                platform=(backend.platform, backend.platform_version),
+                devices=[(d.platform, d.device_kind, d.id) for d in jax.devices()])
+
+
+def _digest(what: dict) -> str:
+    return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+def program_path(parts: dict) -> Path | None:
+    """Where the key of the program that ``parts`` (a JSON-able description of everything
+    static: the caller's settings, the arguments' tree, shapes, dtypes and shardings)
+    describes is kept, or ``None`` when the program cache is off. The key adds
+    :func:`_context`. The key's file names the executable (:func:`compile_and_keep`)."""
+    if _programs is None or jax.process_count() > 1:      # one process's executables only
+        return None
+    return _programs / (_digest(dict(parts, **_context())) + ".program")
+
+
+def executable_path(folder: Path, lowered) -> Path:
+    """Where the executable of ``lowered`` (a ``jax.stages.Lowered``) is kept in ``folder``:
+    named by its StableHLO text and :func:`_context`, so that keys whose programs lower alike
+    (a config's variants that differ only in traced values) share one executable."""
+    return folder / (_digest(dict(_context(), hlo=lowered.as_text())) + ".executable")
 
 
 def describe_args(args) -> list:
@@ -169,9 +187,15 @@ jax.monitoring.register_event_listener(_count_hit)
 
 
 def load_program(path: Path):
-    """The compiled program kept at ``path``, loaded onto the devices, or ``None`` when there
-    is none or it cannot be read (a miss: the caller compiles and keeps it anew)."""
+    """The compiled program kept at ``path`` (a key naming an executable of its folder, or an
+    executable), loaded onto the devices, or ``None`` when there is none or it cannot be read
+    (a miss: the caller compiles and keeps it anew)."""
     try:
+        if path.suffix == ".program":
+            name = path.read_text(encoding="ascii").strip()
+            if not re.fullmatch(r"[0-9a-f]{32}\.executable", name):
+                return None
+            path = path.with_name(name)
         with open(path, "rb") as f:
             payload, in_tree, out_tree = pickle.load(f)
         return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
@@ -207,13 +231,30 @@ def save_program(path: Path, compiled) -> bool:
     return True
 
 
-def compile_and_keep(path: Path | None, compile):
-    """``compile()``'s program, kept at ``path`` (unless ``None``) when this process compiled
-    it: an executable loaded from the compilation cache does not serialise whole (XLA:CPU's
-    kernels are missing from its copy, and running one loaded back failed), so a compile that
-    was a compilation-cache hit keeps nothing."""
+def _link(path: Path, executable: Path) -> None:
+    """The key at ``path`` names ``executable`` (written whole; a failed write keeps none)."""
+    from mcem_jax.files import atomic
+
+    with contextlib.suppress(Exception):
+        with atomic(path, "w") as f:
+            f.write(executable.name + "\n")
+
+
+def compile_and_keep(path: Path | None, lowered):
+    """``lowered`` compiled, or loaded when an executable of the same lowering is kept
+    (:func:`executable_path`); the key at ``path`` (unless ``None``) then names it. A program
+    is kept only when this process compiled it: an executable loaded from the compilation
+    cache does not serialise whole (XLA:CPU's kernels are missing from its copy, and running
+    one loaded back failed), so a compile that was a compilation-cache hit keeps nothing."""
+    if path is None:
+        return lowered.compile()
+    executable = executable_path(path.parent, lowered)
+    compiled = load_program(executable)
+    if compiled is not None:
+        _link(path, executable)
+        return compiled
     hits = _hits[0]
-    compiled = compile()
-    if path is not None and _hits[0] == hits:
-        save_program(path, compiled)
+    compiled = lowered.compile()
+    if _hits[0] == hits and save_program(executable, compiled):
+        _link(path, executable)
     return compiled

@@ -174,15 +174,20 @@ def check_arrays(traced, devices, what: str, lower) -> None:
                             f"lower {_lower(lower, shape)}")
 
 
+def lower_checked(jitted, args, what: str, lower, devices=None):
+    """``jitted`` traced and lowered for ``args``, refused by :func:`check_arrays` when its
+    arrays do not fit (``devices``: where it runs; default the first device)."""
+    traced = jitted.trace(*args)
+    check_arrays(traced, list(devices or jax.devices()[:1]), what, lower)
+    return traced.lower()
+
+
 def compile_checked(jitted, args, what: str, lower, devices=None):
     """``jitted`` traced, lowered and compiled for ``args``, refused by :func:`check_arrays`
     and :func:`check_memory` when it does not fit (``devices``: where it runs; default the
     first device)."""
-    devices = list(devices or jax.devices()[:1])
-    traced = jitted.trace(*args)
-    check_arrays(traced, devices, what, lower)
-    compiled = traced.lower().compile()
-    check_memory(compiled, devices, what, lower)
+    compiled = lower_checked(jitted, args, what, lower, devices).compile()
+    check_memory(compiled, list(devices or jax.devices()[:1]), what, lower)
     return compiled
 
 

@@ -376,11 +376,11 @@ def _compiled(runs, alg, step, members: _Members, K: int, label: str, sizes, dev
     # a program kept by an earlier run of the same settings is loaded, not traced (cache.py)
     path = cache.program_path(program_parts(runs, K, args)) if built_in(runs[0]) else None
     chunk = None if path is None else cache.load_program(path)
-    if chunk is not None:
-        resources.check_memory(chunk, devices, what, sizes)
-        return state, chunk
-    return state, cache.compile_and_keep(
-        path, lambda: resources.compile_checked(chunk_jit, args, what, sizes, devices))
+    if chunk is None:
+        chunk = cache.compile_and_keep(
+            path, resources.lower_checked(chunk_jit, args, what, sizes, devices))
+    resources.check_memory(chunk, devices, what, sizes)
+    return state, chunk
 
 
 def built_in(run: Run) -> bool:

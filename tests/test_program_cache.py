@@ -24,23 +24,25 @@ def small(rollouts: int, *extra: str):
 @pytest.fixture
 def programs(tmp_path, monkeypatch):
     """The program cache on in a folder of its own (the compilation cache on, as the command
-    line has it), and a count of the update's compiles."""
+    line has it), and a count of the update's tracings (a run that loads its program by its
+    key traces nothing)."""
     cache.enable_compilation_cache()
     folder = cache.enable_program_cache(tmp_path / "programs")
     compiles = []
-    real = resources.compile_checked
+    real = resources.lower_checked
 
     def counted(jitted, args, what, lower, devices=None):
         if what.endswith("the update"):
             compiles.append(what)
         return real(jitted, args, what, lower, devices)
-    monkeypatch.setattr(resources, "compile_checked", counted)
+    monkeypatch.setattr(resources, "lower_checked", counted)
     yield folder, compiles
     cache.disable_program_cache()
 
 
-def _kept(folder):
-    return sorted(p.name for p in folder.iterdir() if p.suffix == ".program")
+def _kept(folder, suffix=".program"):
+    """The keys kept (``.program``), or the executables they name (``.executable``)."""
+    return sorted(p.name for p in folder.iterdir() if p.suffix == suffix)
 
 
 def _same(a, b):
@@ -71,22 +73,32 @@ def test_a_sweeps_batch_is_kept_too(programs):
 
 def test_what_decides_the_program_is_in_its_key(programs, monkeypatch):
     """A static setting, a policy option with the same parameter count, the engine's code,
-    a traced value (the key is the whole resolved config): each misses. A miss whose program
-    XLA's compilation cache had (the traced value's, the engine's) is not kept."""
+    a traced value (the key is the whole resolved config): each misses. A traced value's
+    program lowers as the first's and loads its executable (a key more, no executable); then
+    it loads by its own key, tracing nothing. A miss whose program XLA's compilation cache had
+    and no kept executable matches (the engine's code changed) keeps nothing."""
     folder, compiles = programs
     for extra in ([], ["algo.T_max=30"], ["algo.gamma=0.9"]):
         train(small(17, *extra), progress=False)
-    assert len(compiles) == 3 and len(_kept(folder)) == 2
+    assert len(compiles) == 3 and len(_kept(folder)) == 3
+    assert len(_kept(folder, ".executable")) == 2
+    again = train(small(17, "algo.gamma=0.9"), progress=False)
+    assert len(compiles) == 3
+    cache.disable_program_cache()
+    _same(again, train(small(17, "algo.gamma=0.9"), progress=False))
+    cache.enable_program_cache(folder)
+    compiles.clear()
     mlp = lambda act: load_runs({"env": {"name": "synthetic"},
                                  "policy": {"name": "mlp", "hidden": [3], "activation": act},
                                  "algo": {"name": "mcem", "rollouts": 17, "T_max": 20},
                                  "train": {"iterations": 2, "seeds": 1}})[0]
     for act in ("tanh", "relu"):
         train(mlp(act), progress=False)
-    assert len(compiles) == 5 and len(_kept(folder)) == 4
+    assert len(compiles) == 2 and len(_kept(folder)) == 5
+    assert len(_kept(folder, ".executable")) == 4
     monkeypatch.setattr(cache, "source_digest", lambda: "another engine")
     train(small(17), progress=False)
-    assert len(compiles) == 6 and len(_kept(folder)) == 4
+    assert len(compiles) == 3 and len(_kept(folder)) == 5
 
 
 def test_a_program_from_the_compilation_cache_is_not_kept(programs):
@@ -117,14 +129,23 @@ def test_a_users_own_environment_is_not_kept(programs):
 
 
 def test_an_unreadable_entry_is_a_miss(programs):
+    """An unreadable key: the program is traced and its executable found by its lowering.
+    An unreadable executable: traced and compiled again."""
     folder, compiles = programs
     run = small(23)
     first = train(run, progress=False)
-    (entry,) = folder.iterdir()
-    entry.write_bytes(b"not a program")
+    (key,), (executable,) = folder.glob("*.program"), folder.glob("*.executable")
+    key.write_bytes(b"\xff not a key")
     second = train(run, progress=False)
-    assert len(compiles) == 2
-    _same(first, second)
+    assert len(compiles) == 2 and key.read_text().strip() == executable.name
+    executable.write_bytes(b"not a program")
+    third = train(run, progress=False)
+    assert len(compiles) == 3
+    key.write_text("../../elsewhere.executable")
+    fourth = train(run, progress=False)
+    assert len(compiles) == 4
+    for res in (second, third, fourth):
+        _same(first, res)
 
 
 def test_a_folder_that_cannot_be_written_is_no_cache(programs, tmp_path, monkeypatch):
@@ -190,13 +211,43 @@ def test_a_fresh_process_loads_what_another_kept_and_foreign_custom_calls_are_no
         assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
 
 
+def test_variants_of_traced_values_share_an_executable_across_processes(tmp_path):
+    """Fresh processes: the first runs gamma 0.9 (compiled, kept); the second gamma 0.95,
+    whose program lowers alike in another process: it loads the first's executable (the
+    compilation cache had it, so compiling would keep nothing) and gets the numbers of a run
+    without any cache; the third loads it by gamma 0.95's own key."""
+    import os
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "one.toml"
+    cfg.write_text(TWO.split("[variants")[0])
+    programs = tmp_path / "cache" / "programs"
+    def run(out, gamma, cache_dir):
+        env = {**os.environ, "MCEM_JAX_CACHE_DIR": cache_dir}
+        done = subprocess.run([sys.executable, "-m", "mcem_jax.cli", "run", str(cfg), "--out",
+                               str(tmp_path / out), "--quiet", "--set", f"algo.gamma={gamma}"],
+                              env=env, capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr[-500:]
+        return (tmp_path / out / "metrics.csv").read_text()
+    run("a", 0.9, str(tmp_path / "cache"))
+    b = run("b", 0.95, str(tmp_path / "cache"))
+    assert len(list(programs.glob("*.program"))) == 2
+    assert len(list(programs.glob("*.executable"))) == 1
+    keys = {p.read_text() for p in programs.glob("*.program")}
+    assert len(keys) == 1
+    mtime = {p: p.stat().st_mtime_ns for p in programs.iterdir()}
+    assert run("c", 0.95, str(tmp_path / "cache")) == b == run("d", 0.95, "off")
+    assert {p: p.stat().st_mtime_ns for p in programs.iterdir()} == mtime   # nothing written
+
+
 def test_a_program_with_lapack_inside_is_not_kept(tmp_path):
     f = jax.jit(lambda a: jax.numpy.linalg.eigh(a @ a.T)[0])
     compiled = f.lower(jax.numpy.eye(3)).compile()
     assert any("lapack" in c for c in cache.custom_calls(compiled))
-    assert not cache.save_program(tmp_path / "x.program", compiled)
-    assert not (tmp_path / "x.program").exists()
+    assert not cache.save_program(tmp_path / "x.executable", compiled)
+    assert not (tmp_path / "x.executable").exists()
     plain = jax.jit(lambda a: a * 2).lower(jax.numpy.eye(3)).compile()
     assert cache.custom_calls(plain) == set()
-    assert cache.save_program(tmp_path / "y.program", plain)
-    assert cache.load_program(tmp_path / "y.program") is not None
+    assert cache.save_program(tmp_path / "y.executable", plain)
+    assert cache.load_program(tmp_path / "y.executable") is not None
