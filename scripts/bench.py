@@ -1571,8 +1571,9 @@ def tables(rec) -> str:
         out += ["### First iteration of every config and method (compile + one iteration, a "
                 "fresh process)", "", section_stamp(rec, "compile"),
                 "Cold: empty caches; warm: the compilation and program caches the cold run "
-                "filled (a program that calls LAPACK, or whose compile was a compilation-cache "
-                "hit of another variant's, is not kept: those start as before, from tracing). "
+                "filled (a program that calls LAPACK is not kept: it starts as before, from "
+                "tracing; rows measured before cd93ee0 kept no program whose compile was a "
+                "compilation-cache hit of another variant's either). "
                 "The slowest variant of a config is shown. "
                 + _medians_of(r["cold"] for r in rec["compile"] if r.get("cold")) + "each "
                 "pair with a cache of its own.", "",

@@ -151,8 +151,12 @@ def locomotion_rows(docs: Path) -> list[str]:
             best = (max(others, key=lambda r: r.get("budget_mean", r["final_mean"]))
                     if others else None)
             cell = lambda v: pm(by[v]) if v in by else "not run"
+            # a task trained to its budget of steps (train.env_steps) is read in steps only
+            to_budget = any(x.startswith("train.env_steps=") for x in got.get("sets", []))
+            budget = (f"{got['budget_steps']} steps" if to_budget else
+                      f"{got['iterations'] * 16} episodes or {got['budget_steps']} steps")
             rows.append(f"| MuJoCo {task} ([locomotion](docs/locomotion_results.md)), "
-                        f"{got['iterations'] * 16} episodes or {got['budget_steps']} steps | "
+                        f"{budget} | "
                         f"{cell('mcem')} | {cell('power')} | "
                         + (f"{best['label']}: {pm(best)} |" if best else "not run |"))
     if (docs / "brax_ars_results.json").is_file():
