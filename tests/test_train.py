@@ -240,3 +240,22 @@ def test_a_budget_must_be_a_whole_number_of_steps():
     cfg["train"]["env_steps"] = -5
     with pytest.raises(ConfigError, match="train.env_steps must be an integer >= 0"):
         load_runs(cfg)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", [
+    {"name": "mcem", "T_max": 30, "line_search": "sequential", "ls_rollouts": 3, "ls_max": 2,
+     "ls_steps": 30},
+    {"name": "power", "H": 25, "reuse": 2}, {"name": "reinforce", "H": 25},
+    {"name": "enac", "H": 25}, {"name": "fd", "H": 25}, {"name": "cem", "H": 25},
+    {"name": "ars", "H": 25}, {"name": "evosax:CMA_ES", "H": 25}])
+def test_no_update_uses_more_steps_than_its_method_declares(algo):
+    """``Method.steps`` bounds an update's counted environment steps: the budget stop
+    (``train.within_budget``) relies on it to never run past the iteration that spends
+    the budget."""
+    cfg = {"env": {"name": "synthetic", "noise": 0.003},
+           "algo": {"rollouts": 8, **algo},
+           "train": {"iterations": 3, "seeds": 2, "eval_rollouts": 2, "eval_steps": 30}}
+    run = load_runs(cfg)[0]
+    used = np.diff(train(run, progress=False)["env_steps"], axis=1)
+    assert used.min() > 0 and used.max() <= run.method.steps(run.config)
