@@ -5,6 +5,7 @@ import os
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -125,7 +126,8 @@ def test_the_compilation_cache_is_filled_once_and_then_read(tmp_path):
     entries = sorted(p.name for p in cache.iterdir())
     assert any(name.startswith("jit_steps") for name in entries), entries   # the update
     kept = sorted(p.name for p in (cache / "programs").iterdir())
-    assert len(kept) == 1 and kept[0].endswith(".program")     # its program, for the next run
+    # its program, for the next run: the key, and the executable it names
+    assert [Path(p).suffix for p in kept] == [".executable", ".program"], kept
     second = cli(["run", str(cfg), "--out", str(tmp_path / "b"), "--quiet"], env=env)
     assert second.wait(timeout=300) == 0
     assert sorted(p.name for p in cache.iterdir()) == entries   # every program was a cache hit
