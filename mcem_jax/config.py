@@ -66,8 +66,8 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "checkpoint_every": ("float", 60.0), # seconds between checkpoints of `run`
         # evaluate on models drawn as [env.randomize] draws them (default: the nominal model)
         "eval_randomized": ("bool", False),
-        # a budget of environment steps: stop after the first iteration at which every seed
-        # has used this many (evaluation not counted); 0: run every iteration
+        # a budget of environment steps: each seed trains until it has used this many
+        # (evaluation not counted), then holds its theta (mcem_jax/budget.py); 0: none
         "env_steps": ("int", 0),
     },
 }

@@ -62,7 +62,7 @@ class Run:
     checkpoint_every: float = 60.0
     from_env: tuple[str, ...] = ()   # config keys whose values the environment gave
     eval_randomized: bool = False    # evaluate on models drawn per rollout, not the nominal
-    env_steps: int = 0               # stop once every seed used this many steps (0: never)
+    env_steps: int = 0               # a seed holds once it used this many steps (0: never)
 
 
 def resolved_table(run: Run) -> dict:
@@ -203,9 +203,9 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
 
     ``theta0`` defaults to the policy's default start (else zeros); ``eval_steps`` to the
     environment's ``episode_length`` (else 100); ``method`` is found from ``config``'s type
-    when not given. ``env_steps`` > 0 is a budget: training stops after the first iteration
-    at which every seed has used that many environment steps (``iterations`` the most it
-    runs). ``resolved`` (the config table) is built from the objects when not given."""
+    when not given. ``env_steps`` > 0 is a budget: each seed trains until it has used that
+    many environment steps, then holds (:mod:`mcem_jax.budget`); ``iterations`` is the most
+    any runs. ``resolved`` (the config table) is built from the objects when not given."""
     spec = method_of(config, method)
     check_policy(env, policy)
     check_env(env, nominal(hparams.env))

@@ -29,7 +29,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
-from mcem_jax import cache, prng, resources, signals
+from mcem_jax import budget, cache, prng, resources, signals
 from mcem_jax.base import Metrics
 from mcem_jax.experiment import Run, identity
 from mcem_jax.normalize import flown_params, norm_of, stacked_norm
@@ -150,33 +150,21 @@ STATIC_FIELDS = ("config", "iterations", "seeds", "seed", "eval_rollouts", "eval
                  "on_nonfinite", "prng", "eval_randomized", "env_steps")
 
 
-def least_used(rows) -> int:
-    """The fewest environment steps any member has used over ``rows`` (each iteration's
-    metrics, one dict per run); 0 before the first."""
-    if not rows:
-        return 0
-    return int(min(np.sum([np.asarray(m["env_steps"], np.int64) for m in col], 0).min()
-                   for col in zip(*rows)))
+def _spent(run: Run, rows, P: int) -> bool:
+    """Whether every member has spent ``train.env_steps`` (never with no budget)."""
+    return run.env_steps > 0 and all(m.all() for m in budget.spent(run.env_steps, rows, P,
+                                                                     run.seeds))
 
 
-def spent(run: Run, rows) -> bool:
-    """Whether ``train.env_steps``, the budget, is spent: every member has used at least that
-    many environment steps (never with no budget)."""
-    return run.env_steps > 0 and least_used(rows) >= run.env_steps
-
-
-def within_budget(run: Run, rows, k: int) -> int:
-    """``k`` iterations a dispatch, fewer near the budget: at most ``ceil(left / most)``, where
-    ``left`` is the budget's steps the least-used member has still to use and ``most`` the
-    method's most steps an update (``Method.steps``), so that no dispatch runs past the
-    iteration at which the budget is spent, whatever the dispatch sizes (one a dispatch for a
-    method that declares no bound)."""
-    if run.env_steps <= 0:
-        return k
-    most = run.method.steps(run.config) if run.method.steps is not None else None
-    if not most:
-        return 1
-    return max(1, min(k, -(-(run.env_steps - least_used(rows)) // most)))
+@functools.lru_cache(maxsize=None)
+def _kept_where(sharding):
+    """``f(mask, new, old)``: each state leaf ``old`` on the members of ``mask``, else
+    ``new`` (the held members' state, :mod:`mcem_jax.budget`)."""
+    def where(mask, new, old):
+        return jax.tree.map(
+            lambda n, o: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), o, n),
+            new, old)
+    return jax.jit(where, out_shardings=sharding)
 
 
 def train(run: Run, progress: bool = True, devices=None, watch=None,
@@ -444,13 +432,27 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
         beat.phase("evaluating the final parameters")
         last = chunk_fn(state, members.keys, members.at(len(rows)), members.at(1),
                         members.hp)[1]["eval_return"]
-        last_return = _per_run(fetch(last)[:, 0], P, run.seeds)
+        last_return = _held_returns(run, rows, _per_run(fetch(last)[:, 0], P, run.seeds))
     last_theta = _per_run(fetch(state.theta), P, run.seeds)
     norm = stacked_norm(state)
     norms = [None] * P if norm is None else _per_run(fetch(norm), P, run.seeds)
     wall_s = time.perf_counter() - t0
     return [_result(r, [row[p] for row in rows], last_return[p], last_theta[p], wall_s, compile_s,
                     norms[p]) for p, r in enumerate(runs)]
+
+
+def _held_returns(run: Run, rows, last: list) -> list:
+    """The final returns ``last`` (per run, ``(S,)``) with each held member's its held row's
+    (:mod:`mcem_jax.budget`: theta_N is its theta_c)."""
+    if run.env_steps <= 0:
+        return last
+    last = [np.array(x) for x in last]
+    for p, x in enumerate(last):
+        for s in range(len(x)):
+            got = budget.held_row(rows, p, s, run.env_steps)
+            if got is not None:
+                x[s] = got["eval_return"]
+    return last
 
 
 def _per_run(tree, P: int, S: int) -> list:
@@ -476,8 +478,11 @@ def _host_loop(runs, chunk_fn, state, members: _Members, K: int, bar, beat, prog
         beat.note = ""
         _replay(watch, rows)
     first_s, k = 0.0, 1
-    while it < N and not spent(run, rows):
-        k = within_budget(run, rows, min(k, N - it))
+    most = run.method.steps(run.config) if run.method.steps is not None else None
+    while it < N and not _spent(run, rows, P):
+        k = budget.dispatch(run.env_steps, most, rows, P, run.seeds, min(k, N - it))
+        held = budget.spent(run.env_steps, rows, P, run.seeds)
+        before = state
         t_it = time.perf_counter()
         beat.phase(f"iteration {it + 1} of {N} running" if k == 1 else
                    f"iterations {it + 1}-{it + k} of {N} running")
@@ -486,8 +491,15 @@ def _host_loop(runs, chunk_fn, state, members: _Members, K: int, bar, beat, prog
         elapsed = time.perf_counter() - t_it
         if it == 0:
             first_s = elapsed
-        for j in range(k):
-            per = _per_run(jax.tree.map(lambda x: x[:, j], chunk), P, run.seeds)
+        pers = [_per_run(jax.tree.map(lambda x: x[:, j], chunk), P, run.seeds)
+                for j in range(k)]
+        if any(h.any() for h in held):       # members that had spent the budget hold
+            budget.hold(pers, rows, held, run.env_steps)
+            mask = np.zeros(jax.tree.leaves(state)[0].shape[0], bool)
+            mask[:M] = np.concatenate(held)
+            state = _kept_where(members.sharding)(
+                jax.device_put(mask, members.sharding), state, before)
+        for j, per in enumerate(pers):
             for p, (r, m) in enumerate(zip(runs, per)):
                 _check(r, it + j, m)
                 if watch is not None:
@@ -554,14 +566,21 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
                                     enabled=progress and bar.disable,
                                     write=lambda line: tqdm.write(line, file=sys.stderr))
     for it in bar:
-        if spent(run, rows):
+        if _spent(run, rows, len(runs)):
             break
         t_it = time.perf_counter()
         per = []
+        held = budget.spent(run.env_steps, rows, len(runs), run.seeds)
         for p, r in enumerate(runs):
             out = []
             for s, (key, hp, state) in enumerate(members[p]):
                 k_eval, k_update = iteration_keys(key, it)
+                if held[p][s]:               # spent the budget: no update (mcem_jax.budget)
+                    got = budget.held_row(rows, p, s, run.env_steps)
+                    out.append(got or budget.held(dict(
+                        budget.member(rows[-1][p], s), theta=np.asarray(state.theta),
+                        eval_return=np.float32(evaluated(r, k_eval, hp, state)))))
+                    continue
                 eval_return = evaluated(r, k_eval, hp, state)
                 told, m = iterate(alg, state, k_update, hp, flyer)
                 out.append(dict(jax.device_get(m), eval_return=np.float32(eval_return),
@@ -583,8 +602,10 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
         signals.check()
     results = []
     for p, r in enumerate(runs):
-        last = np.array([evaluated(r, iteration_keys(key, len(rows))[0], hp, st)
-                         for key, hp, st in members[p]], np.float32)
+        last = np.array([np.nan if r.env_steps > 0 and budget.held_row(rows, p, s, r.env_steps)
+                         else evaluated(r, iteration_keys(key, len(rows))[0], hp, st)
+                         for s, (key, hp, st) in enumerate(members[p])], np.float32)
+        last = _held_returns(r, rows, [last])[0]
         theta = np.stack([np.asarray(st.theta) for _, _, st in members[p]])
         norm = stacked_norm(jax.tree.map(lambda *x: jnp.stack(x),
                                          *[st for _, _, st in members[p]]))

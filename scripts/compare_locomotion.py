@@ -178,8 +178,9 @@ def page(report: dict) -> str:
         t = TASKS.get(task, {})
         to_budget = any(x.startswith("train.env_steps=") for x in got["sets"])
         budget = (f"Budget: {budget_steps(got)} environment steps, {got['iterations']} "
-                  f"iterations of {ROLLOUTS} full episodes; every variant trains until each "
-                  f"seed has used them (`train.env_steps`), at most {t.get('cap')} iterations"
+                  f"iterations of {ROLLOUTS} full episodes; every variant trains each "
+                  f"seed until it has used them, then holds it (`train.env_steps`), at most "
+                  f"{t.get('cap')} iterations"
                   if to_budget else
                   f"Budget: {got['iterations']} iterations x {ROLLOUTS} rollouts = "
                   f"{got['iterations'] * ROLLOUTS} episodes (at most {budget_steps(got)} "

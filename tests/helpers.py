@@ -139,3 +139,34 @@ def trained_after_an_interrupt(run, folder, at: int = 2):
             train(run, progress=False, watch=stop, checkpoint=ck)
     left = sorted(folder.glob("*.it-*.npz"))
     return train(run, progress=False, checkpoint=ck), left
+
+
+def budget_between(full, lo: int = 3):
+    """A budget of environment steps that ``full``'s (an unbudgeted result's) seeds spend at
+    different iterations, and each seed's iteration ``c`` after the update that spent it."""
+    import numpy as np
+
+    used = np.asarray(full["env_steps"])
+    for i in range(lo, used.shape[1] - 1):
+        b = int(used[:, i].max())
+        c = np.argmax(used >= b, axis=1)
+        if len(set(c.tolist())) > 1 and c.max() < used.shape[1] - 1:
+            return b, c
+    raise AssertionError("no budget that the seeds spend at different iterations")
+
+
+def assert_held(got, full, b: int, c) -> None:
+    """``got`` (trained with budget ``b``) is ``full`` up to each seed's iteration ``c``, then
+    holds there: theta_c, its evaluation, no more steps; training ended when the last seed
+    spent the budget."""
+    import numpy as np
+
+    n = int(c.max())
+    assert got["iteration"][-1] == n and np.all(got["env_steps"][:, -1] >= b)
+    for s, cs in enumerate(c):
+        for key in ("theta", "eval_return", "env_steps", "rollouts"):
+            np.testing.assert_array_equal(got[key][s, :cs + 1], full[key][s, :cs + 1],
+                                          err_msg=f"{key}, seed {s}")
+            np.testing.assert_array_equal(
+                got[key][s, cs:], np.repeat(full[key][s, cs:cs + 1], n + 1 - cs, 0),
+                err_msg=f"{key} held, seed {s}")

@@ -239,17 +239,15 @@ def test_power_on_an_episodic_reward_is_reward_weighted_regression():
     np.testing.assert_allclose(np.asarray(new.theta), want, rtol=1e-5, atol=1e-6)
 
 
-def test_a_budget_of_environment_steps_stops_gymnasium_training(tmp_path):
+def test_a_budget_of_environment_steps_holds_each_gymnasium_seed(tmp_path):
     """``train.env_steps`` on rollouts flown outside JAX: CartPole's episodes end early, so
-    each iteration's steps vary; training stops after the first iteration at which both seeds
-    used the budget, with the numbers of the unbudgeted run's first iterations."""
-    (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 5"))
+    the seeds spend the budget at different iterations; each then holds (no more rollouts
+    flown), with the unbudgeted run's numbers before."""
+    from helpers import assert_held, budget_between
+
+    (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 8"))
     full = train(load_runs(tmp_path / "cp.toml")[0], progress=False)
-    budget = int(full["env_steps"][:, 2].min())
-    run = load_runs(tmp_path / "cp.toml", [f"train.env_steps={budget}"])[0]
-    got = train(run, progress=False)
-    n = got["iteration"][-1]
-    assert got["env_steps"][:, n].min() >= budget > got["env_steps"][:, n - 1].min()
-    assert n < 5
-    for k in ("theta", "eval_return", "env_steps"):
-        np.testing.assert_array_equal(got[k], full[k][:, :n + 1], err_msg=k)
+    budget, c = budget_between(full, lo=1)
+    got = train(load_runs(tmp_path / "cp.toml", [f"train.env_steps={budget}"])[0],
+                progress=False)
+    assert_held(got, full, budget, c)

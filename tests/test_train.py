@@ -202,32 +202,29 @@ def test_the_final_evaluation_is_the_loops_own_program(monkeypatch):
         np.testing.assert_allclose(res["eval_return"][s, -1], direct, rtol=1e-6)
 
 
-def test_a_budget_of_environment_steps_stops_at_the_iteration_that_spends_it(monkeypatch):
-    """``train.env_steps``: training stops after the first iteration at which every seed has
-    used the budget (MCEM's geometric horizons make the steps an iteration vary), whatever the
-    dispatch sizes; the iterations it ran are the unbudgeted run's, bit for bit, and its last
-    return is that run's evaluation of the same theta."""
+def test_a_budget_of_environment_steps_holds_each_seed_where_it_spends_it(monkeypatch):
+    """``train.env_steps`` (mcem_jax/budget.py): each seed trains until it has used the budget
+    (MCEM's geometric horizons make the steps an iteration vary, so the seeds spend it at
+    different iterations), then holds its theta and its return, whatever the dispatch sizes;
+    before that its numbers are the unbudgeted run's, bit for bit."""
     import sys
 
+    from helpers import assert_held, budget_between
+
     T = sys.modules["mcem_jax.train"]
-    cfg = small(rollouts=8, T_max=40, gamma=0.9, delta=0.96)
+    cfg = small(rollouts=16, T_max=40, gamma=0.9, delta=0.96)
+    cfg["policy"] = {"theta0": [-10.0, 3.0]}          # theta moves every iteration from here
     cfg["train"].update(iterations=40, seeds=2, eval_steps=20, eval_rollouts=2)
     full = train(load_runs(cfg)[0], progress=False)
-    budget = int(np.min(full["env_steps"][:, 10]))  # spent mid-dispatch (1, then 16 a dispatch)
+    assert np.all(np.diff(full["theta"], axis=1) != 0)
+    budget, c = budget_between(full)
     cfg["train"]["env_steps"] = budget
     run = load_runs(cfg)[0]
     assert run.resolved["train"]["env_steps"] == budget
     monkeypatch.setattr(T, "DISPATCH_SECONDS", 1e9)          # dispatches as long as allowed
     monkeypatch.setattr(T, "MAX_ITERATIONS_PER_DISPATCH", 16)
     got = train(run, progress=False)
-    n = got["iteration"][-1]
-    used = got["env_steps"]
-    assert used[:, n].min() >= budget > used[:, n - 1].min()
-    assert n < run.iterations and got["eval_return"].shape == (2, n + 1)
-    for k in ("theta", "eval_return", "env_steps", "rollouts"):
-        np.testing.assert_array_equal(got[k], full[k][:, :n + 1], err_msg=k)
-    # the last entry has no update after it (NaN)
-    np.testing.assert_array_equal(got["explore_return"][:, :n], full["explore_return"][:, :n])
+    assert_held(got, full, budget, c)
     # a budget the iterations never reach: every iteration runs
     cfg["train"]["env_steps"] = int(full["env_steps"][:, -1].max()) + 1
     assert train(load_runs(cfg)[0], progress=False)["iteration"][-1] == 40
