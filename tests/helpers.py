@@ -141,16 +141,17 @@ def trained_after_an_interrupt(run, folder, at: int = 2):
     return train(run, progress=False, checkpoint=ck), left
 
 
-def budget_between(full, lo: int = 3):
+def budget_between(full, lo: int = 3, gap: int = 1):
     """A budget of environment steps that ``full``'s (an unbudgeted result's) seeds spend at
-    different iterations, and each seed's iteration ``c`` after the update that spent it."""
+    iterations at least ``gap`` apart, and each seed's iteration ``c`` after the update that
+    spent it."""
     import numpy as np
 
     used = np.asarray(full["env_steps"])
     for i in range(lo, used.shape[1] - 1):
         b = int(used[:, i].max())
         c = np.argmax(used >= b, axis=1)
-        if len(set(c.tolist())) > 1 and c.max() < used.shape[1] - 1:
+        if c.max() - c.min() >= gap and c.max() < used.shape[1] - 1:
             return b, c
     raise AssertionError("no budget that the seeds spend at different iterations")
 

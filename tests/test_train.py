@@ -230,6 +230,41 @@ def test_a_budget_of_environment_steps_holds_each_seed_where_it_spends_it(monkey
     assert train(load_runs(cfg)[0], progress=False)["iteration"][-1] == 40
 
 
+def test_a_budgeted_run_interrupted_resumes_to_the_same_held_seeds(monkeypatch, tmp_path):
+    """Killed while some seeds hold and others train (a checkpoint after every iteration), the
+    resumed run finds which seeds hold from the checkpointed rows and ends as one never
+    interrupted."""
+    import sys
+
+    from helpers import assert_held, budget_between
+    from mcem_jax.checkpoint import Checkpoints
+
+    T = sys.modules["mcem_jax.train"]
+    cfg = small(rollouts=16, T_max=40, gamma=0.9, delta=0.96)
+    cfg["policy"] = {"theta0": [-10.0, 3.0]}
+    cfg["train"].update(iterations=40, seeds=2, eval_steps=20, eval_rollouts=2)
+    full = train(load_runs(cfg)[0], progress=False)
+    budget, c = budget_between(full, gap=2)
+    cfg["train"]["env_steps"] = budget
+    run = load_runs(cfg)[0]
+    monkeypatch.setattr(T, "MAX_ITERATIONS_PER_DISPATCH", 1)
+    calls = []
+
+    def killed():
+        calls.append(1)
+        if len(calls) == int(c.min()):    # a seed has spent the budget, the other trains
+            raise KeyboardInterrupt
+    monkeypatch.setattr(T.signals, "check", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train(run, progress=False, checkpoint=Checkpoints(tmp_path, every=0.0))
+    assert list(tmp_path.glob("*.it-*.npz"))
+    calls.clear()
+    monkeypatch.setattr(T.signals, "check", lambda: calls.append(1))
+    got = train(run, progress=False, checkpoint=Checkpoints(tmp_path, every=0.0))
+    assert len(calls) == int(c.max()) - int(c.min())          # resumed, not trained again
+    assert_held(got, full, budget, c)
+
+
 def test_a_budget_must_be_a_whole_number_of_steps():
     from mcem_jax.config import ConfigError
 
