@@ -602,10 +602,12 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
         signals.check()
     results = []
     for p, r in enumerate(runs):
-        last = np.array([np.nan if r.env_steps > 0 and budget.held_row(rows, p, s, r.env_steps)
-                         else evaluated(r, iteration_keys(key, len(rows))[0], hp, st)
-                         for s, (key, hp, st) in enumerate(members[p])], np.float32)
-        last = _held_returns(r, rows, [last])[0]
+        # a held member's theta is its theta_c, evaluated in its held row
+        got = [budget.held_row(rows, p, s, r.env_steps) if r.env_steps > 0 else None
+               for s in range(r.seeds)]
+        last = np.array([g["eval_return"] if g is not None else
+                         evaluated(r, iteration_keys(key, len(rows))[0], hp, st)
+                         for g, (key, hp, st) in zip(got, members[p])], np.float32)
         theta = np.stack([np.asarray(st.theta) for _, _, st in members[p]])
         norm = stacked_norm(jax.tree.map(lambda *x: jnp.stack(x),
                                          *[st for _, _, st in members[p]]))

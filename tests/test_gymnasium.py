@@ -251,3 +251,25 @@ def test_a_budget_of_environment_steps_holds_each_gymnasium_seed(tmp_path):
     got = train(load_runs(tmp_path / "cp.toml", [f"train.env_steps={budget}"])[0],
                 progress=False)
     assert_held(got, full, budget, c)
+
+
+def test_a_budgeted_batch_holds_each_run_as_alone(tmp_path):
+    """Two runs trained as one batch with a budget: each run's seeds hold as they do trained
+    alone (the batch ends when the last member of either has spent it, so a run's arrays may
+    go on, repeating its held rows)."""
+    from mcem_jax.train import train_batch
+
+    (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 8"))
+    # (CartPole's discrete actions are the sign of a linear function: a start, not a scale)
+    runs = [load_runs(tmp_path / "cp.toml", ["train.env_steps=1500",
+                                             f"policy.theta0=[0.0, 0.0, {t}, 0.0]"])[0]
+            for t in (0.0, 1.0)]
+    batch = train_batch(runs, progress=False)
+    alones = [train(run, progress=False) for run in runs]
+    assert alones[0]["iteration"][-1] != alones[1]["iteration"][-1]
+    for got, alone in zip(batch, alones):
+        n = alone["iteration"][-1]
+        for key in ("theta", "eval_return", "env_steps"):
+            np.testing.assert_array_equal(got[key][:, :n + 1], alone[key], err_msg=key)
+            np.testing.assert_array_equal(
+                got[key][:, n:], np.repeat(alone[key][:, -1:], got[key].shape[1] - n, 1))
