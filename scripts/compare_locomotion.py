@@ -243,13 +243,14 @@ def main() -> None:
         raise SystemExit(f"--tasks: unknown {unknown}; known: {list(TASKS)}")
     command = ("python scripts/compare_locomotion.py" + (f" --seeds {args.seeds}")
                + (f" --iterations {args.iterations}" if args.iterations else ""))
+    started = git_commit()           # the code this process runs (a row ends hours later)
     partial = bool(args.variants or args.rerun) or set(tasks) != set(TASKS)
     if args.page_only or (partial and "commit" in report):
         # the page of the measured run: its provenance, not today's (rows measured later by a
         # partial run carry their own commit)
         report.setdefault("command", command)
     else:
-        report.update(commit=git_commit(), machine=machine(), date=time.strftime("%Y-%m-%d"),
+        report.update(commit=started, machine=machine(), date=time.strftime("%Y-%m-%d"),
                       command=command)
     if args.note:
         report["note"] = args.note
@@ -275,7 +276,7 @@ def main() -> None:
                         r["variant"] == run.name for r in got["rows"]):
                     continue
                 res = train(run, progress=False)
-                got["rows"].append(dict(summarise(task, run, res), commit=git_commit()))
+                got["rows"].append(dict(summarise(task, run, res), commit=started))
                 got["results"][run.name] = {k: np.asarray(res[k]).tolist() for k in
                                             ("eval_return", "env_steps", "rollouts",
                                              "iteration")} | {"wall_s": res["wall_s"]}
