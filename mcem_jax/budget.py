@@ -33,6 +33,11 @@ def spent(budget: int, rows, P: int, seeds: int) -> list[np.ndarray]:
             for p in range(P)]
 
 
+def all_spent(budget: int, rows, P: int, seeds: int) -> bool:
+    """Whether every member has spent ``budget`` (never with no budget): training ends."""
+    return budget > 0 and all(m.all() for m in spent(budget, rows, P, seeds))
+
+
 def dispatch(budget: int, most: int | None, rows, P: int, seeds: int, k: int) -> int:
     """``k`` iterations a dispatch, fewer near the budget: at most ``ceil(left / most)`` for
     the member with the least budget ``left`` that has not spent it (``most``: the method's
@@ -73,6 +78,13 @@ def held_row(rows, p: int, s: int, budget: int) -> dict | None:
     steps = np.asarray([r[p]["env_steps"][s] for r in rows], np.int64)
     at = np.flatnonzero(np.concatenate([[0], np.cumsum(steps)]) >= budget)
     return member(rows[at[0]][p], s) if at.size and at[0] < len(rows) else None
+
+
+def held_return(rows, p: int, s: int, budget: int) -> float | None:
+    """A member's final return when it holds (its held row's: its final theta is its
+    ``theta_c``), else ``None`` (no budget, or no held row yet: evaluate its final theta)."""
+    got = held_row(rows, p, s, budget) if budget > 0 else None
+    return None if got is None else float(got["eval_return"])
 
 
 def hold(chunk: list[list[dict]], rows, spent_before: list[np.ndarray], budget: int) -> None:

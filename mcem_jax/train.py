@@ -150,12 +150,6 @@ STATIC_FIELDS = ("config", "iterations", "seeds", "seed", "eval_rollouts", "eval
                  "on_nonfinite", "prng", "eval_randomized", "env_steps")
 
 
-def _spent(run: Run, rows, P: int) -> bool:
-    """Whether every member has spent ``train.env_steps`` (never with no budget)."""
-    return run.env_steps > 0 and all(m.all() for m in budget.spent(run.env_steps, rows, P,
-                                                                     run.seeds))
-
-
 @functools.lru_cache(maxsize=None)
 def _kept_where(sharding):
     """``f(mask, new, old)``: each state leaf ``old`` on the members of ``mask``, else
@@ -442,16 +436,15 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
 
 
 def _held_returns(run: Run, rows, last: list) -> list:
-    """The final returns ``last`` (per run, ``(S,)``) with each held member's its held row's
-    (:mod:`mcem_jax.budget`: theta_N is its theta_c)."""
+    """The final returns ``last`` (per run, ``(S,)``) with each held member's
+    (:func:`mcem_jax.budget.held_return`)."""
     if run.env_steps <= 0:
         return last
     last = [np.array(x) for x in last]
     for p, x in enumerate(last):
         for s in range(len(x)):
-            got = budget.held_row(rows, p, s, run.env_steps)
-            if got is not None:
-                x[s] = got["eval_return"]
+            got = budget.held_return(rows, p, s, run.env_steps)
+            x[s] = x[s] if got is None else got
     return last
 
 
@@ -479,7 +472,7 @@ def _host_loop(runs, chunk_fn, state, members: _Members, K: int, bar, beat, prog
         _replay(watch, rows)
     first_s, k = 0.0, 1
     most = run.method.steps(run.config) if run.method.steps is not None else None
-    while it < N and not _spent(run, rows, P):
+    while it < N and not budget.all_spent(run.env_steps, rows, P, run.seeds):
         k = budget.dispatch(run.env_steps, most, rows, P, run.seeds, min(k, N - it))
         held = budget.spent(run.env_steps, rows, P, run.seeds)
         before = state
@@ -566,7 +559,7 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
                                     enabled=progress and bar.disable,
                                     write=lambda line: tqdm.write(line, file=sys.stderr))
     for it in bar:
-        if _spent(run, rows, len(runs)):
+        if budget.all_spent(run.env_steps, rows, len(runs), run.seeds):
             break
         t_it = time.perf_counter()
         per = []
@@ -602,11 +595,10 @@ def _train_external(runs: list[Run], progress: bool, watch=None, checkpoint=None
         signals.check()
     results = []
     for p, r in enumerate(runs):
-        # a held member's theta is its theta_c, evaluated in its held row
-        got = [budget.held_row(rows, p, s, r.env_steps) if r.env_steps > 0 else None
-               for s in range(r.seeds)]
-        last = np.array([g["eval_return"] if g is not None else
-                         evaluated(r, iteration_keys(key, len(rows))[0], hp, st)
+        # a held member is not evaluated again (mcem_jax.budget.held_return)
+        got = [budget.held_return(rows, p, s, r.env_steps) for s in range(r.seeds)]
+        last = np.array([evaluated(r, iteration_keys(key, len(rows))[0], hp, st)
+                         if g is None else g
                          for g, (key, hp, st) in zip(got, members[p])], np.float32)
         theta = np.stack([np.asarray(st.theta) for _, _, st in members[p]])
         norm = stacked_norm(jax.tree.map(lambda *x: jnp.stack(x),

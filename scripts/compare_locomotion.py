@@ -57,9 +57,9 @@ EM = ("power", "mcem")
 ROLLOUTS, EPISODE = 16, 1000   # every variant's rollouts an iteration, and an episode's steps
 
 
-def budget_steps(got: dict) -> int:
+def budget_steps(iterations: int) -> int:
     """A task's budget of environment steps: its iterations of full episodes."""
-    return got["iterations"] * ROLLOUTS * EPISODE
+    return iterations * ROLLOUTS * EPISODE
 # MCEM's rollouts stop at geometric horizons (delta = 0.999 over T_max = 1000: about a third of
 # the steps of a full episode), so it runs this many times the iterations for the same steps
 MCEM_ITERATIONS = 3
@@ -74,14 +74,13 @@ def task_runs(task: str, seeds: int, iterations: int):
     sets = [f'env.name="gymnasium:{task}"', f"env.reward_shift={t['reward_shift']}",
             f"train.seeds={seeds}"] + (
         [f"train.iterations={iterations}"] if cap is None else
-        [f"train.iterations={cap}", f"train.env_steps={iterations * ROLLOUTS * EPISODE}"])
+        [f"train.iterations={cap}", f"train.env_steps={budget_steps(iterations)}"])
     for v in EM:
         raw["variants"][v].setdefault("env", {}).update(t["em"])
-    mcem = [] if cap else [f"variants.mcem.train.iterations={MCEM_ITERATIONS * iterations}"]
-    if mcem:
+    shown = sets + [f"variants.{v}.env.{k}={x}" for v in EM for k, x in t["em"].items() if x]
+    if cap is None:                  # trained to the budget, MCEM needs no more iterations
         raw["variants"]["mcem"].setdefault("train", {})["iterations"] = MCEM_ITERATIONS * iterations
-    shown = sets + [f"variants.{v}.env.{k}={x}" for v in EM for k, x in t["em"].items()
-                    if x] + mcem
+        shown.append(f"variants.mcem.train.iterations={MCEM_ITERATIONS * iterations}")
     return load_runs(apply_overrides(raw, sets)), shown
 
 
@@ -108,6 +107,12 @@ def summarise(task: str, run, res: dict) -> dict:
                 slope_per_1e5_steps=slope,
                 curve_mean=y.mean(0).tolist(), curve_sd=y.std(0).tolist(),
                 curve_steps=steps.mean(0).tolist())
+
+
+def trained_to_budget(got: dict) -> bool:
+    """Whether a task's variants trained to its step budget (``train.env_steps``), not for its
+    iterations."""
+    return any(x.startswith("train.env_steps=") for x in got["sets"])
 
 
 def at_budget(res: dict, budget: float) -> tuple[float, float, int]:
@@ -176,19 +181,19 @@ def page(report: dict) -> str:
     for task, got in report["tasks"].items():
         rows = got["rows"]
         t = TASKS.get(task, {})
-        to_budget = any(x.startswith("train.env_steps=") for x in got["sets"])
-        budget = (f"Budget: {budget_steps(got)} environment steps, {got['iterations']} "
+        to_budget, steps = trained_to_budget(got), budget_steps(got["iterations"])
+        budget = (f"Budget: {steps} environment steps, {got['iterations']} "
                   f"iterations of {ROLLOUTS} full episodes; every variant trains each "
                   f"seed until it has used them, then holds it (`train.env_steps`), at most "
                   f"{t.get('cap')} iterations"
                   if to_budget else
                   f"Budget: {got['iterations']} iterations x {ROLLOUTS} rollouts = "
-                  f"{got['iterations'] * ROLLOUTS} episodes (at most {budget_steps(got)} "
+                  f"{got['iterations'] * ROLLOUTS} episodes (at most {steps} "
                   "environment steps)")
         md += [f"## {task}", "",
                f"{budget}; threshold {t.get('threshold', float('nan')):g}; "
                f"{got['seeds']} seeds. Overrides: `{' '.join(got['sets'])}`.", "",
-               f"The return at the budget of {budget_steps(got)} environment steps is "
+               f"The return at the budget of {steps} environment steps is "
                "each seed's at its last iteration within it (a method whose episodes end "
                "early, or whose geometric horizons are shorter, uses fewer steps an iteration: "
                "its seeds that ended under the budget are counted, read at their end).", "",
@@ -285,7 +290,8 @@ def main() -> None:
                 print(f"{task} {run.label}: {got['rows'][-1]['final_mean']:.1f} +- "
                       f"{got['rows'][-1]['final_sd']:.1f} in {res['wall_s']:.0f} s", flush=True)
     for got in report["tasks"].values():       # every row read at the step budget too
-        got["budget_steps"] = budget_steps(got)
+        got["budget_steps"] = budget_steps(got["iterations"])
+        got["to_budget"] = trained_to_budget(got)
         for r in got["rows"]:
             if r["variant"] in got["results"]:
                 r["budget_mean"], r["budget_sd"], r["budget_short"] = at_budget(

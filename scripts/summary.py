@@ -152,8 +152,7 @@ def locomotion_rows(docs: Path) -> list[str]:
                     if others else None)
             cell = lambda v: pm(by[v]) if v in by else "not run"
             # a task trained to its budget of steps (train.env_steps) is read in steps only
-            to_budget = any(x.startswith("train.env_steps=") for x in got.get("sets", []))
-            budget = (f"{got['budget_steps']} steps" if to_budget else
+            budget = (f"{got['budget_steps']} steps" if got.get("to_budget") else
                       f"{got['iterations'] * 16} episodes or {got['budget_steps']} steps")
             rows.append(f"| MuJoCo {task} ([locomotion](docs/locomotion_results.md)), "
                         f"{budget} | "
