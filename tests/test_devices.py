@@ -127,7 +127,7 @@ def test_the_compilation_cache_is_filled_once_and_then_read(tmp_path):
     assert any(name.startswith("jit_steps") for name in entries), entries   # the update
     kept = sorted(p.name for p in (cache / "programs").iterdir())
     # its program, for the next run: the key, and the executable it names
-    assert [Path(p).suffix for p in kept] == [".executable", ".program"], kept
+    assert sorted(Path(p).suffix for p in kept) == [".executable", ".program"], kept
     second = cli(["run", str(cfg), "--out", str(tmp_path / "b"), "--quiet"], env=env)
     assert second.wait(timeout=300) == 0
     assert sorted(p.name for p in cache.iterdir()) == entries   # every program was a cache hit
