@@ -1050,9 +1050,13 @@ tr = sys.modules["mcem_jax.train"]
 CLASSIC = {"xla_cpu_use_fusion_emitters": False}
 out = {}
 
+lower_checked = resources.lower_checked
+
 def probe(jitted, args, what, lower, devices=None):
+    # the training loop's program is traced and lowered here (mcem_jax.train._compiled), then
+    # compiled by the program cache; the method's state is lowered here too, and compiled
     if not what.endswith("the update"):
-        return jitted.trace(*args).lower().compile()
+        return lower_checked(jitted, args, what, lower, devices)
     t = time.perf_counter(); traced = jitted.trace(*args); out["trace_s"] = time.perf_counter() - t
     t = time.perf_counter(); lowered = traced.lower(); out["lower_s"] = time.perf_counter() - t
     one = args[:3] + (jax.numpy.int32(1),) + args[4:]
@@ -1070,7 +1074,7 @@ def probe(jitted, args, what, lower, devices=None):
     print("RESULT", json.dumps(out), flush=True)
     sys.exit(0)
 
-resources.compile_checked = probe
+resources.lower_checked = probe
 tr.train(load_runs(sys.argv[1], json.loads(sys.argv[3]))[0], progress=False)
 """
 
