@@ -268,7 +268,7 @@ def of_jstar(r, J) -> str:
 
 def write_markdown(report, path: Path, jstar: dict) -> None:
     seeds = re.search(r"--seeds (\d+)", report["command"]).group(1)
-    lines = [f"# MCEM and PoWER against gradient and black-box methods (generated)", "",
+    lines = ["# MCEM and PoWER against gradient and black-box methods (generated)", "",
              f"`{report['command']}`; commit {report['commit']}, {report['machine']}, "
              f"{report['date']}, {report['wall_s']:.0f} s. Synthetic problem from theta0 = "
              "[0, 0], 50 rollouts per iteration, deterministic return of 10 rollouts x 100 "

@@ -81,7 +81,6 @@ def fingerprints() -> dict:
 
 def session_digest() -> str:
     """Three iterations of a line-search session, flown by the compiled rollouts."""
-    import jax
     import jax.numpy as jnp
     from mcem_jax.rollout import rollouts
     from mcem_jax.rollout import evaluate

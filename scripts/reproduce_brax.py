@@ -53,7 +53,7 @@ def main() -> None:
     learning_curves([("PoWER, linear policy", res)], out / "img" / "brax_inverted_pendulum.png",
                     title=f"brax inverted_pendulum ({args.seeds} seeds)")
     hit = [r for r in reached if r is not None]
-    md = [f"# brax's inverted pendulum, learned with PoWER from a config",
+    md = ["# brax's inverted pendulum, learned with PoWER from a config",
           "",
           f"Produced by `{report['command']}` at commit {report['commit']} on "
           f"{report['machine']}, {report['date']}, from `{report['config']}`.",

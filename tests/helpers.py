@@ -1,9 +1,7 @@
 """Shared pieces for the tests: a direct (double-sum) E-step and small envs."""
 
-import dataclasses
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -94,6 +92,29 @@ def em_stats(env, policy, b0, rho, dtype=jnp.float32, second_moment=False):
     from mcem_jax.statistics import em_reducer
     return em_reducer(jnp.asarray(b0, dtype), jnp.asarray(rho, dtype), policy.channel_of_param,
                       policy.n_params, env.num_rewards, dtype, second_moment=second_moment)
+
+
+# A two-iteration MCEM run of the synthetic problem, small enough to run in a few seconds.
+TINY_MCEM = """
+[env]
+name = "synthetic"
+[algo]
+name = "mcem"
+rollouts = 6
+T_max = 10
+[train]
+iterations = 2
+seeds = 2
+eval_rollouts = 2
+eval_steps = 10
+"""
+
+
+def one_error_line(capsys) -> str:
+    """The one line ``mcem-jax`` wrote on stderr, which must be its error line."""
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mcem-jax: error: "), err
+    return err[0]
 
 
 def assert_one_line_refusal(cfg: dict, message: str, tmp_path, capsys) -> None:

@@ -155,7 +155,7 @@ def test_reward_channels_score_and_crash_masking():
     """Channels are the thesis's non-negative rewards, 0 on the crash step; evaluation scores
     with the competition reward; nothing after the crash is counted."""
     from mcem_jax.envs.helicopter import (HELICOPTER_CHANNELS, HELICOPTER_EXPCOST, channel_rewards,
-                                          competition_reward, observe)
+                                          observe)
     from mcem_jax.evaluation import flights
     from mcem_jax.policies import helicopter_blocks
     from mcem_jax.rollout import rollout

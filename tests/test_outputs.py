@@ -14,19 +14,7 @@ import pytest
 from mcem_jax.cli import main
 from mcem_jax.files import atomic, output_folder
 
-TINY = """
-[env]
-name = "synthetic"
-[algo]
-name = "mcem"
-rollouts = 6
-T_max = 10
-[train]
-iterations = 2
-seeds = 2
-eval_rollouts = 2
-eval_steps = 10
-"""
+from helpers import TINY_MCEM as TINY, one_error_line
 
 
 @pytest.fixture
@@ -34,12 +22,6 @@ def cfg(tmp_path):
     path = tmp_path / "tiny.toml"
     path.write_text(TINY)
     return path
-
-
-def one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("mcem-jax: error: "), err
-    return err[0]
 
 
 @pytest.mark.slow

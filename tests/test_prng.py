@@ -2,7 +2,6 @@
 split and fold apart, and learning with it matches threefry statistically."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -4,7 +4,6 @@ line every few seconds."""
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 from mcem_jax import resources
@@ -12,19 +11,7 @@ from mcem_jax.cli import main
 from mcem_jax.config import load_runs
 from mcem_jax.train import train
 
-TINY = """
-[env]
-name = "synthetic"
-[algo]
-name = "mcem"
-rollouts = 6
-T_max = 10
-[train]
-iterations = 2
-seeds = 2
-eval_rollouts = 2
-eval_steps = 10
-"""
+from helpers import TINY_MCEM as TINY, one_error_line
 
 
 @pytest.fixture
@@ -32,12 +19,6 @@ def cfg(tmp_path):
     path = tmp_path / "tiny.toml"
     path.write_text(TINY)
     return path
-
-
-def one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("mcem-jax: error: "), err
-    return err[0]
 
 
 def test_an_array_past_2_to_the_62_is_refused_before_xla_sees_it():

@@ -2,8 +2,6 @@
 (``(n, m)``) gives the rollouts of :func:`rollout` itself, whatever the environment, the
 random-number blocks, the horizons or an early ``done``; only speed differs."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
