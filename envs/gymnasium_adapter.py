@@ -2,7 +2,7 @@
 
 A gymnasium environment cannot be traced, so it has no ``reset``/``step`` for the compiled
 rollouts: its :class:`Env` carries an ``external`` object instead, and the training loop
-(:mod:`mcem_jax.train`) drives the method through ``ask``/``tell``. Each iteration's ``m``
+(:mod:`mcem_jax.training.loop`) drives the method through ``ask``/``tell``. Each iteration's ``m``
 rollouts run in one of gymnasium's synchronous vector environments of ``m`` copies, the
 policy applied to every copy's observation at once; a copy that terminates or is truncated
 stops counting (its later steps are masked). With ``env.workers = W > 1`` the copies are split

@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax.policies import helicopter_blocks
+from mcem_jax.core.policies import helicopter_blocks
 
 from .base import Env, ParamError, register_env
 

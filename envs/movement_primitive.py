@@ -27,7 +27,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mcem_jax.policies import linear
+from mcem_jax.core.policies import linear
 
 from .base import Env, ParamError, register_env
 

@@ -58,16 +58,15 @@ fall_angle`` (0.6 rad): the robot has fallen.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-import dataclasses
-import functools
-
-from mcem_jax.policies import Policy, linear
+from mcem_jax.core.policies import Policy, linear
 
 from .base import Env, ParamError, register_env
 

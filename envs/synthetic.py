@@ -12,7 +12,7 @@ Rewards (of the state reached, ``x' = x_{t+1}``):
   * sparse: ``r = 1`` if ``||x'||_2 < radius`` (0.1) else 0.
 
 The squashing ``u = sigmoid((theta + eps)^T x) - 0.5`` belongs to the policy
-(see :func:`mcem_jax.policies.sigmoid_linear`), not to the environment.
+(see :func:`mcem_jax.core.policies.sigmoid_linear`), not to the environment.
 
 Choices where the thesis is silent (documented in the README):
   * the two lines get independent noise draws;
@@ -27,7 +27,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mcem_jax.policies import sigmoid_linear
+from mcem_jax.core.policies import sigmoid_linear
 
 from .base import Env, ParamError, register_env
 

@@ -10,22 +10,31 @@ The public surface::
 PoWER is ``make_em(env, policy, PoWERConfig(H=100))`` with ``PoWERHParams(sigma, env_params)``.
 For whole experiments: ``load_runs`` (configs) or ``make_run`` (objects), then ``train``,
 ``train_batch`` (runs that differ only in traced values, as one compiled program) or
-``mcem_jax.sweep.run_sweep``. Methods are ``mcem_jax.base.Method`` objects (``register_method``).
+``mcem_jax.experiments.sweep.run_sweep``. Methods are ``mcem_jax.core.base.Method`` objects (``register_method``).
+
+The package is laid out by layers, each importing only those below it (``docs/design.md``,
+"Layers"): ``core`` (pure JAX), ``methods``, ``training``, ``experiments``, ``cli``. The
+module paths from before that layout keep working (:mod:`mcem_jax._moved`).
 """
 
-from mcem_jax.algorithms.em import (EMConfig, EMHParams, EMState, PoWERConfig, PoWERHParams,
-                                    make_em)
-from mcem_jax.base import Algorithm, Method, Metrics, Option, Plan, Results, register_method
-from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.environment import Env, register_env
-from mcem_jax.experiment import Run, make_run
-from mcem_jax.policies import Policy
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.train import TrainingError, train, train_batch
+from mcem_jax import _moved
+
+_moved.install()
+
+from mcem_jax.core.base import (Algorithm, Method, Metrics, Option, Plan, Results,  # noqa: E402
+                                register_method)
+from mcem_jax.core.environment import Env, register_env  # noqa: E402
+from mcem_jax.core.policies import Policy  # noqa: E402
+from mcem_jax.experiments.config import ConfigError, load_runs  # noqa: E402
+from mcem_jax.experiments.registry import get_env, get_policy  # noqa: E402
+from mcem_jax.methods.em import (EMConfig, EMHParams, EMState, PoWERConfig,  # noqa: E402
+                                 PoWERHParams, make_em)
+from mcem_jax.training.loop import TrainingError, train, train_batch  # noqa: E402
+from mcem_jax.training.run import Run, make_run  # noqa: E402
 
 __all__ = ["EMConfig", "EMHParams", "EMState", "PoWERConfig", "PoWERHParams", "make_em",
            "Algorithm", "Method", "Metrics", "Option", "Plan", "Results", "register_method",
            "ConfigError",
            "load_runs", "Env", "register_env", "Run", "make_run", "Policy", "get_env",
            "get_policy", "TrainingError", "train", "train_batch"]
-__version__ = "0.1.0"
+from mcem_jax._version import __version__  # noqa: E402

@@ -82,11 +82,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax import prng
-from mcem_jax.algorithms.em import make_em
-from mcem_jax.config import load_runs
-from mcem_jax.files import atomic
-from mcem_jax.rollout import auto_chunk
+from mcem_jax.core import prng
+from mcem_jax.core.rollout import auto_chunk
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.methods.em import make_em
+from mcem_jax.training.files import atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "reference"))
 import numpy_helicopter  # noqa: E402
@@ -102,7 +102,7 @@ ROBBA_PY_SIZES = [64]
 T = 100
 # the C reference's constants: theta, per-step exploration std, dynamics noise
 THETA0, SIG, NOISE = (-1.0, -1.0), 0.1, 0.003
-BLOCK = 50          # the engine's block (mcem_jax.rollout.BLOCK), for the explicit rows
+BLOCK = 50          # the engine's block (mcem_jax.core.rollout.BLOCK), for the explicit rows
 OLD = dict(rng_block=0, rollout_axis="first", gen="threefry")   # the defaults before 2026-12-16
 OLD_LABEL = '`train.prng="threefry"`, `algo.rng_block=0`, `algo.rollout_axis="first"` (the old default)'
 
@@ -262,7 +262,8 @@ def floor_update(M: int, T_max: int = T):
     rollouts as the minor axis of every array (no vmap), the 4 normals of a step from one
     counter hash, no horizons, masks or statistics beyond the two sums. Not the engine."""
     from jax import lax
-    from mcem_jax.prng import _fmix
+
+    from mcem_jax.core.prng import _fmix
 
     u32 = jnp.uint32
 
@@ -404,9 +405,9 @@ def bench_steady(args, rec):
     iterations, ``(steps_4N - steps_N) / (wall_4N - wall_N)``, so compilation, the final
     evaluation and every other fixed cost cancel; after a warm-up training (the compilation
     cache filled), each timed twice, medians."""
-    from mcem_jax.config import load_sweep_grid
-    from mcem_jax.sweep import expand
-    from mcem_jax.train import train, train_grouped
+    from mcem_jax.experiments.config import load_sweep_grid
+    from mcem_jax.experiments.sweep import expand
+    from mcem_jax.training.loop import train, train_grouped
 
     exe = build_c()
     threads = os.cpu_count() or 1
@@ -465,8 +466,8 @@ def bench_profile(args, rec):
     m = 4096
     fn, fargs, run = synthetic_update(m)
     _, full_s, _, _ = jax_timing(fn, fargs, args.repeats)
-    from mcem_jax.rollout import rollouts
-    from mcem_jax.statistics import em_reducer
+    from mcem_jax.core.rollout import rollouts
+    from mcem_jax.core.statistics import em_reducer
 
     state, key, hp = fargs
     horizons = jnp.full((m,), T - 1, jnp.int32)
@@ -566,7 +567,8 @@ def bench_overhead(args, rec):
     step of every built-in environment's plain MCEM update at m = 64, every update run for all
     its ``T_max`` steps."""
     import hlo_kernels
-    from mcem_jax.rollout import steps_per_iteration
+
+    from mcem_jax.core.rollout import steps_per_iteration
     rows = []
     for m in OVERHEAD_SIZES:
         fn, fargs, run = synthetic_update(m)
@@ -739,7 +741,7 @@ def bench_gym_workers(args, rec):
     """gymnasium rollouts (Swimmer-v5, a linear policy, 40 rollouts x 500 steps) flown by one
     process against ``env.workers = 2`` processes, alternating, 3 rounds: steps per second."""
     from mcem_jax.envs.gymnasium_adapter import GymParams
-    from mcem_jax.registry import get_env
+    from mcem_jax.experiments.registry import get_env
 
     env = get_env("gymnasium:Swimmer-v5")
     ext, m, T = env.external, 40, 500 if not args.quick else 100
@@ -907,8 +909,8 @@ def bench_compile(args, rec):
 
 DEVICE_PROBE = """
 import sys, time, jax, numpy as np
-from mcem_jax.config import load_runs
-from mcem_jax.train import train
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.training.loop import train
 run = load_runs(sys.argv[1], ["algo.rollouts=2048", "train.seeds=2", "train.iterations=12",
                               "train.eval_rollouts=2"])[0]
 res = train(run, progress=False)
@@ -975,8 +977,8 @@ def bench_cores(args, rec):
 def full_length_rollouts():
     """Inside: rollouts built by the engine run all ``T_max`` steps (``stop_early=False``), the
     engine before it stopped finished batches; for side-by-side timing only."""
-    import mcem_jax.algorithms.em as em_module
-    import mcem_jax.rollout as rollout_module
+    import mcem_jax.core.rollout as rollout_module
+    import mcem_jax.methods.em as em_module
     saved = em_module.rollouts, rollout_module.rollouts
     full = functools.partial(saved[1], stop_early=False)
     em_module.rollouts = rollout_module.rollouts = full
@@ -1043,17 +1045,17 @@ def bench_early(args, rec):
 
 COLD_PROBE = """
 import sys, time, json, jax, numpy as np
-from mcem_jax import resources
-from mcem_jax.config import load_runs
-import mcem_jax.train
-tr = sys.modules["mcem_jax.train"]
+from mcem_jax.training import resources
+from mcem_jax.experiments.config import load_runs
+import mcem_jax.training.loop
+tr = sys.modules["mcem_jax.training.loop"]
 CLASSIC = {"xla_cpu_use_fusion_emitters": False}
 out = {}
 
 lower_checked = resources.lower_checked
 
 def probe(jitted, args, what, lower, devices=None):
-    # the training loop's program is traced and lowered here (mcem_jax.train._compiled), then
+    # the training loop's program is traced and lowered here (mcem_jax.training.program._compiled), then
     # compiled by the program cache; the method's state is lowered here too, and compiled
     if not what.endswith("the update"):
         return lower_checked(jitted, args, what, lower, devices)
@@ -1155,7 +1157,7 @@ def bench_randomize(args, rec):
                          nominal_compile_s=fns[0][0], drawn_compile_s=fns[1][0]))
         print(f"randomize {case}: nominal {nominal_s * 1e3:.1f} ms, drawn {drawn_s * 1e3:.1f} ms, "
               f"{ratio:.2f}x (compile {fns[0][0]:.1f} / {fns[1][0]:.1f} s)", flush=True)
-    from mcem_jax.train import train
+    from mcem_jax.training.loop import train
 
     # a whole run (the training loop and its calm-air evaluation), after its first iteration
     case, config, variant, common, drawn = RANDOMIZE_CASES[0]
@@ -1490,7 +1492,7 @@ def tables(rec) -> str:
                 section_stamp(rec, "latency"),
                 _medians_of(rec["latency"].values()) + "each pair with a cache of its own, "
                 "cold then warm. Warm: the compilation cache and the program cache "
-                "(`mcem_jax/cache.py`: the training loop's compiled program, loaded without "
+                "(`mcem_jax/training/cache.py`: the training loop's compiled program, loaded without "
                 "tracing) that the cold run filled.", "",
                 "| caches | wall | first iteration (compile + 1 step) |",
                 "|---|---|---|"]

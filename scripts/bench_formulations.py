@@ -31,15 +31,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
 
+import hlo_kernels  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-import hlo_kernels  # noqa: E402
 from provenance import git_commit, machine  # noqa: E402
-from mcem_jax import prng  # noqa: E402
-from mcem_jax.config import load_runs  # noqa: E402
-from mcem_jax.rollout import steps_per_iteration  # noqa: E402
+
+from mcem_jax.core import prng  # noqa: E402
+from mcem_jax.core.rollout import steps_per_iteration  # noqa: E402
+from mcem_jax.experiments.config import load_runs  # noqa: E402
 
 OUT = ROOT / "docs" / "formulations"
 
@@ -76,9 +76,9 @@ def _unpack(packed_keys, how):
 
 @contextlib.contextmanager
 def packed_carry():
-    """Every ``lax.scan`` of :mod:`mcem_jax.rollout` traced with its carry packed (its body
+    """Every ``lax.scan`` of :mod:`mcem_jax.core.rollout` traced with its carry packed (its body
     unpacks the carry, takes the step, packs it again)."""
-    import mcem_jax.rollout as rollout_module
+    import mcem_jax.core.rollout as rollout_module
     real = rollout_module.jax
 
     def scan(f, init, xs=None, length=None, **kw):
@@ -211,7 +211,7 @@ def build(program: Program, f: Formulation):
         alg = run.method.make(run.env, run.policy, run.config)
         return (lambda s, k, h: alg.update(s, k, h)), (alg.init(theta0), prng.key(0, run.prng),
                                                       hp), unroll
-    from mcem_jax.train import make_step, seed_keys
+    from mcem_jax.training.loop import make_step, seed_keys
     alg, step = make_step(run)
     states = jax.vmap(alg.init)(jnp.broadcast_to(theta0, (run.seeds,) + theta0.shape))
     fn = jax.vmap(step, in_axes=(0, 0, None, None))

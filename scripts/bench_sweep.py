@@ -21,12 +21,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from mcem_jax.config import load_sweep_grid
-from mcem_jax.files import atomic
-from mcem_jax.sweep import expand
-from mcem_jax.train import group_runs, train, train_grouped
 from provenance import git_commit, machine
+
+from mcem_jax.experiments.config import load_sweep_grid
+from mcem_jax.experiments.sweep import expand
+from mcem_jax.training.files import atomic
+from mcem_jax.training.loop import group_runs, train, train_grouped
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -23,11 +23,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.files import write_text
-from mcem_jax.train import train
 from provenance import git_commit, machine
+
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.training.files import write_text
+from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 TASK = "inverted_pendulum"

@@ -24,12 +24,12 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-
-from mcem_jax.config import apply_overrides, load_runs
-from mcem_jax.files import write_text
-from mcem_jax.plots import learning_curves
-from mcem_jax.train import train
 from provenance import git_commit, machine
+
+from mcem_jax.experiments.config import apply_overrides, load_runs
+from mcem_jax.experiments.plots import learning_curves
+from mcem_jax.training.files import write_text
+from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "locomotion.toml"

@@ -37,12 +37,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.files import atomic, write_text
-from mcem_jax.train import train_batch, train_grouped
 from optimum import load as load_optimum
 from provenance import git_commit, machine
+
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.training.files import atomic, write_text
+from mcem_jax.training.loop import train_batch, train_grouped
 
 ROOT = Path(__file__).resolve().parents[1]
 NOISES = [0.003, 0.01, 0.03]
@@ -360,7 +360,7 @@ def update_page(path: Path, report, jstar: dict) -> None:
 
 
 def plot(curves, path: Path) -> None:
-    from mcem_jax.plots import _save, plt
+    from mcem_jax.experiments.plots import _save, plt
 
     fig, axes = plt.subplots(1, len(curves), figsize=(5.5 * len(curves), 4.4), sharey=False,
                              squeeze=False)

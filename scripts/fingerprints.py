@@ -56,12 +56,12 @@ def digest(*arrays) -> str:
 
 
 def runs_of(config: str, overrides: list[str]):
-    from mcem_jax.config import load_runs
+    from mcem_jax.experiments.config import load_runs
     return load_runs(ROOT / "configs" / config, SHORT + overrides)
 
 
 def fingerprints() -> dict:
-    from mcem_jax.train import train
+    from mcem_jax.training.loop import train
 
     out = {}
     for name, config, overrides in CASES:
@@ -82,12 +82,11 @@ def fingerprints() -> dict:
 def session_digest() -> str:
     """Three iterations of a line-search session, flown by the compiled rollouts."""
     import jax.numpy as jnp
-    from mcem_jax.rollout import rollouts
-    from mcem_jax.rollout import evaluate
-    from mcem_jax.session import open_session
-
     import tomli_w
-    from mcem_jax.experiment import resolved_table
+
+    from mcem_jax.core.rollout import evaluate, rollouts
+    from mcem_jax.experiments.session import open_session
+    from mcem_jax.training.run import resolved_table
 
     searching = [r for r in runs_of("fig3_2.toml", [])
                  if r.config.line_search != "off" and r.method.name == "mcem"][0]

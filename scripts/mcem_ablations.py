@@ -41,12 +41,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.files import atomic, write_text
-from mcem_jax.train import train_grouped
 from optimum import load as load_optimum
 from provenance import git_commit, machine
+
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.training.files import atomic, write_text
+from mcem_jax.training.loop import train_grouped
 
 ROOT = Path(__file__).resolve().parents[1]
 TUNE_SEEDS = 3
@@ -227,7 +227,7 @@ def primitive_optimum() -> float:
     import jax.numpy as jnp
     import optax
 
-    from mcem_jax.registry import get_env, get_policy
+    from mcem_jax.experiments.registry import get_env, get_policy
 
     env = get_env("movement_primitive")
     policy, p = get_policy(env), env.make_params()

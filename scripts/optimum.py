@@ -30,11 +30,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.files import atomic
-from mcem_jax.rollout import evaluate
 from provenance import git_commit, machine
+
+from mcem_jax.core.rollout import evaluate
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.training.files import atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 # name -> the config whose environment, policy and evaluation define the setting

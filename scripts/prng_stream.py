@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax import prng
-from mcem_jax.files import write_text
+from mcem_jax.core import prng
+from mcem_jax.training.files import write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 1 << 18          # steps per JAX call (``steps``); 8 words each

@@ -8,7 +8,7 @@ Every variant of ``configs/helicopter_generalized.toml`` (PoWER, MCEM and CMA-ES
 and on the training winds; PoWER also on winds drawn from the whole range) is trained over
 ``--seeds`` seeds from the weak baseline. Then the baseline and every seed's final controller
 fly one deterministic 6000-step flight on each of the 100 test winds of
-``configs/winds/helicopter_test.csv`` (:func:`mcem_jax.testset.fly_controllers`, the same keys
+``configs/winds/helicopter_test.csv`` (:func:`mcem_jax.experiments.testset.fly_controllers`, the same keys
 for every controller: what differs is the controller), and ten in calm air.
 ``OUT/generalized_results.md`` gets per variant the calm-air score, the mean score per flight
 over the test winds (mean +- sd over seeds), the worst wind, the crashed flights and the
@@ -27,13 +27,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.plots import test_set
-from mcem_jax.randomize import nominal, read_models
-from mcem_jax.testset import fly_controllers
-from mcem_jax.train import train
 from provenance import git_commit, machine
+
+from mcem_jax.core.randomize import nominal, read_models
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.plots import test_set
+from mcem_jax.experiments.testset import fly_controllers
+from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "helicopter_generalized.toml"

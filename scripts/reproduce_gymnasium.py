@@ -21,12 +21,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.files import atomic
-from mcem_jax.plots import learning_curves
-from mcem_jax.train import train
 from provenance import git_commit, machine
+
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.plots import learning_curves
+from mcem_jax.training.files import atomic
+from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = """
@@ -77,7 +77,7 @@ def jax_iteration_s(T: int) -> float:
     import jax
     import jax.numpy as jnp
 
-    from mcem_jax.train import make_step, seed_keys
+    from mcem_jax.training.loop import make_step, seed_keys
 
     run = load_runs(ROOT / "configs" / "synthetic.toml",
                     ["algo.rollouts=10", f"algo.T_max={T}", "train.seeds=1",

@@ -5,7 +5,7 @@
 
 For each config, every variant is trained over ``--seeds`` seeds from the weak
 baseline (variants that differ only in traced values, such as the winds, as one
-compiled program: :func:`mcem_jax.train.train_grouped`); the learning curves (competition return of 10 flights of 6000
+compiled program: :func:`mcem_jax.training.loop.train_grouped`); the learning curves (competition return of 10 flights of 6000
 steps, each iteration) go to ``OUT/img/<config>.png``. Then the baseline and
 every seed's final controller fly ``--flights`` deterministic 6000-step
 flights in the variant's own wind, and ``OUT/helicopter_results.md`` gets the
@@ -26,12 +26,12 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.evaluation import flight_record, flights
-from mcem_jax.plots import flight, learning_curves
-from mcem_jax.train import train_grouped
 from provenance import git_commit, machine
+
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.evaluation import flight_record, flights
+from mcem_jax.experiments.plots import flight, learning_curves
+from mcem_jax.training.loop import train_grouped
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ["fig3_11", "fig3_12", "helicopter", "helicopter_wind"]

@@ -22,14 +22,14 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.envs.robba import DETUNE, lqr_gains, record
-from mcem_jax.evaluation import flights
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.plots import _save, learning_curves, plt
-from mcem_jax.train import train
 from provenance import git_commit, machine
+
+from mcem_jax.envs.robba import DETUNE, lqr_gains, record
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.evaluation import flights
+from mcem_jax.experiments.plots import _save, learning_curves, plt
+from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 TILT_BOUND = 0.1        # rad: "balanced" is |tilt| below this for the last 2 s

@@ -9,7 +9,7 @@ Four trainings over ``--seeds`` seeds from the detuned LQR start: ``configs/robb
 and ``configs/fig3_15.toml`` (the thesis's settings) on the nominal model, and the two variants
 of ``configs/robba_randomized.toml`` (the same settings, mechanics, motors and sensors drawn per
 rollout). Every seed's final controller then flies, with fixed keys
-(:func:`mcem_jax.testset.fly_controllers`):
+(:func:`mcem_jax.experiments.testset.fly_controllers`):
 
 * the nominal analytic model, 100 episodes;
 * the 100 perturbed analytic models of ``configs/robba_models/test.csv``, 10 episodes each.
@@ -32,14 +32,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.plots import test_set
-from mcem_jax.randomize import nominal, read_models
-from mcem_jax.envs.robba import lqr_gains
-from mcem_jax.testset import fly_controllers, on_env
-from mcem_jax.train import train
 from provenance import git_commit, machine
+
+from mcem_jax.core.randomize import nominal, read_models
+from mcem_jax.envs.robba import lqr_gains
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.plots import test_set
+from mcem_jax.experiments.testset import fly_controllers, on_env
+from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"

@@ -22,13 +22,13 @@ from pathlib import Path
 
 import jax
 import numpy as np
-
-from mcem_jax.config import load_runs
-from mcem_jax.files import write_text
-from mcem_jax.plots import learning_curves
-from mcem_jax.train import train
 from optimum import load as load_optimum
 from provenance import git_commit, machine
+
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.plots import learning_curves
+from mcem_jax.training.files import write_text
+from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ["fig3_1", "fig3_2", "fig3_3", "fig3_4", "fig3_5", "fig3_6", "fig3_7", "fig3_8",
@@ -76,9 +76,9 @@ def median_or_never(x):
 
 def sparse_section(stem, seeds, out, record, optimum):
     """Claim 7: the landscape, and MCEM with and without the 2 best from every start."""
-    from mcem_jax.config import load_landscape
-    from mcem_jax.landscape import paths, value_grid
-    from mcem_jax.plots import curves_by_start, landscape
+    from mcem_jax.experiments.config import load_landscape
+    from mcem_jax.experiments.landscape import paths, value_grid
+    from mcem_jax.experiments.plots import curves_by_start, landscape
 
     runs, spec = load_landscape(ROOT / "configs" / f"{stem}.toml", [f"train.seeds={seeds}"])
     level = THRESHOLDS[stem]

@@ -89,7 +89,7 @@ def reward_to_go(rewards, horizons, b):
 def em_stats(env, policy, b0, rho, dtype=jnp.float32, second_moment=False):
     """The E-step's reducer for ``rollout(s)``: per-rollout ``RolloutStats`` with weights
     ``b(t) = b0 rho^t``."""
-    from mcem_jax.statistics import em_reducer
+    from mcem_jax.core.statistics import em_reducer
     return em_reducer(jnp.asarray(b0, dtype), jnp.asarray(rho, dtype), policy.channel_of_param,
                       policy.n_params, env.num_rewards, dtype, second_moment=second_moment)
 
@@ -126,7 +126,7 @@ def assert_one_line_refusal(cfg: dict, message: str, tmp_path, capsys) -> None:
     import tomli_w
 
     from mcem_jax.cli import main
-    from mcem_jax.config import ConfigError, load_runs
+    from mcem_jax.experiments.config import ConfigError, load_runs
 
     with pytest.raises(ConfigError, match=re.escape(message)):
         load_runs(cfg)
@@ -145,9 +145,9 @@ def trained_after_an_interrupt(run, folder, at: int = 2):
 
     import pytest
 
-    from mcem_jax import signals
-    from mcem_jax.checkpoint import Checkpoints
-    from mcem_jax.train import train
+    from mcem_jax.training import signals
+    from mcem_jax.training.checkpoint import Checkpoints
+    from mcem_jax.training.loop import train
 
     ck = Checkpoints(folder, every=1e9)
 

@@ -5,16 +5,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from mcem_jax.accel import reuse, variance
-from mcem_jax.accel.line_search import line_search
-from mcem_jax.algorithms.em import EMConfig, EMHParams, m_step, make_em, mstep_weights
-from mcem_jax.horizons import geometric_weights, sample_horizons
-from mcem_jax.policies import linear
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import evaluate, rollouts
-
 from helpers import QUAD_ENV, QuadParams, direct_update, em_stats, reward_to_go
+
+from mcem_jax.core.horizons import geometric_weights, sample_horizons
+from mcem_jax.core.policies import linear
+from mcem_jax.core.rollout import evaluate, rollouts
+from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.methods.accel import reuse, variance
+from mcem_jax.methods.accel.line_search import line_search
+from mcem_jax.methods.em import EMConfig, EMHParams, m_step, make_em, mstep_weights
 
 QUAD_POLICY = linear(1, 1)
 SYN = get_env("synthetic")
@@ -303,7 +302,7 @@ def test_variance_adaptation_stays_in_band_in_one_compiled_update():
 # --------------------------------------------------------------------------- ranking scores
 
 def test_detrended_scores_remove_the_horizons_linear_trend():
-    from mcem_jax.accel.elite import scores
+    from mcem_jax.methods.accel.elite import scores
 
     n = jnp.array([5.0, 10, 20, 40, 80])
     h = (n - 1).astype(jnp.int32)

@@ -1,15 +1,15 @@
-"""ARS (mcem_jax/baselines/ars.py): the step of Mania et al.'s Algorithm 1 written out in NumPy,
+"""ARS (mcem_jax/methods/baselines/ars.py): the step of Mania et al.'s Algorithm 1 written out in NumPy,
 antithetic pairs sharing a key, learning the synthetic problem, and one-line config errors."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import assert_one_line_refusal
-from mcem_jax.baselines.ars import ars_step
-from mcem_jax.config import load_runs
-from mcem_jax.train import train
+
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.methods.baselines.ars import ars_step
+from mcem_jax.training.loop import train
 
 
 def numpy_ars(delta, r_plus, r_minus, b, lr):

@@ -1,5 +1,5 @@
 """A method written only as ask, a reducer and tell (tests/user_problem/reward_weighted.py)
-runs everywhere: its update is derived (mcem_jax.driver.from_ask_tell), and run, sweep and a
+runs everywhere: its update is derived (mcem_jax.training.driver.from_ask_tell), and run, sweep and a
 session of the same config, seed and rollouts learn the same parameters."""
 
 import csv
@@ -11,11 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcem_jax.base import Results
 from mcem_jax.cli import main
-from mcem_jax.config import load_runs
-from mcem_jax.rollout import rollouts
-from mcem_jax.session import open_session
+from mcem_jax.core.base import Results
+from mcem_jax.core.rollout import rollouts
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.session import open_session
 
 HERE = Path(__file__).resolve().parent / "user_problem"
 
@@ -117,7 +117,7 @@ def test_it_learns_cartpole_through_gymnasium(tmp_path, monkeypatch):
                    'sigma = 0.5\n[train]\niterations = 4\nseeds = 1\neval_rollouts = 5\n'
                    'eval_steps = 100\n')
     runs = load_runs(cfg)
-    from mcem_jax.train import train
+    from mcem_jax.training.loop import train
     res = train(runs[0], progress=False)
     assert res["rollouts"][0, -1] == 4 * 20
     assert res["eval_return"][0, -1] > res["eval_return"][0, 0]

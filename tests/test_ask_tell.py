@@ -6,10 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
 from mcem_jax import Results
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import rollouts
+from mcem_jax.core.rollout import rollouts
+from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.methods.em import EMConfig, EMHParams, make_em
 
 SYN = get_env("synthetic")
 SYN_POLICY = get_policy(SYN)
@@ -93,7 +93,7 @@ def test_failed_rollouts_are_left_out_and_early_ends_are_masks():
 def test_line_search_through_ask_line_and_tell_line_is_the_updates(form):
     """The line search's points and their returns through the same interface: the update's
     own evaluations of them, told back, give the update's theta and multiple."""
-    from mcem_jax.rollout import evaluate
+    from mcem_jax.core.rollout import evaluate
 
     cfg = EMConfig(algo="mcem", rollouts=16, T_max=30, line_search=form, ls_rollouts=4,
                    ls_max=5, elite=4)
@@ -122,11 +122,11 @@ def test_line_search_through_ask_line_and_tell_line_is_the_updates(form):
 
 @pytest.mark.parametrize("form", ["batch", pytest.param("sequential", marks=pytest.mark.slow)])
 def test_one_iteration_through_the_driver_is_the_update_with_a_line_search(form):
-    """mcem_jax.driver.iterate (the gymnasium loop's and a session's sequence) against a flyer
+    """mcem_jax.training.driver.iterate (the gymnasium loop's and a session's sequence) against a flyer
     that flies as the compiled update does: its theta and its counts, line search included
     (the batch form's evaluations: every multiple), and step_norm the step taken."""
-    from mcem_jax.driver import iterate
-    from mcem_jax.rollout import evaluate
+    from mcem_jax.core.rollout import evaluate
+    from mcem_jax.training.driver import iterate
 
     cfg = EMConfig(algo="mcem", rollouts=16, T_max=30, line_search=form, ls_rollouts=4,
                    ls_max=5)
@@ -167,7 +167,7 @@ def test_one_iteration_through_the_driver_is_the_update_with_a_line_search(form)
 
 def _make(name, **algo):
     """A method by its config name on the synthetic problem, with its hyperparameters."""
-    from mcem_jax.config import load_runs
+    from mcem_jax.experiments.config import load_runs
 
     run = load_runs({"env": {"name": "synthetic", "noise": 0.01},
                                "algo": {"name": name, **algo}})[0]
@@ -188,7 +188,7 @@ def _fly_exploring(plan, hp, per_episode):
 def _fly_candidates(plan, hp):
     """A black-box plan flown as a robot would: candidate ``i`` is ``theta + eps[i, 0]``,
     once, without exploration, step by step."""
-    from mcem_jax.rollout import rollout
+    from mcem_jax.core.rollout import rollout
 
     T = int(plan.steps)
     fly = lambda th, k: rollout(SYN, SYN_POLICY, th, jnp.zeros_like(th), jnp.int32(T - 1), k,

@@ -10,16 +10,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcem_jax.algorithms import make_algorithm
-from mcem_jax.baselines.cem import CEMConfig, CEMHParams
-from mcem_jax.base import Results
-from mcem_jax.baselines.gradients import PGConfig, PGHParams, estimate
-from mcem_jax.rollout import rollouts
-from mcem_jax.statistics import returns_from_steps
-from mcem_jax.config import ConfigError, load_runs
+from mcem_jax.core.base import Results
+from mcem_jax.core.policies import linear
+from mcem_jax.core.rollout import rollouts
+from mcem_jax.core.statistics import returns_from_steps
 from mcem_jax.envs.base import Env
-from mcem_jax.policies import linear
-from mcem_jax.train import train
+from mcem_jax.experiments.config import ConfigError, load_runs
+from mcem_jax.methods import make_algorithm
+from mcem_jax.methods.baselines.cem import CEMConfig, CEMHParams
+from mcem_jax.methods.baselines.gradients import PGConfig, PGHParams, estimate
+from mcem_jax.training.loop import train
+
 
 def explore(env, policy, theta, sigma, key, env_params, m, H, per_episode):
     """``m`` exploring rollouts of ``H`` steps, as the gradient methods' update flies them:
@@ -178,8 +179,8 @@ def test_candidates_sharing_one_key_fly_the_numbers_of_that_key_broadcast():
     the batch's noise once: the candidates' returns are those of the key given to each (to
     float rounding: XLA fuses the two programs differently), and each candidate sees the
     same noise (two equal candidates earn the same)."""
-    from mcem_jax.registry import get_env
-    from mcem_jax.rollout import candidates
+    from mcem_jax.core.rollout import candidates
+    from mcem_jax.experiments.registry import get_env
 
     env = get_env("synthetic")
     pol = env.policy(env)

@@ -1,4 +1,4 @@
-"""Rollouts flown in chunks (``algo.chunk``, :func:`mcem_jax.rollout.auto_chunk`): the same
+"""Rollouts flown in chunks (``algo.chunk``, :func:`mcem_jax.core.rollout.auto_chunk`): the same
 numbers as one batch, the chunks a sequential loop, and the engine's rule."""
 
 import re
@@ -8,12 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import em_stats
-from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.horizons import geometric_weights, sample_horizons
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import CHUNK_VALUES, auto_chunk, exploration, rollouts
+
+from mcem_jax.core.horizons import geometric_weights, sample_horizons
+from mcem_jax.core.rollout import CHUNK_VALUES, auto_chunk, exploration, rollouts
+from mcem_jax.experiments.config import ConfigError, load_runs
+from mcem_jax.experiments.registry import get_env, get_policy
 
 SYN = get_env("synthetic")
 POLICY = get_policy(SYN)

@@ -1,11 +1,12 @@
 """The command line end to end: files written, errors reported without a traceback."""
 
 import csv
-import pytest
 import tomllib
 
+import pytest
+
 from mcem_jax.cli import main
-from mcem_jax.config import load_runs
+from mcem_jax.experiments.config import load_runs
 
 TINY = """
 title = "tiny"
@@ -97,9 +98,9 @@ def test_landscape_grid_agrees_with_a_direct_evaluation(tmp_path):
     import jax
     import numpy as np
 
-    from mcem_jax.config import load_landscape
-    from mcem_jax.landscape import value_grid
-    from mcem_jax.rollout import evaluate
+    from mcem_jax.core.rollout import evaluate
+    from mcem_jax.experiments.config import load_landscape
+    from mcem_jax.experiments.landscape import value_grid
 
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY + LANDSCAPE)

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from mcem_jax.config import ConfigError, load_runs
+from mcem_jax.experiments.config import ConfigError, load_runs
 
 CONFIGS = sorted(Path(__file__).resolve().parents[1].joinpath("configs").glob("*.toml"))
 
@@ -106,7 +106,7 @@ def test_shipped_configs_are_valid(path):
 # --- defaults from the environment (Env.episode_length) ------------------------------------
 
 def test_an_environment_s_episode_length_is_the_default_of_eval_steps_and_horizons():
-    from mcem_jax.config import load_runs
+    from mcem_jax.experiments.config import load_runs
 
     cart = load_runs({"env": {"name": "gymnasium:CartPole-v1"}, "algo": {"name": "power"}})[0]
     assert (cart.eval_steps, cart.config.H) == (500, 500)        # gymnasium's TimeLimit
@@ -122,10 +122,11 @@ def test_an_environment_without_an_episode_length_keeps_the_old_defaults():
     import dataclasses
 
     from helpers import QUAD_ENV
-    from mcem_jax.algorithms.em import EMConfig, EMHParams
-    from mcem_jax.config import load_runs
-    from mcem_jax.experiment import make_run
-    from mcem_jax.policies import linear
+
+    from mcem_jax.core.policies import linear
+    from mcem_jax.experiments.config import load_runs
+    from mcem_jax.methods.em import EMConfig, EMHParams
+    from mcem_jax.training.run import make_run
 
     assert QUAD_ENV.episode_length is None
     run = load_runs({"env": {"name": QUAD_ENV.name}, "policy": {"name": "linear"}})[0]
@@ -159,7 +160,7 @@ def test_a_gymnasium_config_without_evaluation_keys_evaluates_the_whole_episode(
 
 @pytest.mark.slow
 def test_a_brax_config_without_evaluation_keys_takes_brax_s_episode_length():
-    from mcem_jax.config import load_runs
+    from mcem_jax.experiments.config import load_runs
 
     run = load_runs({"env": {"name": "brax:inverted_pendulum"}, "policy": {"name": "linear"},
                      "algo": {"name": "power"}})[0]

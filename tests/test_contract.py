@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from mcem_jax import EMConfig, EMHParams, make_em
-from mcem_jax.base import Metrics, registered_methods
 from mcem_jax.cli import main
-from mcem_jax.config import load_runs
+from mcem_jax.core.base import Metrics, registered_methods
+from mcem_jax.core.policies import linear
 from mcem_jax.envs import Env
 from mcem_jax.envs.brax_adapter import from_brax
-from mcem_jax.policies import linear
+from mcem_jax.experiments.config import load_runs
 
 ROOT = Path(__file__).resolve().parents[1] / "mcem_jax"
 
@@ -32,16 +32,87 @@ def imports_of(path: Path) -> set[str]:
     return out
 
 
-def test_no_import_runs_between_the_method_packages_or_up_from_them():
-    upper = ("mcem_jax.config", "mcem_jax.train", "mcem_jax.sweep", "mcem_jax.cli",
-             "mcem_jax.experiment", "mcem_jax.registry", "mcem_jax.landscape")
-    for pkg, other in (("algorithms", "mcem_jax.baselines"), ("baselines", "mcem_jax.algorithms")):
-        for f in (ROOT / pkg).glob("*.py"):
-            imps = imports_of(f)
-            assert not any(i.startswith(other) for i in imps), (f, imps)
-            assert not any(i.startswith(u) for i in imps for u in upper), (f, imps)
-    assert not any(i.startswith(("mcem_jax.algorithms", "mcem_jax.baselines"))
-                   for i in imports_of(ROOT / "base.py"))
+# the floors of the engine, bottom up (docs/design.md, "Layers"): a module imports only its own
+# floor's and lower floors' modules, and a floor's modules import one another without a loop
+FLOORS = ("core", "methods", "training", "experiments", "cli")
+
+
+def engine_modules() -> dict[str, Path]:
+    out = {}
+    for f in sorted(ROOT.rglob("*.py")):
+        parts = f.relative_to(ROOT.parent).with_suffix("").parts
+        out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    return out
+
+
+def engine_imports(name: str, f: Path, known) -> set[str]:
+    """The engine modules ``name`` imports (``from mcem_jax.x import y`` counts ``mcem_jax.x.y``
+    when that is a module), at any depth of the file."""
+    out = set()
+    for node in ast.walk(ast.parse(f.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("mcem_jax"):
+            for a in node.names:
+                sub = f"{node.module}.{a.name}"
+                out.add(sub if sub in known else node.module)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.startswith("mcem_jax"))
+    return out - {name}
+
+
+def floor_of(name: str) -> int | None:
+    parts = name.split(".")
+    return FLOORS.index(parts[1]) if len(parts) > 1 and parts[1] in FLOORS else None
+
+
+def test_every_engine_module_lives_on_a_floor_and_imports_only_down():
+    mods = engine_modules()
+    outside = {m for m in mods if floor_of(m) is None} - {"mcem_jax", "mcem_jax._moved",
+                                                          "mcem_jax._version"}
+    assert not outside, outside
+    graph = {}
+    for name, f in mods.items():
+        if floor_of(name) is None:
+            continue
+        imps = engine_imports(name, f, mods)
+        assert all(i == "mcem_jax._version" or floor_of(i) is not None for i in imps), (
+            name, "imports a path that names no floor (an old path?)", imps)
+        up = {i for i in imps if i != "mcem_jax._version" and floor_of(i) > floor_of(name)}
+        assert not up, (name, "imports up", up)
+        graph[name] = {i for i in imps if i in mods and floor_of(i) == floor_of(name)}
+    # no loop within a floor: every module can be taken once its imports are
+    left = dict(graph)
+    while left:
+        ready = [m for m, deps in left.items() if not (deps - {m}) & left.keys()]
+        assert ready, ("an import loop among", sorted(left))
+        for m in ready:
+            del left[m]
+
+
+def test_the_floors_say_what_they_hold_and_the_methods_stay_apart():
+    for floor in FLOORS:
+        doc = ast.get_docstring(ast.parse((ROOT / floor / "__init__.py").read_text()))
+        assert doc and f"Floor {FLOORS.index(floor) + 1}" in doc, floor
+    mods = engine_modules()
+    for name, f in mods.items():
+        imps = engine_imports(name, f, mods)
+        if name.startswith("mcem_jax.methods.baselines"):
+            assert not any(i.startswith("mcem_jax.methods.em") for i in imps), (name, imps)
+        if name.startswith("mcem_jax.methods.em"):
+            assert not any(i.startswith("mcem_jax.methods.baselines") for i in imps), (name, imps)
+
+
+def test_the_paths_from_before_the_layers_are_the_same_modules():
+    import importlib
+
+    from mcem_jax._moved import MOVED, new_path
+    assert len(MOVED) >= 30
+    for old in sorted(MOVED) + ["accel.elite", "baselines.cem", "algorithms.em"]:
+        assert importlib.import_module(f"mcem_jax.{old}") is importlib.import_module(
+            new_path(f"mcem_jax.{old}")), old
+    from mcem_jax.train import train as old_train
+    from mcem_jax.training.loop import train
+    assert old_train is train
+    assert new_path("mcem_jax.core.rollout") is None and new_path("mcem_jax.baselines_x") is None
 
 
 def test_imports_run_one_way_between_the_engine_and_the_environments():
@@ -51,18 +122,19 @@ def test_imports_run_one_way_between_the_engine_and_the_environments():
     for f in ROOT.rglob("*.py"):
         assert not any(i == "mcem_jax.envs" or i.startswith("mcem_jax.envs.")
                        for i in imports_of(f)), (f, imports_of(f))
-    protocols = ("mcem_jax.environment", "mcem_jax.policies", "mcem_jax.envs.")
+    protocols = ("mcem_jax.core.environment", "mcem_jax.core.policies", "mcem_jax.envs.")
     envs = sorted((ROOT.parent / "envs").glob("*.py"))
     assert len(envs) > 5
     for f in envs:
         engine = {i for i in imports_of(f) if i.startswith("mcem_jax")}
         assert all(i.startswith(protocols) for i in engine), (f, engine)
-    assert not any(i.startswith("mcem_jax") and i != "mcem_jax.base"
-                   for i in imports_of(ROOT / "policies.py") | imports_of(ROOT / "environment.py"))
+    core = ROOT / "core"
+    assert not any(i.startswith("mcem_jax") and i != "mcem_jax.core.base"
+                   for i in imports_of(core / "policies.py") | imports_of(core / "environment.py"))
 
 
 def test_the_config_reader_holds_no_method_specific_key():
-    tree = ast.parse((ROOT / "config.py").read_text())
+    tree = ast.parse((ROOT / "experiments" / "config.py").read_text())
     strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant)
                and isinstance(n.value, str)}
     keys = {k for m in registered_methods().values() for k in m.options} - {"rollouts", "sigma"}

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from mcem_jax.cli import main
-from mcem_jax.config import ConfigError
-from mcem_jax.store import Store
+from mcem_jax.experiments.config import ConfigError
+from mcem_jax.experiments.store import Store
 
 TINY = """
 [env]
@@ -109,13 +109,13 @@ def test_a_sweep_in_pieces_equals_it_whole(reference, capsys):
     assert_same(ref, results(tmp / "pieces"))
     for bad in ("0", "two", "1.5"):
         with pytest.raises(ConfigError, match="--chunk must be 'auto' or a positive number"):
-            from mcem_jax.sweep import chunk_size
+            from mcem_jax.experiments.sweep import chunk_size
             chunk_size(bad, None, 3)
 
 
 @pytest.mark.slow
 def test_the_compilation_cache_is_filled_once_and_then_read(tmp_path):
-    from mcem_jax.cache import cache_dir
+    from mcem_jax.training.cache import cache_dir
 
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from mcem_jax.envs import registered_envs
-from mcem_jax.experiment import check_policy
-from mcem_jax.registry import get_policy
+from mcem_jax.experiments.registry import get_policy
+from mcem_jax.training.run import check_policy
 
 # an MJX compile takes minutes on a CPU (its own tests cover it); the others run in the slow
 # tier to keep the fast one short (the helicopter's variants share its dynamics)

@@ -10,12 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcem_jax.base import get_method
-from mcem_jax.baselines.cem import refit
 from mcem_jax.cli import main
-from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.sweep import expand, parse_grid
-from mcem_jax.train import train, train_grouped
+from mcem_jax.core.base import get_method
+from mcem_jax.experiments.config import ConfigError, load_runs
+from mcem_jax.experiments.sweep import expand, parse_grid
+from mcem_jax.methods.baselines.cem import refit
+from mcem_jax.training.loop import train, train_grouped
 
 pytest.importorskip("evosax")
 
@@ -56,7 +56,7 @@ def test_run_from_the_default_config(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_a_sweep_over_a_strategy_parameter_is_one_program(monkeypatch):
-    train_mod = importlib.import_module("mcem_jax.train")
+    train_mod = importlib.import_module("mcem_jax.training.program")
     traces, real = [], train_mod.make_step
 
     def counting(run):

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from mcem_jax.cli import main
-from mcem_jax.config import load_runs
-from mcem_jax.export import describe
-from mcem_jax.numpy_controller import Controller
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.export import describe
+from mcem_jax.experiments.numpy_controller import Controller
 
-LOADER = "mcem_jax/numpy_controller.py"
+LOADER = "mcem_jax/experiments/numpy_controller.py"
 
 # every built-in policy family, and each environment's default policy, with an observation
 # scale that reaches the squashing and clipping

@@ -12,20 +12,20 @@ size is a long run, which the resource checks announce (tests/test_resources.py)
 """
 
 import contextlib
-import pytest
 import io
 import os
 import tempfile
 import traceback
 from pathlib import Path
 
+import pytest
 import tomli_w
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from mcem_jax.base import registered_methods
 from mcem_jax.cli import main
-from mcem_jax.config import LANDSCAPE, SCHEMA
+from mcem_jax.core.base import registered_methods
+from mcem_jax.experiments.config import LANDSCAPE, SCHEMA
 
 settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True,
                           database=None, print_blob=True,
@@ -310,9 +310,9 @@ BREAKS = ("reset obs size", "step obs size", "reward shape", "done float", "done
 
 def _broken_env(breaks: frozenset, name: str):
     import jax.numpy as jnp
+    from helpers import QuadParams
 
     from mcem_jax.envs.base import Env
-    from helpers import QuadParams
 
     def reset(key, params):
         if "if in reset" in breaks and params.peak > 0:        # a Python branch on a tracer

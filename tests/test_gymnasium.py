@@ -10,8 +10,8 @@ import pytest
 pytest.importorskip("gymnasium")
 
 from mcem_jax.cli import main  # noqa: E402
-from mcem_jax.config import load_runs  # noqa: E402
-from mcem_jax.train import train  # noqa: E402
+from mcem_jax.experiments.config import load_runs  # noqa: E402
+from mcem_jax.training.loop import train  # noqa: E402
 
 CARTPOLE = """
 title = "CartPole"
@@ -135,7 +135,7 @@ def test_worker_processes_fly_the_numbers_of_one_process():
     """env.workers = W splits the copies over W processes, each seeded as in one vector
     environment: the same rewards, masks and returns, bit for bit."""
     from mcem_jax.envs.gymnasium_adapter import GymParams
-    from mcem_jax.registry import get_env
+    from mcem_jax.experiments.registry import get_env
 
     ext = get_env("gymnasium:CartPole-v1").external
     rng = np.random.default_rng(1)
@@ -218,7 +218,7 @@ def test_power_on_an_episodic_reward_is_reward_weighted_regression():
     import jax
     import jax.numpy as jnp
 
-    from mcem_jax.base import Results
+    from mcem_jax.core.base import Results
     from mcem_jax.envs.gymnasium_adapter import episodic
 
     run = load_runs({"env": {"name": "synthetic"},
@@ -257,7 +257,7 @@ def test_a_budgeted_batch_holds_each_run_as_alone(tmp_path):
     """Two runs trained as one batch with a budget: each run's seeds hold as they do trained
     alone (the batch ends when the last member of either has spent it, so a run's arrays may
     go on, repeating its held rows)."""
-    from mcem_jax.train import train_batch
+    from mcem_jax.training.loop import train_batch
 
     (tmp_path / "cp.toml").write_text(CARTPOLE.replace("iterations = 6", "iterations = 8"))
     # (CartPole's discrete actions are the sign of a linear function: a start, not a scale)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcem_jax.envs.helicopter import (CRASH_COST, HELICOPTER, HeliState, HelicopterParams,
+from mcem_jax.envs.helicopter import (CRASH_COST, HELICOPTER, HelicopterParams, HeliState,
                                       step_with_gusts)
 
 GOLDEN = Path(__file__).resolve().parent / "data" / "golden" / "helicopter"
@@ -123,7 +123,7 @@ def test_block_policy_is_the_controller_that_flew_the_golden_episodes():
     """The golden actions are the weak baseline (feedback weights x gain, trims unscaled) plus
     N(0, kick^2): the residuals have the kick's spread, and regressing each action on its
     block's features recovers the weights with the right signs."""
-    from mcem_jax.policies import HELICOPTER_BASELINE, helicopter_blocks
+    from mcem_jax.core.policies import HELICOPTER_BASELINE, helicopter_blocks
 
     pol = helicopter_blocks()
     W = np.asarray(HELICOPTER_BASELINE)
@@ -154,11 +154,11 @@ def test_block_policy_is_the_controller_that_flew_the_golden_episodes():
 def test_reward_channels_score_and_crash_masking():
     """Channels are the thesis's non-negative rewards, 0 on the crash step; evaluation scores
     with the competition reward; nothing after the crash is counted."""
+    from mcem_jax.core.policies import helicopter_blocks
+    from mcem_jax.core.rollout import rollout
     from mcem_jax.envs.helicopter import (HELICOPTER_CHANNELS, HELICOPTER_EXPCOST, channel_rewards,
                                           observe)
-    from mcem_jax.evaluation import flights
-    from mcem_jax.policies import helicopter_blocks
-    from mcem_jax.rollout import rollout
+    from mcem_jax.experiments.evaluation import flights
 
     with jax.enable_x64(True):
         s = HeliState.from_vector(np.r_[0.3, -0.2, 0.1, 1.0, -2.0, 0.5, 0.1, 0.2, -0.3,
@@ -200,9 +200,9 @@ def test_reward_channels_score_and_crash_masking():
 
 @pytest.mark.slow
 def test_helicopter_configs_start_at_the_baseline_and_refuse_negative_rewards():
-    from mcem_jax.config import load_runs
-    from mcem_jax.policies import HELICOPTER_BASELINE
-    from mcem_jax.train import TrainingError, train
+    from mcem_jax.core.policies import HELICOPTER_BASELINE
+    from mcem_jax.experiments.config import load_runs
+    from mcem_jax.training.loop import TrainingError, train
 
     cfg = {"env": {"name": "helicopter_channels"},
            "algo": {"rollouts": 4, "T_max": 20, "sigma": 0.01},
@@ -220,9 +220,9 @@ def test_helicopter_configs_start_at_the_baseline_and_refuse_negative_rewards():
 def test_crash_heavy_learning_keeps_theta_finite_and_counts_nothing_after_crashes():
     """Exploration so large that most rollouts crash within a few steps: the update stays finite,
     no rollout is non-finite, and the steps counted stop at each crash."""
-    from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
+    from mcem_jax.core.policies import HELICOPTER_BASELINE, helicopter_blocks
     from mcem_jax.envs.helicopter import HELICOPTER_CHANNELS
-    from mcem_jax.policies import HELICOPTER_BASELINE, helicopter_blocks
+    from mcem_jax.methods.em import EMConfig, EMHParams, make_em
 
     alg = make_em(HELICOPTER_CHANNELS, helicopter_blocks(),
                   EMConfig(rollouts=16, T_max=60, elite=4))

@@ -4,14 +4,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from mcem_jax.algorithms.em import EMConfig, EMHParams, m_step, make_em
-from mcem_jax.horizons import geometric_weights
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import rollouts
-from mcem_jax.statistics import accumulate, init_stats
-
 from helpers import direct_update, power_update
+
+from mcem_jax.core.horizons import geometric_weights
+from mcem_jax.core.rollout import rollouts
+from mcem_jax.core.statistics import accumulate, init_stats
+from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.methods.em import EMConfig, EMHParams, m_step, make_em
 
 
 def streaming_stats(eps, rewards, horizons, b0, rho, channel_of_param=None):

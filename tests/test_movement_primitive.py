@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mcem_jax.core.rollout import evaluate
 from mcem_jax.envs import ParamError
 from mcem_jax.envs.movement_primitive import N_BASIS, features
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import evaluate
+from mcem_jax.experiments.registry import get_env, get_policy
 
 ENV = get_env("movement_primitive")
 POLICY = get_policy(ENV)

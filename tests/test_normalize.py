@@ -1,4 +1,4 @@
-"""Observation normalisation (mcem_jax/normalize.py, algo.normalize_obs): the running
+"""Observation normalisation (mcem_jax/core/normalize.py, algo.normalize_obs): the running
 statistics are the mean and variance of every counted observation told, the policy flies on
 (x - mu) / sd wherever it flies (the update, the evaluation, a test set, an export, a plan),
 tell(ask()) on the observations is the update, and the statistics are saved with the state."""
@@ -9,14 +9,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
-
 from helpers import assert_one_line_refusal, trained_after_an_interrupt
-from mcem_jax.base import Results
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from mcem_jax.cli import main
-from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.normalize import MIN_STD, Moments, Normalized, NormState, ObsNorm
-from mcem_jax.rollout import rollouts
+from mcem_jax.core.base import Results
+from mcem_jax.core.normalize import MIN_STD, Moments, Normalized, NormState, ObsNorm
+from mcem_jax.core.rollout import rollouts
+from mcem_jax.experiments.config import ConfigError, load_runs
 
 THETA0 = [-4.0, 2.0]
 
@@ -157,8 +158,8 @@ def test_the_key_is_checked_and_kept_in_the_resolved_config(tmp_path, capsys):
 
 
 def test_a_normalised_run_saves_exports_and_tests_its_normaliser(tmp_path):
-    from mcem_jax.numpy_controller import load
-    from mcem_jax.testset import fly_run
+    from mcem_jax.experiments.numpy_controller import load
+    from mcem_jax.experiments.testset import fly_run
 
     cfg = tmp_path / "run.toml"
     cfg.write_text('[env]\nname = "synthetic"\nnoise = 0.01\n[policy]\ntheta0 = [-4.0, 2.0]\n'
@@ -179,8 +180,8 @@ def test_a_normalised_run_saves_exports_and_tests_its_normaliser(tmp_path):
     np.testing.assert_allclose(ctrl.output(obs), np.asarray(jax.vmap(run.policy.apply, (None, 0))(
         jnp.asarray(theta, jnp.float32), jnp.asarray(z, jnp.float32))), rtol=1e-5, atol=1e-6)
     # the test set flies each seed's controller with its normaliser (without it, other numbers)
-    from mcem_jax.export import read_run
-    from mcem_jax.testset import fly_controllers
+    from mcem_jax.experiments.export import read_run
+    from mcem_jax.experiments.testset import fly_controllers
 
     models = tmp_path / "models.csv"
     models.write_text("noise\n0.01\n")
@@ -209,7 +210,7 @@ def test_a_normalised_run_saves_exports_and_tests_its_normaliser(tmp_path):
 def test_the_statistics_are_checkpointed_and_a_resumed_run_is_the_same(tmp_path, config):
     """Interrupted at iteration 2 and trained again from the checkpoint: the uninterrupted
     run's parameters and normaliser (compiled, and gymnasium's host loop)."""
-    from mcem_jax.train import train
+    from mcem_jax.training.loop import train
 
     if config == "gymnasium":
         pytest.importorskip("gymnasium")

@@ -11,8 +11,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts" / "reference"))
 import numpy_helicopter as nh  # noqa: E402
 
-from mcem_jax.policies import HELICOPTER_BASELINE, helicopter_blocks  # noqa: E402
-from mcem_jax.registry import get_env  # noqa: E402
+from mcem_jax.core.policies import HELICOPTER_BASELINE, helicopter_blocks  # noqa: E402
+from mcem_jax.experiments.registry import get_env  # noqa: E402
 
 ENV = get_env("helicopter_channels")
 POLICY = helicopter_blocks(True)

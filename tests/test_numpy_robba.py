@@ -12,7 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts" / "refere
 import numpy_robba as nr  # noqa: E402
 
 from mcem_jax.envs.robba import SensorNoise  # noqa: E402
-from mcem_jax.registry import get_env, get_policy  # noqa: E402
+from mcem_jax.experiments.registry import get_env, get_policy  # noqa: E402
 
 ENV = get_env("robba")
 THETA = np.asarray(get_policy(ENV).default_theta)

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import TINY_MCEM as TINY
+from helpers import one_error_line
 
 from mcem_jax.cli import main
-from mcem_jax.files import atomic, output_folder
-
-from helpers import TINY_MCEM as TINY, one_error_line
+from mcem_jax.training.files import atomic, output_folder
 
 
 @pytest.fixture
@@ -168,8 +168,8 @@ def test_drop_with_no_usable_rollout_is_an_error(tmp_path, capsys):
 def test_plot_titles_name_the_method_that_ran(cfg):
     from argparse import Namespace
 
-    from mcem_jax.cli import _title
-    from mcem_jax.config import load_runs
+    from mcem_jax.cli.common import _title
+    from mcem_jax.experiments.config import load_runs
 
     runs = load_runs({"title": "MCEM on the synthetic problem", "algo": {"name": "reinforce"}})
     assert _title(runs, Namespace(config=str(cfg))) == "MCEM on the synthetic problem [reinforce]"

@@ -13,7 +13,7 @@ import pytest
 from mcem_jax import (ConfigError, EMHParams, PoWERConfig, PoWERHParams, get_policy, load_runs,
                       make_run, train)
 from mcem_jax.cli import main
-from mcem_jax.sweep import export, sweep_runs
+from mcem_jax.experiments.sweep import export, sweep_runs
 
 HERE = Path(__file__).resolve().parent / "user_problem"
 
@@ -197,8 +197,8 @@ def test_hyperparameters_built_from_concrete_values_are_checked(build, field):
 
 
 def test_inside_jit_and_vmap_nothing_is_checked():
-    from mcem_jax.baselines.cem import CEMHParams
-    from mcem_jax.baselines.gradients import PGHParams
+    from mcem_jax.methods.baselines.cem import CEMHParams
+    from mcem_jax.methods.baselines.gradients import PGHParams
 
     good = EMHParams(0.9, 0.99, np.ones(2), None)
     # tracing rebuilds the pytree with tracers and placeholders: no check, no error

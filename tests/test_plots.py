@@ -2,10 +2,11 @@
 name the method that ran, no placeholder ticks."""
 
 import argparse
+
 import numpy as np
 import pytest
 
-from mcem_jax import plots
+from mcem_jax.experiments import plots
 
 
 @pytest.fixture()
@@ -53,9 +54,10 @@ def test_a_one_axis_heatmap_shows_no_placeholder_tick(tmp_path, kept):
 
 
 def test_a_long_title_fits_a_one_flight_figure(tmp_path, kept):
-    from mcem_jax.evaluation import flight_record
-    from mcem_jax.registry import get_env, get_policy
     import jax
+
+    from mcem_jax.experiments.evaluation import flight_record
+    from mcem_jax.experiments.registry import get_env, get_policy
 
     env = get_env("helicopter")
     policy = get_policy(env)
@@ -71,8 +73,8 @@ def test_a_long_title_fits_a_one_flight_figure(tmp_path, kept):
 
 
 def test_the_title_names_the_method_that_ran():
-    from mcem_jax.cli import _title
-    from mcem_jax.config import load_runs
+    from mcem_jax.cli.common import _title
+    from mcem_jax.experiments.config import load_runs
 
     runs = load_runs("configs/synthetic.toml", ["algo.name=\"power\""])
     args = argparse.Namespace(config="configs/synthetic.toml", set=['algo.name="power"'])
@@ -83,7 +85,7 @@ def test_the_title_names_the_method_that_ran():
 
 
 def test_metrics_extra_is_the_method_s_own_values():
-    from mcem_jax.base import Metrics
+    from mcem_jax.core.base import Metrics
 
     m = Metrics(1.0, 2, 3, 0.1, 1.0, extra={"ls_multiple": 4})
     assert m["extra"] == {"ls_multiple": 4}
@@ -91,8 +93,8 @@ def test_metrics_extra_is_the_method_s_own_values():
 
 
 def test_a_sweep_of_pairs_built_by_hand_prints_their_points(tmp_path):
-    from mcem_jax.config import load_runs
-    from mcem_jax.sweep import export, sweep_runs
+    from mcem_jax.experiments.config import load_runs
+    from mcem_jax.experiments.sweep import export, sweep_runs
 
     pairs = [({"algo.sigma": s}, r) for s in (0.5, 1.0)
              for r in load_runs("configs/synthetic.toml",

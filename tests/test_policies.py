@@ -1,4 +1,4 @@
-"""Policy families beyond linear (mcem_jax/policies.py, issue 33 item 1): the MLP's flat layout
+"""Policy families beyond linear (mcem_jax/core/policies.py, issue 33 item 1): the MLP's flat layout
 and start, the radial features' centres and widths, every method learning through them, and
 each bad option one line with exit code 2."""
 
@@ -6,11 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import assert_one_line_refusal
-from mcem_jax.config import load_runs
-from mcem_jax.policies import mlp, mlp_shapes, rbf, rbf_centres
-from mcem_jax.train import train
+
+from mcem_jax.core.policies import mlp, mlp_shapes, rbf, rbf_centres
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.training.loop import train
 
 
 def test_the_mlp_is_its_flat_layers_and_starts_at_zero_output():
@@ -113,7 +113,7 @@ def test_the_policies_are_pure_and_jit_and_vmap_over_parameters():
 
 
 def test_the_default_block_of_draws_shrinks_for_large_policies_only():
-    from mcem_jax.rollout import auto_block
+    from mcem_jax.core.rollout import auto_block
 
     assert auto_block(100, 4096, 12) == auto_block(100, 4096) == 50     # the thesis's sizes
     assert auto_block(100, 64, 2) == 50 and auto_block(100, 2 ** 16, 2) == 32

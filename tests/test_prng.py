@@ -5,9 +5,9 @@ import jax
 import numpy as np
 import pytest
 
-from mcem_jax import prng
-from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.train import train
+from mcem_jax.core import prng
+from mcem_jax.experiments.config import ConfigError, load_runs
+from mcem_jax.training.loop import train
 
 
 def test_hash_draws_have_the_right_moments_and_uniform_bits():

@@ -1,4 +1,4 @@
-"""The program cache (mcem_jax/cache.py): a second run of the same config loads the training
+"""The program cache (mcem_jax/training/cache.py): a second run of the same config loads the training
 loop's compiled program instead of tracing and compiling it, with the same numbers; anything
 that decides the program is in its key; a user's own code and unreadable entries are never
 loaded."""
@@ -7,9 +7,9 @@ import jax
 import numpy as np
 import pytest
 
-from mcem_jax import cache, resources
-from mcem_jax.config import load_runs
-from mcem_jax.train import train, train_batch
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.training import cache, resources
+from mcem_jax.training.loop import train, train_batch
 
 SMALL = ["train.iterations=3", "train.seeds=2"]
 

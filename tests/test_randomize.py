@@ -1,4 +1,4 @@
-"""Models drawn per rollout ([env.randomize], mcem_jax/randomize.py): per rollout and
+"""Models drawn per rollout ([env.randomize], mcem_jax/core/randomize.py): per rollout and
 reproducible from its key, carried by ask's plan, one compiled program for a sweep over a
 bound, tell(ask) = update with them on, the nominal model's numbers untouched, and every bad
 entry one line with exit code 2."""
@@ -10,14 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcem_jax.base import Results
 from mcem_jax.cli import main
-from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.environment import Env, ParamError
-from mcem_jax.policies import linear
-from mcem_jax.randomize import Randomized, model_key, models, nominal, parse
-from mcem_jax.rollout import rollouts
-from mcem_jax.train import train, train_grouped
+from mcem_jax.core.base import Results
+from mcem_jax.core.environment import Env, ParamError
+from mcem_jax.core.policies import linear
+from mcem_jax.core.randomize import Randomized, model_key, models, nominal, parse
+from mcem_jax.core.rollout import rollouts
+from mcem_jax.experiments.config import ConfigError, load_runs
+from mcem_jax.training.loop import train, train_grouped
 
 
 class GainParams(NamedTuple):
@@ -197,7 +197,7 @@ def test_integer_fields_take_integer_choices_only_and_outside_envs_refuse():
 def test_a_sessions_plan_names_each_rollouts_model(tmp_path):
     import json
 
-    from mcem_jax.session import open_session
+    from mcem_jax.experiments.session import open_session
 
     cfg = tmp_path / "r.toml"
     cfg.write_text(SYNTH)

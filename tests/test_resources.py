@@ -5,13 +5,13 @@ line every few seconds."""
 import jax
 import jax.numpy as jnp
 import pytest
+from helpers import TINY_MCEM as TINY
+from helpers import one_error_line
 
-from mcem_jax import resources
 from mcem_jax.cli import main
-from mcem_jax.config import load_runs
-from mcem_jax.train import train
-
-from helpers import TINY_MCEM as TINY, one_error_line
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.training import resources
+from mcem_jax.training.loop import train
 
 
 @pytest.fixture
@@ -128,7 +128,7 @@ def test_sizes_read_as_a_person_would(n, text):
 
 
 def test_sizes_name_the_fields_the_steps_grow_with_or_the_shape_holds():
-    from mcem_jax.algorithms.em import MCEM, EMConfig
+    from mcem_jax.methods.em import MCEM, EMConfig
 
     cfg = EMConfig(rollouts=7, T_max=300, reuse=4000)
     sizes = resources.Sizes(cfg, 3, MCEM.steps)

@@ -148,8 +148,8 @@ def test_another_config_s_checkpoint_is_refused_naming_the_first_differing_key(t
 
 
 def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(tmp_path):
-    from mcem_jax.checkpoint import Checkpoints
-    from mcem_jax.config import load_runs
+    from mcem_jax.experiments.config import load_runs
+    from mcem_jax.training.checkpoint import Checkpoints
 
     run = load_runs(ROOT / "configs" / "synthetic.toml")[0]
     ck = Checkpoints(tmp_path, every=0.0)
@@ -171,7 +171,7 @@ def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(tmp_path):
 @pytest.mark.parametrize("victim", ["learning_curve.png", "metrics.csv"])
 def test_a_full_disk_in_run_is_one_line_and_keeps_what_was_written(tmp_path, monkeypatch,
                                                                     capsys, victim):
-    import mcem_jax.files as files
+    import mcem_jax.training.files as files
 
     real = files.os.replace
 
@@ -200,7 +200,7 @@ def test_a_full_disk_in_run_is_one_line_and_keeps_what_was_written(tmp_path, mon
 
 
 def test_a_full_disk_in_sweep_and_tell_is_one_line(tmp_path, monkeypatch, capsys):
-    import mcem_jax.files as files
+    import mcem_jax.training.files as files
 
     real = files.os.replace
     victims = {"points.csv", "state.npz"}
@@ -258,8 +258,9 @@ def test_interrupted_training_resumes_in_process_to_the_same_numbers(tmp_path, c
     """SIGINT's flag raised from inside the loop (a watch at iteration 2): training saves a
     checkpoint and stops; training again from it gives an uninterrupted run's arrays."""
     from helpers import trained_after_an_interrupt
-    from mcem_jax.config import load_runs
-    from mcem_jax.train import train
+
+    from mcem_jax.experiments.config import load_runs
+    from mcem_jax.training.loop import train
 
     if "cartpole" in config:
         pytest.importorskip("gymnasium")

@@ -7,13 +7,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import em_stats
-from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
-from mcem_jax.config import ConfigError, load_runs
+
+from mcem_jax.core.rollout import rollout
 from mcem_jax.envs import scale_rewards
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import rollout
+from mcem_jax.experiments.config import ConfigError, load_runs
+from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.methods.em import EMConfig, EMHParams, make_em
 
 ENV = get_env("synthetic")
 POLICY = get_policy(ENV)

@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcem_jax.config import load_runs
-from mcem_jax.envs.robba import (DETUNE, ROBBA, RobBaParams,
-                                 continuous_growth_rate, energy, integrate, lqr_gains, record)
-from mcem_jax.registry import get_policy
+from mcem_jax.envs.robba import (DETUNE, ROBBA, RobBaParams, continuous_growth_rate, energy,
+                                 integrate, lqr_gains, record)
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.registry import get_policy
 
 P = RobBaParams()
 

@@ -2,14 +2,14 @@
 the MJCF rebuilt at the same numbers, and the engine running on it."""
 
 import jax
-import pytest
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mcem_jax.envs.robba import DETUNE, RobBaParams, integrate, lqr_gains
 from mcem_jax.envs.robba_mjx import mjcf, model_of, physics_init, physics_step, robot_state
-from mcem_jax.evaluation import flights
-from mcem_jax.registry import get_env, get_policy
+from mcem_jax.experiments.evaluation import flights
+from mcem_jax.experiments.registry import get_env, get_policy
 
 
 def open_loop(model, tilt0, voltages):
@@ -77,7 +77,7 @@ def test_traced_parameters_equal_the_mjcf_rebuilt_at_the_same_numbers():
 
 
 def test_the_mjx_robot_takes_randomised_parameters_and_refuses_wheel_friction():
-    from mcem_jax.config import ConfigError, load_runs
+    from mcem_jax.experiments.config import ConfigError, load_runs
 
     cfg = {"env": {"name": "robba_mjx", "randomize": {"body_mass": {"uniform": [1.6, 2.0]}}},
            "algo": {"name": "mcem", "rollouts": 4, "T_max": 5}, "train": {"eval_steps": 5}}

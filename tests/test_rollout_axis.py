@@ -6,13 +6,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import em_stats
-from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
+
+from mcem_jax.core.policies import linear
+from mcem_jax.core.rollout import rollout, rollouts
 from mcem_jax.envs import Env
-from mcem_jax.policies import linear
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import rollout, rollouts
+from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.methods.em import EMConfig, EMHParams, make_em
 
 M, T = 6, 40
 

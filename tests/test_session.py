@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from mcem_jax.cli import main
-from mcem_jax.config import load_runs
-from mcem_jax.rollout import rollouts
-from mcem_jax.session import open_session
-from mcem_jax.train import train
+from mcem_jax.core.rollout import rollouts
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.session import open_session
+from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
@@ -56,7 +56,7 @@ LINE = SMALL.replace("reuse = 5", 'reuse = 5\nline_search = "batch"\nls_rollouts
 @pytest.mark.parametrize("text", [SMALL, pytest.param(LINE, marks=pytest.mark.slow)],
                          ids=["plain", "line search"])
 def test_a_session_fed_the_rollouts_of_its_plans_learns_what_run_learns(tmp_path, text):
-    from mcem_jax.rollout import evaluate as jax_evaluate
+    from mcem_jax.core.rollout import evaluate as jax_evaluate
 
     (tmp_path / "small.toml").write_text(text)
     run = load_runs(tmp_path / "small.toml")[0]
@@ -77,7 +77,7 @@ def test_a_session_fed_the_rollouts_of_its_plans_learns_what_run_learns(tmp_path
     np.testing.assert_allclose(np.asarray(session.state.theta), res["theta"][0, 4], rtol=1e-5,
                                atol=1e-6)
     # its metrics.csv has run's columns and, but for the evaluation it does not fly, run's rows
-    from mcem_jax.records import header, result_rows
+    from mcem_jax.experiments.records import header, result_rows
 
     lines = (tmp_path / "s" / "metrics.csv").read_text().splitlines()
     assert lines[0].split(",") == header(run.policy.n_params)

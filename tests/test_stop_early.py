@@ -9,12 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import em_stats
+
+from mcem_jax.core.horizons import geometric_weights, sample_horizons
+from mcem_jax.core.rollout import STOP_CHECK, evaluate, rollouts
 from mcem_jax.envs.base import Env
-from mcem_jax.horizons import geometric_weights, sample_horizons
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import STOP_CHECK, evaluate, rollouts
+from mcem_jax.experiments.registry import get_env, get_policy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 import hlo_kernels  # noqa: E402
@@ -177,8 +177,8 @@ def test_a_short_or_small_batch_is_not_narrowed():
 
 
 def test_algo_narrow_is_off_by_default_and_reaches_the_update():
-    from mcem_jax.algorithms.em import EMConfig, make_em
-    from mcem_jax.config import load_runs
+    from mcem_jax.experiments.config import load_runs
+    from mcem_jax.methods.em import EMConfig, make_em
     assert EMConfig().narrow is False
     out = []
     for value in ("false", "true"):

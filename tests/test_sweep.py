@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from mcem_jax.cli import main
-from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.store import Store
-from mcem_jax.sweep import expand, parse_grid, points
-from mcem_jax.train import train
+from mcem_jax.experiments.config import ConfigError, load_runs
+from mcem_jax.experiments.store import Store
+from mcem_jax.experiments.sweep import expand, parse_grid, points
+from mcem_jax.training.loop import train
 
 TINY = """
 [env]
@@ -126,8 +126,8 @@ def test_sweep_killed_with_sigkill_resumes_to_the_uninterrupted_result(tmp_path)
 @pytest.mark.slow
 def test_one_trace_per_compiled_program_however_many_points(monkeypatch):
     import importlib
-    train_mod = importlib.import_module("mcem_jax.train")
-    from mcem_jax.train import train_grouped
+    train_mod = importlib.import_module("mcem_jax.training.program")
+    from mcem_jax.training.loop import train_grouped
 
     traces = []
     real = train_mod.make_step
@@ -152,7 +152,7 @@ def test_one_trace_per_compiled_program_however_many_points(monkeypatch):
 
 @pytest.mark.slow
 def test_a_config_sweep_table_gives_the_axes_and_the_command_line_adds_to_them(tmp_path, capsys):
-    from mcem_jax.config import load_sweep_grid
+    from mcem_jax.experiments.config import load_sweep_grid
 
     cfg = tmp_path / "grid.toml"
     cfg.write_text(TINY + '[sweep.grid]\n"algo.gamma" = [0.85, 0.95]\n"env.noise" = [0.003, 0.03]\n')
@@ -227,7 +227,7 @@ def test_a_store_row_without_a_result_key_is_one_line(tmp_path, capsys):
 
 
 def test_auto_pieces_are_sized_by_the_time_a_point_took():
-    from mcem_jax.sweep import PIECE_SECONDS, next_size
+    from mcem_jax.experiments.sweep import PIECE_SECONDS, next_size
 
     # 0.2 s a point: about a minute is 300 points, as a power of two
     assert next_size(0.2, limit=10 ** 6, left=5000) == 256
@@ -238,7 +238,7 @@ def test_auto_pieces_are_sized_by_the_time_a_point_took():
 
 
 def test_a_large_grid_s_curves_are_a_sample_and_say_so(tmp_path):
-    from mcem_jax.sweep import MAX_CURVES, MAX_PANELS, capped
+    from mcem_jax.experiments.sweep import MAX_CURVES, MAX_PANELS, capped
 
     items = [({"a": a, "b": b}, None) for a in range(20) for b in range(30)]
     shown = capped(items, "a")
@@ -250,7 +250,7 @@ def test_a_large_grid_s_curves_are_a_sample_and_say_so(tmp_path):
 
 @pytest.mark.slow
 def test_an_auto_sweep_of_many_small_points_grows_its_pieces(tmp_path, capsys):
-    from mcem_jax import sweep as sw
+    from mcem_jax.experiments import sweep as sw
 
     assert main(["sweep", "configs/synthetic.toml", "--grid",
                  "algo.gamma=" + ",".join(f"{0.5 + 0.01 * i:.2f}" for i in range(40)),

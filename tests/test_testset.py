@@ -1,4 +1,4 @@
-"""Test sets (mcem_jax/testset.py, `mcem-jax test RUN --models FILE`) and tables of models
+"""Test sets (mcem_jax/experiments/testset.py, `mcem-jax test RUN --models FILE`) and tables of models
 drawn per rollout (env.randomize.models): each model's score is that model's, every
 controller and model flies the same keys, the three file forms give one table, the outputs
 are whole and never overwritten unasked, and every bad file is one line with exit code 2."""
@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from mcem_jax.cli import main
-from mcem_jax.config import ConfigError, load_runs
-from mcem_jax.evaluation import flights
-from mcem_jax.export import read_run
-from mcem_jax.randomize import RandomizeError, kinds, models, read_models
-from mcem_jax.testset import fly_controllers, fly_run
+from mcem_jax.core.randomize import RandomizeError, kinds, models, read_models
+from mcem_jax.experiments.config import ConfigError, load_runs
+from mcem_jax.experiments.evaluation import flights
+from mcem_jax.experiments.export import read_run
+from mcem_jax.experiments.testset import fly_controllers, fly_run
 
 TARGET = '''"""A 1-D target: act a = theta, earn exp(-(a - target + noise N(0,1))^2) a
 step; fall when |a - target| > limit."""
@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from mcem_jax import Env
 from mcem_jax.envs import ParamError
-from mcem_jax.policies import linear
+from mcem_jax.core.policies import linear
 
 
 class TargetParams(NamedTuple):
@@ -259,7 +259,7 @@ def test_another_environment_flies_the_same_controllers(learned, capsys):
 
 
 def test_a_runs_variants_share_one_compiled_test(learned):
-    from mcem_jax.testset import _PROGRAMS, _program
+    from mcem_jax.experiments.testset import _PROGRAMS, _program
 
     _PROGRAMS.clear()
     tested = fly_run(learned / "out", {"target": np.array([0.0, 0.3, 0.6])}, episodes=2, steps=4)

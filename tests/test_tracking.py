@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from mcem_jax.cli import main
-from mcem_jax.resources import ProgressLines
+from mcem_jax.training.resources import ProgressLines
 
 
 def read_events(folder: Path) -> dict[str, dict[int, float]]:

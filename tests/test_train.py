@@ -6,13 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
-from mcem_jax.config import load_runs
-from mcem_jax.train import TrainingError, train
-
 from helpers import COUNT_ENV, CountParams
-from mcem_jax.policies import linear
+
+from mcem_jax.core.policies import linear
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.methods.em import EMConfig, EMHParams, make_em
+from mcem_jax.training.loop import TrainingError, train
 
 
 def small(**algo):
@@ -92,8 +91,8 @@ def test_train_batch_equals_each_run_alone_and_refuses_static_differences():
     """Runs that differ only in traced values share one compiled program (a vmap over runs)."""
     import pytest
 
-    from mcem_jax.config import load_runs
-    from mcem_jax.train import train_batch
+    from mcem_jax.experiments.config import load_runs
+    from mcem_jax.training.loop import train_batch
 
     base = {"env": {"name": "synthetic"}, "algo": {"rollouts": 8, "T_max": 30, "elite": 3,
                                                   "line_search": "sequential", "ls_rollouts": 2,
@@ -116,8 +115,8 @@ def test_train_batch_equals_each_run_alone_and_refuses_static_differences():
 
 @pytest.mark.slow
 def test_train_grouped_makes_the_fewest_programs():
-    from mcem_jax.config import load_runs
-    from mcem_jax.train import train_grouped
+    from mcem_jax.experiments.config import load_runs
+    from mcem_jax.training.loop import train_grouped
 
     base = {"env": {"name": "synthetic"}, "algo": {"rollouts": 6, "T_max": 20, "H": 20},
             "train": {"iterations": 2, "seeds": 1, "eval_steps": 20}}
@@ -136,7 +135,7 @@ def test_iterations_in_chunks_on_the_device_give_the_numbers_of_one_at_a_time(mo
     order, with their own iteration number (so an error names the iteration it happened in)."""
     import sys
 
-    T = sys.modules["mcem_jax.train"]
+    T = sys.modules["mcem_jax.training.loop"]
     cfg = small(line_search="sequential", ls_rollouts=4, reuse=3, elite=5, rollouts=16,
                 T_max=30)
     cfg["train"].update(iterations=9, seeds=2, eval_steps=30)
@@ -165,7 +164,7 @@ def test_a_chunk_of_iterations_is_one_iteration_repeated(monkeypatch):
     """The fast tier's version: plain MCEM, chunks of 3 against one at a time."""
     import sys
 
-    T = sys.modules["mcem_jax.train"]
+    T = sys.modules["mcem_jax.training.loop"]
     cfg = small(rollouts=8, T_max=20)
     cfg["train"].update(iterations=7, seeds=2, eval_steps=20, eval_rollouts=2)
     run = load_runs(cfg)[0]
@@ -184,10 +183,10 @@ def test_the_final_evaluation_is_the_loops_own_program(monkeypatch):
     return is the evaluation of the final theta with iteration N's evaluation key."""
     import sys
 
-    from mcem_jax.rollout import evaluate
-    from mcem_jax.train import seed_keys
+    from mcem_jax.core.rollout import evaluate
+    from mcem_jax.training.loop import seed_keys
 
-    T = sys.modules["mcem_jax.train"]
+    T = sys.modules["mcem_jax.training.program"]
     traced = []
     monkeypatch.setattr(T, "evaluate", lambda *a, **k: (traced.append(1), evaluate(*a, **k))[1])
     cfg = small(rollouts=8, T_max=20)
@@ -203,7 +202,7 @@ def test_the_final_evaluation_is_the_loops_own_program(monkeypatch):
 
 
 def test_a_budget_of_environment_steps_holds_each_seed_where_it_spends_it(monkeypatch):
-    """``train.env_steps`` (mcem_jax/budget.py): each seed trains until it has used the budget
+    """``train.env_steps`` (mcem_jax/training/budget.py): each seed trains until it has used the budget
     (MCEM's geometric horizons make the steps an iteration vary, so the seeds spend it at
     different iterations), then holds its theta and its return, whatever the dispatch sizes;
     before that its numbers are the unbudgeted run's, bit for bit."""
@@ -211,7 +210,7 @@ def test_a_budget_of_environment_steps_holds_each_seed_where_it_spends_it(monkey
 
     from helpers import assert_held, budget_between
 
-    T = sys.modules["mcem_jax.train"]
+    T = sys.modules["mcem_jax.training.loop"]
     cfg = small(rollouts=16, T_max=40, gamma=0.9, delta=0.96)
     cfg["policy"] = {"theta0": [-10.0, 3.0]}          # theta moves every iteration from here
     cfg["train"].update(iterations=40, seeds=2, eval_steps=20, eval_rollouts=2)
@@ -237,9 +236,10 @@ def test_a_budgeted_run_interrupted_resumes_to_the_same_held_seeds(monkeypatch, 
     import sys
 
     from helpers import assert_held, budget_between
-    from mcem_jax.checkpoint import Checkpoints
 
-    T = sys.modules["mcem_jax.train"]
+    from mcem_jax.training.checkpoint import Checkpoints
+
+    T = sys.modules["mcem_jax.training.loop"]
     cfg = small(rollouts=16, T_max=40, gamma=0.9, delta=0.96)
     cfg["policy"] = {"theta0": [-10.0, 3.0]}
     cfg["train"].update(iterations=40, seeds=2, eval_steps=20, eval_rollouts=2)
@@ -266,7 +266,7 @@ def test_a_budgeted_run_interrupted_resumes_to_the_same_held_seeds(monkeypatch, 
 
 
 def test_a_budget_must_be_a_whole_number_of_steps():
-    from mcem_jax.config import ConfigError
+    from mcem_jax.experiments.config import ConfigError
 
     cfg = small()
     cfg["train"]["env_steps"] = -5

@@ -12,14 +12,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import em_stats
-from mcem_jax import prng
-from mcem_jax.algorithms.em import make_em
-from mcem_jax.config import load_runs
+
+from mcem_jax.core import prng
+from mcem_jax.core.rollout import evaluate, rollouts, steps_per_iteration
 from mcem_jax.envs import Env
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import evaluate, rollouts, steps_per_iteration
+from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.methods.em import make_em
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 import hlo_kernels  # noqa: E402

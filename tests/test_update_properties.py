@@ -5,16 +5,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import COUNT_ENV, CountParams, em_stats
 
-from helpers import em_stats
-from mcem_jax.algorithms.em import EMConfig, EMHParams, make_em
+from mcem_jax.core.horizons import horizon_probabilities, sample_horizons
+from mcem_jax.core.policies import linear
+from mcem_jax.core.rollout import rollout
 from mcem_jax.envs import scale_rewards
-from mcem_jax.horizons import horizon_probabilities, sample_horizons
-from mcem_jax.policies import linear
-from mcem_jax.registry import get_env, get_policy
-from mcem_jax.rollout import rollout
-
-from helpers import COUNT_ENV, CountParams
+from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.methods.em import EMConfig, EMHParams, make_em
 
 ENV = get_env("synthetic")
 POLICY = get_policy(ENV)

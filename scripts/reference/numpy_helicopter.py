@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mcem_jax.envs.helicopter import (DT, GRAVITY, MAX_POS, MAX_QUAT, MAX_RATE, MAX_VEL,
-                                      MIN_QW, NOISE_BLEND, NOISE_MEMORY, NOISE_STD, SUBSTEPS)
-from mcem_jax.policies import _HELI_CHANNEL_OF
+from mcem_jax.core.policies import _HELI_CHANNEL_OF
+from mcem_jax.envs.helicopter import (DT, GRAVITY, MAX_POS, MAX_QUAT, MAX_RATE, MAX_VEL, MIN_QW,
+                                      NOISE_BLEND, NOISE_MEMORY, NOISE_STD, SUBSTEPS)
 
 CHANNEL = np.array(_HELI_CHANNEL_OF)
 LIMITS = np.repeat([MAX_VEL, MAX_POS, MAX_RATE, MAX_QUAT], 3)[:, None]

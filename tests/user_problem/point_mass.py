@@ -10,8 +10,8 @@ import jax
 import jax.numpy as jnp
 
 from mcem_jax import Env
+from mcem_jax.core.policies import linear
 from mcem_jax.envs import ParamError
-from mcem_jax.policies import linear
 
 
 class PointParams(NamedTuple):

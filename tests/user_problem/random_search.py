@@ -9,9 +9,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mcem_jax.base import (Algorithm, Method, Metrics, Option, check_range, param_vector,
-                           positive_int, register_method, validated)
-from mcem_jax.rollout import evaluate
+from mcem_jax.core.base import (Algorithm, Method, Metrics, Option, check_range, param_vector,
+                                positive_int, register_method, validated)
+from mcem_jax.core.rollout import evaluate
 
 
 class RSConfig(NamedTuple):

@@ -4,7 +4,7 @@ Reward-weighted averaging of candidates: draw ``m`` candidates ``theta + sigma z
 once without exploration, and move to the average of the offsets weighted by
 ``w_i = exp(beta (R_i - max_j R_j) / s_R) / sum_j ...`` (``s_R`` the returns' spread), the
 softmax of the standardised returns. ``update`` is not written here:
-:func:`mcem_jax.driver.from_ask_tell` derives it (and the tell that reads results files),
+:func:`mcem_jax.training.driver.from_ask_tell` derives it (and the tell that reads results files),
 so the method runs under ``run``, ``sweep``, a session and gymnasium.
 """
 
@@ -13,10 +13,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mcem_jax.base import (Method, Metrics, Option, Plan, check_range, param_vector,
-                           positive_int, register_method, validated)
-from mcem_jax.driver import from_ask_tell
-from mcem_jax.statistics import returns_reducer
+from mcem_jax.core.base import (Method, Metrics, Option, Plan, check_range, param_vector,
+                                positive_int, register_method, validated)
+from mcem_jax.core.statistics import returns_reducer
+from mcem_jax.training.driver import from_ask_tell
 
 
 class RWConfig(NamedTuple):

@@ -1,0 +1,202 @@
+"""Streaming per-rollout sufficient statistics of the E-step (thesis eqs 2.23-2.24;
+docs/design.md, "Streaming E-step").
+
+With ``Q_t = sum_{tau=t}^{T} b(tau) r_tau`` (weighted reward-to-go) the M-step
+needs, per rollout, only
+
+    sum_t Q_t eps_t = sum_tau b(tau) r_tau E_tau,   E_tau = sum_{t<=tau} eps_t,
+    sum_t Q_t       = sum_tau b(tau) r_tau (tau + 1),
+
+which a forward pass accumulates in O(parameters) memory, independent of the
+horizon. With several reward channels, parameter ``j`` uses the channel
+``k(j)`` that drives it: ``num_j = sum_tau b(tau) r_{tau,k(j)} E_{tau,j}``.
+PoWER-style variance adaptation (:mod:`mcem_jax.methods.accel.variance`) also needs
+``num2 = sum_t Q_t eps_t^2 = sum_tau b(tau) r_tau sum_{t<=tau} eps_t^2``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mcem_jax.core.base import Reducer, Step
+
+
+class RolloutStats(NamedTuple):
+    """What one rollout contributes to the M-step, whatever its length."""
+
+    num: jax.Array        # (d,)  sum_t Q_t eps_t, per parameter (its own channel)
+    num2: jax.Array       # (d,)  sum_t Q_t eps_t^2 (zeros unless asked for)
+    den: jax.Array        # (K,)  sum_t Q_t, per channel
+    ret: jax.Array        # (K,)  undiscounted return sum_t r_t, per channel
+    score: jax.Array      # ()    undiscounted sum of the environment's score (env.step_score)
+    steps: jax.Array      # ()    steps taken (masked steps excluded)
+    min_reward: jax.Array  # ()   smallest reward seen (+inf if none)
+    finite: jax.Array     # ()    every reward and observation was finite
+
+
+def init_stats(d: int, K: int, dtype=jnp.float32) -> RolloutStats:
+    return RolloutStats(
+        num=jnp.zeros((d,), dtype), num2=jnp.zeros((d,), dtype), den=jnp.zeros((K,), dtype),
+        ret=jnp.zeros((K,), dtype), score=jnp.zeros((), dtype),
+        steps=jnp.zeros((), jnp.int32), min_reward=jnp.full((), jnp.inf, dtype),
+        finite=jnp.ones((), bool))
+
+
+class Returns(NamedTuple):
+    """What one rollout earned, without the M-step's sums: an evaluation's or a black-box
+    candidate's record (:func:`returns_reducer`); the same fields as :class:`RolloutStats`."""
+
+    ret: jax.Array        # (K,)
+    score: jax.Array      # ()
+    steps: jax.Array      # ()
+    min_reward: jax.Array  # ()
+    finite: jax.Array     # ()
+
+
+def _earned(acc, reward, mask, obs_finite, score):
+    """The fields of :class:`Returns` after one more step (``score`` ``None``: the rewards'
+    sum), for :func:`accumulate` and :func:`returns_reducer` alike."""
+    finite = jnp.all(jnp.isfinite(reward)) & obs_finite
+    r = jnp.where(mask, reward, 0.0)
+    return r, dict(
+        ret=acc.ret + r,
+        score=acc.score + jnp.where(mask, jnp.sum(reward) if score is None else score, 0.0),
+        steps=acc.steps + mask.astype(jnp.int32),
+        min_reward=jnp.minimum(acc.min_reward, jnp.where(mask, jnp.min(reward), jnp.inf)),
+        finite=acc.finite & jnp.where(mask, finite, True))
+
+
+def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_param, obs_finite=True,
+               cum_eps2=None, score=None):
+    """Add step ``t`` (reward vector ``(K,)``, cumulative exploration ``E_t``) if ``mask``.
+
+    ``cum_eps2`` (``sum_{t'<=t} eps_t'^2``), when given, feeds ``num2``; ``score``
+    (default: the sum of the rewards) feeds ``score``.
+    """
+    r, earned = _earned(stats, reward, mask, obs_finite, score)
+    w = b_t * r
+    channel = jnp.asarray(channel_of_param)
+    return RolloutStats(
+        num=stats.num + w[channel] * cum_eps,
+        num2=stats.num2 if cum_eps2 is None else stats.num2 + w[channel] * cum_eps2,
+        den=stats.den + w * (t + 1).astype(w.dtype),
+        **earned)
+
+
+def em_reducer(b0, rho, channel_of_param, d: int, K: int, dtype, *,
+               second_moment: bool = False) -> Reducer:
+    """The E-step's :class:`~mcem_jax.core.base.Reducer`: a rollout's :class:`RolloutStats`, with
+    ``E_t = sum_{t'<=t} eps_t'`` carried and ``b(t) = b0 rho^t`` (thesis eqs 2.23-2.24);
+    ``second_moment`` also carries ``sum_{t'<=t} eps_t'^2`` for ``num2``."""
+    def init():
+        zeros = jnp.zeros((d,), dtype)
+        return zeros, zeros if second_moment else None, init_stats(d, K, dtype)
+
+    def step(carry, s: Step):
+        cum_eps, cum_eps2, stats = carry
+        cum_eps = cum_eps + s.eps
+        cum_eps2 = cum_eps2 + s.eps * s.eps if second_moment else None
+        b_t = b0 * rho ** s.t.astype(dtype)
+        return cum_eps, cum_eps2, accumulate(stats, s.t, s.reward, cum_eps, b_t, s.mask,
+                                             channel_of_param, s.obs_finite, cum_eps2, s.score)
+    return Reducer(init, step, lambda carry: carry[2])
+
+
+def returns_reducer(K: int, dtype) -> Reducer:
+    """A rollout's :class:`Returns`: the reducer of evaluations and black-box candidates."""
+    def init():
+        return Returns(ret=jnp.zeros((K,), dtype), score=jnp.zeros((), dtype),
+                       steps=jnp.zeros((), jnp.int32), min_reward=jnp.full((), jnp.inf, dtype),
+                       finite=jnp.ones((), bool))
+
+    return Reducer(init, lambda acc, s: Returns(**_earned(acc, s.reward, s.mask, s.obs_finite,
+                                                          s.score)[1]))
+
+
+def taken_and_failed(results, m: int, T: int):
+    """``results.mask`` ``(m, T)`` and ``results.failed`` ``(m,)`` as booleans, their defaults
+    (every step taken, no rollout failed) where they are ``None``."""
+    taken = jnp.ones((m, T), bool) if results.mask is None else jnp.asarray(results.mask, bool)
+    failed = jnp.zeros((m,), bool) if results.failed is None else jnp.asarray(results.failed, bool)
+    return taken, failed
+
+
+def reduce_steps(reducer: Reducer, eps, horizons, results, dtype):
+    """``reducer`` run over the recorded steps of rollouts flown elsewhere
+    (``mcem_jax.core.base.Results``): the file flyer of the loop the compiled rollouts run.
+    ``eps`` ``(m, T, d)`` (or ``(m, 1, d)``: one draw per rollout), ``horizons`` ``(m,)``. A
+    step counts where ``results.mask`` (default: all) and ``t <= horizons[i]``; a rollout
+    marked ``results.failed`` has its rewards zeroed and ``finite`` false (when its record
+    has one). The steps show the reducer ``results.obs[i, t]`` as ``Step.obs`` when the
+    results carry observations (else ``None``). Returns the per-rollout outputs, stacked."""
+    rewards = jnp.asarray(results.rewards)
+    m, T = rewards.shape[:2]
+    rewards = rewards.reshape(m, T, -1)
+    mask, failed = taken_and_failed(results, m, T)
+    eps = jnp.broadcast_to(eps, (m, T, eps.shape[-1])) if eps.shape[1] == 1 else eps[:, :T]
+
+    obs = None if getattr(results, "obs", None) is None else jnp.asarray(results.obs)[:, :T]
+
+    def one(eps_i, r_i, mask_i, horizon, bad, obs_i):
+        def step(carry, x):
+            acc, t = carry
+            e, r, mk, o = x
+            live = mk & (t <= horizon) & ~bad
+            acc = reducer.step(acc, Step(t, o, None, e, jnp.where(bad, 0.0, r.astype(dtype)),
+                                         live, jnp.ones((), bool), None))
+            return (acc, t + 1), None
+        out = reducer.done(jax.lax.scan(step, (reducer.init(), jnp.zeros((), jnp.int32)),
+                                        (eps_i, r_i, mask_i, obs_i))[0][0])
+        return out._replace(finite=out.finite & ~bad) if hasattr(out, "finite") else out
+    return jax.vmap(one)(eps, rewards, mask, horizons, failed, obs)
+
+
+def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, *,
+                     second_moment: bool = False) -> RolloutStats:
+    """Per-rollout :class:`RolloutStats` of rollouts flown elsewhere: :func:`em_reducer` over
+    their recorded steps (:func:`reduce_steps`), the numbers the rollout loop streams."""
+    rewards = jnp.asarray(results.rewards)
+    got = rewards.reshape(rewards.shape[:2] + (-1,)).shape[-1]
+    if got != K:
+        raise ValueError(f"results.rewards must have {K} reward channel(s) per step, got "
+                         f"shape {rewards.shape}")
+    reducer = em_reducer(b0, rho, channel_of_param, eps.shape[-1], K, eps.dtype,
+                         second_moment=second_moment)
+    return reduce_steps(reducer, eps, horizons, results, eps.dtype)
+
+
+class StepReturns(NamedTuple):
+    """Rollouts flown elsewhere reduced to what the gradient and black-box methods read."""
+
+    rewards: jax.Array    # (m, T) the reward channels summed, 0 where a step does not count
+    live: jax.Array       # (m, T) the step was taken and is within the horizon
+    ret: jax.Array        # (m,)   undiscounted return (0 for an unusable rollout)
+    steps: jax.Array      # (m,)   steps taken
+    good: jax.Array       # (m,)   not failed, every counted reward finite
+
+
+def returns_from_steps(results, horizons) -> StepReturns:
+    """``results`` (``mcem_jax.core.base.Results``, rewards ``(m, T)`` or ``(m, T, K)``) of rollouts
+    with these ``horizons``: a step counts where ``results.mask`` (default: all) and
+    ``t <= horizons[i]``; a rollout marked ``results.failed`` or with a NaN or inf among its
+    counted rewards is unusable (``good`` false, its rewards zeroed)."""
+    rewards = jnp.asarray(results.rewards)
+    m, T = rewards.shape[:2]
+    rewards = jnp.sum(rewards.reshape(m, T, -1), -1)
+    taken, failed = taken_and_failed(results, m, T)
+    live = taken & (jnp.arange(T)[None] <= jnp.asarray(horizons)[:, None])
+    good = ~failed & jnp.all(jnp.where(live, jnp.isfinite(rewards), True), -1)
+    counted = live & good[:, None]
+    rewards = jnp.where(counted, rewards, 0.0)
+    return StepReturns(rewards, live, jnp.sum(rewards, -1), jnp.sum(live, -1, dtype=jnp.int32),
+                       good)
+
+
+def returns_of(stats: RolloutStats) -> StepReturns:
+    """The :class:`StepReturns` of rollouts flown here (no per-step rewards: ``None``)."""
+    ret = jnp.sum(stats.ret, -1)
+    good = stats.finite & jnp.isfinite(ret)
+    return StepReturns(None, None, jnp.where(good, ret, 0.0), stats.steps, good)
