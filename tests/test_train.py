@@ -250,7 +250,7 @@ def test_a_budgeted_run_interrupted_resumes_to_the_same_held_seeds(monkeypatch, 
     monkeypatch.setattr(T, "MAX_ITERATIONS_PER_DISPATCH", 1)
     calls = []
 
-    def killed():
+    def killed(*_):
         calls.append(1)
         if len(calls) == int(c.min()):    # a seed has spent the budget, the other trains
             raise KeyboardInterrupt
@@ -259,7 +259,7 @@ def test_a_budgeted_run_interrupted_resumes_to_the_same_held_seeds(monkeypatch, 
         train(run, progress=False, checkpoint=Checkpoints(tmp_path, every=0.0))
     assert list(tmp_path.glob("*.it-*.npz"))
     calls.clear()
-    monkeypatch.setattr(T.signals, "check", lambda: calls.append(1))
+    monkeypatch.setattr(T.signals, "check", lambda *_: calls.append(1))
     got = train(run, progress=False, checkpoint=Checkpoints(tmp_path, every=0.0))
     assert len(calls) == int(c.max()) - int(c.min())          # resumed, not trained again
     assert_held(got, full, budget, c)

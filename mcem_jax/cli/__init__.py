@@ -40,6 +40,7 @@ share). Imports every floor below; nothing imports it.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from mcem_jax.cli.common import _devices, write_metrics  # noqa: F401  (the parser; scripts)
@@ -189,6 +190,13 @@ class _QuietPipe:
 
 
 def main(argv=None) -> int:
+    """The command line: ``argv`` (default ``sys.argv[1:]``) -> the exit code.
+
+    Called from Python (``argv`` given: a test, a notebook), a SIGINT or SIGTERM that stopped
+    the command goes on to the caller once the command has kept its work and written its one
+    line: the signal is raised again under the caller's own handler (SIGINT, by default, as
+    ``KeyboardInterrupt``), so a caller under ``timeout`` stops as the signal asked instead of
+    seeing one command return 130 or 143 and going on."""
     for stream in (sys.stdout, sys.stderr):
         # a path with undecodable bytes is printed escaped, not a UnicodeEncodeError
         if hasattr(stream, "reconfigure"):
@@ -199,7 +207,7 @@ def main(argv=None) -> int:
         return e.code
     if not isinstance(sys.stdout, _QuietPipe):
         sys.stdout = _QuietPipe(sys.stdout)
-    ok = False
+    ok, again = False, None
     try:
         from mcem_jax.training.cache import enable_compilation_cache, enable_program_cache
         from mcem_jax.training.distributed import initialize
@@ -223,14 +231,15 @@ def main(argv=None) -> int:
         return 2
     except Interrupted as e:
         print(f"mcem-jax: stopped by {e.name}: {e.detail}", file=sys.stderr)
+        again = e.signum
         return e.exit_code
     except KeyboardInterrupt:          # Ctrl-C in a command that keeps nothing to resume
         print("mcem-jax: stopped by SIGINT (Ctrl-C); files are written whole, so none is "
               "half-written", file=sys.stderr)
+        again = signal.SIGINT
         return 130
     finally:
         keep_created() if ok else forget_created()
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+        if again is not None and argv is not None:   # the caller's handler (see above)
+            sys.stderr.flush()
+            signal.raise_signal(again)

@@ -155,10 +155,6 @@ def _replay(watch, rows) -> None:
             for p, metrics in enumerate(per):
                 watch(p, i, metrics)
 
-def _saving(checkpoint) -> bool:
-    """A checkpoint is due, or a signal asked to stop (saved first, then raised)."""
-    return checkpoint is not None and (checkpoint.due() or signals.requested() is not None)
-
 def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=None,
            checkpoint=None):
     """Every (run, seed) pair is one *member*; its iterations are flown by one of two flyers,
@@ -237,9 +233,10 @@ def _host_loop(runs, flyer, bar, beat, progress: bool, label: str, watch, checkp
         shown = float(np.mean(rows[-1][0]['eval_return']))
         bar.set_postfix(eval_return=f"{shown:.3g}")
         lines.update(it, shown)
-        if _saving(checkpoint):
+        stop = signals.requested()           # read once: one after this is the next dispatch's
+        if checkpoint is not None and (stop is not None or checkpoint.due()):
             checkpoint.save(checkpoint_name(runs), runs, it, flyer.host_state(), rows)
-        signals.check()
+        signals.check(stop)
         # as many iterations per dispatch as fit in DISPATCH_SECONDS (the bar moves);
         # every process dispatches process 0's choice
         k = same_on_every_process(int(max(1, min(flyer.K, DISPATCH_SECONDS * k

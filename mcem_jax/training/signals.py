@@ -1,7 +1,8 @@
 """Ctrl-C and ``kill``: finish the step in hand, keep the work, say how to resume.
 
-Inside :func:`handled`, SIGINT and SIGTERM only set a flag; the training loop looks at it
-between dispatches (:func:`check`), saves a checkpoint and raises :class:`Interrupted`, which
+Inside :func:`handled`, SIGINT and SIGTERM only set a flag; the training loop reads it
+between dispatches (:func:`requested`), saves a checkpoint and raises :class:`Interrupted`
+(:func:`check`), which
 the command line turns into one line and exit code 130 (SIGINT) or 143 (SIGTERM). A second
 signal while the first is being handled ends the process at once, with the same code.
 """
@@ -64,7 +65,15 @@ def requested() -> int | None:
     return _requested[0] if _requested else None
 
 
-def check() -> None:
-    """Raise :class:`Interrupted` if a signal asked to stop."""
-    if _requested:
-        raise Interrupted(_requested[0])
+_ANY = object()
+
+
+def check(seen=_ANY) -> None:
+    """Raise :class:`Interrupted` if a signal asked to stop. ``seen``: what :func:`requested`
+    read before the work was kept for it (a signal number or ``None``); only that is raised,
+    so a signal arriving after the read, with nothing kept for it yet, waits for the next
+    read instead."""
+    if seen is _ANY:
+        seen = requested()
+    if seen is not None:
+        raise Interrupted(seen)

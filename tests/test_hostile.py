@@ -1,0 +1,57 @@
+"""What a first hour in a fresh clone and hostile cases found (issue 44): each case here failed
+on the commit before its fix."""
+
+import os
+import signal
+
+import pytest
+from helpers import TINY_MCEM
+
+from mcem_jax.cli import main
+
+
+def test_a_signal_that_stopped_an_in_process_command_goes_on_to_the_caller(tmp_path,
+                                                                          monkeypatch, capsys):
+    """``main([...])`` called from Python (a test, a notebook): SIGTERM arriving mid-run still
+    checkpoints and gives the one line, and then reaches the caller's own handler (pytest under
+    ``timeout`` stops instead of reporting one failed test and going on)."""
+    from mcem_jax.training import loop
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_MCEM.replace("iterations = 2", "iterations = 4"))
+    real = loop.signals.check
+
+    sent = []
+
+    def check(*seen):
+        if not sent:                                  # lands after the loop read the flag
+            sent.append(os.kill(os.getpid(), signal.SIGTERM))
+        real(*seen)
+    monkeypatch.setattr(loop.signals, "check", check)
+    got = []
+    old = signal.signal(signal.SIGTERM, lambda s, f: got.append(s))
+    try:
+        code = main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert code == 143
+    assert "stopped by SIGTERM" in capsys.readouterr().err
+    assert got == [signal.SIGTERM]
+    # the loop kept a checkpoint for it before stopping, though it landed after the read
+    assert list((tmp_path / "o" / "checkpoints").glob("*.it-*.npz"))
+
+
+def test_ctrl_c_in_a_command_that_keeps_nothing_reaches_the_caller(tmp_path, monkeypatch,
+                                                                  capsys):
+    """A KeyboardInterrupt outside the checkpointed loop (here, while the config is read) is
+    the one line for the command line, and goes on as KeyboardInterrupt to a Python caller."""
+    import mcem_jax.cli.run as cli_run
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(cli_run, "load_runs", interrupted)
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_MCEM)
+    with pytest.raises(KeyboardInterrupt):
+        main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
+    assert "stopped by SIGINT" in capsys.readouterr().err
