@@ -55,3 +55,25 @@ def test_ctrl_c_in_a_command_that_keeps_nothing_reaches_the_caller(tmp_path, mon
     with pytest.raises(KeyboardInterrupt):
         main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
     assert "stopped by SIGINT" in capsys.readouterr().err
+
+
+def test_the_own_problem_pages_ask_reducer_tell_method_runs_as_printed(tmp_path, monkeypatch):
+    """docs/own_problem.md's ask/reducer/tell method is the whole file it names (it printed
+    only ``make()``, and copied as printed failed with ``NameError: RWConfig``); copied from
+    the page into a module of a user's own, it registers a method that ``run`` trains."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    page = (root / "docs" / "own_problem.md").read_text()
+    block = next(b for b in re.findall(r"```python\n(.*?)```", page, re.S)
+                 if "def make(env, policy, config: RWConfig)" in b)
+    assert block == (root / "tests" / "user_problem" / "reward_weighted.py").read_text()
+    (tmp_path / "my_rw.py").write_text(block.replace('name="reward_weighted"', 'name="my_rw"'))
+    cfg = tmp_path / "rw.toml"
+    cfg.write_text('[env]\nname = "synthetic"\n[algo]\nname = "my_rw:METHOD"\nrollouts = 6\n'
+                   'T = 10\n[train]\niterations = 2\nseeds = 1\neval_rollouts = 2\n'
+                   'eval_steps = 10\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 0
+    assert (tmp_path / "o" / "metrics.csv").is_file()
