@@ -77,3 +77,27 @@ def test_the_own_problem_pages_ask_reducer_tell_method_runs_as_printed(tmp_path,
     monkeypatch.syspath_prepend(str(tmp_path))
     assert main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"]) == 0
     assert (tmp_path / "o" / "metrics.csv").is_file()
+
+
+def test_a_rerun_that_resumes_says_so(tmp_path, monkeypatch, capsys):
+    """A rerun that resumes says from which iteration and which checkpoint (it printed what a
+    fresh run prints), and that a finished variant is not trained again."""
+    import re
+
+    from mcem_jax.training import loop, signals
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_MCEM.replace("iterations = 2", "iterations = 4"))
+    out = tmp_path / "o"
+    with monkeypatch.context() as m:                  # stopped after the first iteration
+        m.setattr(loop.signals, "requested", lambda: signal.SIGINT)
+        with pytest.raises(KeyboardInterrupt):
+            main(["run", str(cfg), "--out", str(out), "--quiet"])
+    assert signals.requested() is None
+    capsys.readouterr()
+    assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"\] resuming from iteration 1 of 4 \(checkpoint of "
+                     r"20\d\d-\d\d-\d\d \d\d:\d\d:\d\d\)", err), err
+    assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
+    assert "finished before this command" in capsys.readouterr().err

@@ -4,6 +4,7 @@ the learning paths, fly a controller."""
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -45,6 +46,9 @@ def cmd_run(args) -> int:
                     ckpt.save_result(run, res)
                     if tb is not None:
                         tb.final(run, res)
+                else:
+                    print(f"[{run.label}] finished before this command (kept in "
+                          f"{ckpt.folder}), not trained again", file=sys.stderr, flush=True)
                 results.append((run, res))
                 print(summary_line(run, res), flush=True)
                 # what is finished is on disk as soon as it is (a kill keeps it)

@@ -130,6 +130,7 @@ class Checkpoints:
             rows = [[{k.split("/", 2)[2]: v[i] for k, v in data.items()
                       if k.startswith(f"rows/{p}/")} for p in range(len(runs))]
                     for i in range(n)]
+            self.loaded = path
             return n, state, rows
         return None
 

@@ -205,6 +205,10 @@ def _host_loop(runs, flyer, bar, beat, progress: bool, label: str, watch, checkp
     if got is not None:
         it, host, rows = got
         flyer.restore(host)
+        when = time.strftime("%Y-%m-%d %H:%M:%S",
+                             time.localtime(checkpoint.loaded.stat().st_mtime))
+        tqdm.write(f"[{label}] resuming from iteration {it} of {N} (checkpoint of {when})",
+                   file=sys.stderr)
         bar.update(it)
         beat.note = ""
         _replay(watch, rows)
