@@ -101,3 +101,19 @@ def test_a_rerun_that_resumes_says_so(tmp_path, monkeypatch, capsys):
                      r"20\d\d-\d\d-\d\d \d\d:\d\d:\d\d\)", err), err
     assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
     assert "finished before this command" in capsys.readouterr().err
+
+
+def test_a_sweeps_count_of_points_to_run_says_why_it_is_fewer(tmp_path):
+    """``12 points ... 9 to run`` with nothing stored said nothing of the 3 others: points that
+    resolve as another does (a grid key their method does not read) are named as such."""
+    from mcem_jax.experiments.sweep import run_sweep
+
+    said = []
+    cfg = {"env": {"name": "synthetic"}, "algo": {"name": "power", "rollouts": 4, "H": 8},
+           "train": {"iterations": 1, "seeds": 1, "eval_rollouts": 1, "eval_steps": 8}}
+    run_sweep(cfg, {"algo.gamma": [0.8, 0.9, 0.95]}, out=tmp_path / "sw", progress=False,
+              log=said.append)
+    first = said[0]
+    assert "3 points" in first and ("2 of them the same training as another point (a grid key "
+                                    "their method does not read), so 1 to train") in first, first
+    assert "0 already in" in first and "1 to run" in first, first

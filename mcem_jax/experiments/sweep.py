@@ -269,13 +269,19 @@ def sweep_runs(pairs: list[tuple[dict, Run]], *, out, name: str = "sweep",
         auto = str(chunk) == "auto"
         pieces = [] if auto else [(n, piece, size) for n, group in enumerate(groups, 1)
                                   for piece, size in chunks(group, chunk, lambda k: k[2])]
-        done_before = len({k for k, _, _ in keyed}) - len(todo)
+        distinct = len({k for k, _, _ in keyed})
+        done_before = distinct - len(todo)
+        same = len(keyed) - distinct
         if main:
+            # a point that resolves as another does (a grid key its method does not read,
+            # e.g. PoWER's gamma) is that point's training, stored once
             log(f"sweep {name}: {len(keyed)} points ({n_grid} grid point(s) x "
                 f"{len(keyed) // n_grid} variant(s)), {keyed[0][2].seeds} seeds each, in "
                 f"{count_programs([r for _, _, r in keyed])} compiled program(s) on "
-                f"{len(devices) if devices is not None else 'all'} device(s); {done_before} "
-                f"already in {out / 'sweep.sqlite'}, {len(todo)} to run in "
+                f"{len(devices) if devices is not None else 'all'} device(s); "
+                + (f"{same} of them the same training as another point (a grid key their "
+                   f"method does not read), so {distinct} to train; " if same else "")
+                + f"{done_before} already in {out / 'sweep.sqlite'}, {len(todo)} to run in "
                 + ("pieces of about a minute (--chunk auto)" if auto else
                    f"{len(pieces)} piece(s)"))
         t0 = time.perf_counter()
