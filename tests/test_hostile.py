@@ -117,3 +117,29 @@ def test_a_sweeps_count_of_points_to_run_says_why_it_is_fewer(tmp_path):
     assert "3 points" in first and ("2 of them the same training as another point (a grid key "
                                     "their method does not read), so 1 to train") in first, first
     assert "0 already in" in first and "1 to run" in first, first
+
+
+def test_export_and_test_write_a_new_folder_inside_the_run_as_the_readme_says(tmp_path,
+                                                                            capsys):
+    """The README said every command writes a fresh folder, while ``export`` and ``test``
+    write into the run folder: the README now says where each writes, and that is where they
+    write, a folder of their own that a second command does not overwrite unasked."""
+    from pathlib import Path
+
+    from helpers import one_error_line
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert "`RUN/test-<models>/`, `RUN/export/`" in readme
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_MCEM)
+    run = tmp_path / "r"
+    assert main(["run", str(cfg), "--out", str(run), "--quiet"]) == 0
+    before = sorted(p.name for p in run.iterdir())
+    models = tmp_path / "noises.csv"
+    models.write_text("noise\n0.0\n0.02\n")
+    assert main(["export", str(run)]) == 0
+    assert main(["test", str(run), "--models", str(models), "--episodes", "1"]) == 0
+    assert sorted(p.name for p in run.iterdir()) == sorted(before + ["export", "test-noises"])
+    capsys.readouterr()
+    assert main(["export", str(run)]) == 2
+    assert str(run / "export") in one_error_line(capsys)
