@@ -143,3 +143,85 @@ def test_export_and_test_write_a_new_folder_inside_the_run_as_the_readme_says(tm
     capsys.readouterr()
     assert main(["export", str(run)]) == 2
     assert str(run / "export") in one_error_line(capsys)
+
+
+def _checkpointed(tmp_path):
+    """A tiny run trained with a checkpoint after every iteration (the last two kept), and
+    the checkpoints' folder."""
+    from mcem_jax.experiments.config import load_runs
+    from mcem_jax.training.checkpoint import Checkpoints
+    from mcem_jax.training.loop import train
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_MCEM.replace("iterations = 2", "iterations = 3"))
+    run = load_runs(str(cfg))[0]
+    folder = tmp_path / "ck"
+    ck = Checkpoints(folder, every=0.0)
+    train(run, progress=False, checkpoint=ck)
+    return run, folder, sorted(folder.glob("*.it-*.npz"))
+
+
+def _rewritten(path, **change):
+    import json
+
+    import numpy as np
+
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    meta = json.loads(str(data["meta"]))
+    for k, v in change.items():
+        if k == "meta":
+            meta.update(v)
+        else:
+            data[k] = v(data[k])
+    data["meta"] = np.asarray(json.dumps(meta))
+    np.savez(path, **data)
+
+
+@pytest.mark.parametrize("damage", ["more iterations than rows", "NaN theta", "a folder"])
+def test_a_damaged_latest_checkpoint_falls_back_to_the_one_before(tmp_path, damage):
+    """Each was a traceback (an IndexError rebuilding the rows outside the loader's try; an
+    IsADirectoryError in forget() after training) or a rerun that failed every time (NaN)."""
+    import numpy as np
+
+    from mcem_jax.training.checkpoint import Checkpoints
+
+    run, folder, files = _checkpointed(tmp_path)
+    older, latest = files[-2], files[-1]
+    if damage == "more iterations than rows":
+        _rewritten(latest, meta={"iteration": 99})
+    elif damage == "NaN theta":
+        _rewritten(latest, **{"state/theta": lambda x: np.full_like(x, np.nan)})
+    else:
+        latest.unlink()
+        latest.mkdir()
+    ck = Checkpoints(folder)
+    template = _template(run)
+    got = ck.load(run.name, [run], template)
+    assert got is not None and ck.loaded == older, (got, ck.loaded)
+    assert got[0] == int(older.name.split(".it-")[1][:9]) and len(got[2]) == got[0]
+    ck.forget(run.name)                               # after training: no traceback
+    assert not older.exists()
+
+
+def _template(run):
+    """A state of the run's members' structure (what the loop hands the loader)."""
+    import jax
+    import jax.numpy as jnp
+
+    alg = run.method.make(run.env, run.policy, run.config)
+    one = alg.init(jnp.asarray(run.theta0, jnp.result_type(float)))
+    return jax.tree.map(lambda x: jnp.stack([x] * run.seeds), one)
+
+
+def test_a_checkpoints_path_that_is_a_file_is_one_line(tmp_path, capsys):
+    from helpers import one_error_line
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_MCEM)
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "checkpoints").write_text("not a folder")
+    assert main(["run", str(cfg), "--out", str(out), "--quiet", "--overwrite"]) == 2
+    line = one_error_line(capsys)
+    assert str(out / "checkpoints") in line and "is a file" in line, line

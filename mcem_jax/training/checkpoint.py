@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax.training.files import atomic, clean_stray, safe_name
+from mcem_jax.training.files import OutputError, atomic, clean_stray, safe_name
 from mcem_jax.training.run import identity, plain
 
 FORMAT = 1
@@ -83,6 +83,9 @@ class Checkpoints:
 
     def __init__(self, folder, every: float = 60.0):
         self.folder, self.every = Path(folder), float(every)
+        if self.folder.exists() and not self.folder.is_dir():
+            raise OutputError(f"{self.folder} is a file, where the checkpoints' folder goes: "
+                              "move it away (or use another --out)")
         self._last = time.monotonic()
         clean_stray(self.folder)            # a write a kill cut short
 
@@ -91,7 +94,8 @@ class Checkpoints:
         return time.monotonic() - self._last >= self.every
 
     def _files(self, name: str) -> list[Path]:
-        return sorted(self.folder.glob(f"{safe_name(name)}.it-*.npz"))
+        """``name``'s checkpoints, oldest first (a folder under a checkpoint's name is none)."""
+        return sorted(p for p in self.folder.glob(f"{safe_name(name)}.it-*.npz") if p.is_file())
 
     def save(self, name: str, runs, iteration: int, state, rows) -> None:
         """Training of ``runs`` after ``iteration`` iterations: ``state`` (host arrays, the
@@ -124,12 +128,15 @@ class Checkpoints:
                 if meta.get("format") != FORMAT or meta.get("fingerprint") != want:
                     continue
                 state = from_named(template, data, "state/", batched=True)
-            except Exception:            # noqa: BLE001 - a truncated or foreign file: the one before
+                n = int(meta["iteration"])
+                rows = [[{k.split("/", 2)[2]: v[i] for k, v in data.items()
+                          if k.startswith(f"rows/{p}/")} for p in range(len(runs))]
+                        for i in range(n)]
+                theta = np.asarray(getattr(state, "theta", np.zeros(0)), float)
+            except Exception:  # noqa: BLE001 - truncated, foreign, short of rows: the one before
                 continue
-            n = int(meta["iteration"])
-            rows = [[{k.split("/", 2)[2]: v[i] for k, v in data.items()
-                      if k.startswith(f"rows/{p}/")} for p in range(len(runs))]
-                    for i in range(n)]
+            if not np.all(np.isfinite(theta)):   # training never keeps one: damaged, the one before
+                continue
             self.loaded = path
             return n, state, rows
         return None
