@@ -225,3 +225,79 @@ def test_a_checkpoints_path_that_is_a_file_is_one_line(tmp_path, capsys):
     assert main(["run", str(cfg), "--out", str(out), "--quiet", "--overwrite"]) == 2
     line = one_error_line(capsys)
     assert str(out / "checkpoints") in line and "is a file" in line, line
+
+
+def _session_told(tmp_path, n: int = 1):
+    """A session of the synthetic config with ``n`` iterations told; its folder."""
+    import json
+    from pathlib import Path
+
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "synthetic.toml"
+    folder = tmp_path / "s"
+    for i in range(n):
+        args = ["ask", str(folder)] + (["--config", str(cfg)] if i == 0 else [])
+        assert main(args) == 0
+        plan = json.loads((folder / "plan.json").read_text())
+        (tmp_path / "r.json").write_text(json.dumps(
+            dict(iteration=i, rewards=[[0.5] * (h + 1) for h in plan["horizons"]])))
+        assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 0
+    assert main(["ask", str(folder)]) == 0
+    plan = json.loads((folder / "plan.json").read_text())
+    (tmp_path / "r.json").write_text(json.dumps(
+        dict(iteration=n, rewards=[[0.5] * (h + 1) for h in plan["horizons"]])))
+    return folder, cfg
+
+
+def test_a_full_disk_in_tell_changes_neither_the_state_nor_the_metrics(tmp_path, monkeypatch,
+                                                                      capsys):
+    """``tell`` rewrote metrics.csv, then failed to write state.npz: the two disagreed."""
+    import errno
+    from pathlib import Path
+
+    import mcem_jax.training.files as files
+    from helpers import one_error_line
+
+    folder, _ = _session_told(tmp_path)
+    before = {n: (folder / n).read_bytes() for n in ("metrics.csv", "state.npz")}
+    real = files.os.replace
+
+    def full(src, dst):
+        if Path(dst).name == "state.npz":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(src, dst)
+    monkeypatch.setattr(files.os, "replace", full)
+    capsys.readouterr()
+    assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 2
+    line = one_error_line(capsys)
+    assert "state.npz" in line and "No space left" in line, line
+    assert {n: (folder / n).read_bytes() for n in before} == before
+    assert not list(folder.glob(".*.tmp"))                                # no temporary left
+    monkeypatch.setattr(files.os, "replace", real)
+    assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 0     # and it tells later
+
+
+def test_ask_with_a_config_on_a_session_whose_config_is_gone_keeps_its_state(tmp_path, capsys):
+    """With config.toml deleted, ``ask --config`` (the advice its error gave) started a fresh
+    session over state.npz: the told iterations were gone."""
+    from helpers import one_error_line
+
+    folder, cfg = _session_told(tmp_path, n=2)
+    state = (folder / "state.npz").read_bytes()
+    (folder / "config.toml").unlink()
+    capsys.readouterr()
+    assert main(["ask", str(folder), "--config", str(cfg)]) == 2
+    line = one_error_line(capsys)
+    assert "state.npz (2 iteration(s) told) but no config.toml" in line, line
+    assert (folder / "state.npz").read_bytes() == state
+
+
+def test_a_missing_state_file_is_named_as_missing(tmp_path, capsys):
+    """It was 'not a session state file (FileNotFoundError)'."""
+    from helpers import one_error_line
+
+    folder, _ = _session_told(tmp_path)
+    (folder / "state.npz").unlink()
+    capsys.readouterr()
+    assert main(["ask", str(folder)]) == 2
+    line = one_error_line(capsys)
+    assert "state.npz is missing" in line and "FileNotFoundError" not in line, line

@@ -55,7 +55,7 @@ from mcem_jax.core.base import LinePlan, Plan, Results
 from mcem_jax.experiments.config import ConfigError, load_runs
 from mcem_jax.training.checkpoint import from_named, named_leaves
 from mcem_jax.training.driver import jitted, tell_returns, tell_rollouts
-from mcem_jax.training.files import atomic
+from mcem_jax.training.files import atomic, atomic_together
 from mcem_jax.training.program import iteration_keys, seed_keys
 from mcem_jax.training.run import Run, identity
 
@@ -101,6 +101,10 @@ class Session:
 
     # -- the state file ---------------------------------------------------------------------
     def save(self) -> None:
+        with atomic(self.folder / "state.npz", "wb") as f:
+            f.write(self._state_bytes())
+
+    def _state_bytes(self) -> bytes:
         arrays = named_leaves(self.state, "state/")
         if isinstance(self.pending, LinePlan):
             arrays.update(named_leaves(self.told, "told/"))
@@ -112,11 +116,14 @@ class Session:
                                                     source=self.source)))
         buf = io.BytesIO()
         np.savez(buf, **arrays)
-        with atomic(self.folder / "state.npz", "wb") as f:
-            f.write(buf.getvalue())
+        return buf.getvalue()
 
     def load(self) -> None:
         path = self.folder / "state.npz"
+        if not path.exists():
+            raise SessionError(f"{path} is missing: the session's state (its config.toml is "
+                               "there); put state.npz back, or move the folder away to start a "
+                               "new session")
         try:
             with np.load(path) as z:
                 data = {k: z[k] for k in z.files}
@@ -188,15 +195,18 @@ class Session:
             row["step_norm"] = float(np.linalg.norm(np.asarray(self.state.theta) - theta_k))
         row["theta"] = " ".join(f"{v:.9g}" for v in np.asarray(self.state.theta))
         self.pending = None
-        self._write_row(row, theta_k)   # first: a crash before save() re-tells, replacing it
-        self.save()
+        # both files or neither (a full disk); metrics.csv first: a kill between the two leaves
+        # the plan pending, and its tell again replaces the rows
+        atomic_together([(self.folder / "metrics.csv", self._metrics_text(row, theta_k)),
+                         (self.folder / "state.npz", self._state_bytes())])
         return row
 
-    def _write_row(self, row: dict, theta_k) -> None:
+    def _metrics_text(self, row: dict, theta_k) -> str:
         """``metrics.csv`` in the schema of ``run``'s (:mod:`mcem_jax.experiments.records`): iteration
         ``k``'s row (``theta_k``, the counts before it, its rollouts' return) in place of any
         earlier row of ``k`` or later, and row ``k + 1`` (``theta_{k+1}``, the counts after
-        it), written whole: a tell repeated after a crash adds no row."""
+        it), as text (written by tell with the state): a tell repeated after a crash adds no
+        row."""
         from mcem_jax.experiments.records import header
         from mcem_jax.experiments.records import row as record
 
@@ -225,8 +235,7 @@ class Session:
         w = csv.writer(out, lineterminator="\n")
         w.writerow(header(np.size(theta_k)))
         w.writerows(kept + [now, after])
-        with atomic(path) as f:
-            f.write(out.getvalue())
+        return out.getvalue()
 
     def check_returns(self, results: dict):
         """A line search's results: ``iteration`` and ``returns`` (one mean return per point)."""
@@ -399,6 +408,14 @@ def open_session(folder, config=None, overrides=()) -> Session:
         session = Session(folder, runs[0], source)
         session.load()
         return session
+    state = folder / "state.npz"
+    if state.exists() or (folder / "metrics.csv").exists():
+        # a session whose config.toml is gone: starting anew would write over what was told
+        what = "state.npz" if state.exists() else "metrics.csv"
+        raise SessionError(f"{folder} holds a session's {what}{_told(state)} but no "
+                           f"config.toml: put its config back as {saved} "
+                           "(the resolved config it started with) to go on, or move the folder "
+                           "away to start a new session; nothing was changed")
     if config is None:
         raise SessionError(f"{folder} holds no session yet: give --config CONFIG to start one")
     runs = load_runs(config, list(overrides) + ["train.seeds=1"])
@@ -413,6 +430,15 @@ def open_session(folder, config=None, overrides=()) -> Session:
         f.write(tomli_w.dumps(resolved_table(runs[0])))
     session.save()
     return session
+
+
+def _told(state: Path) -> str:
+    """`` (N iterations told)`` from a state file, or ``""`` when it cannot be read."""
+    try:
+        with np.load(state) as z:
+            return f" ({int(z['state/iteration'])} iteration(s) told)"
+    except Exception:                     # noqa: BLE001 - the count is only a courtesy
+        return ""
 
 
 def _source(folder: Path) -> str:

@@ -48,9 +48,65 @@ def atomic(path: str | Path, mode: str = "w", **open_kwargs):
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         if isinstance(e, OSError):
-            raise OutputError(f"cannot write {path}: {e.strerror or e} (the files written "
-                              "before it are kept)") from None
+            raise OutputError(_cannot(path, e)) from None
         raise
+
+
+def _cannot(path: Path, e: OSError) -> str:
+    """The one line of a write that failed; what was written before it stays, except in a
+    folder this command created, which a failed command removes unless it holds results
+    (:func:`forget_created`)."""
+    kept = "" if path.parent in _CREATED else " (the files written before it are kept)"
+    return f"cannot write {path}: {e.strerror or e}{kept}"
+
+
+def atomic_together(contents: list[tuple[Path, bytes | str]]) -> None:
+    """Several files written whole, all or none: each to a temporary file first (a failure
+    leaves every file as it was), then put in place in the given order; if one cannot be put
+    in place, those put before it are put back (from a hard link kept of each old file). A kill
+    between two renames leaves the earlier files new and the later ones old, so give first the
+    file whose being ahead is harmless. A failure is an :class:`OutputError` naming the file."""
+    temps, backups, done = [], {}, []
+    unchanged = lambda path, e: OutputError(
+        f"cannot write {path}: {e.strerror or e} (none of "
+        f"{', '.join(Path(p).name for p, _ in contents)} was changed)")
+    try:
+        for path, data in contents:
+            path = Path(path)
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX,
+                                           dir=path.parent)
+                temps.append((tmp, path))
+                os.fchmod(fd, 0o666 & ~_umask())
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data if isinstance(data, bytes) else data.encode("utf-8"))
+                    f.flush()
+                    os.fsync(f.fileno())
+                if path.exists():
+                    backups[path] = Path(f"{tmp}.old{TMP_SUFFIX}")
+                    os.link(path, backups[path])
+            except OSError as e:
+                raise unchanged(path, e) from None
+        for tmp, path in temps:
+            try:
+                os.replace(tmp, path)
+            except OSError as e:
+                for earlier in reversed(done):          # put back what was put in place
+                    if earlier in backups:
+                        os.replace(backups.pop(earlier), earlier)
+                    else:
+                        os.unlink(earlier)
+                raise unchanged(path, e) from None
+            done.append(path)
+            if path.parent in _CREATED:
+                _WRITTEN.append(path)
+    finally:
+        for tmp, _ in temps:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        for b in backups.values():
+            with contextlib.suppress(OSError):
+                os.unlink(b)
 
 
 TMP_SUFFIX = ".tmp"
