@@ -301,3 +301,38 @@ def test_a_missing_state_file_is_named_as_missing(tmp_path, capsys):
     assert main(["ask", str(folder)]) == 2
     line = one_error_line(capsys)
     assert "state.npz is missing" in line and "FileNotFoundError" not in line, line
+
+
+def test_a_full_disk_in_the_sweeps_store_is_one_line(tmp_path, monkeypatch, capsys):
+    """``sqlite3.OperationalError: database or disk is full`` in ``store.put_many`` was a
+    traceback."""
+    import sqlite3
+
+    import mcem_jax.experiments.store as store
+    from helpers import one_error_line
+
+    real = sqlite3.connect
+
+    class Full:
+        def __init__(self, db):
+            self.db = db
+
+        def __getattr__(self, name):
+            return getattr(self.db, name)
+
+        def __enter__(self):
+            return self.db.__enter__()
+
+        def __exit__(self, *exc):
+            return self.db.__exit__(*exc)
+
+        def executemany(self, sql, rows):
+            raise sqlite3.OperationalError("database or disk is full")
+    monkeypatch.setattr(store.sqlite3, "connect", lambda *a, **k: Full(real(*a, **k)))
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_MCEM)
+    capsys.readouterr()
+    assert main(["sweep", str(cfg), "--grid", "algo.gamma=0.8,0.9", "--out",
+                 str(tmp_path / "sw"), "--quiet"]) == 2
+    line = one_error_line(capsys)
+    assert "database or disk is full" in line and "sweep.sqlite" in line, line

@@ -70,14 +70,20 @@ class Store:
         return self.db.execute("SELECT 1 FROM points WHERE key = ?", (key,)).fetchone() is not None
 
     def put_many(self, rows) -> None:
-        """``rows``: ``(key, sweep, variant, point, config, result)``; one transaction."""
-        with self.db:
-            self.db.executemany(
-                "INSERT OR IGNORE INTO points (key, sweep, variant, point, config, result) "
-                "VALUES (?, ?, ?, ?, ?, ?)",
-                [(k, sw, v, json.dumps(p, sort_keys=True), json.dumps(c, default=float),
-                  json.dumps({n: np.asarray(r[n]).tolist() for n in RESULT_KEYS}))
-                 for k, sw, v, p, c, r in rows])
+        """``rows``: ``(key, sweep, variant, point, config, result)``; one transaction (a full
+        disk or a read-only file is a :class:`StoreError`, and the store keeps what it had)."""
+        rows = [(k, sw, v, json.dumps(p, sort_keys=True), json.dumps(c, default=float),
+                 json.dumps({n: np.asarray(r[n]).tolist() for n in RESULT_KEYS}))
+                for k, sw, v, p, c, r in rows]
+        try:
+            with self.db:
+                self.db.executemany(
+                    "INSERT OR IGNORE INTO points (key, sweep, variant, point, config, result) "
+                    "VALUES (?, ?, ?, ?, ?, ?)", rows)
+        except sqlite3.DatabaseError as e:
+            raise StoreError(f"cannot store {len(rows)} point(s) in {self.path}: {e} (the points "
+                             "stored before are kept; free the space and rerun the same command "
+                             "to train the rest)") from None
 
     def rows(self, sweep: str | None = None) -> list[dict]:
         q = "SELECT key, sweep, variant, point, result FROM points"
