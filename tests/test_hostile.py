@@ -234,14 +234,13 @@ def _session_told(tmp_path, n: int = 1):
 
     cfg = Path(__file__).resolve().parents[1] / "configs" / "synthetic.toml"
     folder = tmp_path / "s"
+    assert main(["ask", str(folder), "--config", str(cfg)]) == 0
     for i in range(n):
-        args = ["ask", str(folder)] + (["--config", str(cfg)] if i == 0 else [])
-        assert main(args) == 0
         plan = json.loads((folder / "plan.json").read_text())
         (tmp_path / "r.json").write_text(json.dumps(
             dict(iteration=i, rewards=[[0.5] * (h + 1) for h in plan["horizons"]])))
         assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 0
-    assert main(["ask", str(folder)]) == 0
+        assert main(["ask", str(folder)]) == 0
     plan = json.loads((folder / "plan.json").read_text())
     (tmp_path / "r.json").write_text(json.dumps(
         dict(iteration=n, rewards=[[0.5] * (h + 1) for h in plan["horizons"]])))
@@ -336,3 +335,23 @@ def test_a_full_disk_in_the_sweeps_store_is_one_line(tmp_path, monkeypatch, caps
                  str(tmp_path / "sw"), "--quiet"]) == 2
     line = one_error_line(capsys)
     assert "database or disk is full" in line and "sweep.sqlite" in line, line
+
+
+@pytest.mark.parametrize("extra", [{"faild": [True]}, {"padding": "x" * 1000}])
+def test_a_results_file_with_a_key_it_has_no_use_for_is_refused_naming_it(tmp_path, capsys,
+                                                                         extra):
+    """``"faild": [...]`` (a misspelt ``failed``: its rollouts would be learned from) and a
+    padding key were accepted without a word."""
+    import json
+
+    from helpers import one_error_line
+
+    folder, _ = _session_told(tmp_path, n=0)
+    results = json.loads((tmp_path / "r.json").read_text())
+    (tmp_path / "r.json").write_text(json.dumps(dict(results, **extra)))
+    state = (folder / "state.npz").read_bytes()
+    capsys.readouterr()
+    assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 2
+    line = one_error_line(capsys)
+    assert f"unknown key(s) '{next(iter(extra))}'" in line and len(line) < 300, line
+    assert (folder / "state.npz").read_bytes() == state

@@ -241,6 +241,7 @@ class Session:
         """A line search's results: ``iteration`` and ``returns`` (one mean return per point)."""
         line = self.pending
         n = int(line.points.shape[0])
+        _known_keys(results, ("iteration", "returns"), "a line search's")
         _check_iteration(results, int(line.iteration), "the pending line search")
         if "returns" not in results:
             raise SessionError(f"results.returns is missing: {n} numbers, the mean return of "
@@ -257,6 +258,7 @@ class Session:
         plan = self.pending
         m, T = plan.eps.shape[0], int(plan.steps)
         K = self.run.env.num_rewards
+        _known_keys(results, ("iteration", "rewards", "failed", "obs"), "a rollouts'")
         _check_iteration(results, int(plan.iteration), "the pending plan")
         rewards = results.get("rewards")
         if rewards is None:
@@ -486,6 +488,16 @@ def _check_finite(path: str, r: np.ndarray) -> None:
         where = tuple(int(i) for i in np.argwhere(bad)[0])
         raise SessionError(f"{path}{list(where)} = {r[where]!r} is not a finite float32 (at "
                            f"most {float(np.finfo(np.float32).max):.3g})")
+
+
+def _known_keys(results: dict, known: tuple, what: str) -> None:
+    """Refuse keys a results file has no use for (a misspelt ``failed`` would otherwise be
+    ignored, and the rollouts it marks learned from), naming them."""
+    unknown = sorted(set(results) - set(known))
+    if unknown:
+        shown = ", ".join(repr(k[:40]) for k in unknown[:5]) + (", ..." if len(unknown) > 5 else "")
+        raise SessionError(f"results has unknown key(s) {shown}: {what} results file holds "
+                           f"{', '.join(known)}")
 
 
 def _check_iteration(results: dict, want: int, what: str) -> None:
