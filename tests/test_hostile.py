@@ -355,3 +355,87 @@ def test_a_results_file_with_a_key_it_has_no_use_for_is_refused_naming_it(tmp_pa
     line = one_error_line(capsys)
     assert f"unknown key(s) '{next(iter(extra))}'" in line and len(line) < 300, line
     assert (folder / "state.npz").read_bytes() == state
+
+
+def _one_line_refusal(tmp_path, capsys, config: str, args=(), files=None) -> str:
+    from helpers import one_error_line
+
+    for name, text in (files or {}).items():
+        path = tmp_path / name
+        if text is None:
+            path.mkdir()
+        else:
+            path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(config)
+    capsys.readouterr()
+    assert main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet", *args]) == 2
+    return one_error_line(capsys)
+
+
+RANDOMIZED = TINY_MCEM.replace("[algo]", "[env.randomize]\n{}\n[algo]")
+
+
+@pytest.mark.parametrize("entry, files, message", [
+    # bounds that overflow float32 passed validation and failed after compiling, unnamed
+    ("noise = { uniform = [0.0, 1e300] }", None,
+     "env.randomize.noise.uniform: 1e+300 does not fit in float32"),
+    ('models = "big.csv"', {"big.csv": "noise\n1e308\n"},
+     "model row 1, noise: 1e+308 does not fit in float32"),
+    # a folder was "no such file"
+    ('models = "winds"', {"winds": None}, "is a folder: give a file of models"),
+])
+def test_models_and_bounds_out_of_float32_or_not_files_are_named(tmp_path, capsys, entry,
+                                                                 files, message):
+    line = _one_line_refusal(tmp_path, capsys, RANDOMIZED.format(entry), files=files)
+    assert message in line, line
+
+
+def test_a_csv_of_models_with_a_byte_order_mark_is_read(tmp_path):
+    """A spreadsheet's UTF-8 CSV starts with a BOM, which made the first name unknown."""
+    from mcem_jax.core.randomize import read_models
+    from mcem_jax.experiments.registry import get_env
+
+    env = get_env("synthetic")
+    path = tmp_path / "m.csv"
+    path.write_bytes("\ufeffnoise\n0.01\n0.02\n".encode("utf-8"))
+    got = read_models(path, env, env.make_params())
+    assert list(got) == ["noise"] and got["noise"].tolist() == [0.01, 0.02]
+
+
+def test_a_models_path_given_with_set_says_where_it_was_looked_for(tmp_path, capsys,
+                                                                   monkeypatch):
+    """A ``--set`` path is the shell's (relative to the working directory), a config's own is
+    beside the config; the error said only 'no such file'."""
+    monkeypatch.chdir(tmp_path)
+    line = _one_line_refusal(tmp_path, capsys, TINY_MCEM,
+                             ["--set", 'env.randomize.models="nowhere.csv"'])
+    assert str(tmp_path / "nowhere.csv") in line and "working directory" in line, line
+
+
+@pytest.mark.parametrize("policy, message", [
+    ('[policy]\nname = "mlp"\nseed = -1\n', "policy.seed must be an integer in 0..2^63-1"),
+    # tried a 74.5 GiB allocation before its refusal
+    ('[policy]\nname = "mlp"\nhidden = [100000, 100000]\n',
+     "policy.hidden = [100000, 100000] (10,000,"),
+])
+def test_policy_values_are_refused_naming_the_key_before_anything_is_built(
+        tmp_path, capsys, monkeypatch, policy, message):
+    monkeypatch.setenv("MCEM_JAX_MEMORY", "8GiB")
+    line = _one_line_refusal(tmp_path, capsys, TINY_MCEM.replace("[algo]", policy + "[algo]"))
+    assert message in line, line
+
+
+def test_a_lock_that_is_a_folder_is_named(tmp_path, capsys):
+    from pathlib import Path
+
+    from helpers import one_error_line
+
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "synthetic.toml"
+    folder = tmp_path / "s"
+    folder.mkdir()
+    (folder / ".lock").mkdir()
+    capsys.readouterr()
+    assert main(["ask", str(folder), "--config", str(cfg)]) == 2
+    line = one_error_line(capsys)
+    assert str(folder / ".lock") in line, line

@@ -140,6 +140,9 @@ def kinds(params) -> tuple:
 # From a config table
 
 
+F32_MAX = float(np.finfo(np.float32).max)
+
+
 class RandomizeError(ValueError):
     """A bad ``[env.randomize]`` entry (the message names it)."""
 
@@ -153,6 +156,10 @@ def _numbers(path: str, value, n: int | None, booleans: bool = False) -> list[fl
     if not ok:
         want = f"a list of {n} finite numbers" if n else "a non-empty list of finite numbers"
         raise RandomizeError(f"{path} must be {want}, got {value!r}")
+    big = [v for v in value if abs(v) > F32_MAX]
+    if big:                              # the models are drawn and flown in float32
+        raise RandomizeError(f"{path}: {big[0]:g} does not fit in float32 (|x| <= "
+                             f"{F32_MAX:.4g}), in which models are drawn and flown")
     return [float(v) for v in value]
 
 
@@ -292,10 +299,14 @@ def read_models(source, env, nominal_params, what: str = "--models") -> dict[str
     if isinstance(source, (str, Path)):
         path = Path(source)
         where = f"{what} {path}"
+        if path.is_dir():
+            raise RandomizeError(f"{where} is a folder: give a file of models (.csv or .toml)")
         if not path.is_file():
-            raise RandomizeError(f"{where}: no such file")
+            raise RandomizeError(f"{where}: no such file (looked for {path.absolute()}; a path "
+                                 "given with --set is relative to the working directory, one "
+                                 "in a config to the config's folder)")
         try:
-            text = path.read_text(encoding="utf-8")
+            text = path.read_text(encoding="utf-8-sig")      # a spreadsheet's BOM is no name
         except (OSError, UnicodeDecodeError) as e:
             raise RandomizeError(f"{where}: cannot be read ({e})") from None
         if path.suffix == ".csv":
@@ -387,5 +398,9 @@ def _csv_columns(text: str, where: str) -> dict[str, list[float]]:
             if not math.isfinite(value):
                 raise RandomizeError(f"{where}: model row {line - 1}, {name}: not a finite "
                                      f"number: {cell.strip()!r}")
+            if abs(value) > F32_MAX:
+                raise RandomizeError(f"{where}: model row {line - 1}, {name}: {value:g} does "
+                                     f"not fit in float32 (|x| <= {F32_MAX:.4g}), in which "
+                                     "models are flown")
             columns[name].append(value)
     return columns

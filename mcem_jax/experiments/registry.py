@@ -23,6 +23,7 @@ from mcem_jax.core.base import NameError_, import_object
 from mcem_jax.core.environment import Env, ParamError, registered_envs
 from mcem_jax.core.policies import (ACTIVATIONS, SQUASHES, Policy, linear, mlp, rbf, rbf_centres,
                                     sigmoid_linear)
+from mcem_jax.training.resources import check_host
 
 # The built-in environments and the environment families, found by module name: importing
 # BUILTIN_ENVS registers the built-ins, and ENV_FAMILIES[prefix] makes ``PREFIX:NAME``. The
@@ -72,12 +73,21 @@ def _mlp(env: Env, hidden=(16,), activation: str = "tanh", squash: str = "none",
         raise NameError_(f"policy.hidden must be a non-empty list of layer sizes, got {hidden!r}")
     for h in hidden:
         _positive("hidden", h, integer=True)
-    if not isinstance(seed, int) or isinstance(seed, bool):
-        raise NameError_(f"policy.seed must be an integer, got {seed!r}")
+    _seed(seed)
+    sizes = [env.obs_size, *hidden, env.action_size]
+    n = sum(i * o + o for i, o in zip(sizes, sizes[1:]))
+    # the weights are drawn on the host (float64, then a list): refuse before, not after
+    check_host(40 * n, f"policy.hidden = {list(hidden)} ({n:,} parameters)", "policy.hidden")
     return mlp(env.obs_size, env.action_size, tuple(hidden),
                _choice("activation", activation, sorted(ACTIVATIONS)),
                _choice("squash", squash, SQUASHES), float(_positive("bound", bound)),
                float(_positive("init_scale", init_scale)), seed)
+
+
+def _seed(seed) -> int:
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2 ** 63:
+        raise NameError_(f"policy.seed must be an integer in 0..2^63-1, got {seed!r}")
+    return seed
 
 
 def _box(name: str, value, d: int) -> list[float]:
@@ -97,6 +107,7 @@ def _rbf(env: Env, n: int = 5, centres: str = "grid", low=-1.0, high=1.0, width=
     a grid of ``n`` centres per observation (``centres = "grid"``, ``n^d`` in all) or ``n``
     drawn uniformly (``"random"``); ``width`` per observation defaults to the grid's spacing
     (the box over ``n^(1/d)`` for random centres)."""
+    _seed(seed)
     d = env.obs_size
     _positive("n", n, integer=True)
     _choice("centres", centres, ("grid", "random"))

@@ -135,7 +135,9 @@ def folder_lock(path: str | Path, log=print, what: str = "another command"):
         path.parent.mkdir(parents=True, exist_ok=True)
         f = open(path, "a+")
     except OSError as e:
-        raise OutputError(f"cannot use the folder {path.parent}: {e.strerror or e}") from None
+        what = (f"{path}, the lock of {path.parent}," if path.parent.is_dir() else
+                f"the folder {path.parent}")
+        raise OutputError(f"cannot use {what}: {e.strerror or e}") from None
     with f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
