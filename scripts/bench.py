@@ -395,6 +395,23 @@ STEADY = (("mcem-jax run configs/synthetic.toml", "synthetic.toml", None, 200),
           ("mcem-jax sweep configs/helicopter_wind.toml", "helicopter_wind.toml", {}, 1))
 
 
+PAIRS = 3          # interleaved (N, 4 N) pairs of the steady-state table
+SPREAD = 1.5       # pairs further apart than this (max / min rate) are not judged
+
+
+def steady_doubt(rates: list[float], c_per_s: float | None) -> str | None:
+    """Why a steady-state rate from ``rates`` (one per pair) cannot be judged, or ``None``: a
+    difference of two noisy walls with a small denominator can read anything (a loaded
+    machine once printed 2322% of the C reference)."""
+    if any(not np.isfinite(r) or r <= 0 for r in rates):
+        return "a longer run was not slower than its shorter pair"
+    if max(rates) > SPREAD * min(rates):
+        return f"the pairs disagree ({min(rates):.3g} to {max(rates):.3g} steps/s)"
+    if c_per_s and float(np.median(rates)) > c_per_s:
+        return "above the C reference on every core, which no run here can be"
+    return None
+
+
 def bench_steady(args, rec):
     """The commands' steady state: ``mcem-jax run`` and ``mcem-jax sweep`` on the synthetic,
     RobBa and helicopter configs (a run trains its variants one by one, as ``run`` does; a
@@ -404,7 +421,10 @@ def bench_steady(args, rec):
     synthetic problem). Steady state by difference: the same training for ``N`` and for ``4 N``
     iterations, ``(steps_4N - steps_N) / (wall_4N - wall_N)``, so compilation, the final
     evaluation and every other fixed cost cancel; after a warm-up training (the compilation
-    cache filled), each timed twice, medians."""
+    cache filled), ``PAIRS`` interleaved pairs (N, then 4 N), a rate per pair, their median
+    and spread. A rate the page cannot stand behind is marked, not judged
+    (:func:`steady_doubt`): pairs that disagree, a longer run not slower, or more steps per
+    second than the C reference on every core."""
     from mcem_jax.experiments.config import load_sweep_grid
     from mcem_jax.experiments.sweep import expand
     from mcem_jax.training.loop import train, train_grouped
@@ -418,8 +438,8 @@ def bench_steady(args, rec):
     for label, config, grid, short in commands:
         path = ROOT / "configs" / config
         short = max(1, short // 5) if args.quick else short
-        got = {}
-        for iters in (short, short, 4 * short, short, 4 * short):     # the first: warm-up
+        got, pairs = {}, (2 if args.quick else PAIRS)
+        for iters in [short] + [short, 4 * short] * pairs:     # the first: warm-up
             sets = [f"train.iterations={iters}"]
             if grid is None:                  # mcem-jax run: each variant trained on its own
                 runs = load_runs(path, sets)
@@ -436,23 +456,29 @@ def bench_steady(args, rec):
                 ev = run.eval_rollouts * run.eval_steps * run.seeds * (run.iterations + 1)
                 steps += int(res["env_steps"][:, -1].sum()) + ev
             got.setdefault(iters, []).append((steps, wall))
-        got = {k: (v[-1][0], float(np.median([w for _, w in v[-2:]]))) for k, v in got.items()}
+        shorts, longs = got[short][1:], got[4 * short]           # the warm-up left out
+        rates = [(s4 - s1) / (w4 - w1) if w4 > w1 else float("inf")
+                 for (s1, w1), (s4, w4) in zip(shorts, longs)]
+        (s1, _), (s4, _) = shorts[-1], longs[-1]
+        w1, w4 = (float(np.median([w for _, w in v])) for v in (shorts, longs))
+        per_s = float(np.median(rates))
         batch = sum(run.seeds * getattr(run.config, "rollouts", 0) for run in runs)
-        (s1, w1), (s4, w4) = got[short], got[4 * short]
-        per_s = (s4 - s1) / max(w4 - w1, 1e-9)
         c_per_s = None
         if exe and runs[0].env.name == "synthetic":
             c_s = float(np.median([c_iteration_s(exe, batch, 20, threads) for _ in range(3)]))
             c_per_s = batch * T / c_s
         rows.append(dict(case=label, runs=len(runs), programs=programs,
                          iterations=[short, 4 * short], steps=[s1, s4], wall_s=[w1, w4],
-                         steps_per_s=per_s, c_batch=batch, c_steps_per_s=c_per_s,
-                         env=runs[0].env.name))
+                         steps_per_s=per_s, pair_steps_per_s=rates, c_batch=batch,
+                         c_steps_per_s=c_per_s, env=runs[0].env.name,
+                         doubt=steady_doubt(rates, c_per_s)))
         if args.match:
             rows[-1]["commit"] = git_commit()
-        print(f"steady {label}: {per_s:.3g} steps/s ({len(runs)} runs in {programs} "
-              f"program(s); {short} and {4 * short} iterations: {w1:.2f} s, {w4:.2f} s); C on a "
-              f"batch of {batch}: {c_per_s and f'{c_per_s:.3g}'} steps/s", flush=True)
+        print(f"steady {label}: {per_s:.3g} steps/s (pairs {min(rates):.3g}..{max(rates):.3g}; "
+              f"{len(runs)} runs in {programs} program(s); {short} and {4 * short} iterations: "
+              f"{w1:.2f} s, {w4:.2f} s); C on a batch of {batch}: "
+              f"{c_per_s and f'{c_per_s:.3g}'} steps/s"
+              + (f"; NOT JUDGED: {rows[-1]['doubt']}" if rows[-1]["doubt"] else ""), flush=True)
     if args.match:
         new = {r["case"]: r for r in rows}
         rows = [new.pop(r["case"], r) for r in rec.get("steady", [])] + list(new.values())
@@ -1251,8 +1277,10 @@ def target_rows(rec) -> list[tuple[str, str, bool]]:
     for q in rec.get("steady", []):
         if q.get("c_steps_per_s"):
             x = q["steps_per_s"] / q["c_steps_per_s"]
+            doubt = q.get("doubt")
             rows.append((f"`{q['case']}`, steady state: >= 50% of the C reference's steps/s",
-                         f"{x:.0%}", x >= 0.5))
+                         f"{x:.0%}" + (f" (not judged: {doubt})" if doubt else ""),
+                         None if doubt else x >= 0.5))
     for q in rec.get("early", []):
         rows.append((f"{q['case']}: the update <= {q['target']}x the full-length one",
                      f"{q['ratio']:.2f}x", q["ratio"] <= q["target"]))
@@ -1353,7 +1381,9 @@ def tables(rec) -> str:
     if "steady" in rec:
         out += ["### The commands in steady state: environment steps per second", "",
                 section_stamp(rec, "steady"),
-                "By difference of a run of N and of 4N iterations (fixed costs cancel); "
+                "By difference of a run of N and of 4N iterations (fixed costs cancel), the "
+                "median of interleaved pairs with their spread; a rate whose pairs disagree or "
+                "that beats C on every core is marked, not judged; "
                 "exploring, evaluation and line-search steps counted. A run trains its "
                 "variants one by one (as `mcem-jax run` does), a sweep its points as the fewest "
                 "programs. C: the reference on a batch of the same number of rollouts (seeds x "
@@ -1363,6 +1393,11 @@ def tables(rec) -> str:
         for r in rec["steady"]:
             frac = (f"{r['steps_per_s'] / r['c_steps_per_s']:.0%}" if r.get("c_steps_per_s")
                     else "n/a")
+            if r.get("doubt"):
+                frac += f" (not judged: {r['doubt']})"
+            if r.get("pair_steps_per_s"):
+                frac += (f"; pairs {min(r['pair_steps_per_s']):.3g}.."
+                         f"{max(r['pair_steps_per_s']):.3g}")
             c = f"{r['c_steps_per_s']:.3g}" if r.get("c_steps_per_s") else "n/a"
             at = (f" (commit {r['commit']})" if r.get("commit") and r["commit"] != rec["commit"]
                   else "")

@@ -439,3 +439,23 @@ def test_a_lock_that_is_a_folder_is_named(tmp_path, capsys):
     assert main(["ask", str(folder), "--config", str(cfg)]) == 2
     line = one_error_line(capsys)
     assert str(folder / ".lock") in line, line
+
+
+def test_a_steady_state_rate_the_page_cannot_stand_behind_is_marked_not_judged(monkeypatch):
+    """bench.py's steady state is a difference of two noisy walls: on a loaded machine it
+    printed 1.42e8 steps/s, 2322% of the C reference, as met. Interleaved pairs now give a
+    rate each; pairs that disagree, a longer run not slower, or a rate above C on every core
+    are marked and not judged."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "scripts"))
+    import bench
+
+    assert bench.steady_doubt([9.0e6, 9.5e6, 1.0e7], 1.6e7) is None
+    assert "disagree" in bench.steady_doubt([9.0e6, 2.5e7, 1.0e7], 1.6e7)
+    assert "not slower" in bench.steady_doubt([9.0e6, float("inf")], 1.6e7)
+    assert "above the C reference" in bench.steady_doubt([1.42e8, 1.40e8, 1.41e8], 6.1e6)
+    row = dict(case="mcem-jax run configs/synthetic.toml", steps_per_s=1.42e8,
+               c_steps_per_s=6.1e6, doubt=bench.steady_doubt([1.42e8, 1.4e8], 6.1e6))
+    (text, result, met), = [r for r in bench.target_rows({"steady": [row]}) if "steady" in r[0]]
+    assert met is None and "not judged" in result, (text, result, met)
