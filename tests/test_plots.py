@@ -105,3 +105,53 @@ def test_a_sweep_of_pairs_built_by_hand_prints_their_points(tmp_path):
     shown = [line for line in lines if " return " in line]
     assert len(shown) == 2
     assert "[sigma=0.5]" in shown[0] and "[sigma=1.0]" in shown[1]
+
+
+def _start_result(n=6, seeds=3):
+    it = np.arange(n)
+    th = np.stack([np.stack([np.linspace(-2, 2, n), np.linspace(0.5, 7, n)], 1)] * seeds)
+    return {"iteration": it, "eval_return": np.tile(np.linspace(0, 60, n), (seeds, 1)),
+            "theta": th}
+
+
+def test_the_landscape_and_curves_by_start_keep_their_legends_off_the_data(tmp_path, kept):
+    """Their legends covered curves and paths; the landscape's colour bar had odd ticks (a
+    linspace's levels); a band's meaning was said nowhere on the figure."""
+    xs, ys = np.linspace(-3, 3, 30), np.linspace(0, 8, 30)
+    V = 77.3 * np.exp(-((xs[:, None] + 1) ** 2 + (ys[None, :] - 4) ** 2) / 4)
+    runs = [((-2.0, 0.5), _start_result()), ((2.0, 7.0), _start_result())]
+    plots.landscape([("MCEM", xs, ys, V, runs)], tmp_path / "l.png")
+    plots.curves_by_start([("MCEM", runs), ("PoWER", runs)], tmp_path / "c.png")
+    for fig in kept:
+        fig.canvas.draw()
+        data = [ax for ax in fig.axes if ax.get_legend() is not None]
+        assert data
+        boxes = [ax.get_legend().get_window_extent() for ax in data]
+        for ax, legend in zip(data, boxes):
+            assert not legend.overlaps(ax.get_window_extent()), "the legend covers the axes"
+        assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+    bar = [ax for ax in kept[0].axes if ax.get_legend() is None][0]
+    ticks = bar.get_yticks()
+    assert len(ticks) >= 3 and np.allclose(np.diff(ticks), np.diff(ticks)[0])
+    step = np.diff(ticks)[0]
+    assert np.isclose(step / 10 ** np.floor(np.log10(step)), [1, 1.5, 2, 2.5, 3, 4, 5, 6, 8]).any(), ticks
+    assert "sd" in kept[1].axes[0].get_legend().get_title().get_text()
+
+
+def test_the_test_sets_picture_shows_its_worst_model(tmp_path, kept):
+    """The colour scale was clipped at the 5th percentile, so the worst model looked like the
+    next ones; it is now in the 'under' colour and ringed, with its value."""
+    gx, gy = np.meshgrid(np.linspace(0, 1, 6), np.linspace(0, 1, 6))
+    models = {"a": gx.ravel(), "b": gy.ravel()}
+    means = np.tile(np.linspace(10, 20, 36), (2, 1))
+    means[:, 7] = -5000.0                                   # one disaster
+    plots.test_set([("PoWER", models, means, np.zeros(36, bool))], tmp_path / "t.png")
+    fig = kept[0]
+    ax = fig.axes[0]
+    texts = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert any("worst model: -5000" in t for t in texts), texts
+    sc = ax.collections[0]
+    colours = sc.to_rgba(sc.get_array())
+    assert np.allclose(colours[7], plots.plt.get_cmap("viridis").with_extremes(
+        under="magenta").get_under())
+    assert not np.allclose(colours[8], colours[7])

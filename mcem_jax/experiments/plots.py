@@ -56,8 +56,18 @@ def learning_curves(curves, path: str | Path, title: str = "", ylabel: str = "re
     ax_it.set_ylabel(ylabel)
     for ax in (ax_it, ax_ro, ax_st):
         ax.grid(alpha=0.3)
-    ax_it.legend(fontsize=8)
+    ax_it.legend(fontsize=8, title=BAND, title_fontsize=7)
     return _save(fig, path, title)
+
+
+# what a shaded band is, said on every figure that draws one
+BAND = "mean over seeds; band: +-1 sd"
+
+
+def _legend_below(ax, n: int, **kw):
+    """The legend under the axes, outside the data (a legend inside covered curves and paths)."""
+    return ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16),
+                     ncol=max(1, min(2, n)), frameon=False, **kw)
 
 
 def landscape(panels, path: str | Path, title: str = "", params=(0, 1)):
@@ -69,7 +79,7 @@ def landscape(panels, path: str | Path, title: str = "", params=(0, 1)):
     n = len(panels)
     fig, axes = plt.subplots(1, n, figsize=(5.2 * n + 0.8, 4.4), squeeze=False)
     vmax = max(float(np.nanmax(p[3])) for p in panels) or 1.0
-    levels = np.linspace(0.0, vmax, 15)
+    levels = MaxNLocator(nbins=14).tick_values(0.0, vmax)      # round values, not a linspace's
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, (ptitle, xs, ys, V, runs) in zip(axes[0], panels):
         cs = ax.contourf(xs, ys, np.asarray(V).T, levels=levels, cmap="viridis")
@@ -88,8 +98,9 @@ def landscape(panels, path: str | Path, title: str = "", params=(0, 1)):
         ax.set_ylabel(f"theta[{j}]")
         ax.set_title(ptitle, fontsize=10)
         if runs:
-            ax.legend(fontsize=7, loc="upper right")
-    fig.colorbar(cs, ax=axes[0].tolist(), label="J(theta): return of the deterministic policy")
+            _legend_below(ax, len(runs))
+    fig.colorbar(cs, ax=axes[0].tolist(), label="J(theta): return of the deterministic policy",
+                 ticks=MaxNLocator(nbins=7))
     return _save(fig, path, title, tight=False)
 
 
@@ -107,9 +118,9 @@ def curves_by_start(panels, path: str | Path, title: str = ""):
         ax.set_title(ptitle, fontsize=10)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _legend_below(ax, len(runs), title=BAND, title_fontsize=7)
     axes[0][0].set_ylabel("return of the deterministic policy")
-    return _save(fig, path, title)
+    return _save(fig, path, title, tight=False)
 
 
 def episode_trace(episodes, path: str | Path, title: str = ""):
@@ -233,7 +244,7 @@ def sweep_curves(items, panel_axis: str | None, path: str | Path, title: str = "
         ax.set_title(f"{panel_axis} = {v}" if panel_axis else "", fontsize=10)
         ax.set_xlabel("rollouts used")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, title=BAND, title_fontsize=7)
     axes[0][0].set_ylabel(ylabel)
     return _save(fig, path, title)
 
@@ -254,26 +265,33 @@ def test_set(panels, path: str | Path, title: str = ""):
         fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols + 1.2, 3.8 * rows),
                                  squeeze=False, sharex=True, sharey=True)
         allm = np.concatenate([np.asarray(m).mean(axis=0) for _, _, m, _ in panels])
+        # the scale from the 5th percentile up, so a few disasters do not flatten it; the
+        # models below it in the 'under' colour, and each panel's worst model ringed
         vmin, vmax = np.percentile(allm, 5), allm.max()
+        cmap = plt.get_cmap("viridis").with_extremes(under="magenta")
         x, y = (np.asarray(models[n], float) for n in varied)
         for ax in axes.flat[len(panels):]:
             ax.set_visible(False)
         for ax, (label, _, means, crashed) in zip(axes.flat, panels):
-            sc = ax.scatter(x, y, c=np.clip(np.asarray(means).mean(axis=0), vmin, vmax),
-                            vmin=vmin, vmax=vmax, cmap="viridis", s=36)
+            mean = np.asarray(means).mean(axis=0)
+            sc = ax.scatter(x, y, c=mean, vmin=vmin, vmax=vmax, cmap=cmap, s=36)
+            w = int(np.argmin(mean))
+            ax.scatter(x[w], y[w], s=160, facecolors="none", edgecolors="black", lw=1.5,
+                       label=f"worst model: {mean[w]:.4g}")
             crashed = np.asarray(crashed, bool)
-            ax.scatter(x[crashed], y[crashed], marker="x", c="red", s=60,
-                       label=f"a flight ended early ({int(crashed.sum())})")
+            if crashed.any():
+                ax.scatter(x[crashed], y[crashed], marker="x", c="red", s=60,
+                           label=f"a flight ended early ({int(crashed.sum())})")
             ax.set_title(textwrap.fill(label, 40), fontsize=10)
             ax.grid(alpha=0.3)
-            if crashed.any():
-                ax.legend(fontsize=7, loc="upper right")
+            _legend_below(ax, 2)
         for ax in axes[-1]:
             ax.set_xlabel(varied[0])
         for ax in axes[:, 0]:
             ax.set_ylabel(varied[1])
-        fig.colorbar(sc, ax=list(axes.flat), label=f"mean return over seeds (clipped at the "
-                     f"5th percentile, {vmin:.4g})")
+        fig.colorbar(sc, ax=list(axes.flat), extend="min",
+                     label=f"mean return over seeds (magenta: below the 5th percentile, "
+                     f"{vmin:.4g})")
         return _save(fig, path, title, tight=False)
     fig, ax = plt.subplots(figsize=(8, 4))
     if len(varied) == 1:
