@@ -120,7 +120,7 @@ def test_a_sweeps_count_of_points_to_run_says_why_it_is_fewer(tmp_path):
 
 
 def test_export_and_test_write_a_new_folder_inside_the_run_as_the_readme_says(tmp_path,
-                                                                            capsys):
+                                                                            capsys, monkeypatch):
     """The README said every command writes a fresh folder, while ``export`` and ``test``
     write into the run folder: the README now says where each writes, and that is where they
     write, a folder of their own that a second command does not overwrite unasked."""
@@ -143,6 +143,21 @@ def test_export_and_test_write_a_new_folder_inside_the_run_as_the_readme_says(tm
     capsys.readouterr()
     assert main(["export", str(run)]) == 2
     assert str(run / "export") in one_error_line(capsys)
+    # a full disk in a new folder: the folder goes, and the line no longer says files are kept
+    import errno
+
+    import mcem_jax.training.files as files
+    real = files.os.replace
+
+    def full(src, dst):
+        if Path(dst).name == "controllers.npz":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(src, dst)
+    monkeypatch.setattr(files.os, "replace", full)
+    assert main(["export", str(run), "--out", str(tmp_path / "e2")]) == 2
+    line = one_error_line(capsys)
+    assert "controllers.npz" in line and "are kept" not in line, line
+    assert not (tmp_path / "e2").exists()
 
 
 def _checkpointed(tmp_path):
