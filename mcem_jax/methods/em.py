@@ -262,21 +262,10 @@ def m_step(theta, stats: RolloutStats, horizons, *, elite: int, elite_rule: str,
     return theta + step, info
 
 
-def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(),
-            rollout_sharding=None) -> Algorithm:
-    """``init(theta0) -> state`` and ``update(state, key, hparams) -> (state, Metrics)``.
-
-    ``config``: an ``EMConfig`` (MCEM, or ``algo="power"``) or a ``PoWERConfig``; ``hparams``
-    an ``EMHParams`` (or, for PoWER, a ``PoWERHParams``).
-
-    ``update`` is a pure function (jit, vmap or shard it as you like); the
-    rollouts, E-step, selection and M-step all happen inside it. ``rollout_sharding`` (a
-    1-D ``NamedSharding``) lays the ``m`` rollouts of one update over its devices; the
-    M-step's sums become all-reduces. Leave it ``None`` under a ``vmap`` (the training loop
-    shards its (run, seed) axis instead).
-    """
+def _resolve(env: Env, policy: Policy, config, rollout_sharding):
+    """Step 1: the given config checked and resolved for this environment and policy (PoWER's
+    as MCEM's, the rollout axis and chunk chosen)."""
     check_config(config)
-    given = config
     if isinstance(config, PoWERConfig):
         config = config.em_config()
     if policy.num_channels != env.num_rewards:
@@ -288,18 +277,19 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
     if cfg.chunk is None:        # rollouts sharded over devices are not chunked unasked
         cfg = cfg._replace(chunk=0 if rollout_sharding is not None else
                            auto_chunk(cfg.rollouts, policy.n_params))
-    m, T_max, N = cfg.rollouts, cfg.T_max, cfg.reuse
-    d, K, ch = policy.n_params, env.num_rewards, policy.channel_of_param
+    return cfg
 
-    def init(theta0) -> EMState:
-        theta = jnp.asarray(theta0, jnp.result_type(float))
-        if theta.shape != (d,):
-            raise ValueError(f"theta0 must have shape ({d},), got {theta.shape}")
-        return EMState(theta, jnp.zeros((), jnp.int32), jnp.ones((d,), theta.dtype),
-                       reuse.empty(N, d, K, theta.dtype))
+
+def _draws(cfg, rollout_sharding):
+    """Step 2: ``(prepare, base_sigma, reward_weights)``: an iteration's horizons ``T_i ~ a(T)``,
+    exploration std and rollout keys; ``hparams.sigma`` as one std per parameter; ``b(t) = b0
+    rho^t``, geometric (thesis eq 2.11) or uniform."""
+    m, T_max = cfg.rollouts, cfg.T_max
+
+    def base_sigma(state: EMState, hp: EMHParams):
+        return jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype), state.theta.shape)
 
     def prepare(state: EMState, key, hp: EMHParams):
-        """The iteration's horizons, exploration std and rollout keys."""
         k_h, k_r = jax.random.split(key)
         if cfg.horizon == "fixed":
             horizons = jnp.full((m,), T_max - 1, jnp.int32)
@@ -311,35 +301,41 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
             horizons = jax.lax.with_sharding_constraint(horizons, rollout_sharding)
         return horizons, base_sigma(state, hp), keys
 
-    def base_sigma(state: EMState, hp: EMHParams):
-        """``hparams.sigma`` as one std per parameter (the scale ``sigma_scale`` multiplies)."""
-        return jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype), state.theta.shape)
-
     def reward_weights(hp, dtype):
-        """``b(t) = b0 * rho^t``: geometric (thesis eq 2.11) or uniform."""
         if cfg.weights == "uniform":
             b0, rho = uniform_weights(T_max)
         else:
             b0, rho = geometric_weights(hp.gamma, hp.delta)
         return jnp.asarray(b0, dtype), jnp.asarray(rho, dtype)
 
+    return prepare, base_sigma, reward_weights
+
+
+def _accelerations(env: Env, policy: Policy, cfg):
+    """Step 3: the accelerations composed onto the EM step (:mod:`mcem_jax.methods.accel.base`):
+    reuse, best-rollout selection, variance adaptation, the line search."""
     def evaluate_point(th, k, hp):
         """A line-search point's mean return and steps (``ls_rollouts`` of ``ls_steps``)."""
         v, st = evaluate(env, policy, th, k, hp.env, n=cfg.ls_rollouts, T=cfg.ls_steps,
                          rollout_axis=cfg.rollout_axis)
         return v, jnp.sum(st.steps)
 
-    # the accelerations, composed onto the EM step (mcem_jax.methods.accel.base)
-    accel = chain(reuse.transform(N, ch, cfg.elite_rule),
-                  elite.transform(cfg.elite, cfg.elite_rule),
-                  variance.transform(cfg.variance, ch),
-                  ls.transform(cfg.line_search, evaluate_point, max_multiple=cfg.ls_max,
-                               rollouts=cfg.ls_rollouts))
+    ch = policy.channel_of_param
+    return chain(reuse.transform(cfg.reuse, ch, cfg.elite_rule),
+                 elite.transform(cfg.elite, cfg.elite_rule),
+                 variance.transform(cfg.variance, ch),
+                 ls.transform(cfg.line_search, evaluate_point, max_multiple=cfg.ls_max,
+                              rollouts=cfg.ls_rollouts))
+
+
+def _finish(cfg, accel, channel_of_param):
+    """Step 4: ``finish(state, stats, horizons, sigma0, hp, ls_key) -> (state, Metrics)``, from
+    the rollouts' statistics to the next state: the accelerations' ``before`` (the pool and
+    its weights), the M-step, their ``after`` (the buffer's refill, the exploration scale,
+    the line search when ``ls_key`` is given) and the metrics."""
+    ch, m = channel_of_param, cfg.rollouts
 
     def finish(state: EMState, stats, horizons, sigma0, hp: EMHParams, ls_key):
-        """From the rollouts' statistics to the next state: the accelerations' ``before``
-        (the pool and its weights), the M-step, their ``after`` (the buffer's refill, the
-        exploration scale, the line search when ``ls_key`` is given) and the metrics."""
         e = accel.before(EStep(state, hp, stats, horizons, sigma0, ls_key, pool=stats,
                                pool_h=horizons))
         theta_em, info = m_step(state.theta, e.pool, e.pool_h, channel_of_param=ch,
@@ -360,6 +356,71 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
                           extra=dict(e.extra, mean_horizon=jnp.mean(horizons + 1.0),
                                      em_step_norm=info["step_norm"]))
         return EMState(e.theta, state.iteration + 1, e.scale, e.buffer), metrics
+
+    return finish
+
+
+def _line_plan(cfg):
+    """Step 5: the line search as a second plan, ``(ask_line, tell_line)``, for rollouts flown
+    elsewhere (``None, None`` without one)."""
+    if cfg.line_search == "off":
+        return None, None
+
+    def ask_line(state: EMState, told: EMState, key, hp: EMHParams) -> LinePlan:
+        """The multiples ``theta_k + j D``, ``j = 0..ls_max``, of the EM step ``D`` that
+        ``told`` (``tell``'s state) proposes, with the keys ``update(state, key, hp)``
+        evaluates them with."""
+        js = jnp.arange(cfg.ls_max + 1)
+        direction = told.theta - state.theta
+        ls_key = jax.random.fold_in(key, 1)
+        return LinePlan(iteration=state.iteration,
+                        points=state.theta + js[:, None].astype(state.theta.dtype) * direction,
+                        keys=jax.vmap(lambda j: jax.random.fold_in(ls_key, j))(js),
+                        rollouts=cfg.ls_rollouts, steps=cfg.ls_steps)
+
+    def tell_line(state: EMState, told: EMState, line: LinePlan, returns, hp: EMHParams):
+        """``told`` with ``theta`` at the multiple the update takes (the first local maximum
+        of ``returns``, ``R(0) .. R(J)``), and the line search's metrics."""
+        returns = jnp.asarray(returns, state.theta.dtype)
+        best = ls.first_local_max(returns)
+        return told._replace(theta=line.points[best]), dict(
+            ls_multiple=best, ls_rollouts=jnp.asarray(line.points.shape[0] * line.rollouts),
+            ls_gain=returns[best] - returns[0])
+
+    return ask_line, tell_line
+
+
+def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(),
+            rollout_sharding=None) -> Algorithm:
+    """``init(theta0) -> state`` and ``update(state, key, hparams) -> (state, Metrics)``.
+
+    ``config``: an ``EMConfig`` (MCEM, or ``algo="power"``) or a ``PoWERConfig``; ``hparams``
+    an ``EMHParams`` (or, for PoWER, a ``PoWERHParams``).
+
+    ``update`` is a pure function (jit, vmap or shard it as you like); the
+    rollouts, E-step, selection and M-step all happen inside it. ``rollout_sharding`` (a
+    1-D ``NamedSharding``) lays the ``m`` rollouts of one update over its devices; the
+    M-step's sums become all-reduces. Leave it ``None`` under a ``vmap`` (the training loop
+    shards its (run, seed) axis instead).
+
+    The steps: the config resolved (:func:`_resolve`), the iteration's draws and weights
+    (:func:`_draws`), the accelerations (:func:`_accelerations`), the step from statistics
+    to state (:func:`_finish`) and the line search as a plan (:func:`_line_plan`); the
+    update, ask and tell below only join them.
+    """
+    cfg = _resolve(env, policy, config, rollout_sharding)
+    T_max, N = cfg.T_max, cfg.reuse
+    d, K, ch = policy.n_params, env.num_rewards, policy.channel_of_param
+    prepare, base_sigma, reward_weights = _draws(cfg, rollout_sharding)
+    finish = _finish(cfg, _accelerations(env, policy, cfg), ch)
+    ask_line, tell_line = _line_plan(cfg)
+
+    def init(theta0) -> EMState:
+        theta = jnp.asarray(theta0, jnp.result_type(float))
+        if theta.shape != (d,):
+            raise ValueError(f"theta0 must have shape ({d},), got {theta.shape}")
+        return EMState(theta, jnp.zeros((), jnp.int32), jnp.ones((d,), theta.dtype),
+                       reuse.empty(N, d, K, theta.dtype))
 
     def reducer(state: EMState, hp: EMHParams):
         """What a rollout is folded into: its E-step statistics (mcem_jax.core.statistics)."""
@@ -391,31 +452,8 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
                                  second_moment=cfg.variance == "adapt")
         return finish(state, stats, plan.horizons, base_sigma(state, hp), hp, None)
 
-    def ask_line(state: EMState, told: EMState, key, hp: EMHParams) -> LinePlan:
-        """The multiples ``theta_k + j D``, ``j = 0..ls_max``, of the EM step ``D`` that
-        ``told`` (``tell``'s state) proposes, with the keys ``update(state, key, hp)``
-        evaluates them with."""
-        js = jnp.arange(cfg.ls_max + 1)
-        direction = told.theta - state.theta
-        ls_key = jax.random.fold_in(key, 1)
-        return LinePlan(iteration=state.iteration,
-                        points=state.theta + js[:, None].astype(state.theta.dtype) * direction,
-                        keys=jax.vmap(lambda j: jax.random.fold_in(ls_key, j))(js),
-                        rollouts=cfg.ls_rollouts, steps=cfg.ls_steps)
-
-    def tell_line(state: EMState, told: EMState, line: LinePlan, returns, hp: EMHParams):
-        """``told`` with ``theta`` at the multiple the update takes (the first local maximum
-        of ``returns``, ``R(0) .. R(J)``), and the line search's metrics."""
-        returns = jnp.asarray(returns, state.theta.dtype)
-        best = ls.first_local_max(returns)
-        return told._replace(theta=line.points[best]), dict(
-            ls_multiple=best, ls_rollouts=jnp.asarray(line.points.shape[0] * line.rollouts),
-            ls_gain=returns[best] - returns[0])
-
-    return Algorithm(init, update, given, ask=ask, tell=tell,
-                     ask_line=ask_line if cfg.line_search != "off" else None,
-                     tell_line=tell_line if cfg.line_search != "off" else None,
-                     reducer=reducer)
+    return Algorithm(init, update, config, ask=ask, tell=tell, ask_line=ask_line,
+                     tell_line=tell_line, reducer=reducer)
 
 
 # ---------------------------------------------------------------------------------------------
