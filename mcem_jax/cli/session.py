@@ -22,7 +22,8 @@ def cmd_ask(args) -> int:
 
 
 def cmd_tell(args) -> int:
-    from mcem_jax.experiments.session import locked, open_session, read_results
+    from mcem_jax.experiments.results import read_results
+    from mcem_jax.experiments.session import locked, open_session
 
     results = read_results(args.results)
     with locked(args.session):                 # a second tell waits, then finds it told
