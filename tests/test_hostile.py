@@ -128,8 +128,9 @@ def test_export_and_test_write_a_new_folder_inside_the_run_as_the_readme_says(tm
 
     from helpers import one_error_line
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    assert "`RUN/test-<models>/`, `RUN/export/`" in readme
+    readme = " ".join((Path(__file__).resolve().parents[1] / "README.md").read_text().split())
+    assert "`test` and `export` inside the run they read (`RUN/test-<models>/`, `RUN/export/`)" \
+        in readme
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_MCEM)
     run = tmp_path / "r"
