@@ -71,6 +71,10 @@ SLOW_TIER = {
     "test_stop_early.py::test_a_narrowed_batch_gives_the_whole_batchs_numbers[0-last]",
     "test_rng_block.py::test_blocked_random_numbers_have_the_per_step_distribution",
     "test_resume.py::test_another_config_s_checkpoint_is_refused_naming_the_first_differing_key",
+    "test_identity.py::test_mcem_with_fixed_horizon_and_constant_b_is_power_real_rollouts"
+    "[episode]",
+    "test_session.py::test_a_session_fed_the_rollouts_of_its_plans_learns_what_run_learns",
+    "test_train.py::test_the_final_evaluation_is_the_loops_own_program",
     # long trainings (their short forms stay fast)
     "test_train.py::test_a_budgeted_run_interrupted_resumes_to_the_same_held_seeds",
     "test_train.py::test_a_budget_of_environment_steps_holds_each_seed_where_it_spends_it",
