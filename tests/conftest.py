@@ -94,6 +94,7 @@ def pytest_collection_modifyitems(config, items):
         if node in SLOW_TIER or node.split("[")[0] in SLOW_TIER:
             item.add_marker(pytest.mark.slow)
 
+
 # An environment defined only in the tests, registered like a built-in one: the protocol tests
 # (tests/test_env_protocol.py) run over it too.
 from helpers import QUAD_ENV  # noqa: E402

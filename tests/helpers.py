@@ -192,3 +192,22 @@ def assert_held(got, full, b: int, c) -> None:
             np.testing.assert_array_equal(
                 got[key][s, cs:], np.repeat(full[key][s, cs:cs + 1], n + 1 - cs, 0),
                 err_msg=f"{key} held, seed {s}")
+
+
+def full_disk(monkeypatch, *names: str) -> set:
+    """Putting a file of one of ``names`` in place (``files.atomic``'s ``os.replace``) fails as
+    on a full disk; returns the set of names, which the caller may change (empty: no failure)."""
+    import errno
+    import os
+    from pathlib import Path
+
+    import mcem_jax.training.files as files
+
+    victims, real = set(names), files.os.replace
+
+    def full(src, dst):
+        if Path(dst).name in victims:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(src, dst)
+    monkeypatch.setattr(files.os, "replace", full)
+    return victims

@@ -145,29 +145,12 @@ def test_export_and_test_write_a_new_folder_inside_the_run_as_the_readme_says(tm
     assert main(["export", str(run)]) == 2
     assert str(run / "export") in one_error_line(capsys)
     # a full disk in a new folder: the folder goes, and the line no longer says files are kept
-    _full_disk(monkeypatch, "controllers.npz")
+    from helpers import full_disk
+    full_disk(monkeypatch, "controllers.npz")
     assert main(["export", str(run), "--out", str(tmp_path / "e2")]) == 2
     line = one_error_line(capsys)
     assert "controllers.npz" in line and "are kept" not in line, line
     assert not (tmp_path / "e2").exists()
-
-
-def _full_disk(monkeypatch, name: str):
-    """Putting a file called ``name`` in place fails as on a full disk; returns the real
-    ``os.replace``."""
-    import errno
-    from pathlib import Path
-
-    import mcem_jax.training.files as files
-
-    real = files.os.replace
-
-    def full(src, dst):
-        if Path(dst).name == name:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return real(src, dst)
-    monkeypatch.setattr(files.os, "replace", full)
-    return real
 
 
 def _checkpointed(tmp_path):
@@ -275,19 +258,18 @@ def _session_told(tmp_path, n: int = 1):
 def test_a_full_disk_in_tell_changes_neither_the_state_nor_the_metrics(tmp_path, monkeypatch,
                                                                       capsys):
     """``tell`` rewrote metrics.csv, then failed to write state.npz: the two disagreed."""
-    import mcem_jax.training.files as files
-    from helpers import one_error_line
+    from helpers import full_disk, one_error_line
 
     folder, _ = _session_told(tmp_path)
     before = {n: (folder / n).read_bytes() for n in ("metrics.csv", "state.npz")}
-    real = _full_disk(monkeypatch, "state.npz")
+    victims = full_disk(monkeypatch, "state.npz")
     capsys.readouterr()
     assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 2
     line = one_error_line(capsys)
     assert "state.npz" in line and "No space left" in line, line
     assert {n: (folder / n).read_bytes() for n in before} == before
     assert not list(folder.glob(".*.tmp"))                                # no temporary left
-    monkeypatch.setattr(files.os, "replace", real)
+    victims.clear()
     assert main(["tell", str(folder), str(tmp_path / "r.json")]) == 0     # and it tells later
 
 

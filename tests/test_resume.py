@@ -2,9 +2,7 @@
 killed; signals keep the work and say how to go on; a full disk is one line and keeps what was
 written; two tells of one session never both count."""
 
-import errno
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -13,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import full_disk
 
 from mcem_jax.cli import main
 
@@ -171,16 +170,7 @@ def test_a_corrupt_latest_checkpoint_falls_back_to_the_one_before(tmp_path):
 @pytest.mark.parametrize("victim", ["learning_curve.png", "metrics.csv"])
 def test_a_full_disk_in_run_is_one_line_and_keeps_what_was_written(tmp_path, monkeypatch,
                                                                     capsys, victim):
-    import mcem_jax.training.files as files
-
-    real = files.os.replace
-
-    def full(src, dst):
-        if Path(dst).name == victim:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return real(src, dst)
-
-    monkeypatch.setattr(files.os, "replace", full)
+    victims = full_disk(monkeypatch, victim)
     out = tmp_path / "run"
     code = main(["run", str(ROOT / "configs" / "synthetic.toml"), "--set", "train.iterations=2",
                  "--seeds", "1", "--out", str(out), "--quiet"])
@@ -193,24 +183,14 @@ def test_a_full_disk_in_run_is_one_line_and_keeps_what_was_written(tmp_path, mon
     assert (out / "checkpoints" / "main.done.npz").is_file()
     if victim == "learning_curve.png":
         assert len((out / "metrics.csv").read_text().splitlines()) == 4
-    monkeypatch.setattr(files.os, "replace", real)
+    victims.clear()
     assert main(["run", str(ROOT / "configs" / "synthetic.toml"), "--set", "train.iterations=2",
                  "--seeds", "1", "--out", str(out), "--quiet"]) == 0   # and it resumes
     assert (out / "learning_curve.png").is_file()
 
 
 def test_a_full_disk_in_sweep_and_tell_is_one_line(tmp_path, monkeypatch, capsys):
-    import mcem_jax.training.files as files
-
-    real = files.os.replace
-    victims = {"points.csv", "state.npz"}
-
-    def full(src, dst):
-        if Path(dst).name in victims:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return real(src, dst)
-
-    monkeypatch.setattr(files.os, "replace", full)
+    victims = full_disk(monkeypatch, "points.csv", "state.npz")
     out = tmp_path / "sw"
     assert main(["sweep", str(ROOT / "configs" / "synthetic.toml"), "--grid",
                  "algo.gamma=0.8,0.9", "--set", "train.iterations=1", "--seeds", "1",

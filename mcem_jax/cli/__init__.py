@@ -43,7 +43,7 @@ import argparse
 import signal
 import sys
 
-from mcem_jax.cli.common import _devices, write_metrics  # noqa: F401  (the parser; scripts)
+from mcem_jax.cli.common import write_metrics  # noqa: F401  (its path before cli/ was split)
 from mcem_jax.cli.controllers import cmd_export, cmd_test
 from mcem_jax.cli.run import cmd_flights, cmd_landscape, cmd_run
 from mcem_jax.cli.session import cmd_ask, cmd_tell

@@ -243,7 +243,6 @@ class Session:
         """A rollouts' results file against the pending plan (:func:`.results.rollout_results`)."""
         return rollout_results(self.pending, self.run, results)
 
-
     def _write_plan(self) -> None:
         p = self.pending
         if isinstance(p, LinePlan):

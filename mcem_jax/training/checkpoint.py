@@ -83,6 +83,7 @@ class Checkpoints:
 
     def __init__(self, folder, every: float = 60.0):
         self.folder, self.every = Path(folder), float(every)
+        self.loaded: Path | None = None       # the file load() last read
         if self.folder.exists() and not self.folder.is_dir():
             raise OutputError(f"{self.folder} is a file, where the checkpoints' folder goes: "
                               "move it away (or use another --out)")

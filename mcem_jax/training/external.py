@@ -5,17 +5,15 @@ through :func:`mcem_jax.training.driver.iterate`, its rollouts and evaluations o
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax.core.normalize import norm_of, stacked_norm
 from mcem_jax.training import budget
+from mcem_jax.training.driver import ExternalFlyer, iterate, jitted
 from mcem_jax.training.program import fetch, iteration_keys, seed_keys
 from mcem_jax.training.run import Run, TrainingError
-
-
 
 
 class External:
@@ -27,8 +25,6 @@ class External:
     K = 1
 
     def __init__(self, runs: list[Run]):
-        from mcem_jax.training.driver import ExternalFlyer, jitted
-
         run = runs[0]
         alg = run.method.make(run.env, run.policy, run.config)
         if alg.ask is None:
@@ -64,8 +60,6 @@ class External:
     def dispatch(self, it: int, k: int, held, rows) -> list:
         """Iteration ``it`` (``k`` is 1) of every member; a held member flies nothing once it
         has its held row (before that, theta's evaluation, to make one)."""
-        from mcem_jax.training.driver import iterate
-
         per = []
         for p, r in enumerate(self.runs):
             out = []

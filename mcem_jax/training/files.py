@@ -32,11 +32,10 @@ def atomic(path: str | Path, mode: str = "w", **open_kwargs):
     it would have replaced is left as it was."""
     path = Path(path)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
+        fd, tmp = _temporary(path)
     except OSError as e:
         raise OutputError(f"cannot write {path}: {e.strerror or e}") from None
     try:
-        os.fchmod(fd, 0o666 & ~_umask())     # mkstemp's 600: the mode open() would give
         with os.fdopen(fd, mode, **open_kwargs) as f:
             yield f
             f.flush()
@@ -50,6 +49,19 @@ def atomic(path: str | Path, mode: str = "w", **open_kwargs):
         if isinstance(e, OSError):
             raise OutputError(_cannot(path, e)) from None
         raise
+
+
+def _temporary(path: Path) -> tuple[int, str]:
+    """``(fd, name)`` of a new temporary file beside ``path`` (``.NAME.XXXX.tmp``, which
+    :func:`clean_stray` removes), in the mode ``open`` would give (mkstemp's is 600)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=path.parent)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
+    except OSError:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    return fd, tmp
 
 
 def _cannot(path: Path, e: OSError) -> str:
@@ -74,10 +86,8 @@ def atomic_together(contents: list[tuple[Path, bytes | str]]) -> None:
         for path, data in contents:
             path = Path(path)
             try:
-                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX,
-                                           dir=path.parent)
+                fd, tmp = _temporary(path)
                 temps.append((tmp, path))
-                os.fchmod(fd, 0o666 & ~_umask())
                 with os.fdopen(fd, "wb") as f:
                     f.write(data if isinstance(data, bytes) else data.encode("utf-8"))
                     f.flush()

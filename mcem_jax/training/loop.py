@@ -38,6 +38,7 @@ from mcem_jax.training.run import Run, TrainingError, static_key, static_setting
 MAX_ITERATIONS_PER_DISPATCH = 64
 DISPATCH_SECONDS = 1.0
 
+
 def _check(run: Run, it: int, metrics: dict):
     theta = np.asarray(metrics["theta"])
     if not np.all(np.isfinite(theta)):
@@ -68,6 +69,7 @@ def _check(run: Run, it: int, metrics: dict):
             "were dropped and theta stayed finite. Set train.on_nonfinite = \"drop\" to go on "
             "dropping them.")
 
+
 def train(run: Run, progress: bool = True, devices=None, watch=None,
           checkpoint=None) -> dict[str, Any]:
     """Run ``run.iterations`` iterations for ``run.seeds`` seeds; per-iteration metrics as NumPy.
@@ -91,6 +93,7 @@ def train(run: Run, progress: bool = True, devices=None, watch=None,
     """
     return _train([run], progress, batched=False, devices=devices, watch=watch,
                   checkpoint=checkpoint)[0]
+
 
 def train_batch(runs: list[Run], progress: bool = True, devices=None,
                 pad_to: int | None = None, watch=None, checkpoint=None) -> list[dict[str, Any]]:
@@ -119,9 +122,11 @@ def train_batch(runs: list[Run], progress: bool = True, devices=None,
     return _train(padded(runs, pad_to), progress, batched=True, devices=devices, watch=shown,
                   checkpoint=checkpoint)[:n]
 
+
 def padded(runs: list[Run], pad_to: int | None) -> list[Run]:
     """``runs`` with copies of the last up to ``pad_to`` (what :func:`train_batch` trains)."""
     return runs + [runs[-1]] * max(0, (pad_to or 0) - len(runs))
+
 
 def group_runs(runs: list[Run]) -> list[list[int]]:
     """Indices of ``runs`` grouped by static settings: one group per compiled program."""
@@ -129,6 +134,7 @@ def group_runs(runs: list[Run]) -> list[list[int]]:
     for i, r in enumerate(runs):
         groups.setdefault(static_key(r), []).append(i)
     return list(groups.values())
+
 
 def train_grouped(runs: list[Run], progress: bool = True,
                   devices=None) -> tuple[list[dict[str, Any]], int]:
@@ -141,11 +147,13 @@ def train_grouped(runs: list[Run], progress: bool = True,
             results[i] = res
     return results, len(groups)
 
+
 def checkpoint_name(runs: list[Run]) -> str:
     """The name training of ``runs`` checkpoints under: the run's, or a piece's fingerprint."""
     from mcem_jax.training.checkpoint import fingerprint
 
     return runs[0].name if len(runs) == 1 else f"piece-{fingerprint(runs)[:16]}"
+
 
 def _replay(watch, rows) -> None:
     """A resumed run's checkpointed iterations, shown to ``watch`` again (a tracker counts
@@ -155,11 +163,13 @@ def _replay(watch, rows) -> None:
             for p, metrics in enumerate(per):
                 watch(p, i, metrics)
 
+
 def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=None,
            checkpoint=None):
     """Every (run, seed) pair is one *member*; its iterations are flown by one of two flyers,
-    :class:`_Compiled` (one compiled program for every member, sharded over ``devices``) or
-    :class:`_External` (rollouts flown outside JAX, ``Env.external``). One host loop checks,
+    :class:`~mcem_jax.training.program.Compiled` (one compiled program for every member,
+    sharded over ``devices``) or :class:`~mcem_jax.training.external.External` (rollouts
+    flown outside JAX, ``Env.external``). One host loop checks,
     shows and checkpoints each iteration's metrics (:func:`_host_loop`); then the final
     parameters are evaluated."""
     run = runs[0]
@@ -186,6 +196,7 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
     wall_s = time.perf_counter() - t0
     return [_result(r, [row[p] for row in rows], last[p], thetas[p], wall_s, setup_s + first_s,
                     norms[p]) for p, r in enumerate(runs)]
+
 
 def _host_loop(runs, flyer, bar, beat, progress: bool, label: str, watch, checkpoint):
     """Dispatches of iterations until ``run.iterations`` (or every member's budget), resumed
@@ -246,6 +257,7 @@ def _host_loop(runs, flyer, bar, beat, progress: bool, label: str, watch, checkp
         k = same_on_every_process(int(max(1, min(flyer.K, DISPATCH_SECONDS * k
                                                   / max(elapsed, 1e-9)))))
     return rows, first_s
+
 
 def _result(run: Run, rows, last_return, last_theta, wall_s, compile_s, norm=None):
     """One run's result arrays; ``norm``: the final observation normaliser per seed,

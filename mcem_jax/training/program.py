@@ -28,12 +28,11 @@ from mcem_jax.training import cache, resources
 from mcem_jax.training.run import Run
 
 
-
-
 def iteration_keys(seed_key, iteration):
     """``(evaluation key, update key)`` of an iteration: ``split(fold_in(seed_key, k))``, the
     one rule the compiled loop, the gymnasium loop and sessions share."""
     return jax.random.split(jax.random.fold_in(seed_key, iteration))
+
 
 def make_step(run: Run):
     """``(alg, step)``: ``step(state, seed_key, iteration, hparams) -> (state, metrics)``
@@ -55,6 +54,7 @@ def make_step(run: Run):
 
     return alg, step
 
+
 def _iterations(step, K: int):
     """``f(state, seed_key, it0, k, hp) -> (state, metrics)``: iterations ``it0 .. it0 + k - 1``
     of ``step`` in one ``lax.fori_loop`` (``k <= K`` traced, so one program serves every
@@ -74,6 +74,7 @@ def _iterations(step, K: int):
         return jax.lax.fori_loop(0, k, body, (state, buf))
     return steps
 
+
 def same_on_every_process(k: int) -> int:
     """Process 0's ``k`` on every process of a ``jax.distributed`` run (each times its own
     iterations, and all must run the same program with the same arguments)."""
@@ -81,6 +82,7 @@ def same_on_every_process(k: int) -> int:
         return k
     from jax.experimental import multihost_utils
     return int(multihost_utils.broadcast_one_to_all(np.int32(k)))
+
 
 def seed_keys(run: Run):
     """Seed ``s``'s key is ``key(train.seed + s)``."""
@@ -104,6 +106,7 @@ def _kept_where(sharding):
             new, old)
     return jax.jit(where, out_shardings=sharding)
 
+
 class _Members(NamedTuple):
     """The (run, seed) members of a training program, placed on the devices: member ``p * S
     + s`` is run ``p``'s seed ``s``, the axis padded to a multiple of the device count."""
@@ -118,6 +121,7 @@ class _Members(NamedTuple):
     def at(self, k: int):
         """An iteration number, replicated (the compiled program's scalar argument)."""
         return jax.device_put(np.int32(k), self.replicated)
+
 
 def _place(runs: list[Run], devices, label: str, sizes) -> _Members:
     """Every member's key, hyperparameters and ``theta0`` on the devices (host memory checked
@@ -146,6 +150,7 @@ def _place(runs: list[Run], devices, label: str, sizes) -> _Members:
     return _Members(keys, placed["hp"], placed["theta0"], sharding,
                     NamedSharding(sharding.mesh, PartitionSpec()), M)
 
+
 def _compiled(runs, alg, step, members: _Members, K: int, label: str, sizes, devices):
     """``(state0, chunk)``: the members' initial state and the one compiled program of up to
     ``K`` iterations (:func:`_iterations`), its memory checked before it runs. Every leaf of
@@ -171,9 +176,11 @@ def _compiled(runs, alg, step, members: _Members, K: int, label: str, sizes, dev
     resources.check_memory(chunk, devices, what, sizes)
     return state, chunk
 
+
 def _per_run(tree, P: int, S: int) -> list:
     """``(M_pad, ...)`` on the host -> one ``(S, ...)`` per run."""
     return [jax.tree.map(lambda x: x[p * S:(p + 1) * S], tree) for p in range(P)]
+
 
 class Compiled:
     """The members' iterations flown by one compiled program of up to ``K`` iterations a
@@ -243,6 +250,7 @@ class Compiled:
         norm = stacked_norm(self.state)
         return thetas, [None] * self.P if norm is None else _per_run(fetch(norm), self.P, self.S)
 
+
 def _time_notice(run: Run, label: str, members: int, devices, progress: bool,
                  sizes: resources.Sizes) -> str:
     """The run-time estimate of one iteration (:func:`resources.time_notice`), when it is
@@ -261,6 +269,7 @@ def _time_notice(run: Run, label: str, members: int, devices, progress: bool,
              "evaluation)", lower=sizes,
         repeats=run.iterations, parallel=parallel, quiet=not progress,
         write=lambda line: tqdm.write(line, file=sys.stderr))
+
 
 def fetch(tree):
     """Device arrays -> NumPy on this host; with several processes (``jax.distributed``) every
