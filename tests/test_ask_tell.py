@@ -15,15 +15,17 @@ SYN = get_env("synthetic")
 SYN_POLICY = get_policy(SYN)
 HP = EMHParams(gamma=0.9, delta=0.98, sigma=jnp.array([1.0, 0.5]),
                env=SYN.make_params(noise=0.01))
+HP_KL = HP._replace(kl_bound=0.7)
 
 
 def fly(alg, cfg, state, plan, hp):
     """The plan's rollouts in JAX, step by step, as an outside program would report them."""
     c = cfg.resolved()
+    given = {"eps": plan.eps} if c.covariance == "full" else {}   # drawn from L, not sigma
     _, traj = rollouts(SYN, SYN_POLICY, state.theta, hp.sigma * state.sigma_scale,
                        plan.horizons, plan.keys, hp.env,
                        T_max=c.T_max, per_episode=c.exploration == "episode",
-                       rng_block=c.rng_block, trajectory=True)
+                       rng_block=c.rng_block, trajectory=True, **given)
     return traj
 
 
@@ -34,13 +36,24 @@ CASES = {
                                            reuse=8, variance="adapt"),
     "power episode + blocks": EMConfig(algo="power", rollouts=24, T_max=40,
                                        exploration="episode", rng_block=16, reuse=4, elite=4),
+    # the KL-bounded weighting (accel/weighting.py): both forms, with the accelerations
+    "mcem kl step + elite + reuse + adapt": EMConfig(algo="mcem", rollouts=24, T_max=40,
+                                                     elite=6, reuse=8, variance="adapt",
+                                                     weighting="step"),
+    "power kl episode + reuse + diag": EMConfig(algo="power", rollouts=24, T_max=40, reuse=4,
+                                                weighting="episode", covariance="diag"),
+    "reps full covariance": EMConfig(algo="power", rollouts=24, T_max=40, reuse=4,
+                                     exploration="episode", weighting="episode",
+                                     covariance="full"),
 }
+FAST = ("mcem elite", "mcem kl", "reps")
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=[] if n.startswith("mcem elite") else
+@pytest.mark.parametrize("name", [pytest.param(n, marks=[] if n.startswith(FAST) else
                                                 [pytest.mark.slow]) for n in CASES])
 def test_tell_on_the_updates_own_rollouts_is_the_update(name):
     cfg = CASES[name]
+    HP = HP_KL if cfg.weighting else globals()["HP"]
     alg = make_em(SYN, SYN_POLICY, cfg)
     update, ask, tell = jax.jit(alg.update), jax.jit(alg.ask), jax.jit(alg.tell)
     state = alg.init(jnp.array([-4.0, 2.0]))
@@ -57,6 +70,9 @@ def test_tell_on_the_updates_own_rollouts_is_the_update(name):
                                    atol=1e-6)
         np.testing.assert_allclose(np.asarray(got.sigma_scale), np.asarray(want.sigma_scale),
                                    rtol=1e-6)
+        if cfg.covariance == "full":
+            np.testing.assert_allclose(np.asarray(got.chol), np.asarray(want.chol), rtol=1e-5,
+                                       atol=1e-6)
         assert int(got_metrics.env_steps) == int(want_metrics.env_steps)
         moved.append(not np.allclose(np.asarray(want.theta), np.asarray(state.theta)))
         state = want

@@ -317,7 +317,8 @@ class Method:
     one config can hold variants of several methods. ``steps(config) -> int`` (optional): the
     most environment steps one update takes, for the run-time estimate before a long run.
     ``nonnegative_rewards``: the method reads rewards as probabilities (EM), so results told
-    from outside with a negative reward are refused.
+    from outside with a negative reward are refused; a function of the static config when
+    that depends on it (EM with ``algo.kl_bound`` does not): see :func:`reads_probabilities`.
     """
 
     name: str
@@ -329,7 +330,13 @@ class Method:
     doc: str = ""
     accepts: tuple[str, ...] = ()
     steps: Callable[[Any], int] | None = None
-    nonnegative_rewards: bool = False   # EM: rewards are probabilities (a session refuses r < 0)
+    nonnegative_rewards: bool | Callable[[Any], bool] = False   # EM: rewards are probabilities
+
+
+def reads_probabilities(method: Method, config) -> bool:
+    """Whether ``method`` with this static ``config`` needs rewards ``>= 0``."""
+    need = method.nonnegative_rewards
+    return bool(need(config) if callable(need) else need)
 
 
 class BuildContext(NamedTuple):

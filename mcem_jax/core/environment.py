@@ -199,16 +199,17 @@ class StepOut(NamedTuple):
     done: jax.Array
 
 
-def scale_rewards(env: Env, factor: float) -> Env:
-    """The same environment with every reward multiplied by ``factor``."""
+def scale_rewards(env: Env, factor: float, shift: float = 0.0) -> Env:
+    """The same environment with every reward ``r`` replaced by ``factor * r + shift``."""
 
     def scaled(step):
         def step_(state, action, key_or_noise, params):
             state, obs, reward, done = step(state, action, key_or_noise, params)
-            return state, obs, reward * factor, done
+            return state, obs, reward * factor + shift, done
         return step_
 
-    return dataclasses.replace(env, name=f"{env.name}*{factor}", step=scaled(env.step),
+    name = f"{env.name}*{factor}" + (f"+{shift}" if shift else "")
+    return dataclasses.replace(env, name=name, step=scaled(env.step),
                                step_noise=env.step_noise and scaled(env.step_noise))
 
 

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from mcem_jax.core.base import Reducer, Step
+from mcem_jax.core.temperature import GRID, grid
 
 
 class RolloutStats(NamedTuple):
@@ -35,14 +36,80 @@ class RolloutStats(NamedTuple):
     steps: jax.Array      # ()    steps taken (masked steps excluded)
     min_reward: jax.Array  # ()   smallest reward seen (+inf if none)
     finite: jax.Array     # ()    every reward and observation was finite
+    weighting: "Weighting | None" = None   # the KL-bounded weighting's sums (None: off)
 
 
-def init_stats(d: int, K: int, dtype=jnp.float32) -> RolloutStats:
+class Weighting(NamedTuple):
+    """What the KL-bounded weighting (:mod:`mcem_jax.core.temperature`) needs of a rollout
+    besides :class:`RolloutStats`; a field a form does not use is ``None``.
+
+    The episode form (and the full covariance) reads the rollout's exploration sums; the step
+    form streams, for each temperature ``eta_g`` of ``temperature.grid()``, the E-step's sums
+    with ``b(t) r_t`` replaced by ``b(t) exp((r_t - c) / eta_g)``, ``c`` the rollout's running
+    largest reward (rescaled as it grows, so ``exp`` never overflows)."""
+
+    eps_sum: jax.Array = None    # (d,)    sum_t eps_t over the counted steps
+    eps2_sum: jax.Array = None   # (d,)    sum_t eps_t^2 (variance adaptation)
+    top: jax.Array = None        # (K,)    c: the largest counted reward (-inf: none yet)
+    mass: jax.Array = None       # ()      sum_t b(t) (t + 1), the prior's mass
+    den: jax.Array = None        # (G, K)  sum_t b(t) (t + 1) e_gt
+    dev: jax.Array = None        # (G, K)  sum_t b(t) (t + 1) e_gt (r_t - c)
+    num: jax.Array = None        # (G, d)  sum_t b(t) e_gt E_t        (parameter j: channel k(j))
+    num2: jax.Array = None       # (G, d)  sum_t b(t) e_gt sum_{t'<=t} eps_t'^2 (or None)
+
+
+FORMS = ("episode", "step")
+
+
+def init_weighting(form: str | None, d: int, K: int, dtype, *, second_moment: bool = False,
+                   grid: int = 0):
+    """The zero :class:`Weighting` of ``form`` (``None``: no weighting, ``None`` returned)."""
+    if form is None:
+        return None
+    z = lambda *shape: jnp.zeros(shape, dtype)
+    if form == "episode":
+        return Weighting(eps_sum=z(d), eps2_sum=z(d) if second_moment else None)
+    if form == "step":
+        return Weighting(eps_sum=z(d), top=jnp.full((K,), -jnp.inf, dtype), mass=z(),
+                         den=z(grid, K),
+                         dev=z(grid, K), num=z(grid, d),
+                         num2=z(grid, d) if second_moment else None)
+    raise ValueError(f"weighting form must be one of {FORMS}, got {form!r}")
+
+
+def init_stats(d: int, K: int, dtype=jnp.float32, weighting: Weighting | None = None
+               ) -> RolloutStats:
     return RolloutStats(
         num=jnp.zeros((d,), dtype), num2=jnp.zeros((d,), dtype), den=jnp.zeros((K,), dtype),
         ret=jnp.zeros((K,), dtype), score=jnp.zeros((), dtype),
         steps=jnp.zeros((), jnp.int32), min_reward=jnp.full((), jnp.inf, dtype),
-        finite=jnp.ones((), bool))
+        finite=jnp.ones((), bool), weighting=weighting)
+
+
+def weigh(acc: Weighting, t, reward, eps, cum_eps, cum_eps2, b_t, mask, channel_of_param,
+          etas) -> Weighting:
+    """:class:`Weighting` after step ``t`` (counted where ``mask``); ``etas`` ``(G,)``: the step
+    form's temperatures."""
+    live = lambda new, old: jnp.where(mask, new, old)
+    acc = acc._replace(
+        eps_sum=live(acc.eps_sum + eps, acc.eps_sum),
+        eps2_sum=None if acc.eps2_sum is None else live(acc.eps2_sum + eps * eps, acc.eps2_sum))
+    if acc.top is None:                                  # the episode form
+        return acc
+    ch = jnp.asarray(channel_of_param)
+    counted = mask & jnp.isfinite(reward)                # (K,)
+    top = jnp.maximum(acc.top, jnp.where(counted, reward, -jnp.inf))
+    shift = jnp.where(jnp.isfinite(acc.top), acc.top - top, 0.0)             # <= 0
+    fade = jnp.exp(shift[None] / etas[:, None])          # (G, K): the old sums rescaled
+    gap = jnp.where(counted, reward - top, 0.0)[None]    # <= 0
+    e = jnp.where(counted[None], jnp.exp(gap / etas[:, None]), 0.0)
+    q = b_t * (t + 1).astype(b_t.dtype)
+    return Weighting(
+        eps_sum=acc.eps_sum, eps2_sum=acc.eps2_sum, top=top, mass=acc.mass + jnp.where(mask, q, 0),
+        den=fade * acc.den + q * e,
+        dev=fade * (acc.dev + shift[None] * acc.den) + q * e * gap,
+        num=fade[:, ch] * acc.num + b_t * e[:, ch] * cum_eps,
+        num2=None if acc.num2 is None else fade[:, ch] * acc.num2 + b_t * e[:, ch] * cum_eps2)
 
 
 class Returns(NamedTuple):
@@ -70,30 +137,40 @@ def _earned(acc, reward, mask, obs_finite, score):
 
 
 def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_param, obs_finite=True,
-               cum_eps2=None, score=None):
+               cum_eps2=None, score=None, eps=None, etas=None):
     """Add step ``t`` (reward vector ``(K,)``, cumulative exploration ``E_t``) if ``mask``.
 
     ``cum_eps2`` (``sum_{t'<=t} eps_t'^2``), when given, feeds ``num2``; ``score``
-    (default: the sum of the rewards) feeds ``score``.
+    (default: the sum of the rewards) feeds ``score``; ``eps`` (the step's exploration) and
+    ``etas`` feed ``stats.weighting`` when it is on (:func:`weigh`).
     """
     r, earned = _earned(stats, reward, mask, obs_finite, score)
     w = b_t * r
     channel = jnp.asarray(channel_of_param)
+    weighting = stats.weighting
+    if weighting is not None:
+        weighting = weigh(weighting, t, reward, eps, cum_eps, cum_eps2, b_t, mask,
+                          channel_of_param, etas)
     return RolloutStats(
         num=stats.num + w[channel] * cum_eps,
         num2=stats.num2 if cum_eps2 is None else stats.num2 + w[channel] * cum_eps2,
         den=stats.den + w * (t + 1).astype(w.dtype),
-        **earned)
+        **earned, weighting=weighting)
 
 
 def em_reducer(b0, rho, channel_of_param, d: int, K: int, dtype, *,
-               second_moment: bool = False) -> Reducer:
+               second_moment: bool = False, weighting: str | None = None) -> Reducer:
     """The E-step's :class:`~mcem_jax.core.base.Reducer`: a rollout's :class:`RolloutStats`, with
     ``E_t = sum_{t'<=t} eps_t'`` carried and ``b(t) = b0 rho^t`` (thesis eqs 2.23-2.24);
-    ``second_moment`` also carries ``sum_{t'<=t} eps_t'^2`` for ``num2``."""
+    ``second_moment`` also carries ``sum_{t'<=t} eps_t'^2`` for ``num2``; ``weighting``
+    (``"episode"`` or ``"step"``) also the KL-bounded weighting's sums (:class:`Weighting`)."""
+    etas = grid(dtype) if weighting == "step" else None
+
     def init():
         zeros = jnp.zeros((d,), dtype)
-        return zeros, zeros if second_moment else None, init_stats(d, K, dtype)
+        return zeros, zeros if second_moment else None, init_stats(
+            d, K, dtype, init_weighting(weighting, d, K, dtype, second_moment=second_moment,
+                                        grid=GRID))
 
     def step(carry, s: Step):
         cum_eps, cum_eps2, stats = carry
@@ -101,7 +178,8 @@ def em_reducer(b0, rho, channel_of_param, d: int, K: int, dtype, *,
         cum_eps2 = cum_eps2 + s.eps * s.eps if second_moment else None
         b_t = b0 * rho ** s.t.astype(dtype)
         return cum_eps, cum_eps2, accumulate(stats, s.t, s.reward, cum_eps, b_t, s.mask,
-                                             channel_of_param, s.obs_finite, cum_eps2, s.score)
+                                             channel_of_param, s.obs_finite, cum_eps2, s.score,
+                                             s.eps, etas)
     return Reducer(init, step, lambda carry: carry[2])
 
 
@@ -155,7 +233,7 @@ def reduce_steps(reducer: Reducer, eps, horizons, results, dtype):
 
 
 def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, *,
-                     second_moment: bool = False) -> RolloutStats:
+                     second_moment: bool = False, weighting: str | None = None) -> RolloutStats:
     """Per-rollout :class:`RolloutStats` of rollouts flown elsewhere: :func:`em_reducer` over
     their recorded steps (:func:`reduce_steps`), the numbers the rollout loop streams."""
     rewards = jnp.asarray(results.rewards)
@@ -164,7 +242,7 @@ def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, 
         raise ValueError(f"results.rewards must have {K} reward channel(s) per step, got "
                          f"shape {rewards.shape}")
     reducer = em_reducer(b0, rho, channel_of_param, eps.shape[-1], K, eps.dtype,
-                         second_moment=second_moment)
+                         second_moment=second_moment, weighting=weighting)
     return reduce_steps(reducer, eps, horizons, results, eps.dtype)
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from mcem_jax.core.base import Results
+from mcem_jax.core.base import Results, reads_probabilities
 from mcem_jax.experiments.config import ConfigError
 
 
@@ -88,10 +88,11 @@ def rollout_results(plan, run, results: dict) -> Results:
                                f"by rollout {i}, past {MAX_TOTAL:.3g} (the square root of "
                                "float32's largest number), where the update's sums and "
                                "products overflow: scale the rewards down")
-        if run.method.nonnegative_rewards and (r[:used] < 0).any():
+        if reads_probabilities(run.method, run.config) and (r[:used] < 0).any():
             raise SessionError(f"results.rewards[{i}] has a negative reward at step "
                                f"{int(np.argwhere(r[:used] < 0)[0][0])}: EM needs rewards "
-                               ">= 0 (shift or transform them, e.g. exp(-cost))")
+                               ">= 0 (set algo.kl_bound to weigh rewards of any sign, "
+                               "or transform them, e.g. exp(-cost))")
         out[i, :n], mask[i, :n] = r, True
     dtype = jnp.result_type(float)
     obs = None if plan.norm is None else jnp.asarray(_observations(plan, run, results, mask,

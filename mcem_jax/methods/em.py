@@ -40,18 +40,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax.core.base import (Algorithm, BuildContext, LinePlan, Method, Metrics, Option, Plan,
-                                Results, check_range, concrete, param_vector, positive_int,
-                                register_method, validated)
+                                Results, check_range, concrete, in_range, param_vector,
+                                positive_int, register_method, validated)
 from mcem_jax.core.environment import Env
 from mcem_jax.core.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.core.policies import Policy
 from mcem_jax.core.randomize import models
 from mcem_jax.core.rollout import (ROLLOUT_AXES, auto_axis, auto_block, auto_chunk, evaluate,
                                    exploration, rollouts)
-from mcem_jax.core.statistics import RolloutStats, em_reducer, stats_from_steps
+from mcem_jax.core.statistics import RolloutStats, em_reducer, init_weighting, stats_from_steps
+from mcem_jax.core.temperature import GRID
 from mcem_jax.methods.accel import elite
 from mcem_jax.methods.accel import line_search as ls
-from mcem_jax.methods.accel import reuse, variance
+from mcem_jax.methods.accel import covariance, reuse, variance, weighting
 from mcem_jax.methods.accel.base import EStep, chain
 from mcem_jax.methods.accel.elite import RULES, mstep_weights, resolve_elite, selection_options
 
@@ -86,6 +87,9 @@ class EMConfig(NamedTuple):
     chunk: int | None = None        # rollouts flown in batches of at most this many, one after
                                     # another (None: the engine's, rollout.auto_chunk; 0: one
                                     # batch; speed only)
+    weighting: str | None = None    # the KL-bounded weighting's form, "episode" | "step" (None:
+                                    # off, the rewards as given; accel/weighting.py)
+    covariance: str = "none"        # "none" | "diag" (PoWER's adapted variance) | "full"
 
     def resolved(self, d: int = 1) -> "EMConfig":
         """The settings left to the engine filled in (``d``: the policy's parameters, which
@@ -115,6 +119,12 @@ def check_exploration_hparams(hp) -> None:
                          f"algo.sigma), got {np.asarray(hp.sigma_band).tolist()!r}")
 
 
+def check_kl_bound(hp) -> None:
+    """``kl_bound`` unset (the weighting off) or a finite number ``> 0``."""
+    if getattr(hp, "kl_bound", None) is not None:
+        check_range("algo.kl_bound", hp.kl_bound, 0, lo_open=True)
+
+
 def check_em_hparams(hp) -> None:
     """``0 < gamma < delta <= 1`` (``b(t) = (1 - gamma/delta)(gamma/delta)^t`` needs
     ``gamma/delta < 1``), and the exploration checks."""
@@ -125,6 +135,12 @@ def check_em_hparams(hp) -> None:
         raise ValueError(f"algo.gamma = {hp.gamma} must be < algo.delta = {hp.delta} "
                          "(b(t) = (1 - gamma/delta)(gamma/delta)^t needs gamma/delta < 1)")
     check_exploration_hparams(hp)
+    check_kl_bound(hp)
+
+
+def check_power_hparams(hp) -> None:
+    check_exploration_hparams(hp)
+    check_kl_bound(hp)
 
 
 @validated(check_em_hparams)
@@ -138,17 +154,19 @@ class EMHParams(NamedTuple):
     env: Any         # the environment's params pytree
     sigma_decay: Any = None  # "schedule": s_k = decay^k (None: 1.0)
     sigma_band: Any = None   # (lo, hi) clip of the scale s_k (None: (0.1, 10.0))
+    kl_bound: Any = None     # eps of the KL-bounded weighting (None: off; accel/weighting.py)
 
 
-@validated(check_exploration_hparams)
+@validated(check_power_hparams)
 class PoWERHParams(NamedTuple):
-    """Traced hyperparameters of PoWER: its horizon is fixed and its weights constant, so it
-    has no ``gamma``/``delta``."""
+    """Traced hyperparameters of PoWER (and REPS): its horizon is fixed and its weights
+    constant, so it has no ``gamma``/``delta``."""
 
     sigma: Any
     env: Any
     sigma_decay: Any = None
     sigma_band: Any = None
+    kl_bound: Any = None
 
 
 class EMState(NamedTuple):
@@ -156,6 +174,7 @@ class EMState(NamedTuple):
     iteration: jax.Array
     sigma_scale: jax.Array   # (d,) exploration std is hparams.sigma * sigma_scale
     buffer: reuse.Buffer     # best past rollouts (size EMConfig.reuse; may be 0)
+    chol: jax.Array = None   # (d, d) covariance = "full": eps = sigma * (L z) (None: diagonal)
 
 
 class PoWERConfig(NamedTuple):
@@ -177,15 +196,43 @@ class PoWERConfig(NamedTuple):
     narrow: bool = False
     chunk: int | None = None
     elite_rule: str | None = None   # override: "return" (PoWER) | "per_step" | "detrended"
+    weighting: str | None = None    # "episode" | "step" | None (EMConfig's)
+    covariance: str = "none"
 
     def em_config(self) -> EMConfig:
         fields = self._asdict()
         return EMConfig(algo="power", T_max=fields.pop("H"), **fields)
 
 
-def check_config(cfg: EMConfig | PoWERConfig) -> None:
+class REPSConfig(NamedTuple):
+    """Episodic REPS's static configuration (Peters, Muelling & Altun 2010): PoWER's with one
+    exploration per rollout and the episode form of the KL-bounded weighting, always on."""
+
+    rollouts: int = 50
+    H: int = 100
+    elite: int = 0
+    line_search: str = "off"
+    ls_rollouts: int = 10
+    ls_max: int = 10
+    ls_steps: int = 0
+    reuse: int = 0
+    rng_block: int | None = None
+    rollout_axis: str = "auto"
+    chunk: int | None = None
+    covariance: str = "diag"
+
+    def em_config(self) -> EMConfig:
+        fields = self._asdict()
+        return EMConfig(algo="power", T_max=fields.pop("H"), exploration="episode",
+                        weighting="episode", **fields)
+
+
+COVARIANCES = ("none", "diag", "full")
+
+
+def check_config(cfg) -> None:
     """Static checks, with the config's field names (``ValueError``)."""
-    if isinstance(cfg, PoWERConfig):
+    if hasattr(cfg, "em_config"):
         if cfg.H < 1:
             raise ValueError(f"algo.H must be >= 1, got {cfg.H}")
         cfg = cfg.em_config()
@@ -230,6 +277,15 @@ def check_config(cfg: EMConfig | PoWERConfig) -> None:
         bad(f"algo.weights must be 'geometric' or 'uniform', got {r.weights!r}")
     if r.elite_rule not in RULES:
         bad(f"algo.score must be one of {RULES}, got {r.elite_rule!r}")
+    if cfg.weighting is not None and cfg.weighting not in weighting.FORMS:
+        bad(f"algo.kl_form must be one of {('auto',) + weighting.FORMS}, got {cfg.weighting!r}")
+    if cfg.covariance not in COVARIANCES:
+        bad(f"algo.covariance must be one of {COVARIANCES}, got {cfg.covariance!r}")
+    if cfg.covariance != "none" and cfg.variance != "constant":
+        bad(f"algo.covariance = {cfg.covariance!r} adapts the exploration itself; leave "
+            f"algo.variance at 'constant' (got {cfg.variance!r})")
+    if cfg.covariance == "full" and cfg.exploration != "episode":
+        bad("algo.covariance = 'full' needs algo.exploration = 'episode' (one draw per rollout)")
 
 
 def m_step(theta, stats: RolloutStats, horizons, *, elite: int, elite_rule: str,
@@ -266,11 +322,14 @@ def _resolve(env: Env, policy: Policy, config, rollout_sharding):
     """Step 1: the given config checked and resolved for this environment and policy (PoWER's
     as MCEM's, the rollout axis and chunk chosen)."""
     check_config(config)
-    if isinstance(config, PoWERConfig):
+    if hasattr(config, "em_config"):
         config = config.em_config()
     if policy.num_channels != env.num_rewards:
         raise ValueError(f"policy '{policy.name}' has {policy.num_channels} reward channel(s), "
                          f"environment '{env.name}' gives {env.num_rewards}")
+    if config.covariance == "full" and env.num_rewards != 1:
+        raise ValueError(f"algo.covariance = 'full' needs one reward channel; environment "
+                         f"'{env.name}' gives {env.num_rewards} (use 'diag')")
     cfg = config.resolved(policy.n_params)
     if cfg.rollout_axis == "auto":
         cfg = cfg._replace(rollout_axis=auto_axis(env, cfg.rollouts))
@@ -311,6 +370,17 @@ def _draws(cfg, rollout_sharding):
     return prepare, base_sigma, reward_weights
 
 
+def variance_mode(cfg) -> str:
+    """The exploration variance's mode: ``covariance = "diag"`` is PoWER's adapted variance."""
+    return "adapt" if cfg.covariance == "diag" else cfg.variance
+
+
+def stats_form(cfg) -> str | None:
+    """The :class:`~mcem_jax.core.statistics.Weighting` the rollouts carry: the weighting's form,
+    or the episode sums alone for a full covariance (``None``: none)."""
+    return cfg.weighting or ("episode" if cfg.covariance == "full" else None)
+
+
 def _accelerations(env: Env, policy: Policy, cfg):
     """Step 3: the accelerations composed onto the EM step (:mod:`mcem_jax.methods.accel.base`):
     reuse, best-rollout selection, variance adaptation, the line search."""
@@ -323,7 +393,9 @@ def _accelerations(env: Env, policy: Policy, cfg):
     ch = policy.channel_of_param
     return chain(reuse.transform(cfg.reuse, ch, cfg.elite_rule),
                  elite.transform(cfg.elite, cfg.elite_rule),
-                 variance.transform(cfg.variance, ch),
+                 weighting.transform(cfg.weighting, ch, cfg.elite_rule),
+                 variance.transform(variance_mode(cfg), ch),
+                 covariance.transform(cfg.covariance),
                  ls.transform(cfg.line_search, evaluate_point, max_multiple=cfg.ls_max,
                               rollouts=cfg.ls_rollouts))
 
@@ -337,14 +409,14 @@ def _finish(cfg, accel, channel_of_param):
 
     def finish(state: EMState, stats, horizons, sigma0, hp: EMHParams, ls_key):
         e = accel.before(EStep(state, hp, stats, horizons, sigma0, ls_key, pool=stats,
-                               pool_h=horizons))
+                               pool_h=horizons, extra={}))
         theta_em, info = m_step(state.theta, e.pool, e.pool_h, channel_of_param=ch,
                                 valid=e.valid, weights=(e.w, e.usable), elite=cfg.elite,
                                 elite_rule=cfg.elite_rule)
         e = accel.after(e._replace(theta_em=theta_em, info=info, theta=theta_em,
                                    buffer=state.buffer, scale=state.sigma_scale,
-                                   rollouts=jnp.asarray(m, jnp.int32),
-                                   env_steps=jnp.sum(stats.steps), extra={}))
+                                   chol=state.chol, rollouts=jnp.asarray(m, jnp.int32),
+                                   env_steps=jnp.sum(stats.steps)))
         good = stats.finite
         explore_return = (jnp.sum(jnp.where(good, jnp.sum(stats.ret, -1), 0.0))
                           / jnp.maximum(jnp.sum(good), 1))
@@ -355,7 +427,7 @@ def _finish(cfg, accel, channel_of_param):
                           nonfinite_rollouts=info["nonfinite_rollouts"],
                           extra=dict(e.extra, mean_horizon=jnp.mean(horizons + 1.0),
                                      em_step_norm=info["step_norm"]))
-        return EMState(e.theta, state.iteration + 1, e.scale, e.buffer), metrics
+        return EMState(e.theta, state.iteration + 1, e.scale, e.buffer, e.chol), metrics
 
     return finish
 
@@ -420,27 +492,46 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         if theta.shape != (d,):
             raise ValueError(f"theta0 must have shape ({d},), got {theta.shape}")
         return EMState(theta, jnp.zeros((), jnp.int32), jnp.ones((d,), theta.dtype),
-                       reuse.empty(N, d, K, theta.dtype))
+                       reuse.empty(N, d, K, theta.dtype, weighting=weighting_zero(theta.dtype)),
+                       jnp.eye(d, dtype=theta.dtype) if full else None)
+
+    second_moment = variance_mode(cfg) == "adapt"
+    full = cfg.covariance == "full"
+
+    def weighting_zero(dtype):
+        return init_weighting(stats_form(cfg), d, K, dtype, second_moment=second_moment,
+                              grid=GRID)
 
     def reducer(state: EMState, hp: EMHParams):
         """What a rollout is folded into: its E-step statistics (mcem_jax.core.statistics)."""
         b0, rho = reward_weights(hp, state.theta.dtype)
-        return em_reducer(b0, rho, ch, d, K, state.theta.dtype,
-                          second_moment=cfg.variance == "adapt")
+        return em_reducer(b0, rho, ch, d, K, state.theta.dtype, second_moment=second_moment,
+                          weighting=stats_form(cfg))
+
+    def drawn(state: EMState, keys, sigma0):
+        """The exploration a full covariance draws, ``sigma * (L z)`` ``(m, 1, d)`` (None:
+        the rollouts draw their own, ``sigma * s_k * z``)."""
+        if not full:
+            return None
+        z = exploration(keys, jnp.ones_like(sigma0), T_max=T_max, per_episode=True)
+        return sigma0 * jnp.einsum("ij,mtj->mti", state.chol, z)
 
     def update(state: EMState, key, hp: EMHParams):
         horizons, sigma0, keys = prepare(state, key, hp)
         stats, _ = rollouts(env, policy, state.theta, sigma0 * state.sigma_scale, horizons, keys,
                             hp.env, reducer(state, hp), T_max=T_max,
                             per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block,
-                            rollout_axis=cfg.rollout_axis, narrow=cfg.narrow, chunk=cfg.chunk)
+                            rollout_axis=cfg.rollout_axis, narrow=cfg.narrow, chunk=cfg.chunk,
+                            **({"eps": drawn(state, keys, sigma0)} if full else {}))
         return finish(state, stats, horizons, sigma0, hp, jax.random.fold_in(key, 1))
 
     def ask(state: EMState, key, hp: EMHParams) -> Plan:
         """The rollouts ``update(state, key, hp)`` would fly, as arrays (:class:`Plan`)."""
         horizons, sigma0, keys = prepare(state, key, hp)
-        eps = exploration(keys, sigma0 * state.sigma_scale, T_max=T_max,
-                          per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block)
+        eps = drawn(state, keys, sigma0)
+        if eps is None:
+            eps = exploration(keys, sigma0 * state.sigma_scale, T_max=T_max,
+                              per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block)
         return Plan(iteration=state.iteration, theta=state.theta, horizons=horizons, eps=eps,
                     keys=keys, steps=T_max, key=key, models=models(keys, hp.env))
 
@@ -449,7 +540,7 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         line search, the state's ``theta`` is the EM step's point, for ``ask_line``."""
         b0, rho = reward_weights(hp, state.theta.dtype)
         stats = stats_from_steps(plan.eps, plan.horizons, results, b0, rho, ch, K,
-                                 second_moment=cfg.variance == "adapt")
+                                 second_moment=second_moment, weighting=stats_form(cfg))
         return finish(state, stats, plan.horizons, base_sigma(state, hp), hp, None)
 
     return Algorithm(init, update, config, ask=ask, tell=tell, ask_line=ask_line,
@@ -500,6 +591,24 @@ def _shared_options() -> dict[str, Option]:
                         "after another (0: one batch; unset: the engine's, batches of at most "
                         "2^19 / d rollouts on a CPU; speed only)",
                         check=lambda v: v is None or positive_int("algo.chunk", 0)(v)),
+        **weighting_options(),
+    }
+
+
+# the documented starting point of algo.kl_bound (docs/guide.md, "Rewards of any scale")
+KL_BOUND_DEFAULT = 1.0
+
+
+def weighting_options(default: float = 0.0) -> dict[str, Option]:
+    """``kl_bound`` and ``kl_form``: the KL-bounded weighting (accel/weighting.py)."""
+    return {
+        "kl_bound": Option("float", default, "KL bound eps of the rewards' weighting (0: off, "
+                           "rewards read as probabilities; "
+                           f"{KL_BOUND_DEFAULT} is the documented default)",
+                           check=in_range("algo.kl_bound", 0)),
+        "kl_form": _choice("kl_form", "auto", ("auto",) + weighting.FORMS,
+                           "weigh whole rollouts by their score (episode) or each reward "
+                           "event (step); auto: PoWER episode, MCEM step"),
     }
 
 
@@ -522,10 +631,25 @@ def _mcem_options() -> dict[str, Option]:
     }
 
 
+def _covariance_option(default: str) -> dict[str, Option]:
+    return {"covariance": _choice("covariance", default, COVARIANCES,
+                                  "exploration adapted from the weighted rollouts: diag "
+                                  "(PoWER's variance) or full (PI2-CMA; exploration = "
+                                  "episode)")}
+
+
 def _power_options() -> dict[str, Option]:
-    return {**_shared_options(),
+    return {**_shared_options(), **_covariance_option("none"),
             "H": Option("int", 100, "steps per rollout (default: the episode length)",
                           check=positive_int("algo.H"), env_default="episode_length")}
+
+
+def kl_settings(v: dict, mcem: bool):
+    """``(weighting form or None, hparams' kl_bound or None)`` from ``kl_bound``/``kl_form``."""
+    if not v["kl_bound"]:
+        return None, None
+    form = v["kl_form"] if v["kl_form"] != "auto" else ("step" if mcem else "episode")
+    return form, float(v["kl_bound"])
 
 
 def _statics(v: dict, elite: int) -> dict:
@@ -537,42 +661,48 @@ def _statics(v: dict, elite: int) -> dict:
 
 def _build_mcem(v: dict, ctx: BuildContext):
     elite = resolve_elite(v)
+    form, bound = kl_settings(v, mcem=True)
     config = EMConfig(algo="mcem", T_max=v["T_max"], truncation=v["truncation"],
                       horizon=None if v["horizon"] == "auto" else v["horizon"],
                       weights=None if v["weights"] == "auto" else v["weights"],
-                      **_statics(v, elite))
+                      weighting=form, **_statics(v, elite))
     hparams = EMHParams(gamma=v["gamma"], delta=v["delta"],
                         sigma=param_vector("algo.sigma", v["sigma"], ctx.n_params),
                         env=ctx.env_params, sigma_decay=v["sigma_decay"],
-                        sigma_band=np.asarray(v["sigma_band"], np.float64))
+                        sigma_band=np.asarray(v["sigma_band"], np.float64), kl_bound=bound)
     return config, hparams
+
+
+def _power_hparams(v: dict, ctx: BuildContext, bound):
+    return PoWERHParams(sigma=param_vector("algo.sigma", v["sigma"], ctx.n_params),
+                        env=ctx.env_params, sigma_decay=v.get("sigma_decay"),
+                        sigma_band=np.asarray(v["sigma_band"], np.float64), kl_bound=bound)
 
 
 def _build_power(v: dict, ctx: BuildContext):
-    config = PoWERConfig(H=v["H"], **_statics(v, resolve_elite(v)))
-    hparams = PoWERHParams(sigma=param_vector("algo.sigma", v["sigma"], ctx.n_params),
-                           env=ctx.env_params, sigma_decay=v["sigma_decay"],
-                           sigma_band=np.asarray(v["sigma_band"], np.float64))
-    return config, hparams
+    form, bound = kl_settings(v, mcem=False)
+    config = PoWERConfig(H=v["H"], weighting=form, covariance=v["covariance"],
+                         **_statics(v, resolve_elite(v)))
+    return config, _power_hparams(v, ctx, bound)
 
 
 def update_steps(config) -> int:
     """Most environment steps of one update: ``m`` rollouts of the horizon, and the line
     search's ``(J + 1) n`` evaluation rollouts of ``ls_steps``."""
-    cfg = (config.em_config() if isinstance(config, PoWERConfig) else config).resolved()
+    cfg = (config.em_config() if hasattr(config, "em_config") else config).resolved()
     ls_steps = 0 if cfg.line_search == "off" else (cfg.ls_max + 1) * cfg.ls_rollouts * cfg.ls_steps
     return cfg.rollouts * cfg.T_max + ls_steps
 
 
 MCEM = register_method(Method(
     name="mcem", config_type=EMConfig, hparams_type=EMHParams, options=_mcem_options(),
-    build=_build_mcem, make=make_em, accepts=("H",), steps=update_steps,
-    nonnegative_rewards=True,
+    build=_build_mcem, make=make_em, accepts=("H", "covariance"), steps=update_steps,
+    nonnegative_rewards=lambda config: config.weighting is None,
     doc="Monte Carlo EM: geometric horizons a(T), reward weights b(t) (Vlassis et al. 2009); "
-        "accepts PoWER's H so one config holds both, and does not read it"))
+        "accepts PoWER's H and covariance so one config holds both, and reads neither"))
 POWER = register_method(Method(
     name="power", config_type=PoWERConfig, hparams_type=PoWERHParams, options=_power_options(),
     build=_build_power, make=make_em, accepts=MCEM_ONLY, steps=update_steps,
-    nonnegative_rewards=True,
+    nonnegative_rewards=lambda config: config.weighting is None,
     doc="PoWER: H-step rollouts, reward-to-go weights (Kober & Peters 2008); accepts MCEM's "
         "T_max, gamma, delta and truncation so one config holds both, and reads none of them"))

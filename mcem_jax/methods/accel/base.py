@@ -34,6 +34,7 @@ class EStep(NamedTuple):
     theta: Any = None      # theta_{k+1}
     buffer: Any = None     # the next state's reuse buffer
     scale: Any = None      # the next state's exploration scale
+    chol: Any = None       # the next state's covariance factor (covariance = "full")
     rollouts: Any = None   # rollouts used, line search included
     env_steps: Any = None  # their environment steps
     extra: Any = None      # the transforms' metrics by name

@@ -38,8 +38,11 @@ class Buffer(NamedTuple):
     valid: jax.Array       # (N,)     slot holds a rollout
 
 
-def empty(N: int, d: int, K: int, dtype) -> Buffer:
-    stats = jax.tree.map(lambda x: jnp.broadcast_to(x, (N,) + x.shape), init_stats(d, K, dtype))
+def empty(N: int, d: int, K: int, dtype, weighting=None) -> Buffer:
+    """``N`` empty slots (``weighting``: a zero :class:`~mcem_jax.core.statistics.Weighting`
+    when the rollouts carry one)."""
+    stats = jax.tree.map(lambda x: jnp.broadcast_to(x, (N,) + x.shape),
+                         init_stats(d, K, dtype, weighting))
     return Buffer(stats, jnp.zeros((N, d), dtype), jnp.zeros((N,), jnp.int32),
                   jnp.zeros((N,), bool))
 
@@ -51,7 +54,25 @@ def recentre(stats: RolloutStats, theta_old, theta, channel_of_param) -> Rollout
     den = stats.den[:, ch]                                     # (n, d)
     return stats._replace(
         num=stats.num + delta * den,
-        num2=stats.num2 + 2 * delta * stats.num + delta * delta * den)
+        num2=stats.num2 + 2 * delta * stats.num + delta * delta * den,
+        weighting=None if stats.weighting is None else _recentre_weighting(
+            stats.weighting, stats.steps, delta, ch))
+
+
+def _recentre_weighting(wk, steps, delta, ch):
+    """The weighting's sums re-centred as ``num``/``num2`` are: per temperature, ``num_g +
+    Delta den_g``; the exploration sums ``sum_t (Delta + eps_t) = eps_sum + n Delta``."""
+    n = steps.astype(delta.dtype)[:, None]
+    eps_sum = wk.eps_sum + n * delta
+    eps2_sum = (None if wk.eps2_sum is None
+                else wk.eps2_sum + 2 * delta * wk.eps_sum + n * delta * delta)
+    if wk.top is None:
+        return wk._replace(eps_sum=eps_sum, eps2_sum=eps2_sum)
+    dg = delta[:, None, :]
+    den = wk.den[:, :, ch]                                     # (n, G, d)
+    return wk._replace(
+        eps_sum=eps_sum, eps2_sum=eps2_sum, num=wk.num + dg * den,
+        num2=None if wk.num2 is None else wk.num2 + 2 * dg * wk.num + dg * dg * den)
 
 
 def pool(stats: RolloutStats, horizons, theta, buffer: Buffer, channel_of_param):

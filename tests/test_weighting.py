@@ -1,0 +1,290 @@
+"""The KL-bounded weighting (mcem_jax.core.temperature, mcem_jax.methods.accel.weighting), REPS
+and the adapted covariance, each against a NumPy transcription of its paper's equations on a
+fixed batch; scale-freedom of the trained methods; bad input.
+
+MushroomRL's and Pyrado's REPS cannot be installed into the test environment (MushroomRL 1.10
+pulls in torch and pygame, Pyrado is not on PyPI), so the reference is REPS's dual (Deisenroth,
+Neumann & Peters 2013, eq 2.66) minimised by scipy, as MushroomRL's ``REPS._update`` does.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import minimize_scalar
+
+from mcem_jax import Results
+from mcem_jax.core import temperature
+from mcem_jax.core.environment import scale_rewards
+from mcem_jax.core.horizons import geometric_weights
+from mcem_jax.core.statistics import stats_from_steps
+from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.methods.accel import weighting
+from mcem_jax.methods.em import EMConfig, EMHParams, PoWERHParams, REPSConfig, make_em
+from mcem_jax.training.run import make_run
+from mcem_jax.training.loop import train
+
+
+def dual_eta(s, eps):
+    """REPS's temperature: argmin g(eta) = eta eps + eta log mean exp((s - max s) / eta) + max s,
+    minimised in log eta (scipy, bounded)."""
+    s = np.asarray(s, np.float64)
+    top = s.max()
+
+    def g(log_eta):
+        eta = np.exp(log_eta)
+        return eta * eps + eta * np.log(np.mean(np.exp((s - top) / eta))) + top
+    spread = np.log(s.max() - s.min())
+    res = minimize_scalar(g, bounds=(spread - 20, spread + 20), method="bounded",
+                          options={"xatol": 1e-10})
+    return float(np.exp(res.x))
+
+
+def reps_weights(s, eta):
+    z = np.exp((np.asarray(s, np.float64) - np.max(s)) / eta)
+    return z / z.sum()
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 1e4])
+def test_the_temperature_minimises_reps_dual(scale):
+    s = scale * np.random.default_rng(0).normal(size=40)
+    for eps in (0.1, 0.5, 1.0, 2.0):
+        p, eta, kl = temperature.solve(jnp.asarray(s, jnp.float32), jnp.ones(40), eps)
+        want = dual_eta(s, eps)
+        np.testing.assert_allclose(float(eta), want, rtol=2e-3)
+        np.testing.assert_allclose(np.asarray(p), reps_weights(s, want), rtol=5e-3, atol=1e-6)
+        q = np.full(40, 1 / 40)
+        got_kl = np.sum(np.asarray(p) * np.log(np.maximum(np.asarray(p), 1e-30) / q))
+        np.testing.assert_allclose(got_kl, eps, rtol=2e-3)
+        np.testing.assert_allclose(float(kl), eps, rtol=2e-3)
+
+
+def test_the_weights_do_not_see_the_scores_scale_or_offset():
+    s = jnp.asarray(np.random.default_rng(1).normal(size=30), jnp.float32)
+    q = jnp.asarray(np.random.default_rng(2).uniform(0.5, 2.0, 30), jnp.float32)
+    p = temperature.solve(s, q, 0.8)[0]
+    for a, c in ((1e-3, 0.0), (1e3, 0.0), (1.0, 1e3), (7.0, -50.0)):
+        np.testing.assert_allclose(np.asarray(temperature.solve(a * s + c, q, 0.8)[0]),
+                                   np.asarray(p), rtol=2e-3, atol=1e-6)
+
+
+def test_the_temperature_at_its_limits():
+    q = jnp.array([1.0, 1.0, 0.0, 1.0])
+    s = jnp.array([3.0, 3.0, 100.0, 3.0])        # the excluded sample's score is not seen
+    p, eta, kl = temperature.solve(s, q, 0.5)
+    np.testing.assert_allclose(np.asarray(p), [1 / 3, 1 / 3, 0, 1 / 3], rtol=1e-6)
+    assert np.isinf(float(eta)) and float(kl) == 0.0
+    # a bound past log(n) lets all the weight go to the best sample
+    p = temperature.solve(jnp.array([0.0, 1.0, 2.0]), jnp.ones(3), 5.0)[0]
+    np.testing.assert_allclose(np.asarray(p), [0, 0, 1], atol=1e-6)
+    # a NaN score is excluded, not spread
+    p = temperature.solve(jnp.array([0.0, jnp.nan, 2.0]), jnp.ones(3), 0.3)[0]
+    assert float(p[1]) == 0.0 and np.isclose(float(jnp.sum(p)), 1.0)
+
+
+def test_the_mixture_of_two_temperatures_meets_the_bound():
+    kls = jnp.array([3.0, 2.0, 1.2, 0.4, 0.1, 0.0])
+    w, within = temperature.mix(kls, 0.8)
+    np.testing.assert_allclose(np.asarray(w), [0, 0, 0.5, 0.5, 0, 0], atol=1e-6)
+    assert bool(within) and np.isclose(float(jnp.sum(w * kls)), 0.8)
+    w, within = temperature.mix(kls, 10.0)           # the coolest is within: all on it
+    np.testing.assert_allclose(np.asarray(w), [1, 0, 0, 0, 0, 0])
+    w, within = temperature.mix(jnp.array([3.0, 2.0]), 0.5)    # none within: the warmest
+    assert not bool(within) and np.asarray(w).tolist() == [0.0, 1.0]
+
+
+# ---------------------------------------------------------------------------------------------
+# The two forms on a fixed batch, against NumPy
+
+def batch(seed, m=6, T=9, d=2, per_episode=False):
+    rng = np.random.default_rng(seed)
+    rewards = rng.normal(size=(m, T)) * 3.0 - 1.0           # costs and rewards of any sign
+    eps = rng.normal(size=(m, 1 if per_episode else T, d))
+    horizons = rng.integers(2, T, size=m)
+    return rewards, eps, horizons
+
+
+def numpy_step_form(rewards, eps, horizons, b, w, bound):
+    """The step form by its definition: p_it ~ w_i b(t) (t+1) exp(r_it / eta_g) over the counted
+    steps, KL(p_g || q) per grid temperature, the mixture at the bound, and the update
+    sum_it p_it E_it / (t + 1)."""
+    m, T = rewards.shape
+    eps = np.broadcast_to(eps, (m, T, eps.shape[-1]))
+    t = np.arange(T)
+    counted = t[None] <= horizons[:, None]
+    q = np.where(counted, w[:, None] * b[None] * (t + 1)[None], 0.0)
+    q = q / q.sum()
+    E = np.cumsum(eps, 1)
+    etas = np.asarray(temperature.grid(jnp.float64) if jax.config.x64_enabled
+                      else temperature.grid(), np.float64)
+    r = np.where(counted, rewards, -np.inf)
+    ps, kls = [], []
+    for eta in etas:
+        z = np.where(counted, np.exp((r - r.max()) / eta), 0.0) * q
+        p = z / z.sum()
+        ps.append(p)
+        kls.append(np.sum(np.where(p > 0, p * np.log(np.where(p > 0, p, 1) / np.where(q > 0, q, 1)),
+                                   0.0)))
+    kls = np.array(kls)
+    j = int(np.argmax(kls <= bound))
+    lam = 0.0 if j == 0 else (bound - kls[j]) / (kls[j - 1] - kls[j])
+    p = (1 - lam) * ps[j] + (lam * ps[j - 1] if j else 0.0)
+    return np.einsum("it,itd->d", p, E / (t + 1)[None, :, None])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_step_form_is_its_definition(seed):
+    rewards, eps, horizons = batch(seed)
+    gamma, delta = 0.9, 0.97
+    b0, rho = geometric_weights(gamma, delta)
+    b = b0 * rho ** np.arange(rewards.shape[1])
+    stats = stats_from_steps(jnp.asarray(eps, jnp.float32), jnp.asarray(horizons),
+                             Results(jnp.asarray(rewards, jnp.float32)), jnp.float32(b0),
+                             jnp.float32(rho), (0, 0), 1, weighting="step")
+    w = 1.0 / (horizons + 1.0)
+    bound = 0.6
+    num, den, _, extra = weighting.step(stats, jnp.asarray(w, jnp.float32)[:, None], (0, 0),
+                                        jnp.float32(bound))
+    got = np.sum(w[:, None] * np.asarray(num), 0) / np.sum(w * np.asarray(den)[:, 0])
+    np.testing.assert_allclose(got, numpy_step_form(rewards, eps, horizons, b, w, bound),
+                               rtol=2e-4, atol=1e-5)
+    np.testing.assert_allclose(float(extra["kl"][0]), bound, rtol=1e-4)
+    # a shift of every reward changes nothing (the running maximum takes it out)
+    shifted = stats_from_steps(jnp.asarray(eps, jnp.float32), jnp.asarray(horizons),
+                               Results(jnp.asarray(rewards + 500.0, jnp.float32)),
+                               jnp.float32(b0), jnp.float32(rho), (0, 0), 1, weighting="step")
+    num2, den2, _, _ = weighting.step(shifted, jnp.asarray(w, jnp.float32)[:, None], (0, 0),
+                                      jnp.float32(bound))
+    np.testing.assert_allclose(np.sum(w[:, None] * np.asarray(num2), 0)
+                               / np.sum(w * np.asarray(den2)[:, 0]), got, rtol=2e-3, atol=1e-4)
+
+
+SYN = get_env("synthetic")
+SYN_POLICY = get_policy(SYN)
+
+
+def test_the_episode_form_is_reps_on_a_fixed_batch():
+    """PoWER with one draw per rollout and the episode form: theta + sum_i p_i eps_i with REPS's
+    p (eq 2.66's dual minimised by scipy), and REPS's config the same update."""
+    m, T, bound = 12, 20, 0.9
+    rewards = np.random.default_rng(3).normal(size=(m, T)) * 4.0 - 2.0
+    for cfg in (EMConfig(algo="power", rollouts=m, T_max=T, exploration="episode",
+                         weighting="episode"), REPSConfig(rollouts=m, H=T, covariance="none")):
+        alg = make_em(SYN, SYN_POLICY, cfg)
+        hp = PoWERHParams(sigma=jnp.array([1.0, 0.5]), env=SYN.make_params(), kl_bound=bound)
+        state = alg.init(jnp.array([-1.0, 2.0]))
+        plan = alg.ask(state, jax.random.key(0), hp)
+        new, metrics = alg.tell(state, plan, Results(jnp.asarray(rewards, jnp.float32)), hp)
+        R = rewards.sum(1)
+        eta = dual_eta(R, bound)
+        want = np.asarray(state.theta) + reps_weights(R, eta) @ np.asarray(plan.eps)[:, 0]
+        np.testing.assert_allclose(np.asarray(new.theta), want, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(float(metrics.extra["kl_temperature"]), eta, rtol=2e-3)
+        assert not bool(metrics.negative_reward)
+
+
+def test_the_full_covariance_is_pi2_cma_on_a_fixed_batch():
+    """C_{k+1} = sum_i p_i eps_i eps_i^T about the old mean (Stulp & Sigaud 2012, eq 6), and the
+    next exploration is drawn from it."""
+    m, T, bound = 16, 10, 1.0
+    rewards = np.random.default_rng(4).normal(size=(m, T))
+    alg = make_em(SYN, SYN_POLICY, REPSConfig(rollouts=m, H=T, covariance="full"))
+    sigma = np.array([1.0, 0.5])
+    hp = PoWERHParams(sigma=jnp.asarray(sigma), env=SYN.make_params(), kl_bound=bound,
+                      sigma_band=jnp.array([0.01, 100.0]))
+    state = alg.init(jnp.zeros(2))
+    plan = alg.ask(state, jax.random.key(1), hp)
+    new, _ = alg.tell(state, plan, Results(jnp.asarray(rewards, jnp.float32)), hp)
+    R = rewards.sum(1)
+    p = reps_weights(R, dual_eta(R, bound))
+    e = np.asarray(plan.eps)[:, 0]
+    c = np.einsum("n,ni,nj->ij", p, e, e)
+    L = np.asarray(new.chol)
+    np.testing.assert_allclose(np.outer(sigma, sigma) * (L @ L.T), c, rtol=2e-3, atol=1e-5)
+    later = alg.ask(new, jax.random.key(2), hp).eps[:, 0]
+    z = np.linalg.solve(sigma[:, None] * L, np.asarray(later).T)    # whitened: unit normals
+    assert abs(np.mean(z)) < 0.6 and 0.4 < np.std(z) < 1.6
+
+
+# ---------------------------------------------------------------------------------------------
+# Scale-freedom of whole trainings
+
+LQR = get_env("lqr")
+
+
+def final(env, cfg, hp, factor=1.0, shift=0.0, iterations=None):
+    """The mean over 2 seeds of the final deterministic return, rescaled back."""
+    env2 = env if factor == 1.0 and shift == 0.0 else scale_rewards(env, factor, shift)
+    hp = hp._replace(env=env2.make_params())
+    steps = getattr(cfg, "H", None) or cfg.T_max
+    lqr = env is LQR
+    run = make_run(env2, get_policy(env2, "linear" if lqr else "default"), cfg, hp,
+                   iterations=(25 if lqr else 40) if iterations is None else iterations,
+                   seeds=2, eval_steps=steps)
+    last = np.asarray(train(run, progress=False)["eval_return"])[:, -1]      # (seeds,)
+    return float(np.mean((last - shift * steps) / factor))
+
+
+def configs(problem):
+    """PoWER, MCEM and REPS at kl_bound = 1: on the LQR 20 rollouts of 50 steps, on the synthetic
+    problem its default run's 50 rollouts of 100 steps (configs/synthetic.toml)."""
+    m, T, sigma = (20, 50, 0.5) if problem == "lqr" else (50, 100, 1.0)
+    s = jnp.full(2, sigma)
+    return {
+        "power": (EMConfig(algo="power", rollouts=m, T_max=T, weighting="episode"),
+                  PoWERHParams(sigma=s, env=None, kl_bound=1.0)),
+        "mcem": (EMConfig(algo="mcem", rollouts=m, T_max=T, weighting="step"),
+                 EMHParams(gamma=0.95, delta=0.99, sigma=s, env=None, kl_bound=1.0)),
+        "reps": (REPSConfig(rollouts=m, H=T), PoWERHParams(sigma=s, env=None, kl_bound=1.0)),
+    }
+
+
+@pytest.mark.parametrize("method,problem", [
+    pytest.param(m, p, marks=[] if (m, p) == ("power", "lqr") else [pytest.mark.slow])
+    for p in ("lqr", "synthetic") for m in configs("lqr")])
+def test_rewards_scaled_or_shifted_train_the_same(method, problem):
+    """Multiplying the rewards by 1e-3 or 1e3, or adding a constant, moves the final return
+    (rescaled back) by under 2%, on the LQR's cost and on the synthetic problem. The constant
+    is 100 on the LQR (costs of about 1 a step) and 1 on the synthetic problem, whose rewards
+    start near 1e-6: float32 keeps 24 bits, so adding c rounds away differences below c / 2^24
+    before any method sees them (docs/guide.md, "Rewards of any scale")."""
+    cfg, hp = configs(problem)[method]
+    env = LQR if problem == "lqr" else SYN
+    base = final(env, cfg, hp)
+    for factor, shift in ((1e-3, 0.0), (1e3, 0.0), (1.0, 100.0 if problem == "lqr" else 1.0)):
+        got = final(env, cfg, hp, factor, shift)
+        assert abs(got - base) <= 0.02 * abs(base), (factor, shift, got, base)
+    start = final(env, cfg, hp, iterations=0)
+    assert base > start + 0.1 * abs(start)           # and it learned
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input
+
+@pytest.mark.parametrize("key,value,match", [
+    ("algo.kl_bound", "-1", "algo.kl_bound must be >= 0"),
+    ("algo.kl_bound", "nan", "algo.kl_bound"),
+    ("algo.kl_bound", "'much'", "algo.kl_bound"),
+    ("algo.covariance", "'round'", "algo.covariance must be one of"),
+    ("algo.kl_form", "'rollout'", "algo.kl_form must be one of"),
+])
+def test_bad_weighting_keys_are_one_line(tmp_path, key, value, match):
+    from mcem_jax.experiments.config import ConfigError, load_runs
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[env]\nname = "lqr"\n[algo]\nname = "power"\n' + f"{key.split('.')[1]} = "
+                   f"{value}\n")
+    with pytest.raises(ConfigError, match=match) as err:
+        load_runs(cfg)
+    assert "\n" not in str(err.value)
+
+
+def test_covariance_combinations_that_cannot_work_are_refused():
+    with pytest.raises(ValueError, match="algo.covariance = 'full' needs algo.exploration"):
+        make_em(SYN, SYN_POLICY, EMConfig(algo="power", covariance="full"))
+    with pytest.raises(ValueError, match="leave algo.variance"):
+        make_em(SYN, SYN_POLICY, EMConfig(algo="power", covariance="diag", variance="adapt"))
+    heli = get_env("helicopter_channels")
+    with pytest.raises(ValueError, match="needs one reward channel"):
+        make_em(heli, get_policy(heli), REPSConfig(covariance="full"))
+    with pytest.raises(ValueError, match="algo.kl_bound must be > 0"):
+        PoWERHParams(sigma=1.0, env=None, kl_bound=-0.5)
