@@ -51,6 +51,8 @@ them), so their ratios are measured under the same load. Sections (``--only``):
 ``compile``    the first iteration of every config in ``configs/`` and of every method, cold
                (empty compilation cache) and warm, each in a fresh process (``--match TEXT``:
                only the rows whose label contains it, remeasured and stamped, the rest kept).
+``weighting``  the KL-bounded weighting's cost: the update at m = 4096 with and without
+               ``algo.kl_bound`` (PoWER's episode form, MCEM's step form, REPS), alternating.
 ``coldpath``   where the default run's cold first iteration goes (trace, lower, XLA compile),
                and the same programs compiled by XLA's classic emitters: compile time,
                iteration time, same numbers or not (the default run, m = 4096, RobBa, the
@@ -1203,6 +1205,49 @@ def bench_randomize(args, rec):
     rec["randomize"] = rows
 
 
+# (case, baseline's --set, with the weighting's --set): at m = 4096 on the synthetic problem
+WEIGHTING_CASES = (
+    ("PoWER, episode form", ["algo.name=\"power\""],
+     ["algo.name=\"power\"", "algo.kl_bound=1.0"]),
+    ("MCEM, step form", ["algo.name=\"mcem\""], ["algo.name=\"mcem\"", "algo.kl_bound=1.0"]),
+    ("REPS against PoWER with one draw per rollout",
+     ["algo.name=\"power\"", "algo.exploration=\"episode\""],
+     ["algo.name=\"reps\"", "algo.covariance=\"none\""]),
+)
+
+
+def bench_weighting(args, rec):
+    """The KL-bounded weighting's cost: the compiled update at m = 4096 with and without it,
+    timed in alternating calls (the issue's target: the temperature solve at most 10% of the
+    update)."""
+    rows = []
+    m = 4096
+    for case, base, weighted in WEIGHTING_CASES:
+        fns = []
+        for sets in (base, weighted):
+            run = load_runs(ROOT / "configs" / "synthetic.toml",
+                            sets + [f"algo.rollouts={m}", f"algo.sigma={SIG}",
+                                    f"env.noise={NOISE}", f"policy.theta0={list(THETA0)}"])[0]
+            alg = run.method.make(run.env, run.policy, run.config)
+            state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+            fargs = (state, prng.key(0, run.prng), jax.tree.map(jnp.asarray, run.hparams))
+            compile_s, _, _, compiled = jax_timing(alg.update, fargs, 1)
+            fns.append((compile_s, compiled, fargs))
+        times = ([], [])
+        for _ in range(max(5, args.repeats)):
+            for j, (_, compiled, fargs) in enumerate(fns):
+                t = time.perf_counter()
+                jax.block_until_ready(compiled(*fargs))
+                times[j].append(time.perf_counter() - t)
+        ratio = float(np.median(np.array(times[1]) / np.array(times[0])))
+        rows.append(dict(case=case, m=m, plain_s=float(np.median(times[0])),
+                         weighted_s=float(np.median(times[1])), ratio=ratio,
+                         plain_compile_s=fns[0][0], weighted_compile_s=fns[1][0]))
+        print(f"weighting {case}: {rows[-1]['plain_s'] * 1e3:.1f} ms -> "
+              f"{rows[-1]['weighted_s'] * 1e3:.1f} ms, {ratio:.2f}x", flush=True)
+    rec["weighting"] = rows
+
+
 SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_steady,
             "synthetic": bench_synthetic, "sharded": bench_cores,
             "profile": bench_profile, "overhead": bench_overhead, "layout": bench_layout,
@@ -1210,7 +1255,8 @@ SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_st
             "latency": bench_latency,
             "devices": bench_devices, "early": bench_early, "compile": bench_compile,
             "coldpath": bench_coldpath, "randomize": bench_randomize,
-            "scaling": bench_scaling, "gym_workers": bench_gym_workers}
+            "scaling": bench_scaling, "gym_workers": bench_gym_workers,
+            "weighting": bench_weighting}
 
 
 def cpu_name() -> str:
@@ -1295,6 +1341,9 @@ def target_rows(rec) -> list[tuple[str, str, bool]]:
     for q in rec.get("randomize", []):
         rows.append((f"{q['case']}: with models drawn per rollout <= 1.2x the "
                      "nominal one", f"{q['ratio']:.2f}x", q["ratio"] <= 1.2))
+    for q in rec.get("weighting", []):
+        rows.append((f"{q['case']}: the KL-bounded weighting <= 1.1x the update without it, "
+                     f"m = {q['m']}", f"{q['ratio']:.2f}x", q["ratio"] <= 1.1))
     gw = rec.get("gym_workers")
     if gw:
         rows.append((f"gymnasium {gw['env']}, 2 worker processes: >= 1.6x one process's "
@@ -1595,6 +1644,18 @@ def tables(rec) -> str:
                             f"{r['nominal_compile_s']:.1f} / {r['drawn_compile_s']:.1f} s")
             out.append(f"| {r['case']} | {r['nominal_s'] * 1e3:.1f} ms | "
                        f"{r['drawn_s'] * 1e3:.1f} ms | {r['ratio']:.2f}x | {compile_cell} |")
+        out.append("")
+    if "weighting" in rec:
+        out += ["### The KL-bounded weighting (`algo.kl_bound`) against the rewards as given",
+                "", section_stamp(rec, "weighting"),
+                "One compiled update on the synthetic problem, with and without the weighting, "
+                "timed in alternating calls; the ratio is the median of the pairs' ratios.", "",
+                "| case | m | without | with | ratio | compile, without / with |",
+                "|---|---|---|---|---|---|"]
+        for r in rec["weighting"]:
+            out.append(f"| {r['case']} | {r['m']} | {r['plain_s'] * 1e3:.1f} ms | "
+                       f"{r['weighted_s'] * 1e3:.1f} ms | {r['ratio']:.2f}x | "
+                       f"{r['plain_compile_s']:.1f} / {r['weighted_compile_s']:.1f} s |")
         out.append("")
     if "early" in rec:
         out += ["### No steps for finished episodes (an update against the same update run for "

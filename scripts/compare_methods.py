@@ -6,7 +6,9 @@ On the synthetic problem at each noise level (0.003, 0.01, 0.03), from theta0 = 
 rollouts per iteration, 100 iterations:
 
 * MCEM and PoWER, plain and with their accelerations (line search, best 2), and MCEM with
-  exploration drawn once per rollout (as CEM's is), which have no learning rate;
+  exploration drawn once per rollout (as CEM's is), which have no learning rate; MCEM and
+  PoWER with the KL-bounded weighting at its documented default (``algo.kl_bound = 1``),
+  episodic REPS and MORE at their defaults (nothing chosen);
 * REINFORCE, G(PO)MDP, eNAC and finite differences with SGD and with Adam (optax). For each,
   a learning-rate sweep over ``LR_GRID`` (one compiled program: the rate is traced), the best
   rate by final return, then that rate and 0.3x and 3x of it (one more program). The noise
@@ -58,6 +60,11 @@ EM = {  # label -> overrides
     "PoWER": ['algo.name="power"'],
     "PoWER + line search + best 2": ['algo.name="power"', 'algo.line_search="sequential"',
                                      "algo.elite=2"],
+    # the KL-bounded weighting at its documented default, and the methods built on it
+    "MCEM, kl_bound 1": ['algo.name="mcem"', "algo.kl_bound=1.0"],
+    "PoWER, kl_bound 1": ['algo.name="power"', "algo.kl_bound=1.0"],
+    "REPS": ['algo.name="reps"'],
+    "MORE": ['algo.name="more"'],
 }
 # black-box methods: the initial std (algo.sigma, traced) from SIGMA_FACTORS x the problem's
 # base std, the best by final return, as the gradient methods' rate; Open-ES's sgd rate too
@@ -96,6 +103,13 @@ ROBBA_EM = {
     "MCEM + reuse": ['algo.name="mcem"', "algo.T_max=200", "algo.gamma=0.99",
                      "algo.delta=0.999", "algo.reuse=20", 'algo.exploration="episode"'],
     "PoWER + reuse": ['algo.name="power"', "algo.reuse=20", 'algo.exploration="episode"'],
+    "MCEM + reuse, kl_bound 1": ['algo.name="mcem"', "algo.T_max=200", "algo.gamma=0.99",
+                                 "algo.delta=0.999", "algo.reuse=20",
+                                 'algo.exploration="episode"', "algo.kl_bound=1.0"],
+    "PoWER + reuse, kl_bound 1": ['algo.name="power"', "algo.reuse=20",
+                                  'algo.exploration="episode"', "algo.kl_bound=1.0"],
+    "REPS": ['algo.name="reps"'],
+    "MORE": ['algo.name="more"'],
 }
 ROBBA_BLACKBOX = dict(BLACKBOX, CEM=['algo.name="cem"', "algo.elite=4", "algo.cem_alpha=0.7"])
 

@@ -223,10 +223,12 @@ OTHER_METHODS = {
     "ars": dict(rollouts=16, H=30, sigma=0.3, lr=0.5, top=4),
     "evosax:SimpleES": dict(rollouts=20, H=30, sigma=1.0),
     "evosax:CMA_ES": dict(rollouts=20, H=30, sigma=1.0),
+    "more": dict(rollouts=20, H=30, sigma=1.0, kl_bound=0.5),
 }
 
 
-@pytest.mark.parametrize("label", [pytest.param(n, marks=[] if n in ("gpomdp episode", "cem", "ars")
+@pytest.mark.parametrize("label", [pytest.param(n, marks=[] if n in ("gpomdp episode", "cem", "ars",
+                                                                     "more")
                                                 else [pytest.mark.slow])
                                    for n in OTHER_METHODS])
 def test_every_method_tell_on_its_updates_rollouts_is_its_update(label):

@@ -322,16 +322,17 @@ eval_steps = 30
 """
 
 
-@pytest.mark.parametrize("name", ["reinforce", "cem", pytest.param("evosax:CMA_ES",
-                                                                   marks=pytest.mark.slow)])
+@pytest.mark.parametrize("name", ["reinforce", "cem", "power kl", pytest.param(
+    "evosax:CMA_ES", marks=pytest.mark.slow), pytest.param("reps", marks=pytest.mark.slow)])
 def test_other_methods_sessions_resume_exactly_and_take_negative_rewards(tmp_path, name):
     """Every method has a session: killed between ask and tell it resumes with the same
-    numbers (evosax redraws its generation from the plan's saved key), and only EM refuses a
-    negative reward."""
+    numbers (evosax redraws its generation from the plan's saved key), and only EM without
+    algo.kl_bound refuses a negative reward."""
     if name.startswith("evosax"):
         pytest.importorskip("evosax")
     # CEM with one elite and no noise would collapse s to 0 at once: three elites
-    extra = "\nelite = 3" if name == "cem" else ""
+    extra = {"cem": "\nelite = 3", "power kl": "\nkl_bound = 1.0"}.get(name, "")
+    name = name.split()[0]
     (tmp_path / "o.toml").write_text(OTHER.replace('name = "NAME"', f'name = "{name}"{extra}'))
     whole = _drive(tmp_path / "a", tmp_path / "o.toml", 3, shift=-0.5)
     resumed = _drive(tmp_path / "b", tmp_path / "o.toml", 3, kill_after_ask=1, shift=-0.5)

@@ -288,3 +288,67 @@ def test_covariance_combinations_that_cannot_work_are_refused():
         make_em(heli, get_policy(heli), REPSConfig(covariance="full"))
     with pytest.raises(ValueError, match="algo.kl_bound must be > 0"):
         PoWERHParams(sigma=1.0, env=None, kl_bound=-0.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# MORE (Abdolmaleki et al. 2015) against its equations in parameter space
+
+def numpy_more(theta, R_ret, b, Q, eps, kappa, h0):
+    """The paper's step in parameter space: the quadratic surrogate by least squares on the
+    standardised returns (A negative definite, the linear part refitted), then the dual of eq 7
+    minimised over (eta, omega) >= 0 by scipy, and eqs 4-6."""
+    from scipy.optimize import minimize
+    n, d = theta.shape
+    y = (R_ret - R_ret.mean()) / R_ret.std()
+    i, j = np.triu_indices(d)
+    phi = np.concatenate([np.ones((n, 1)), theta, theta[:, i] * theta[:, j]], 1)
+    beta = np.linalg.lstsq(phi, y, rcond=None)[0]
+    A = np.zeros((d, d))
+    A[i, j] = beta[1 + d:]
+    A = 0.5 * (A + A.T)
+    lam, V = np.linalg.eigh(A)
+    A = (V * np.minimum(lam, -1e-6)) @ V.T
+    lin = np.linalg.lstsq(np.concatenate([np.ones((n, 1)), theta], 1),
+                          y - np.einsum("ni,ij,nj->n", theta, A, theta), rcond=None)[0]
+    r = lin[1:]
+    Qi = np.linalg.inv(Q)
+    h_old = 0.5 * np.linalg.slogdet(2 * np.pi * np.e * Q)[1]
+    beta_h = kappa * (h_old - h0) + h0
+
+    def dual(x):
+        eta, omg = x
+        F = np.linalg.inv(eta * Qi - 2 * A)
+        f = eta * Qi @ b + r
+        return (eta * eps - omg * beta_h + 0.5 * (
+            f @ F @ f - eta * b @ Qi @ b - eta * np.linalg.slogdet(2 * np.pi * Q)[1]
+            + (eta + omg) * np.linalg.slogdet(2 * np.pi * (eta + omg) * F)[1]))
+    best = min((minimize(dual, x0, bounds=((1e-8, None), (0.0, None)), method="L-BFGS-B",
+                         options={"ftol": 1e-15, "gtol": 1e-12, "maxiter": 10000})
+                for x0 in ([1.0, 0.0], [10.0, 1.0], [0.1, 0.1])), key=lambda res: res.fun)
+    eta, omg = best.x
+    F = np.linalg.inv(eta * Qi - 2 * A)
+    return F @ (eta * Qi @ b + r), (eta + omg) * F
+
+
+@pytest.mark.parametrize("kappa,h0", [(0.99, -75.0), (1.0, 5.0)])   # entropy bound off, on
+def test_more_is_its_papers_step_on_a_fixed_batch(kappa, h0):
+    from mcem_jax.methods.more import MOREConfig, MOREHParams, make_more
+    K, H = 40, 10
+    alg = make_more(SYN, SYN_POLICY, MOREConfig(rollouts=K, T_max=H))
+    hp = MOREHParams(sigma=jnp.array([0.8, 0.3]), env=SYN.make_params(), kl_bound=0.4,
+                     entropy_kappa=kappa, entropy_floor=h0)
+    state = alg.init(jnp.array([0.5, -1.0]))
+    plan = alg.ask(state, jax.random.key(5), hp)
+    theta = np.asarray(plan.theta + plan.eps[:, 0], np.float64)
+    # a concave return with noise, as rollouts of a cost would give, any sign, any scale
+    rng = np.random.default_rng(6)
+    R_ret = -300.0 * ((theta[:, 0] - 1.0) ** 2 + 3 * (theta[:, 1] + 0.5) ** 2) + rng.normal(size=K)
+    rewards = np.repeat(R_ret[:, None] / H, H, 1)
+    new, metrics = alg.tell(state, plan, Results(jnp.asarray(rewards, jnp.float32)), hp)
+    Q = np.diag(np.array([0.8, 0.3]) ** 2)
+    mu, sigma = numpy_more(theta, R_ret, np.array([0.5, -1.0]), Q, 0.4, kappa, h0)
+    np.testing.assert_allclose(np.asarray(new.theta), mu, rtol=5e-3, atol=5e-4)
+    L = np.asarray(new.chol, np.float64)
+    np.testing.assert_allclose(L @ L.T, sigma, rtol=1e-2, atol=1e-4)
+    np.testing.assert_allclose(float(metrics.extra["kl"]), 0.4, rtol=1e-3)
+    assert (float(metrics.extra["entropy_omega"]) > 0) == (kappa == 1.0)   # kappa 1: H >= H_old

@@ -5,7 +5,7 @@ Each method's module registers it (``mcem_jax.core.base.register_method``); impo
 package registers every built-in one.
 """
 
-from mcem_jax.methods import baselines, em, reps  # noqa: F401  (registration)
+from mcem_jax.methods import baselines, em, more, reps  # noqa: F401  (registration)
 
 
 def make_algorithm(env, policy, config, method: str | None = None):
