@@ -100,9 +100,14 @@ def weigh(acc: Weighting, t, reward, eps, cum_eps, cum_eps2, b_t, mask, channel_
     counted = mask & jnp.isfinite(reward)                # (K,)
     top = jnp.maximum(acc.top, jnp.where(counted, reward, -jnp.inf))
     shift = jnp.where(jnp.isfinite(acc.top), acc.top - top, 0.0)             # <= 0
-    fade = jnp.exp(shift[None] / etas[:, None])          # (G, K): the old sums rescaled
-    gap = jnp.where(counted, reward - top, 0.0)[None]    # <= 0
-    e = jnp.where(counted[None], jnp.exp(gap / etas[:, None]), 0.0)
+    gap = jnp.where(counted, reward - top, 0.0)          # <= 0
+    # one of the two is 0 (a new largest reward has no gap; any other moves no maximum), so
+    # one exp serves both: the old sums' rescaling and the step's weight
+    z = jnp.exp((shift + gap)[None] / etas[:, None])     # (G, K)
+    up = (shift < 0)[None]
+    fade = jnp.where(up, z, 1.0)
+    e = jnp.where(counted[None], jnp.where(up, 1.0, z), 0.0)
+    gap = gap[None]
     q = b_t * (t + 1).astype(b_t.dtype)
     return Weighting(
         eps_sum=acc.eps_sum, eps2_sum=acc.eps2_sum, top=top, mass=acc.mass + jnp.where(mask, q, 0),

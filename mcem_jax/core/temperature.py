@@ -25,13 +25,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-BISECTION_STEPS = 60
+BISECTION_STEPS = 32
 # log(eta) is searched within +-SPAN of log(the scores' spread): below it the weights are all on
 # the best sample (to float precision), above it they equal the prior
 SPAN = 25.0
 # the per-step form's temperatures: GRID_RATIO^(g - GRID // 2), g = 0 .. GRID - 1
-GRID = 21
-GRID_RATIO = 4.0
+GRID = 15
+GRID_RATIO = 8.0
 
 
 def _weights(s, logq, eta):

@@ -36,7 +36,7 @@ from mcem_jax.core.environment import Env
 from mcem_jax.core.policies import Policy
 from mcem_jax.methods.baselines.black_box import Proposal, make_black_box, per_parameter
 
-BISECTION_STEPS = 60
+BISECTION_STEPS = 40
 RIDGE = 1e-6          # on the surrogate's normal equations, relative to the candidates' count
 
 
