@@ -39,6 +39,7 @@ nav:
       - Generalized helicopter tables: generalized_results.md
       - RobBa transfer tables: robba_transfer_results.md
       - brax inverted pendulum: brax_results.md
+      - "A cost as the reward: LQR": lqr_results.md
       - gymnasium environments: gymnasium_results.md
       - "MuJoCo locomotion: PoWER, MCEM, CMA-ES, ARS": locomotion_results.md
       - "ARS against brax's trainer": brax_ars_results.md

@@ -28,11 +28,12 @@ from mcem_jax.core.policies import Policy  # noqa: E402
 from mcem_jax.experiments.config import ConfigError, load_runs  # noqa: E402
 from mcem_jax.experiments.registry import get_env, get_policy  # noqa: E402
 from mcem_jax.methods.em import (EMConfig, EMHParams, EMState, PoWERConfig,  # noqa: E402
-                                 PoWERHParams, make_em)
+                                 PoWERHParams, REPSConfig, make_em)
 from mcem_jax.training.loop import TrainingError, train, train_batch  # noqa: E402
 from mcem_jax.training.run import Run, make_run  # noqa: E402
 
-__all__ = ["EMConfig", "EMHParams", "EMState", "PoWERConfig", "PoWERHParams", "make_em",
+__all__ = ["EMConfig", "EMHParams", "EMState", "PoWERConfig", "PoWERHParams", "REPSConfig",
+           "make_em",
            "Algorithm", "Method", "Metrics", "Option", "Plan", "Results", "register_method",
            "ConfigError",
            "load_runs", "Env", "register_env", "Run", "make_run", "Policy", "get_env",

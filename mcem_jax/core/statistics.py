@@ -43,19 +43,24 @@ class Weighting(NamedTuple):
     """What the KL-bounded weighting (:mod:`mcem_jax.core.temperature`) needs of a rollout
     besides :class:`RolloutStats`; a field a form does not use is ``None``.
 
-    The episode form (and the full covariance) reads the rollout's exploration sums; the step
-    form streams, for each temperature ``eta_g`` of ``temperature.grid()``, the E-step's sums
-    with ``b(t) r_t`` replaced by ``b(t) exp((r_t - c) / eta_g)``, ``c`` the rollout's running
-    largest reward (rescaled as it grows, so ``exp`` never overflows)."""
+    The episode form (and the full covariance) reads the rollout's exploration sums. The step
+    form streams, for each temperature ``eta_gk = a_k rho^(g - G // 2)`` of its grid (``a_k``
+    the method state's anchor, ``temperature.grid``), the E-step's sums with ``b(t) r_t``
+    replaced by ``b(t) exp((r_t - c) / eta_g)``, ``c`` the rollout's running largest reward
+    (rescaled as it grows, so ``exp`` never overflows), and the first two moments of its
+    rewards about ``c``, from which the batch's spread sets the anchor."""
 
     eps_sum: jax.Array = None    # (d,)    sum_t eps_t over the counted steps
     eps2_sum: jax.Array = None   # (d,)    sum_t eps_t^2 (variance adaptation)
     top: jax.Array = None        # (K,)    c: the largest counted reward (-inf: none yet)
     mass: jax.Array = None       # ()      sum_t b(t) (t + 1), the prior's mass
+    mom1: jax.Array = None       # (K,)    sum_t b(t) (t + 1) (r_t - c)
+    mom2: jax.Array = None       # (K,)    sum_t b(t) (t + 1) (r_t - c)^2
     den: jax.Array = None        # (G, K)  sum_t b(t) (t + 1) e_gt
     dev: jax.Array = None        # (G, K)  sum_t b(t) (t + 1) e_gt (r_t - c)
     num: jax.Array = None        # (G, d)  sum_t b(t) e_gt E_t        (parameter j: channel k(j))
     num2: jax.Array = None       # (G, d)  sum_t b(t) e_gt sum_{t'<=t} eps_t'^2 (or None)
+    gridded: jax.Array = None    # ()      the sums are on an anchored grid (False: before one)
 
 
 FORMS = ("episode", "step")
@@ -67,13 +72,14 @@ def init_weighting(form: str | None, d: int, K: int, dtype, *, second_moment: bo
     if form is None:
         return None
     z = lambda *shape: jnp.zeros(shape, dtype)
+    sums = dict(eps_sum=z(d), eps2_sum=z(d) if second_moment else None)
     if form == "episode":
-        return Weighting(eps_sum=z(d), eps2_sum=z(d) if second_moment else None)
+        return Weighting(**sums)
     if form == "step":
-        return Weighting(eps_sum=z(d), top=jnp.full((K,), -jnp.inf, dtype), mass=z(),
-                         den=z(grid, K),
-                         dev=z(grid, K), num=z(grid, d),
-                         num2=z(grid, d) if second_moment else None)
+        return Weighting(**sums, top=jnp.full((K,), -jnp.inf, dtype), mass=z(), mom1=z(K),
+                         mom2=z(K), den=z(grid, K), dev=z(grid, K), num=z(grid, d),
+                         num2=z(grid, d) if second_moment else None,
+                         gridded=jnp.zeros((), bool))
     raise ValueError(f"weighting form must be one of {FORMS}, got {form!r}")
 
 
@@ -88,7 +94,7 @@ def init_stats(d: int, K: int, dtype=jnp.float32, weighting: Weighting | None = 
 
 def weigh(acc: Weighting, t, reward, eps, cum_eps, cum_eps2, b_t, mask, channel_of_param,
           etas) -> Weighting:
-    """:class:`Weighting` after step ``t`` (counted where ``mask``); ``etas`` ``(G,)``: the step
+    """:class:`Weighting` after step ``t`` (counted where ``mask``); ``etas`` ``(G, K)``: the step
     form's temperatures."""
     live = lambda new, old: jnp.where(mask, new, old)
     acc = acc._replace(
@@ -103,18 +109,23 @@ def weigh(acc: Weighting, t, reward, eps, cum_eps, cum_eps2, b_t, mask, channel_
     gap = jnp.where(counted, reward - top, 0.0)          # <= 0
     # one of the two is 0 (a new largest reward has no gap; any other moves no maximum), so
     # one exp serves both: the old sums' rescaling and the step's weight
-    z = jnp.exp((shift + gap)[None] / etas[:, None])     # (G, K)
+    z = jnp.exp((shift + gap)[None] / etas)              # (G, K)
     up = (shift < 0)[None]
     fade = jnp.where(up, z, 1.0)
     e = jnp.where(counted[None], jnp.where(up, 1.0, z), 0.0)
-    gap = gap[None]
     q = b_t * (t + 1).astype(b_t.dtype)
+    qc = jnp.where(counted, q, 0.0)                      # (K,)
+    # the moments about the new maximum: sum q (r - c') = sum q (r - c) + shift * sum q
+    mom1 = acc.mom1 + shift * acc.mass
+    mom2 = acc.mom2 + 2 * shift * acc.mom1 + shift * shift * acc.mass
     return Weighting(
-        eps_sum=acc.eps_sum, eps2_sum=acc.eps2_sum, top=top, mass=acc.mass + jnp.where(mask, q, 0),
+        eps_sum=acc.eps_sum, eps2_sum=acc.eps2_sum, top=top,
+        mass=acc.mass + jnp.where(mask, q, 0), mom1=mom1 + qc * gap, mom2=mom2 + qc * gap * gap,
         den=fade * acc.den + q * e,
-        dev=fade * (acc.dev + shift[None] * acc.den) + q * e * gap,
+        dev=fade * (acc.dev + shift[None] * acc.den) + q * e * gap[None],
         num=fade[:, ch] * acc.num + b_t * e[:, ch] * cum_eps,
-        num2=None if acc.num2 is None else fade[:, ch] * acc.num2 + b_t * e[:, ch] * cum_eps2)
+        num2=None if acc.num2 is None else fade[:, ch] * acc.num2 + b_t * e[:, ch] * cum_eps2,
+        gridded=acc.gridded)
 
 
 class Returns(NamedTuple):
@@ -164,18 +175,27 @@ def accumulate(stats: RolloutStats, t, reward, cum_eps, b_t, mask, channel_of_pa
 
 
 def em_reducer(b0, rho, channel_of_param, d: int, K: int, dtype, *,
-               second_moment: bool = False, weighting: str | None = None) -> Reducer:
+               second_moment: bool = False, weighting: str | None = None,
+               anchor=None) -> Reducer:
     """The E-step's :class:`~mcem_jax.core.base.Reducer`: a rollout's :class:`RolloutStats`, with
     ``E_t = sum_{t'<=t} eps_t'`` carried and ``b(t) = b0 rho^t`` (thesis eqs 2.23-2.24);
     ``second_moment`` also carries ``sum_{t'<=t} eps_t'^2`` for ``num2``; ``weighting``
-    (``"episode"`` or ``"step"``) also the KL-bounded weighting's sums (:class:`Weighting`)."""
-    etas = grid(dtype) if weighting == "step" else None
+    (``"episode"`` or ``"step"``) also the KL-bounded weighting's sums (:class:`Weighting`), the
+    step form's on the grid around ``anchor`` ``(K,)`` (NaN: none yet; the sums are then
+    marked as not gridded)."""
+    if weighting == "step":
+        anchor = jnp.full((K,), jnp.nan, dtype) if anchor is None else jnp.asarray(anchor, dtype)
+        gridded = jnp.all(jnp.isfinite(anchor))
+        etas = grid(dtype)[:, None] * jnp.where(jnp.isfinite(anchor), anchor, 1.0)[None]
+    else:
+        etas = gridded = None
 
     def init():
         zeros = jnp.zeros((d,), dtype)
-        return zeros, zeros if second_moment else None, init_stats(
-            d, K, dtype, init_weighting(weighting, d, K, dtype, second_moment=second_moment,
-                                        grid=GRID))
+        w = init_weighting(weighting, d, K, dtype, second_moment=second_moment, grid=GRID)
+        if w is not None and w.gridded is not None:
+            w = w._replace(gridded=gridded)
+        return zeros, zeros if second_moment else None, init_stats(d, K, dtype, w)
 
     def step(carry, s: Step):
         cum_eps, cum_eps2, stats = carry
@@ -238,7 +258,8 @@ def reduce_steps(reducer: Reducer, eps, horizons, results, dtype):
 
 
 def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, *,
-                     second_moment: bool = False, weighting: str | None = None) -> RolloutStats:
+                     second_moment: bool = False, weighting: str | None = None,
+                     anchor=None) -> RolloutStats:
     """Per-rollout :class:`RolloutStats` of rollouts flown elsewhere: :func:`em_reducer` over
     their recorded steps (:func:`reduce_steps`), the numbers the rollout loop streams."""
     rewards = jnp.asarray(results.rewards)
@@ -247,7 +268,7 @@ def stats_from_steps(eps, horizons, results, b0, rho, channel_of_param, K: int, 
         raise ValueError(f"results.rewards must have {K} reward channel(s) per step, got "
                          f"shape {rewards.shape}")
     reducer = em_reducer(b0, rho, channel_of_param, eps.shape[-1], K, eps.dtype,
-                         second_moment=second_moment, weighting=weighting)
+                         second_moment=second_moment, weighting=weighting, anchor=anchor)
     return reduce_steps(reducer, eps, horizons, results, eps.dtype)
 
 

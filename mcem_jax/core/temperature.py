@@ -93,7 +93,8 @@ def solve_channels(s, q, bound, steps: int = BISECTION_STEPS):
 
 
 def grid(dtype=jnp.float32):
-    """The per-step form's temperatures ``(GRID,)``, ``GRID_RATIO`` apart around 1."""
+    """The per-step form's temperatures ``(GRID,)`` relative to its anchor, ``GRID_RATIO``
+    apart around 1."""
     return jnp.asarray(GRID_RATIO, dtype) ** (jnp.arange(GRID, dtype=dtype) - GRID // 2)
 
 

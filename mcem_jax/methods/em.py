@@ -175,6 +175,7 @@ class EMState(NamedTuple):
     sigma_scale: jax.Array   # (d,) exploration std is hparams.sigma * sigma_scale
     buffer: reuse.Buffer     # best past rollouts (size EMConfig.reuse; may be 0)
     chol: jax.Array = None   # (d, d) covariance = "full": eps = sigma * (L z) (None: diagonal)
+    anchor: jax.Array = None  # (K,) the step form's grid centre (NaN until its first batch)
 
 
 class PoWERConfig(NamedTuple):
@@ -409,7 +410,7 @@ def _finish(cfg, accel, channel_of_param):
 
     def finish(state: EMState, stats, horizons, sigma0, hp: EMHParams, ls_key):
         e = accel.before(EStep(state, hp, stats, horizons, sigma0, ls_key, pool=stats,
-                               pool_h=horizons, extra={}))
+                               pool_h=horizons, anchor=state.anchor, extra={}))
         theta_em, info = m_step(state.theta, e.pool, e.pool_h, channel_of_param=ch,
                                 valid=e.valid, weights=(e.w, e.usable), elite=cfg.elite,
                                 elite_rule=cfg.elite_rule)
@@ -427,7 +428,7 @@ def _finish(cfg, accel, channel_of_param):
                           nonfinite_rollouts=info["nonfinite_rollouts"],
                           extra=dict(e.extra, mean_horizon=jnp.mean(horizons + 1.0),
                                      em_step_norm=info["step_norm"]))
-        return EMState(e.theta, state.iteration + 1, e.scale, e.buffer, e.chol), metrics
+        return EMState(e.theta, state.iteration + 1, e.scale, e.buffer, e.chol, e.anchor), metrics
 
     return finish
 
@@ -493,7 +494,8 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
             raise ValueError(f"theta0 must have shape ({d},), got {theta.shape}")
         return EMState(theta, jnp.zeros((), jnp.int32), jnp.ones((d,), theta.dtype),
                        reuse.empty(N, d, K, theta.dtype, weighting=weighting_zero(theta.dtype)),
-                       jnp.eye(d, dtype=theta.dtype) if full else None)
+                       jnp.eye(d, dtype=theta.dtype) if full else None,
+                       jnp.full((K,), jnp.nan, theta.dtype) if cfg.weighting == "step" else None)
 
     second_moment = variance_mode(cfg) == "adapt"
     full = cfg.covariance == "full"
@@ -506,7 +508,7 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         """What a rollout is folded into: its E-step statistics (mcem_jax.core.statistics)."""
         b0, rho = reward_weights(hp, state.theta.dtype)
         return em_reducer(b0, rho, ch, d, K, state.theta.dtype, second_moment=second_moment,
-                          weighting=stats_form(cfg))
+                          weighting=stats_form(cfg), anchor=state.anchor)
 
     def drawn(state: EMState, keys, sigma0):
         """The exploration a full covariance draws, ``sigma * (L z)`` ``(m, 1, d)`` (None:
@@ -540,7 +542,8 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         line search, the state's ``theta`` is the EM step's point, for ``ask_line``."""
         b0, rho = reward_weights(hp, state.theta.dtype)
         stats = stats_from_steps(plan.eps, plan.horizons, results, b0, rho, ch, K,
-                                 second_moment=second_moment, weighting=stats_form(cfg))
+                                 second_moment=second_moment, weighting=stats_form(cfg),
+                                 anchor=state.anchor)
         return finish(state, stats, plan.horizons, base_sigma(state, hp), hp, None)
 
     return Algorithm(init, update, config, ask=ask, tell=tell, ask_line=ask_line,

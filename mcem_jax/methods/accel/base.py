@@ -35,6 +35,7 @@ class EStep(NamedTuple):
     buffer: Any = None     # the next state's reuse buffer
     scale: Any = None      # the next state's exploration scale
     chol: Any = None       # the next state's covariance factor (covariance = "full")
+    anchor: Any = None     # the next state's grid anchor (the weighting's step form)
     rollouts: Any = None   # rollouts used, line search included
     env_steps: Any = None  # their environment steps
     extra: Any = None      # the transforms' metrics by name
