@@ -1209,7 +1209,7 @@ def bench_randomize(args, rec):
 WEIGHTING_CASES = (
     ("PoWER, episode form", ["algo.name=\"power\""],
      ["algo.name=\"power\"", "algo.kl_bound=1.0"]),
-    ("MCEM, step form", ["algo.name=\"mcem\""], ["algo.name=\"mcem\"", "algo.kl_bound=1.0"]),
+    ("MCEM, step form", ["algo.name=\"mcem\""], ["algo.name=\"mcem\"", "algo.kl_bound=2.0"]),
     ("REPS against PoWER with one draw per rollout",
      ["algo.name=\"power\"", "algo.exploration=\"episode\""],
      ["algo.name=\"reps\"", "algo.covariance=\"none\""]),

@@ -7,7 +7,7 @@ rollouts per iteration, 100 iterations:
 
 * MCEM and PoWER, plain and with their accelerations (line search, best 2), and MCEM with
   exploration drawn once per rollout (as CEM's is), which have no learning rate; MCEM and
-  PoWER with the KL-bounded weighting at its documented default (``algo.kl_bound = 1``),
+  PoWER with the KL-bounded weighting at its documented defaults (``algo.kl_bound`` 2 and 1),
   episodic REPS and MORE at their defaults (nothing chosen);
 * REINFORCE, G(PO)MDP, eNAC and finite differences with SGD and with Adam (optax). For each,
   a learning-rate sweep over ``LR_GRID`` (one compiled program: the rate is traced), the best
@@ -61,7 +61,7 @@ EM = {  # label -> overrides
     "PoWER + line search + best 2": ['algo.name="power"', 'algo.line_search="sequential"',
                                      "algo.elite=2"],
     # the KL-bounded weighting at its documented default, and the methods built on it
-    "MCEM, kl_bound 1": ['algo.name="mcem"', "algo.kl_bound=1.0"],
+    "MCEM, kl_bound 2": ['algo.name="mcem"', "algo.kl_bound=2.0"],
     "PoWER, kl_bound 1": ['algo.name="power"', "algo.kl_bound=1.0"],
     "REPS": ['algo.name="reps"'],
     "MORE": ['algo.name="more"'],
@@ -103,9 +103,9 @@ ROBBA_EM = {
     "MCEM + reuse": ['algo.name="mcem"', "algo.T_max=200", "algo.gamma=0.99",
                      "algo.delta=0.999", "algo.reuse=20", 'algo.exploration="episode"'],
     "PoWER + reuse": ['algo.name="power"', "algo.reuse=20", 'algo.exploration="episode"'],
-    "MCEM + reuse, kl_bound 1": ['algo.name="mcem"', "algo.T_max=200", "algo.gamma=0.99",
+    "MCEM + reuse, kl_bound 2": ['algo.name="mcem"', "algo.T_max=200", "algo.gamma=0.99",
                                  "algo.delta=0.999", "algo.reuse=20",
-                                 'algo.exploration="episode"', "algo.kl_bound=1.0"],
+                                 'algo.exploration="episode"', "algo.kl_bound=2.0"],
     "PoWER + reuse, kl_bound 1": ['algo.name="power"', "algo.reuse=20",
                                   'algo.exploration="episode"', "algo.kl_bound=1.0"],
     "REPS": ['algo.name="reps"'],

@@ -4,7 +4,7 @@ documented defaults, beside the black-box methods, and the weighting's scale-fre
     python scripts/reproduce_lqr.py [--seeds 5] [--out docs]
 
 From zero gains, 20 rollouts of 50 steps an iteration, 50 iterations, ``--seeds`` seeds:
-PoWER and MCEM with ``algo.kl_bound = 1`` (the documented default), REPS and MORE at their
+PoWER and MCEM with ``algo.kl_bound`` 1 and 2 (the documented defaults), REPS and MORE at their
 defaults, CEM (the best 4, ``alpha`` 0.7) and evosax's CMA-ES and SNES at the same std (0.5).
 Nothing is tuned. The return is the deterministic policy's over 10 rollouts; the optimum is
 the stationary LQR gain's (``mcem_jax.envs.lqr_gain``) over the same evaluation, and the
@@ -42,14 +42,15 @@ from mcem_jax.training.run import make_run
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = {  # label -> [algo] keys beside configs/lqr.toml's rollouts and sigma
     "PoWER, kl_bound 1": {"name": "power", "kl_bound": 1.0},
-    "MCEM, kl_bound 1": {"name": "mcem", "kl_bound": 1.0},
+    "MCEM, kl_bound 2": {"name": "mcem", "kl_bound": 2.0},
     "REPS": {"name": "reps"},
     "MORE": {"name": "more"},
     "CEM": {"name": "cem", "elite": 4, "cem_alpha": 0.7},
     "CMA-ES (evosax)": {"name": "evosax:CMA_ES"},
     "SNES (evosax)": {"name": "evosax:SNES"},
 }
-EM_FAMILY = ("PoWER, kl_bound 1", "MCEM, kl_bound 1", "REPS", "MORE")
+EM_FAMILY = ("PoWER, kl_bound 1", "MCEM, kl_bound 2", "REPS", "MORE")
+KL = {"power": 1.0, "mcem": 2.0}
 SCALES = ((1e-3, 0.0), (1e3, 0.0), (1.0, None))     # None: the problem's shift (100 or 1)
 
 
@@ -83,12 +84,14 @@ def scale_table(seeds: int) -> list[dict]:
     rows = []
     for problem, shift in (("lqr", 100.0), ("synthetic", 1.0)):
         for label, method in (("PoWER", "power"), ("MCEM", "mcem"), ("REPS", "reps")):
-            algo = {"name": method} if method == "reps" else {"name": method, "kl_bound": 1.0}
+            algo = {"name": method} if method == "reps" else {"name": method,
+                                                              "kl_bound": KL[method]}
+            # the synthetic problem's seeds part chaotically from float rounding: 16 of them
             run = (base_run(algo, seeds) if problem == "lqr" else
                    load_runs(ROOT / "configs" / "synthetic.toml",
-                             [f"train.seeds={seeds}", "train.iterations=40",
+                             [f"train.seeds={max(seeds, 16)}", "train.iterations=40",
                               f'algo.name="{method}"']
-                             + ([] if method == "reps" else ["algo.kl_bound=1.0"]))[0])
+                             + ([] if method == "reps" else [f"algo.kl_bound={KL[method]}"]))[0])
             base = scaled_final(run, 1.0, 0.0)
             row = dict(problem=problem, method=label, base=base, cells={})
             for factor, c in SCALES:

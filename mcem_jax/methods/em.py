@@ -598,16 +598,19 @@ def _shared_options() -> dict[str, Option]:
     }
 
 
-# the documented starting point of algo.kl_bound (docs/guide.md, "Rewards of any scale")
+# the documented starting points of algo.kl_bound (docs/guide.md, "Rewards of any scale"): the
+# episode form's (PoWER, REPS) and the step form's (MCEM), whose bound is spread over every
+# reward event rather than over the rollouts; chosen on the synthetic problem from 0.25 .. 4
 KL_BOUND_DEFAULT = 1.0
+KL_BOUND_STEP_DEFAULT = 2.0
 
 
 def weighting_options(default: float = 0.0) -> dict[str, Option]:
     """``kl_bound`` and ``kl_form``: the KL-bounded weighting (accel/weighting.py)."""
     return {
         "kl_bound": Option("float", default, "KL bound eps of the rewards' weighting (0: off, "
-                           "rewards read as probabilities; "
-                           f"{KL_BOUND_DEFAULT} is the documented default)",
+                           "rewards read as probabilities; the documented defaults: "
+                           f"{KL_BOUND_DEFAULT} for PoWER, {KL_BOUND_STEP_DEFAULT} for MCEM)",
                            check=in_range("algo.kl_bound", 0)),
         "kl_form": _choice("kl_form", "auto", ("auto",) + weighting.FORMS,
                            "weigh whole rollouts by their score (episode) or each reward "

@@ -30,7 +30,7 @@ from mcem_jax.training.external import External
 # make_step, the keys and fetch are the compiled flyer's; imported here where callers find them
 from mcem_jax.training.program import (Compiled, fetch, iteration_keys,  # noqa: F401
                                        make_step, same_on_every_process, seed_keys)
-from mcem_jax.methods.em import KL_BOUND_DEFAULT
+from mcem_jax.methods.em import KL_BOUND_DEFAULT, KL_BOUND_STEP_DEFAULT
 from mcem_jax.training.run import Run, TrainingError, static_key, static_settings
 
 
@@ -54,8 +54,9 @@ def _check(run: Run, it: int, metrics: dict):
             f"[{run.name}] environment '{run.env.name}' returned a negative reward at iteration "
             f"{it} (seed {run.seed + int(np.argmax(neg))}): the EM update reads rewards as "
             "probabilities and needs them >= 0; theta was left unchanged. Set algo.kl_bound "
-            f"(e.g. {KL_BOUND_DEFAULT}) to weigh rewards of any sign and scale by their KL-bounded "
-            "temperature, or transform the reward (e.g. exp(-cost)).")
+            f"(documented defaults: {KL_BOUND_DEFAULT} for PoWER, {KL_BOUND_STEP_DEFAULT} for MCEM) "
+            "to weigh rewards of any sign and scale by their KL-bounded temperature, or "
+            "transform the reward (e.g. exp(-cost)).")
     bad = np.asarray(metrics["nonfinite_rollouts"])
     m = getattr(run.config, "rollouts", None)
     if run.on_nonfinite == "drop" and m is not None and np.any(bad >= m):
