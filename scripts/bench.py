@@ -1159,6 +1159,26 @@ RANDOMIZE_CASES = [
 ]
 
 
+def compiled_update(run):
+    """``(compile_s, compiled, args)``: ``run``'s update compiled, at its start and key 0."""
+    alg = run.method.make(run.env, run.policy, run.config)
+    state = alg.init(jnp.asarray(run.theta0, jnp.float32))
+    fargs = (state, prng.key(0, run.prng), jax.tree.map(jnp.asarray, run.hparams))
+    compile_s, _, _, compiled = jax_timing(alg.update, fargs, 1)
+    return compile_s, compiled, fargs
+
+
+def alternate(fns, rounds: int) -> tuple[list, ...]:
+    """Each of ``compiled_update``'s programs called in turn, ``rounds`` times: their times."""
+    times = tuple([] for _ in fns)
+    for _ in range(rounds):
+        for j, (_, compiled, fargs) in enumerate(fns):
+            t = time.perf_counter()
+            jax.block_until_ready(compiled(*fargs))
+            times[j].append(time.perf_counter() - t)
+    return times
+
+
 def bench_randomize(args, rec):
     """Models drawn per rollout against the nominal model: the compiled update at the same
     rollouts, timed in alternating rounds (the issue's target: at most 1.2x)."""
@@ -1167,18 +1187,8 @@ def bench_randomize(args, rec):
         fns = []
         for extra in ([], drawn):
             runs = load_runs(ROOT / "configs" / config, common + extra)
-            run = next(r for r in runs if variant in (None, r.name))
-            alg = run.method.make(run.env, run.policy, run.config)
-            state = alg.init(jnp.asarray(run.theta0, jnp.float32))
-            hp = jax.tree.map(jnp.asarray, run.hparams)
-            compile_s, _, _, compiled = jax_timing(alg.update, (state, prng.key(0, run.prng), hp), 1)
-            fns.append((compile_s, compiled, (state, prng.key(0, run.prng), hp)))
-        times = ([], [])
-        for _ in range(max(3, args.repeats)):
-            for j, (_, compiled, fargs) in enumerate(fns):
-                t = time.perf_counter()
-                jax.block_until_ready(compiled(*fargs))
-                times[j].append(time.perf_counter() - t)
+            fns.append(compiled_update(next(r for r in runs if variant in (None, r.name))))
+        times = alternate(fns, max(3, args.repeats))
         nominal_s, drawn_s = (float(np.median(t)) for t in times)
         ratio = float(np.median(np.array(times[1]) / np.array(times[0])))
         rows.append(dict(case=case, nominal_s=nominal_s, drawn_s=drawn_s, ratio=ratio,
@@ -1225,20 +1235,11 @@ def bench_weighting(args, rec):
     for case, base, weighted in WEIGHTING_CASES:
         fns = []
         for sets in (base, weighted):
-            run = load_runs(ROOT / "configs" / "synthetic.toml",
-                            sets + [f"algo.rollouts={m}", f"algo.sigma={SIG}",
-                                    f"env.noise={NOISE}", f"policy.theta0={list(THETA0)}"])[0]
-            alg = run.method.make(run.env, run.policy, run.config)
-            state = alg.init(jnp.asarray(run.theta0, jnp.float32))
-            fargs = (state, prng.key(0, run.prng), jax.tree.map(jnp.asarray, run.hparams))
-            compile_s, _, _, compiled = jax_timing(alg.update, fargs, 1)
-            fns.append((compile_s, compiled, fargs))
-        times = ([], [])
-        for _ in range(max(5, args.repeats)):
-            for j, (_, compiled, fargs) in enumerate(fns):
-                t = time.perf_counter()
-                jax.block_until_ready(compiled(*fargs))
-                times[j].append(time.perf_counter() - t)
+            fns.append(compiled_update(load_runs(
+                ROOT / "configs" / "synthetic.toml",
+                sets + [f"algo.rollouts={m}", f"algo.sigma={SIG}", f"env.noise={NOISE}",
+                        f"policy.theta0={list(THETA0)}"])[0]))
+        times = alternate(fns, max(5, args.repeats))
         ratio = float(np.median(np.array(times[1]) / np.array(times[0])))
         rows.append(dict(case=case, m=m, plain_s=float(np.median(times[0])),
                          weighted_s=float(np.median(times[1])), ratio=ratio,

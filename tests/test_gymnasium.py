@@ -65,6 +65,7 @@ def test_run_and_sweep_commands_write_what_they_write_for_jax_environments(tmp_p
 @pytest.mark.parametrize("sets, fragment", [
     (['env.name="gymnasium:NoSuchEnv-v0"'], "gymnasium cannot make it"),
     (['env.name="gymnasium:Pendulum-v1"'], "negative reward"),
+    (['env.name="gymnasium:Pendulum-v1"'], "Set algo.kl_bound"),
     (['env.name="gymnasium:Pendulum-v1"', "env.reward_exp=-1.0"], "env.reward_exp must be >= 0"),
     (["env.reward_scale=2.0"], "reward_scale"),
     (["env.workers=0"], "env.workers must be in 1..256"),
@@ -117,10 +118,13 @@ def test_a_method_without_ask_tell_is_refused_on_a_gymnasium_environment(tmp_pat
 
 
 @pytest.mark.parametrize("algo", [["algo.name=\"cem\"", "algo.elite=3"],
-                                  ["algo.name=\"reinforce\"", "algo.lr=0.001"]])
+                                  ["algo.name=\"reinforce\"", "algo.lr=0.001"],
+                                  ["algo.name=\"power\"", "algo.kl_bound=1.0"],
+                                  pytest.param(["algo.name=\"mcem\"", "algo.kl_bound=2.0",
+                                                "algo.T_max=200"], marks=pytest.mark.slow)])
 def test_cem_and_gradient_methods_take_a_gymnasiums_raw_negative_rewards(tmp_path, algo):
-    """Pendulum's rewards are costs (< 0): refused by EM, fine for CEM and REINFORCE, which
-    run on it through the same ask/tell loop untransformed."""
+    """Pendulum's rewards are costs (< 0): refused by EM without algo.kl_bound, fine for CEM,
+    REINFORCE and EM with it, which run on it through the same ask/tell loop untransformed."""
     (tmp_path / "cp.toml").write_text(CARTPOLE.replace("gymnasium:CartPole-v1",
                                                        "gymnasium:Pendulum-v1")
                                       .replace('exploration = "episode"\n', "")

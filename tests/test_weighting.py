@@ -394,3 +394,50 @@ def test_more_is_its_papers_step_on_a_fixed_batch(kappa, h0):
     np.testing.assert_allclose(L @ L.T, sigma, rtol=1e-2, atol=1e-4)
     np.testing.assert_allclose(float(metrics.extra["kl"]), 0.4, rtol=1e-3)
     assert (float(metrics.extra["entropy_omega"]) > 0) == (kappa == 1.0)   # kappa 1: H >= H_old
+
+
+def test_a_sweep_over_the_bound_is_one_program_per_form(monkeypatch):
+    """kl_bound is traced: a grid of bounds (and noises) trains as one program per method
+    (0, the weighting off, would be another: on or off is static), each point its own numbers."""
+    import importlib
+
+    from mcem_jax.experiments.sweep import expand, parse_grid
+    from mcem_jax.training.loop import train_grouped
+    program = importlib.import_module("mcem_jax.training.program")
+    traces, real = [], program.make_step
+
+    def counting(run):
+        alg, step = real(run)
+
+        def traced(*a):
+            traces.append((run.method.name, run.config.weighting))
+            return step(*a)
+        return alg, traced
+    monkeypatch.setattr(program, "make_step", counting)
+    cfg = {"env": {"name": "lqr"}, "policy": {"name": "linear"},
+           "algo": {"rollouts": 6, "T_max": 20, "H": 20},
+           "train": {"iterations": 3, "seeds": 2, "eval_steps": 20}}
+    runs = [r for _, r in expand(cfg, parse_grid(["algo.kl_bound=0.5,1,2",
+                                                  "env.noise=0.0,0.01",
+                                                  "algo.name=mcem,power"]))]
+    results, programs = train_grouped(runs, progress=False)
+    assert programs == 2 and len(runs) == 12
+    assert sorted(traces) == [("mcem", "step"), ("power", "episode")]
+    finals = {tuple(np.asarray(r["theta"])[:, -1].ravel().round(6)) for r in results}
+    assert len(finals) == 12                       # every bound and noise its own numbers
+
+
+@pytest.mark.parametrize("line_search", ["batch", pytest.param("sequential",
+                                                              marks=pytest.mark.slow)])
+def test_the_weighting_with_a_line_search_learns_the_cost(line_search):
+    """PoWER with kl_bound and the line search along its weighted step, on the LQR's cost:
+    the search moves (its multiple is not always 1) and the return improves."""
+    cfg = EMConfig(algo="power", rollouts=20, T_max=50, weighting="episode",
+                   line_search=line_search, ls_rollouts=4, ls_max=4)
+    hp = PoWERHParams(sigma=jnp.full(2, 0.5), env=LQR.make_params(), kl_bound=1.0)
+    res = train(make_run(LQR, get_policy(LQR, "linear"), cfg, hp, iterations=12, seeds=2,
+                         eval_steps=50), progress=False)
+    y = np.asarray(res["eval_return"])
+    assert np.all(y[:, -1] > y[:, 0] + 0.3 * np.abs(y[:, 0]))
+    assert np.any(np.asarray(res["ls_multiple"]) != 1)
+    assert np.all(np.asarray(res["kl"]) <= 1.0 + 1e-4) and np.all(res["kl_temperature"] > 0)

@@ -22,7 +22,7 @@ import numpy as np
 from mcem_jax.experiments.config import ConfigError
 from mcem_jax.training.files import safe_name
 
-PER_UPDATE = ("explore_return", "sigma", "step_norm", "ls_multiple")
+PER_UPDATE = ("explore_return", "sigma", "step_norm", "ls_multiple", "kl_temperature", "kl")
 
 
 def _needs(module: str, kind: str):

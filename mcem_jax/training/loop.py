@@ -276,7 +276,8 @@ def _result(run: Run, rows, last_return, last_theta, wall_s, compile_s, norm=Non
         [zeros[:, None], np.cumsum(np.stack([r[name] for r in rows], 1).astype(np.int64), 1)], 1
     ) if rows else zeros[:, None]
     per_iteration = {name: np.stack([r[name] for r in rows], 1)
-                     for name in ("ls_multiple", "sigma", "step_norm") if rows and name in rows[0]}
+                     for name in ("ls_multiple", "sigma", "step_norm", "kl_temperature", "kl")
+                     if rows and name in rows[0]}
     if norm is not None:
         per_iteration.update(obs_shift=np.asarray(norm[0]), obs_scale=np.asarray(norm[1]))
     return dict(
