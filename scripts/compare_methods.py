@@ -253,6 +253,20 @@ def main() -> None:
                                blackbox=ROBBA_BLACKBOX, sigma0=sigma0).items():
             report["noise"][lv] = summarise(ent)
             curves[lv] = {label: e["result"] for label, e in ent.items()}
+    if args.only and (out / "comparison_results.json").is_file():
+        # one problem rerun: the other's rows and curves are kept as they were measured
+        old = json.loads((out / "comparison_results.json").read_text())
+        report["kept"] = {lv: old.get("kept", {}).get(lv, {k: old[k] for k in ("commit", "date")})
+                          for lv in old["noise"] if lv not in report["noise"]}
+        report["noise"] = {**{lv: old["noise"][lv] for lv in report["kept"]}, **report["noise"]}
+        if (out / "comparison_curves.npz").is_file():
+            kept = {}
+            with np.load(out / "comparison_curves.npz") as z:
+                for name in z.files:
+                    lv, label, key = name.split("|")
+                    if lv in report["kept"]:
+                        kept.setdefault(lv, {}).setdefault(label, {})[key] = z[name]
+            curves = {**kept, **curves}
     for lv, block in report["noise"].items():
         for label, r in block["methods"].items():
             print(f"{lv}: {label:<32s} final {r['final_mean']:7.2f} +- {r['final_sd']:5.2f}; "
@@ -292,6 +306,10 @@ def write_markdown(report, path: Path, jstar: dict) -> None:
              "sweep (a multiple of the base std: 1 on the synthetic problem, [17, 1.2, 6, 0.45] "
              "on RobBa), Open-ES also at its best sgd rate. '/ J*': the final mean return as a "
              "fraction of the setting's optimum (`scripts/optimum.py`, optimum.md).", ""]
+    if report.get("kept"):
+        lines += ["Kept from an earlier run (this one reran the other problem): " + "; ".join(
+            f"{lv} (commit {k['commit']}, {k['date']})" for lv, k in report["kept"].items())
+            + ".", ""]
     for noise, block in report["noise"].items():
         J = jstar.get(noise)
         lines += [f"## {noise}", "",
@@ -359,8 +377,46 @@ def page_block(report, jstar: dict) -> str:
             lines.append(f"| {label} | {r['final_mean']:.1f} +- {r['final_sd']:.1f} | "
                          f"{fmt(r)[1]} | {setting(r) or 'none to choose'} |")
         lines.append("")
+    lines += weighting_verdicts(blocks)
     lines.append(PAGE_END)
     return "\n".join(lines)
+
+
+# (tuned row, the same method at its documented kl_bound) per problem
+KL_PAIRS = {"synthetic": (("MCEM", "MCEM, kl_bound 2"), ("PoWER", "PoWER, kl_bound 1")),
+            "RobBa": (("MCEM + reuse", "MCEM + reuse, kl_bound 2"),
+                      ("PoWER + reuse", "PoWER + reuse, kl_bound 1"))}
+EM_FAMILY = ("MCEM, kl_bound 2", "PoWER, kl_bound 1", "MCEM + reuse, kl_bound 2",
+             "PoWER + reuse, kl_bound 1", "REPS", "MORE")
+BLACKBOX_LABELS = ("CEM", "CMA-ES (evosax)", "SNES (evosax)", "Open-ES (evosax)")
+
+
+def weighting_verdicts(blocks) -> list[str]:
+    """The KL-bounded weighting's two checks per setting, as sentences: each method at its
+    documented kl_bound against its tuned row's mean minus sd, and the best EM-family method
+    at defaults against the best black-box method (within one of its sd or above)."""
+    out = ["The KL-bounded weighting at its documented defaults (`kl_bound` 1 for PoWER and "
+           "REPS, 2 for MCEM), nothing else changed:", ""]
+    for lv, block in blocks.items():
+        ms = block["methods"]
+        pairs = KL_PAIRS["RobBa" if lv == "RobBa" else "synthetic"]
+        if not all(a in ms and b in ms for a, b in pairs):
+            continue
+        cells = []
+        for tuned, kl in pairs:
+            floor = ms[tuned]["final_mean"] - ms[tuned]["final_sd"]
+            got = ms[kl]["final_mean"]
+            cells.append(f"{kl} {got:.1f} against {tuned}'s mean - sd {floor:.1f}: "
+                         + ("reached" if got >= floor else f"**missed by {floor - got:.1f}**"))
+        em = max((m for m in EM_FAMILY if m in ms), key=lambda m: ms[m]["final_mean"])
+        bb = max((m for m in BLACKBOX_LABELS if m in ms), key=lambda m: ms[m]["final_mean"])
+        gap = ms[bb]["final_mean"] - ms[em]["final_mean"]
+        verdict = ("above it" if gap <= 0 else "within its sd" if gap <= ms[bb]["final_sd"]
+                   else f"**below it by {gap:.1f}, more than its sd {ms[bb]['final_sd']:.1f}**")
+        cells.append(f"best EM-family {em} {ms[em]['final_mean']:.1f} against {bb} "
+                     f"{ms[bb]['final_mean']:.1f}: {verdict}")
+        out.append(f"- {lv}: " + "; ".join(cells) + ".")
+    return out + [""]
 
 
 def update_page(path: Path, report, jstar: dict) -> None:

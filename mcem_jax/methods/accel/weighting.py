@@ -110,7 +110,8 @@ def transform(form: str | None, channel_of_param, rule: str) -> Transform:
     rewards of the first batch it saw (``spread``), so it moves with the rewards' scale and
     the temperatures never leave it for long (they span ``GRID_RATIO^(+-GRID // 2)`` of it).
     That first batch, and any channel without an anchor yet, takes the episode form; the
-    anchor then stays, so the reuse buffer's sums share one grid."""
+    anchor then stays, so the reuse buffer's sums share one grid (the first batch's rollouts,
+    streamed before it, are not kept for reuse)."""
     if form is None:
         return Transform()
     if form not in FORMS:
@@ -132,6 +133,10 @@ def transform(form: str | None, channel_of_param, rule: str) -> Transform:
             extra = {k: jnp.where(on, st[3][k], ep[3][k]) for k in ("kl_temperature", "kl")}
             extra["kl_within"] = st[3]["kl_within"] | ~jnp.all(on)
             anchor = jnp.where(on, e.state.anchor, spread(e.pool, w))
+            if e.pooled is not None:
+                # rollouts streamed before the anchor cannot join later grids: not kept for reuse
+                gridded = e.pooled.stats.weighting.gridded
+                e = e._replace(pooled=e.pooled._replace(valid=e.pooled.valid & gridded))
         else:
             num, den, num2, extra = ep
         zero = lambda x: jnp.where(e.usable.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0.0)
