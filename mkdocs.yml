@@ -45,6 +45,7 @@ nav:
       - "ARS against brax's trainer": brax_ars_results.md
       - Comparison: comparison.md
       - Comparison tables: comparison_results.md
+      - "The KL bound: defaults and trials": kl_bounds.md
       - "Ablations: where MCEM loses": ablations.md
       - Ablation tables: ablations_results.md
   - Benchmarks:

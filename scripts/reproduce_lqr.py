@@ -97,7 +97,7 @@ def scale_table(seeds: int) -> list[dict]:
             for factor, c in SCALES:
                 c = shift if c is None else c
                 got = scaled_final(run, factor, c)
-                row["cells"][f"x{factor:g}" + (f" +{c:g}" if c else "")] = dict(
+                row["cells"]["+ c" if c else f"x{factor:g}"] = dict(shift=c,
                     final=got, change=(got - base) / abs(base))
             rows.append(row)
             print(problem, label, f"{base:.3f}",
@@ -148,7 +148,7 @@ def main() -> None:
           "",
           "The plant and its cost are `envs/lqr.py` ([a cost as the reward](own_problem.md#a-cost-as-the-reward)); "
           "every method starts from zero gains with 20 rollouts of 50 steps an iteration for 50 "
-          "iterations, at its defaults (std 0.5, `kl_bound` 1 where it has one): nothing tuned. "
+          "iterations, at its defaults (std 0.5; `kl_bound` 1, MCEM's 2): nothing tuned. "
           f"The LQR gain's return is {optimum:.2f}, the start's {start:.2f}; the fraction is of "
           "that gap closed.",
           "",
@@ -167,9 +167,12 @@ def main() -> None:
            "The same trainings with every reward `r` replaced by `a r + c`, the final return "
            "rescaled back (`(R - c H) / a`), and its change against the unscaled run (the LQR "
            "plant as above; the synthetic problem at `configs/synthetic.toml`'s settings, 40 "
-           "iterations, `kl_bound` 1). The shift is +100 on the LQR and +1 on the synthetic "
-           "problem, whose rewards start near 1e-6: float32 rounds away what lies below "
-           "`c / 2^24` ([design](design.md#kl-bounded-weighting-2026-12-22)).",
+           "iterations, 16 seeds, the documented bounds). The shift `c` is +100 on the LQR and "
+           "+1 on the synthetic problem, whose rewards start near 1e-6: float32 rounds away "
+           "what lies below `c / 2^24` ([design](design.md#kl-bounded-weighting-2026-12-22)). "
+           "MCEM's iterates equal the unscaled ones to float rounding for its first updates "
+           "(`tests/test_weighting.py`); on the synthetic problem its per-step exploration and "
+           "random horizons then amplify that rounding, and its seeds part.",
            "", "| problem | method | final return | " + " | ".join(scales[0]["cells"])
            + " |", "|---|---|---|" + "---|" * len(scales[0]["cells"])]
     for r in scales:
