@@ -74,7 +74,7 @@ def test_rollout_contributes_nothing_after_its_horizon():
     # a longer scan whose steps after the horizon would add huge or NaN rewards
     for bad in (1e6, float("nan")):
         long = stats(40, 5, CountParams(bad_after=6, bad_value=bad))
-        for a, b in zip(short, long):
+        for a, b in zip(jax.tree.leaves(short), jax.tree.leaves(long), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
         assert bool(long.finite)
     assert int(short.steps) == 6
