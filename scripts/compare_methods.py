@@ -388,7 +388,6 @@ KL_PAIRS = {"synthetic": (("MCEM", "MCEM, kl_bound 2"), ("PoWER", "PoWER, kl_bou
                       ("PoWER + reuse", "PoWER + reuse, kl_bound 1"))}
 EM_FAMILY = ("MCEM, kl_bound 2", "PoWER, kl_bound 1", "MCEM + reuse, kl_bound 2",
              "PoWER + reuse, kl_bound 1", "REPS", "MORE")
-BLACKBOX_LABELS = ("CEM", "CMA-ES (evosax)", "SNES (evosax)", "Open-ES (evosax)")
 
 
 def weighting_verdicts(blocks) -> list[str]:
@@ -409,7 +408,7 @@ def weighting_verdicts(blocks) -> list[str]:
             cells.append(f"{kl} {got:.1f} against {tuned}'s mean - sd {floor:.1f}: "
                          + ("reached" if got >= floor else f"**missed by {floor - got:.1f}**"))
         em = max((m for m in EM_FAMILY if m in ms), key=lambda m: ms[m]["final_mean"])
-        bb = max((m for m in BLACKBOX_LABELS if m in ms), key=lambda m: ms[m]["final_mean"])
+        bb = max((m for m in BLACKBOX if m in ms), key=lambda m: ms[m]["final_mean"])
         gap = ms[bb]["final_mean"] - ms[em]["final_mean"]
         verdict = ("above it" if gap <= 0 else "within its sd" if gap <= ms[bb]["final_sd"]
                    else f"**below it by {gap:.1f}, more than its sd {ms[bb]['final_sd']:.1f}**")

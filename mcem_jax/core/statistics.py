@@ -67,8 +67,9 @@ FORMS = ("episode", "step")
 
 
 def init_weighting(form: str | None, d: int, K: int, dtype, *, second_moment: bool = False,
-                   grid: int = 0):
-    """The zero :class:`Weighting` of ``form`` (``None``: no weighting, ``None`` returned)."""
+                   gridded=False):
+    """The zero :class:`Weighting` of ``form`` (``None``: no weighting, ``None`` returned);
+    ``gridded``: the step form's sums will be streamed on an anchored grid."""
     if form is None:
         return None
     z = lambda *shape: jnp.zeros(shape, dtype)
@@ -77,9 +78,9 @@ def init_weighting(form: str | None, d: int, K: int, dtype, *, second_moment: bo
         return Weighting(**sums)
     if form == "step":
         return Weighting(**sums, top=jnp.full((K,), -jnp.inf, dtype), mass=z(), mom1=z(K),
-                         mom2=z(K), den=z(grid, K), dev=z(grid, K), num=z(grid, d),
-                         num2=z(grid, d) if second_moment else None,
-                         gridded=jnp.zeros((), bool))
+                         mom2=z(K), den=z(GRID, K), dev=z(GRID, K), num=z(GRID, d),
+                         num2=z(GRID, d) if second_moment else None,
+                         gridded=jnp.asarray(gridded, bool))
     raise ValueError(f"weighting form must be one of {FORMS}, got {form!r}")
 
 
@@ -192,9 +193,7 @@ def em_reducer(b0, rho, channel_of_param, d: int, K: int, dtype, *,
 
     def init():
         zeros = jnp.zeros((d,), dtype)
-        w = init_weighting(weighting, d, K, dtype, second_moment=second_moment, grid=GRID)
-        if w is not None and w.gridded is not None:
-            w = w._replace(gridded=gridded)
+        w = init_weighting(weighting, d, K, dtype, second_moment=second_moment, gridded=gridded)
         return zeros, zeros if second_moment else None, init_stats(d, K, dtype, w)
 
     def step(carry, s: Step):

@@ -41,11 +41,16 @@ def _weights(s, logq, eta):
     return z - jax.nn.logsumexp(z)
 
 
-def kl(s, q, eta):
-    """``KL(p_eta || q)`` (``q`` ``(n,)``, not necessarily normalised)."""
-    logq = jnp.log(q / jnp.sum(q))
-    logp = _weights(s, logq, eta)
-    return jnp.sum(jnp.where(q > 0, jnp.exp(logp) * (logp - logq), 0.0))
+def bisect(too_peaked, lo, hi, steps: int):
+    """The upper end of ``[lo, hi]`` after ``steps`` halvings towards the point where
+    ``too_peaked(x)`` (true below it, false above: a KL falling as ``log eta`` grows) turns
+    false: the side within the bound. A ``fori_loop``, so it compiles into the update."""
+    def halve(_, ab):
+        a, b = ab
+        mid = 0.5 * (a + b)
+        over = too_peaked(mid)
+        return jnp.where(over, mid, a), jnp.where(over, b, mid)
+    return jax.lax.fori_loop(0, steps, halve, (lo, hi))[1]
 
 
 def solve(s, q, bound, steps: int = BISECTION_STEPS):
@@ -72,13 +77,8 @@ def solve(s, q, bound, steps: int = BISECTION_STEPS):
         logp = _weights(s0, logq, jnp.exp(log_eta))
         return jnp.sum(jnp.where(keep, jnp.exp(logp) * (logp - logq), 0.0))
 
-    def halve(_, ab):
-        a, b = ab
-        mid = 0.5 * (a + b)
-        over = kl_at(mid) > bound            # too peaked: a larger temperature is needed
-        return jnp.where(over, mid, a), jnp.where(over, b, mid)
-
-    a, b = jax.lax.fori_loop(0, steps, halve, (centre - SPAN, centre + SPAN))
+    # too peaked above the bound: a larger temperature is needed
+    b = bisect(lambda x: kl_at(x) > bound, centre - SPAN, centre + SPAN, steps)
     eta = jnp.where(flat, jnp.inf, jnp.exp(b))        # b: the side whose KL is within the bound
     logp = jnp.where(flat, logq, _weights(s0, logq, jnp.exp(b)))
     p = jnp.where(keep, jnp.exp(logp), 0.0)

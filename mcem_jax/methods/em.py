@@ -49,7 +49,6 @@ from mcem_jax.core.randomize import models
 from mcem_jax.core.rollout import (ROLLOUT_AXES, auto_axis, auto_block, auto_chunk, evaluate,
                                    exploration, rollouts)
 from mcem_jax.core.statistics import RolloutStats, em_reducer, init_weighting, stats_from_steps
-from mcem_jax.core.temperature import GRID
 from mcem_jax.methods.accel import elite
 from mcem_jax.methods.accel import line_search as ls
 from mcem_jax.methods.accel import covariance, reuse, variance, weighting
@@ -231,12 +230,16 @@ class REPSConfig(NamedTuple):
 COVARIANCES = ("none", "diag", "full")
 
 
+def as_em_config(config) -> EMConfig:
+    """``config`` as an :class:`EMConfig` (PoWER's and REPS's have ``em_config()``)."""
+    return config.em_config() if hasattr(config, "em_config") else config
+
+
 def check_config(cfg) -> None:
     """Static checks, with the config's field names (``ValueError``)."""
-    if hasattr(cfg, "em_config"):
-        if cfg.H < 1:
-            raise ValueError(f"algo.H must be >= 1, got {cfg.H}")
-        cfg = cfg.em_config()
+    if hasattr(cfg, "em_config") and cfg.H < 1:
+        raise ValueError(f"algo.H must be >= 1, got {cfg.H}")
+    cfg = as_em_config(cfg)
 
     def bad(msg):
         raise ValueError(msg)
@@ -323,8 +326,7 @@ def _resolve(env: Env, policy: Policy, config, rollout_sharding):
     """Step 1: the given config checked and resolved for this environment and policy (PoWER's
     as MCEM's, the rollout axis and chunk chosen)."""
     check_config(config)
-    if hasattr(config, "em_config"):
-        config = config.em_config()
+    config = as_em_config(config)
     if policy.num_channels != env.num_rewards:
         raise ValueError(f"policy '{policy.name}' has {policy.num_channels} reward channel(s), "
                          f"environment '{env.name}' gives {env.num_rewards}")
@@ -501,8 +503,7 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
     full = cfg.covariance == "full"
 
     def weighting_zero(dtype):
-        return init_weighting(stats_form(cfg), d, K, dtype, second_moment=second_moment,
-                              grid=GRID)
+        return init_weighting(stats_form(cfg), d, K, dtype, second_moment=second_moment)
 
     def reducer(state: EMState, hp: EMHParams):
         """What a rollout is folded into: its E-step statistics (mcem_jax.core.statistics)."""
@@ -605,10 +606,10 @@ KL_BOUND_DEFAULT = 1.0
 KL_BOUND_STEP_DEFAULT = 2.0
 
 
-def weighting_options(default: float = 0.0) -> dict[str, Option]:
+def weighting_options() -> dict[str, Option]:
     """``kl_bound`` and ``kl_form``: the KL-bounded weighting (accel/weighting.py)."""
     return {
-        "kl_bound": Option("float", default, "KL bound eps of the rewards' weighting (0: off, "
+        "kl_bound": Option("float", 0.0, "KL bound eps of the rewards' weighting (0: off, "
                            "rewards read as probabilities; the documented defaults: "
                            f"{KL_BOUND_DEFAULT} for PoWER, {KL_BOUND_STEP_DEFAULT} for MCEM)",
                            check=in_range("algo.kl_bound", 0)),
@@ -692,10 +693,15 @@ def _build_power(v: dict, ctx: BuildContext):
     return config, _power_hparams(v, ctx, bound)
 
 
+def _rewards_are_probabilities(config) -> bool:
+    """MCEM and PoWER read rewards as probabilities unless the KL-bounded weighting is on."""
+    return as_em_config(config).weighting is None
+
+
 def update_steps(config) -> int:
     """Most environment steps of one update: ``m`` rollouts of the horizon, and the line
     search's ``(J + 1) n`` evaluation rollouts of ``ls_steps``."""
-    cfg = (config.em_config() if hasattr(config, "em_config") else config).resolved()
+    cfg = as_em_config(config).resolved()
     ls_steps = 0 if cfg.line_search == "off" else (cfg.ls_max + 1) * cfg.ls_rollouts * cfg.ls_steps
     return cfg.rollouts * cfg.T_max + ls_steps
 
@@ -703,12 +709,12 @@ def update_steps(config) -> int:
 MCEM = register_method(Method(
     name="mcem", config_type=EMConfig, hparams_type=EMHParams, options=_mcem_options(),
     build=_build_mcem, make=make_em, accepts=("H", "covariance"), steps=update_steps,
-    nonnegative_rewards=lambda config: config.weighting is None,
+    nonnegative_rewards=_rewards_are_probabilities,
     doc="Monte Carlo EM: geometric horizons a(T), reward weights b(t) (Vlassis et al. 2009); "
         "accepts PoWER's H and covariance so one config holds both, and reads neither"))
 POWER = register_method(Method(
     name="power", config_type=PoWERConfig, hparams_type=PoWERHParams, options=_power_options(),
     build=_build_power, make=make_em, accepts=MCEM_ONLY, steps=update_steps,
-    nonnegative_rewards=lambda config: config.weighting is None,
+    nonnegative_rewards=_rewards_are_probabilities,
     doc="PoWER: H-step rollouts, reward-to-go weights (Kober & Peters 2008); accepts MCEM's "
         "T_max, gamma, delta and truncation so one config holds both, and reads none of them"))

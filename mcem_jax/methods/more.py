@@ -34,6 +34,7 @@ from mcem_jax.core.base import (BuildContext, Method, Metrics, Option, Plan, che
                                 in_range, param_vector, positive_int, register_method, validated)
 from mcem_jax.core.environment import Env
 from mcem_jax.core.policies import Policy
+from mcem_jax.core.temperature import bisect
 from mcem_jax.methods.baselines.black_box import Proposal, make_black_box, per_parameter
 
 BISECTION_STEPS = 40
@@ -114,14 +115,8 @@ def solve(A, a, bound, beta_u, steps: int = BISECTION_STEPS):
         kl = 0.5 * (s * jnp.sum(1 / g) + mu2 - d - (d * jnp.log(s) + logdet_f))
         return kl, omega
 
-    def halve(_, ab):
-        lo, hi = ab
-        mid = 0.5 * (lo + hi)
-        over = at(mid)[0] > bound
-        return jnp.where(over, mid, lo), jnp.where(over, hi, mid)
-
-    _, hi = jax.lax.fori_loop(0, steps, halve, (jnp.asarray(-20.0, a.dtype),
-                                                jnp.asarray(20.0, a.dtype)))
+    hi = bisect(lambda x: at(x)[0] > bound, jnp.asarray(-20.0, a.dtype),
+                jnp.asarray(20.0, a.dtype), steps)
     kl, omega = at(hi)
     eta = jnp.exp(hi)
     g = eta - 2 * lam

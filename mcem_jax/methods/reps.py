@@ -15,8 +15,8 @@ reuse and the line search compose with it as with PoWER.
 
 from __future__ import annotations
 
-from mcem_jax.core.base import BuildContext, Method, Option, register_method
-from mcem_jax.core.base import in_range
+from mcem_jax.core.base import (BuildContext, Method, Option, in_range, positive_int,
+                                register_method)
 from mcem_jax.methods import em
 from mcem_jax.methods.accel.elite import resolve_elite
 
@@ -28,7 +28,7 @@ def _options() -> dict[str, Option]:
     shared = em._shared_options()
     return {**{k: shared[k] for k in KEPT},
             "H": Option("int", 100, "steps per rollout (default: the episode length)",
-                        check=em.positive_int("algo.H"), env_default="episode_length"),
+                        check=positive_int("algo.H"), env_default="episode_length"),
             "exploration": Option("str", "episode", "one draw per rollout (REPS's only form)",
                                   choices=("episode",)),
             "kl_bound": Option("float", em.KL_BOUND_DEFAULT, "KL bound eps of the rollouts' "

@@ -25,12 +25,12 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from mcem_jax.methods.em import KL_BOUND_DEFAULT, KL_BOUND_STEP_DEFAULT
 from mcem_jax.training import budget, resources, signals
 from mcem_jax.training.external import External
 # make_step, the keys and fetch are the compiled flyer's; imported here where callers find them
 from mcem_jax.training.program import (Compiled, fetch, iteration_keys,  # noqa: F401
                                        make_step, same_on_every_process, seed_keys)
-from mcem_jax.methods.em import KL_BOUND_DEFAULT, KL_BOUND_STEP_DEFAULT
 from mcem_jax.training.run import Run, TrainingError, static_key, static_settings
 
 

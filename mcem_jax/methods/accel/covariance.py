@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from mcem_jax.methods.accel.base import EStep, Transform
-from mcem_jax.methods.accel.variance import DEFAULT_BAND
+from mcem_jax.methods.accel.variance import band_of
 
 JITTER = 1e-6   # added to the diagonal of C / sigma^2 before the Cholesky factor
 
@@ -47,9 +47,8 @@ def transform(mode: str) -> Transform:
         return Transform()
 
     def after(e: EStep) -> EStep:
-        band = DEFAULT_BAND if e.hp.sigma_band is None else e.hp.sigma_band
         w = jnp.where(e.usable, e.w[:, 0], 0.0)
         chol = next_factor(e.state.chol, e.sigma0, w, jnp.where(e.usable, e.pool.den[:, 0], 0.0),
-                           e.pool.weighting.eps_sum, e.pool.steps, (band[0], band[1]))
+                           e.pool.weighting.eps_sum, e.pool.steps, band_of(e.hp))
         return e._replace(chol=chol)
     return Transform(after=after)

@@ -49,15 +49,20 @@ def next_scale(mode: str, scale, iteration, sigma, weights, num2, den, channel_o
     raise ValueError(f"variance mode must be one of {MODES}, got {mode!r}")
 
 
+def band_of(hp) -> tuple:
+    """``(lo, hi)``: ``hparams.sigma_band``, or ``DEFAULT_BAND`` when it is unset."""
+    band = DEFAULT_BAND if hp.sigma_band is None else hp.sigma_band
+    return band[0], band[1]
+
+
 def transform(mode: str, channel_of_param) -> Transform:
     """Variance as a transform: the next state's scale ``s_{k+1}`` from the M-step's weights
     and the pool's usable statistics (``"constant"``: the scale kept)."""
     def after(e: EStep) -> EStep:
-        band = DEFAULT_BAND if e.hp.sigma_band is None else e.hp.sigma_band
         decay = DEFAULT_DECAY if e.hp.sigma_decay is None else e.hp.sigma_decay
         zero = lambda x: jnp.where(e.usable[:, None], x, 0.0)
         scale = next_scale(mode, e.state.sigma_scale, e.state.iteration + 1, e.sigma0, e.w,
                            zero(e.pool.num2), zero(e.pool.den), channel_of_param, decay,
-                           (band[0], band[1]))
+                           band_of(e.hp))
         return e._replace(scale=scale)
     return Transform(after=after)

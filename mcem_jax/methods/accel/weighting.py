@@ -29,10 +29,9 @@ import jax
 import jax.numpy as jnp
 
 from mcem_jax.core import temperature
+from mcem_jax.core.statistics import FORMS  # noqa: F401  (the forms' names, which configs read)
 from mcem_jax.methods.accel.base import EStep, Transform
 from mcem_jax.methods.accel.elite import scores
-
-FORMS = ("episode", "step")
 
 
 def episode(pool, horizons, w, usable, rule: str, bound, channel_of_param):
@@ -49,14 +48,21 @@ def episode(pool, horizons, w, usable, rule: str, bound, channel_of_param):
     return num, den, num2, dict(kl_temperature=eta, kl=got)
 
 
+def _below_best(wk, w):
+    """Each rollout's largest reward less the batch's, ``(n, K)`` (``-inf`` for a rollout
+    without weight): the factor ``exp(. / eta)`` takes its sums to the batch's maximum."""
+    top = jnp.where(w > 0, wk.top, -jnp.inf)
+    best = jnp.max(top, 0)
+    return jnp.where(jnp.isfinite(top) & jnp.isfinite(best), top - best, -jnp.inf)
+
+
 def spread(pool, w):
     """The batch's spread of per-step rewards ``(K,)``: the ``q``-weighted standard deviation,
     ``q_it = w_i b(t) (t + 1)``, from each rollout's moments about its own maximum (NaN when
     every reward is equal). Scaling the rewards scales it; shifting them does not move it."""
     wk = pool.weighting
-    top = jnp.where(w > 0, wk.top, -jnp.inf)
-    best = jnp.max(top, 0)
-    o = jnp.where(jnp.isfinite(top), top - best, 0.0)                 # (n, K) offsets <= 0
+    rel = _below_best(wk, w)
+    o = jnp.where(jnp.isfinite(rel), rel, 0.0)                        # (n, K) offsets <= 0
     mass = w * wk.mass[:, None]
     total = jnp.sum(mass, 0)
     m1 = jnp.sum(w * (wk.mom1 + o * wk.mass[:, None]), 0)
@@ -75,9 +81,7 @@ def step(pool, w, channel_of_param, bound, anchor):
     wk = pool.weighting
     etas = temperature.grid(wk.den.dtype)[:, None] * anchor[None]     # (G, K)
     w = jnp.where(wk.gridded[:, None], w, 0.0)
-    top = jnp.where(w > 0, wk.top, -jnp.inf)                          # (n, K)
-    best = jnp.max(top, 0)                                            # (K,)
-    rel = jnp.where(jnp.isfinite(top) & jnp.isfinite(best), top - best, -jnp.inf)
+    rel = _below_best(wk, w)                                          # (n, K)
     f = jnp.exp(rel[:, None, :] / etas[None])                         # (n, G, K), 0: unused
     rel0 = jnp.where(jnp.isfinite(rel), rel, 0.0)[:, None, :]
     den_g = f * wk.den
