@@ -102,6 +102,11 @@ class Plan(NamedTuple):
                                    # when [env.randomize] draws them (mcem_jax.core.randomize)
     norm: Any = None               # (shift, scale): fly the policy on (obs - shift) * scale
                                    # (algo.normalize_obs; mcem_jax.core.normalize), else None
+    scenario: Any = None           # (m,) int32: the shared scenario rollout i flies (its start,
+                                   # model and noise), env.randomize.scenarios (else None)
+    scenario_keys: Any = None      # (m,) typed keys: rollout i's scenario key, for a JAX
+                                   # environment to fly it (an EM plan; a black-box plan's
+                                   # keys are its scenarios' own)
 
     def parameters(self):
         """``theta + eps``: the parameters to fly, ``(m, T, d)`` or ``(m, 1, d)``."""
@@ -109,13 +114,13 @@ class Plan(NamedTuple):
 
     @classmethod
     def of_candidates(cls, iteration, theta, offsets, keys, steps: int, key,
-                      models=None) -> "Plan":
+                      models=None, scenario=None) -> "Plan":
         """A black-box method's plan: candidate ``i`` is ``theta + offsets[i]`` (``offsets``
         ``(m, d)``), flown once for ``steps`` steps without exploration, with ``keys[i]``."""
         m = offsets.shape[0]
         return cls(iteration=iteration, theta=theta,
                    horizons=jnp.full((m,), steps - 1, jnp.int32), eps=offsets[:, None],
-                   keys=keys, steps=steps, key=key, models=models)
+                   keys=keys, steps=steps, key=key, models=models, scenario=scenario)
 
 
 class Step(NamedTuple):
@@ -179,6 +184,8 @@ class LinePlan(NamedTuple):
     rollouts: int
     steps: int
     norm: Any = None         # (shift, scale), as Plan.norm
+    scenario_keys: Any = None  # (rollouts,) typed keys: evaluation rollout r of every point
+                               # flies this shared scenario (env.randomize.scenarios)
 
 
 class Algorithm(NamedTuple, Generic[State]):
@@ -319,6 +326,8 @@ class Method:
     ``nonnegative_rewards``: the method reads rewards as probabilities (EM), so results told
     from outside with a negative reward are refused; a function of the static config when
     that depends on it (EM with ``algo.kl_bound`` does not): see :func:`reads_probabilities`.
+    ``scenarios``: how the method compares its rollouts on shared scenarios
+    (:mod:`mcem_jax.core.scenarios`), ``None`` if it does not.
     """
 
     name: str
@@ -331,6 +340,9 @@ class Method:
     accepts: tuple[str, ...] = ()
     steps: Callable[[Any], int] | None = None
     nonnegative_rewards: bool | Callable[[Any], bool] = False   # EM: rewards are probabilities
+    scenarios: str | None = None   # how it shares env.randomize.scenarios: "groups" (its
+                                   # rollouts in K groups), "candidates" (each candidate flies
+                                   # all K), None (it does not: refused)
 
 
 def reads_probabilities(method: Method, config) -> bool:

@@ -77,11 +77,20 @@ class Dist:
 class Randomized:
     """An environment's parameters with some drawn per rollout: ``nominal`` (the params
     NamedTuple), ``dists`` (field name -> :class:`Dist`) and ``rows`` (field name -> ``(k,)``
-    values: a table of ``k`` models, one row drawn per rollout, its fields together)."""
+    values: a table of ``k`` models, one row drawn per rollout, its fields together); and how
+    rollouts share them (``scenarios``, ``fixed``, ``seed``, ``cvar``:
+    :mod:`mcem_jax.core.scenarios`)."""
 
     nominal: Any
     dists: dict
     rows: dict = dataclasses.field(default_factory=dict)
+    # shared scenarios (mcem_jax.core.scenarios): K models with their noise per iteration
+    # (0: a model per rollout), kept for the whole run (``fixed``, drawn from ``seed``); the
+    # objective's CVaR level over them (1: the mean)
+    scenarios: int = dataclasses.field(default=0, metadata=dict(static=True))
+    fixed: bool = dataclasses.field(default=False, metadata=dict(static=True))
+    seed: Any = 0
+    cvar: Any = None
 
 
 def is_randomized(params) -> bool:
@@ -133,7 +142,10 @@ def kinds(params) -> tuple:
     if not isinstance(params, Randomized):
         return ()
     rows = tuple((name, f"rows {np.shape(v)[0]}") for name, v in sorted(params.rows.items()))
-    return tuple((name, params.dists[name].kind) for name in sorted(params.dists)) + rows
+    shared = ((("scenarios", f"{params.scenarios}{' fixed' if params.fixed else ''}"),)
+              if params.scenarios else ())
+    return (tuple((name, params.dists[name].kind) for name in sorted(params.dists)) + rows
+            + shared)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -171,10 +183,17 @@ def parse(table: dict, env, nominal_params) -> Randomized:
     take."""
     if not isinstance(table, dict):
         raise RandomizeError(f"env.randomize must be a table of parameters, got {table!r}")
+    fields = env.params_type._fields
+    layout = {k: table[k] for k in LAYOUT if k in table and k not in fields}
     if env.external is not None:
+        if "scenarios" in layout:
+            raise RandomizeError(f"env.randomize.scenarios: environment '{env.name}' runs "
+                                 "outside JAX without model support: shared scenarios need its "
+                                 "models and noise drawn in JAX")
         raise RandomizeError(f"env.randomize: environment '{env.name}' runs outside JAX; its "
                              "parameters are not traced, so they cannot be drawn per rollout")
-    fields = env.params_type._fields
+    shared = _layout(layout)
+    table = {k: v for k, v in table.items() if k not in layout}
     dists, rows = {}, {}
     if "models" in table and "models" not in fields:     # a table of models, one row each
         rows = read_models(table["models"], env, nominal_params, what="env.randomize.models")
@@ -257,7 +276,33 @@ def parse(table: dict, env, nominal_params) -> Randomized:
                 raise RandomizeError(f"{path} reaches {end:g}, outside the parameter's valid "
                                      f"range ({e})") from None
         dists[name] = dist
-    return Randomized(nominal_params, dists, rows)
+    return Randomized(nominal_params, dists, rows, **shared)
+
+
+# the [env.randomize] keys that say how rollouts share models, not which parameter is drawn
+LAYOUT = ("scenarios", "fixed", "seed")
+
+
+def _layout(table: dict) -> dict:
+    """``scenarios``, ``fixed`` and ``seed`` checked: ``Randomized``'s fields."""
+    k = table.get("scenarios", 0)
+    if "scenarios" in table and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
+        raise RandomizeError(f"env.randomize.scenarios must be an integer >= 1 (the models "
+                             f"each iteration's rollouts share), got {k!r}")
+    fixed = table.get("fixed", False)
+    if not isinstance(fixed, bool):
+        raise RandomizeError(f"env.randomize.fixed must be true or false, got {fixed!r}")
+    if fixed and not k:
+        raise RandomizeError("env.randomize.fixed needs env.randomize.scenarios = K (the K "
+                             "models to keep for the whole run)")
+    seed = table.get("seed", 0)
+    if "seed" in table and not fixed:
+        raise RandomizeError("env.randomize.seed draws the fixed scenarios: it needs "
+                             "env.randomize.fixed = true")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 31:
+        raise RandomizeError(f"env.randomize.seed must be an integer in 0..2^31-1, got "
+                             f"{seed!r}")
+    return dict(scenarios=k, fixed=fixed, seed=np.int32(seed))
 
 
 def table(params) -> dict:
@@ -273,6 +318,10 @@ def table(params) -> dict:
             out[name] = {d.kind: [float(d.a), float(d.b)]}
     if params.rows:
         out["models"] = {name: np.asarray(v).tolist() for name, v in params.rows.items()}
+    if params.scenarios:
+        out["scenarios"] = params.scenarios
+    if params.fixed:
+        out.update(fixed=True, seed=int(params.seed))
     return out
 
 

@@ -107,7 +107,7 @@ def exploration(keys, sigma, *, T_max: int, per_episode: bool = False, rng_block
 def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reducer: Reducer,
          axis, *, T_max: int, per_episode: bool = False, explore: bool = True,
          trajectory: bool = False, rng_block: int = 0, stop_early: bool = True, eps=None,
-         narrow: bool = False):
+         narrow: bool = False, scenario=None):
     """The rollout program: one loop over blocks of steps, each step folded into ``reducer``.
     Its per-rollout functions run as they are for one rollout (``axis=None``) or vmapped
     over a batch on ``axis`` (``horizon`` and ``key`` carry it).
@@ -123,7 +123,12 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
     they go on in a batch of ``w``, so the steps after that cost what a batch of ``w`` costs.
     The same numbers to float rounding: every rollout's stream depends only on its key and
     step, but XLA may round a narrower batch's arithmetic differently (the synthetic problem's
-    are bit for bit, RobBa's are not). A second loop to compile."""
+    are bit for bit, RobBa's are not). A second loop to compile.
+
+    ``scenario`` (per rollout a key, or ``None``): the rollout's start, model and environment
+    noise come from it, its exploration from ``key`` (shared scenarios,
+    :mod:`mcem_jax.core.scenarios`): rollouts with one scenario key differ only by their
+    exploration. Without it, ``key`` gives all of them."""
     bmap = _mapper(axis)
     d, K = policy.n_params, env.num_rewards
     dtype = jnp.result_type(theta)
@@ -136,9 +141,26 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
     L = B or (min(STOP_CHECK, T_max) if early else T_max)     # steps per block
     n_blocks = -(-T_max // L)
 
-    def start(key, given):
+    paired = scenario is not None
+
+    def step_keys(k_steps, t):
+        if not paired:
+            return _step_keys(k_steps, t)
+        return _step_keys(k_steps[0], t)[0], _step_keys(k_steps[1], t)[1]
+
+    def block_keys(k_steps, j):
+        if not paired:
+            return _block_keys(k_steps, j)
+        return _block_keys(k_steps[0], j)[0], _block_keys(k_steps[1], j)[1]
+
+    def start(key, given, scen):
         k_reset, k_eps, k_steps = _rollout_keys(key)
-        params = draw(model_key(key), env_params) if drawn_models else None
+        world = key
+        if paired:              # the start, model and noise of the scenario; own exploration
+            world = scen
+            k_reset, _, k_world = _rollout_keys(scen)
+            k_steps = (k_steps, k_world)
+        params = draw(model_key(world), env_params) if drawn_models else None
         state, obs = env.reset(k_reset, model(params))
         eps_episode = _eps(k_eps, sigma, (), d, dtype) if given is None else given
         return (state, obs, jnp.ones((), bool), reducer.init()), k_steps, eps_episode, params
@@ -163,7 +185,7 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
         state, obs, alive, acc = carry
         params = model(params)
         if drawn is None:
-            k_explore, k_env = _step_keys(k_steps, t)
+            k_explore, k_env = step_keys(k_steps, t)
             e = explore_eps(k_explore, eps_episode, t=t)
         else:
             e, k_env = drawn          # a key, or with env.noise that key's draws
@@ -179,9 +201,9 @@ def _run(env: Env, policy: Policy, theta, sigma, horizon, key, env_params, reduc
         out = Trajectory(obs, action, e, reward, mask) if trajectory else None
         return (state, next_obs, alive, acc), out
 
-    carry, k_steps, eps_episode, models = bmap(start, (True, True))(key, eps)
+    carry, k_steps, eps_episode, models = bmap(start, (True, True, True))(key, eps, scenario)
     step_fn = bmap(body, (True, False, True, True, True, B > 0, True))
-    next_keys = bmap(_block_keys, (True, False))
+    next_keys = bmap(block_keys, (True, False))
     # a block's draws have its B steps first, for the inner scan to slice them
     draws = bmap(block_draws, (True, True, True), out_axis=1 if axis == 0 else -1)
 
@@ -337,7 +359,10 @@ def rollouts(env, policy, theta, sigma, horizons, keys, env_params, reducer=None
     ``chunk`` (``0 < chunk < m``): the batch flown as ``ceil(m / chunk)`` batches of at most
     ``chunk`` rollouts one after another (a ``lax.map``; the last padded with rollouts that
     take no step), so a step's arrays stay small enough for the CPU's caches (:func:`auto_chunk`).
-    Each rollout's numbers depend only on its key, so they are the same to float rounding."""
+    Each rollout's numbers depend only on its key, so they are the same to float rounding.
+
+    ``scenario`` (``(m,)`` keys): rollout ``i``'s start, model and noise from ``scenario[i]``,
+    its exploration from ``keys[i]`` (:func:`_run`)."""
     if rollout_axis not in ROLLOUT_AXES:
         raise ValueError(f"rollout_axis must be one of {tuple(ROLLOUT_AXES)}, "
                          f"got {rollout_axis!r}")
@@ -355,9 +380,11 @@ def rollouts(env, policy, theta, sigma, horizons, keys, env_params, reducer=None
             return x.reshape((n, c) + x.shape[1:])
 
         eps = static.pop("eps", None)
-        xs = (batches(horizons, -1), batches(keys), None if eps is None else batches(eps))
+        scen = static.pop("scenario", None)
+        xs = (batches(horizons, -1), batches(keys), None if eps is None else batches(eps),
+              None if scen is None else batches(scen))
         one = lambda x: rollouts(env, policy, theta, sigma, x[0], x[1], env_params, reducer,
-                                 rollout_axis=rollout_axis, eps=x[2], **static)
+                                 rollout_axis=rollout_axis, eps=x[2], scenario=x[3], **static)
         out = jax.lax.map(one, xs)
         return jax.tree.map(lambda x: x.reshape((n * c,) + x.shape[2:])[:m], out)
     axis = ROLLOUT_AXES[rollout_axis]
@@ -383,13 +410,14 @@ def candidates(env: Env, policy: Policy, params, keys, env_params, *, T: int):
 
 
 def evaluate(env: Env, policy: Policy, theta, key, env_params, *, n: int, T: int,
-             rollout_axis: str = "first"):
+             rollout_axis: str = "first", scenario=None):
     """Mean undiscounted score of ``n`` rollouts of ``T`` steps without exploration.
 
     The score is the environment's ``score`` (the reward channels summed when it has none).
+    ``scenario`` (``(n,)`` keys): rollout ``r`` flies that shared scenario (:func:`_run`).
     """
     keys = jax.random.split(key, n)
     horizons = jnp.full((n,), T - 1, jnp.int32)
     stats, _ = rollouts(env, policy, theta, jnp.zeros_like(theta), horizons, keys, env_params,
-                        T_max=T, explore=False, rollout_axis=rollout_axis)
+                        T_max=T, explore=False, rollout_axis=rollout_axis, scenario=scenario)
     return jnp.mean(stats.score), stats

@@ -255,10 +255,11 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
         raise ConfigError(f"policy.name: {e}") from None
     algo_name, method, values, algo_from_env = resolve_algo(dict(raw.get("algo", {})), env)
     from_env += [f"algo.{k}" for k in algo_from_env]
+    env_params = shared_scenarios(method, values, env_params)
     ctx = BuildContext(env=env, policy=policy, env_params=env_params, n_params=policy.n_params)
     try:
         config, hparams = method.build({k: v for k, v in values.items()
-                                        if k != "normalize_obs"}, ctx)
+                                        if k not in SHARED_KEYS}, ctx)
         theta0 = policy_resolved["theta0"]
         run = make_run(env, policy, config, hparams, theta0=theta0, method=method,
                        name=name, label=label, resolved={}, **train)
@@ -358,6 +359,11 @@ def resolve_algo(table: dict, env: Env | None = None) -> tuple[str, Method, dict
     it is an error, as is a key no method knows."""
     name = table.pop("name", "mcem")
     normalize_obs = table.pop("normalize_obs", False)
+    cvar = table.pop("cvar", None)
+    if cvar is not None and (isinstance(cvar, bool) or not isinstance(cvar, (int, float))
+                             or not 0 < cvar <= 1):
+        raise ConfigError(f"algo.cvar must be a number in (0, 1] (the fraction of the worst "
+                          f"scenarios learned from; 1: the mean), got {cvar!r}")
     if not isinstance(name, str):
         raise ConfigError(f"algo.name must be a string, got {name!r}")
     if not isinstance(normalize_obs, bool):
@@ -398,7 +404,39 @@ def resolve_algo(table: dict, env: Env | None = None) -> tuple[str, Method, dict
     if normalize_obs:                   # any method, on normalised observations (ARS V2)
         method = normalizing(method)
         values["normalize_obs"] = True
+    if cvar is not None:                # any method that shares scenarios (core/scenarios.py)
+        values["cvar"] = float(cvar)
     return name, method, values, from_env
+
+
+SHARED_KEYS = ("normalize_obs", "cvar")     # [algo] keys every method takes, read here
+
+
+def shared_scenarios(method: Method, values: dict, env_params):
+    """``env_params`` with ``algo.cvar`` set on it (:mod:`mcem_jax.core.scenarios`), after
+    checking that ``method`` can share ``env.randomize.scenarios`` and take the CVaR."""
+    cvar = values.get("cvar")
+    K = env_params.scenarios if randomize.is_randomized(env_params) else 0
+    if not K and cvar is None:
+        return env_params
+    what = "env.randomize.scenarios" if K else "algo.cvar"
+    if method.scenarios is None:
+        able = sorted(m.name for m in registered_methods().values() if m.scenarios)
+        raise ConfigError(f"{what}: method {method.name!r} does not compare its rollouts on "
+                          f"shared scenarios (methods that do: {', '.join(able)})")
+    if method.scenarios == "candidates" and cvar is not None and not K:
+        raise ConfigError("algo.cvar needs env.randomize.scenarios = K for a black-box method "
+                          f"({method.name!r}): each candidate flies one model without them")
+    m = values.get("rollouts")
+    if method.scenarios == "groups" and K and m is not None and K > m // 2:
+        raise ConfigError(f"env.randomize.scenarios = {K} is more than algo.rollouts // 2 = "
+                          f"{m // 2}: each scenario's group needs two rollouts or more to "
+                          "compare")
+    if not randomize.is_randomized(env_params):
+        env_params = randomize.Randomized(env_params, {})
+    if cvar is not None:
+        env_params = dataclasses.replace(env_params, cvar=np.float32(cvar))
+    return env_params
 
 
 def load_runs(source: str | Path | dict, overrides: list[str] = ()) -> list[Run]:

@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcem_jax.core.base import LinePlan, Plan, Results
+from mcem_jax.core.randomize import models
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.results import (SessionError, line_returns, read_results,  # noqa: F401
                                           rollout_results)
@@ -249,6 +250,8 @@ class Session:
             plan = dict(iteration=int(p.iteration), kind="line_search",
                         points=np.asarray(p.points).tolist(), rollouts=int(p.rollouts),
                         steps=int(p.steps), **_norm_entries(p.norm))
+            if p.scenario_keys is not None:   # evaluation rollout r of every point: this model
+                plan["models"] = self._models(models(p.scenario_keys, self.hp.env))
             with atomic(self.folder / "plan.json") as f:
                 json.dump(plan, f)
             return
@@ -260,10 +263,21 @@ class Session:
                     horizons=np.asarray(p.horizons).tolist(), params=params.tolist(),
                     **_norm_entries(p.norm))
         if p.models is not None:        # [env.randomize]: the model each rollout must fly
-            plan["models"] = {name: np.asarray(getattr(p.models, name)).tolist()
-                              for name in sorted(self.hp.env.dists)}
+            plan["models"] = self._models(p.models)
+        if p.scenario is not None:      # shared scenarios: which of the K each rollout flies
+            idx = np.asarray(p.scenario)
+            plan["scenario"] = idx.tolist()
+            first = [int(np.argmax(idx == g)) for g in range(int(idx.max()) + 1)]
+            plan["scenarios"] = [{name: column[i] for name, column in plan["models"].items()}
+                                 for i in first]
         with atomic(self.folder / "plan.json") as f:
             json.dump(plan, f)
+
+    def _models(self, drawn) -> dict:
+        """The drawn fields of stacked models, ``{name: [value per rollout]}``."""
+        env = self.hp.env
+        return {name: np.asarray(getattr(drawn, name)).tolist()
+                for name in sorted(set(env.dists) | set(env.rows))}
 
 
 def _norm_entries(norm) -> dict:

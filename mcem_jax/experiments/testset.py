@@ -12,9 +12,9 @@ flight that ends before ``steps`` is a crash (the helicopter) or a fall (RobBa).
 
 :func:`fly_run` returns one :class:`Tested` per variant; :func:`write` makes ``test.csv``
 (a row per variant, seed and model: mean, sd, worst and crashes of its episodes),
-``test.json`` (per variant: the mean over models, the worst model, crashes; and per model the
-seeds pooled) and ``test.png`` (return per model: over the plane of two varied parameters,
-along one, or per model index).
+``test.json`` (per variant: the mean over models, the CVaR over models at 10% and 25%, the
+worst model, crashes; and per model the seeds pooled) and ``test.png`` (return per model:
+over the plane of two varied parameters, along one, or per model index).
 """
 
 from __future__ import annotations
@@ -71,19 +71,32 @@ class Tested(NamedTuple):
                 for k in range(self.score.shape[1])]
 
     def summary(self) -> dict:
-        """The mean score over models (mean +- sd over seeds), the worst model (lowest mean
-        over seeds) and the crashes of all flights."""
+        """The mean score over models (mean +- sd over seeds), the CVaR over models at 10% and
+        25% (:func:`tail`), the worst model (lowest mean over seeds) and the crashes of all
+        flights."""
         per_seed = self.score.mean(axis=(1, 2))                         # (S,)
         by_model = self.score.mean(axis=(0, 2))                         # (K,)
         worst = int(np.argmin(by_model))
         return dict(variant=self.run.name, label=self.run.label, seeds=int(self.seeds.size),
                     models=int(self.score.shape[1]), episodes_per_model=int(self.score.shape[2]),
                     mean=float(per_seed.mean()), sd_over_seeds=float(per_seed.std()),
+                    **{f"cvar{round(100 * eps)}": tail(by_model, eps) for eps in TAILS},
                     worst_model=dict(model=worst, **self.model(worst),
                                      mean=float(by_model[worst])),
                     worst_episode=float(self.score.min()),
                     crashes=int(self.crashed.sum()), flights=int(self.crashed.size),
                     models_with_crashes=int(self.crashed.any(axis=(0, 2)).sum()))
+
+
+TAILS = (0.1, 0.25)      # the CVaR levels a test set reports
+
+
+def tail(values, eps: float) -> float:
+    """The CVaR at level ``eps`` of ``values`` (one per model): the mean of the worst
+    ``ceil(eps K)`` of the ``K`` (at least one; EPOpt's objective, Rajeswaran et al. 2017)."""
+    v = np.sort(np.asarray(values, np.float64))
+    k = max(1, int(np.ceil(eps * v.size - 1e-9)))
+    return float(v[:k].mean())
 
 
 _PROGRAMS: dict = {}
@@ -198,5 +211,5 @@ def summary_line(t: Tested) -> str:
     where = ", ".join(f"{k} {v:g}" for k, v in w.items() if k not in ("model", "mean"))
     return (f"{t.run.label:<28s} mean {s['mean']:10.4g} +- {s['sd_over_seeds']:.3g} over "
             f"{s['models']} models ({s['seeds']} seeds x {s['episodes_per_model']} episodes); "
-            f"worst model {w['model']} ({where}) {w['mean']:.4g}; "
+            f"CVaR 25% {s['cvar25']:.4g}, 10% {s['cvar10']:.4g}; worst model {w['model']} ({where}) {w['mean']:.4g}; "
             f"{s['crashes']}/{s['flights']} flights ended early")

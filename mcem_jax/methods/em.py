@@ -45,6 +45,7 @@ from mcem_jax.core.base import (Algorithm, BuildContext, LinePlan, Method, Metri
 from mcem_jax.core.environment import Env
 from mcem_jax.core.horizons import TRUNCATIONS, geometric_weights, sample_horizons, uniform_weights
 from mcem_jax.core.policies import Policy
+from mcem_jax.core import scenarios
 from mcem_jax.core.randomize import models
 from mcem_jax.core.rollout import (ROLLOUT_AXES, auto_axis, auto_block, auto_chunk, evaluate,
                                    exploration, rollouts)
@@ -52,6 +53,7 @@ from mcem_jax.core.statistics import RolloutStats, em_reducer, init_weighting, s
 from mcem_jax.methods.accel import elite
 from mcem_jax.methods.accel import line_search as ls
 from mcem_jax.methods.accel import covariance, reuse, variance, weighting
+from mcem_jax.methods.accel import scenarios as by_scenario
 from mcem_jax.methods.accel.base import EStep, chain
 from mcem_jax.methods.accel.elite import RULES, mstep_weights, resolve_elite, selection_options
 
@@ -358,10 +360,14 @@ def _draws(cfg, rollout_sharding):
         else:
             horizons = sample_horizons(k_h, m, hp.delta, T_max, cfg.truncation)
         keys = jax.random.split(k_r, m)
+        shared = shared_keys(key, hp)
+        worlds = None if shared is None else scenarios.cycled(shared, m)
         if rollout_sharding is not None:
             keys = jax.lax.with_sharding_constraint(keys, rollout_sharding)
             horizons = jax.lax.with_sharding_constraint(horizons, rollout_sharding)
-        return horizons, base_sigma(state, hp), keys
+            if worlds is not None:
+                worlds = jax.lax.with_sharding_constraint(worlds, rollout_sharding)
+        return horizons, base_sigma(state, hp), keys, shared, worlds
 
     def reward_weights(hp, dtype):
         if cfg.weights == "uniform":
@@ -371,6 +377,14 @@ def _draws(cfg, rollout_sharding):
         return jnp.asarray(b0, dtype), jnp.asarray(rho, dtype)
 
     return prepare, base_sigma, reward_weights
+
+
+def shared_keys(key, hp):
+    """The ``K`` shared scenario keys of the iteration with update key ``key`` (``None``
+    without ``env.randomize.scenarios``): drawn from the rollouts' key (:func:`_draws`)."""
+    if not scenarios.count(hp.env):
+        return None
+    return scenarios.keys(jax.random.split(key)[1], hp.env)
 
 
 def variance_mode(cfg) -> str:
@@ -387,14 +401,17 @@ def stats_form(cfg) -> str | None:
 def _accelerations(env: Env, policy: Policy, cfg):
     """Step 3: the accelerations composed onto the EM step (:mod:`mcem_jax.methods.accel.base`):
     reuse, best-rollout selection, variance adaptation, the line search."""
-    def evaluate_point(th, k, hp):
-        """A line-search point's mean return and steps (``ls_rollouts`` of ``ls_steps``)."""
+    def evaluate_point(th, k, hp, shared=None):
+        """A line-search point's mean return and steps (``ls_rollouts`` of ``ls_steps``; on
+        the iteration's shared scenarios, cycled, when it has them)."""
+        worlds = None if shared is None else scenarios.cycled(shared, cfg.ls_rollouts)
         v, st = evaluate(env, policy, th, k, hp.env, n=cfg.ls_rollouts, T=cfg.ls_steps,
-                         rollout_axis=cfg.rollout_axis)
+                         rollout_axis=cfg.rollout_axis, scenario=worlds)
         return v, jnp.sum(st.steps)
 
     ch = policy.channel_of_param
-    return chain(reuse.transform(cfg.reuse, ch, cfg.elite_rule),
+    return chain(by_scenario.transform(cfg.weighting, cfg.elite_rule, ch),
+                 reuse.transform(cfg.reuse, ch, cfg.elite_rule),
                  elite.transform(cfg.elite, cfg.elite_rule),
                  weighting.transform(cfg.weighting, ch, cfg.elite_rule),
                  variance.transform(variance_mode(cfg), ch),
@@ -410,9 +427,10 @@ def _finish(cfg, accel, channel_of_param):
     the line search when ``ls_key`` is given) and the metrics."""
     ch, m = channel_of_param, cfg.rollouts
 
-    def finish(state: EMState, stats, horizons, sigma0, hp: EMHParams, ls_key):
+    def finish(state: EMState, stats, horizons, sigma0, hp: EMHParams, ls_key, shared=None):
         e = accel.before(EStep(state, hp, stats, horizons, sigma0, ls_key, pool=stats,
-                               pool_h=horizons, anchor=state.anchor, extra={}))
+                               pool_h=horizons, anchor=state.anchor, scenarios=shared,
+                               extra={}))
         theta_em, info = m_step(state.theta, e.pool, e.pool_h, channel_of_param=ch,
                                 valid=e.valid, weights=(e.w, e.usable), elite=cfg.elite,
                                 elite_rule=cfg.elite_rule)
@@ -448,10 +466,13 @@ def _line_plan(cfg):
         js = jnp.arange(cfg.ls_max + 1)
         direction = told.theta - state.theta
         ls_key = jax.random.fold_in(key, 1)
+        shared = shared_keys(key, hp)
         return LinePlan(iteration=state.iteration,
                         points=state.theta + js[:, None].astype(state.theta.dtype) * direction,
                         keys=jax.vmap(lambda j: jax.random.fold_in(ls_key, j))(js),
-                        rollouts=cfg.ls_rollouts, steps=cfg.ls_steps)
+                        rollouts=cfg.ls_rollouts, steps=cfg.ls_steps,
+                        scenario_keys=None if shared is None else scenarios.cycled(
+                            shared, cfg.ls_rollouts))
 
     def tell_line(state: EMState, told: EMState, line: LinePlan, returns, hp: EMHParams):
         """``told`` with ``theta`` at the multiple the update takes (the first local maximum
@@ -520,23 +541,28 @@ def make_em(env: Env, policy: Policy, config: EMConfig | PoWERConfig = EMConfig(
         return sigma0 * jnp.einsum("ij,mtj->mti", state.chol, z)
 
     def update(state: EMState, key, hp: EMHParams):
-        horizons, sigma0, keys = prepare(state, key, hp)
+        horizons, sigma0, keys, shared, worlds = prepare(state, key, hp)
         stats, _ = rollouts(env, policy, state.theta, sigma0 * state.sigma_scale, horizons, keys,
                             hp.env, reducer(state, hp), T_max=T_max,
                             per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block,
                             rollout_axis=cfg.rollout_axis, narrow=cfg.narrow, chunk=cfg.chunk,
-                            **({"eps": drawn(state, keys, sigma0)} if full else {}))
-        return finish(state, stats, horizons, sigma0, hp, jax.random.fold_in(key, 1))
+                            **({"eps": drawn(state, keys, sigma0)} if full else {}),
+                            **({"scenario": worlds} if worlds is not None else {}))
+        return finish(state, stats, horizons, sigma0, hp, jax.random.fold_in(key, 1), shared)
 
     def ask(state: EMState, key, hp: EMHParams) -> Plan:
         """The rollouts ``update(state, key, hp)`` would fly, as arrays (:class:`Plan`)."""
-        horizons, sigma0, keys = prepare(state, key, hp)
+        horizons, sigma0, keys, shared, worlds = prepare(state, key, hp)
         eps = drawn(state, keys, sigma0)
         if eps is None:
             eps = exploration(keys, sigma0 * state.sigma_scale, T_max=T_max,
                               per_episode=cfg.exploration == "episode", rng_block=cfg.rng_block)
         return Plan(iteration=state.iteration, theta=state.theta, horizons=horizons, eps=eps,
-                    keys=keys, steps=T_max, key=key, models=models(keys, hp.env))
+                    keys=keys, steps=T_max, key=key,
+                    models=models(keys if worlds is None else worlds, hp.env),
+                    scenario=None if worlds is None else scenarios.groups(cfg.rollouts,
+                                                                          shared.shape[0]),
+                    scenario_keys=worlds)
 
     def tell(state: EMState, plan: Plan, results: Results, hp: EMHParams):
         """``update``'s second half on rollouts flown elsewhere: ``(state, Metrics)``; with a
@@ -707,13 +733,15 @@ def update_steps(config) -> int:
 
 
 MCEM = register_method(Method(
-    name="mcem", config_type=EMConfig, hparams_type=EMHParams, options=_mcem_options(),
+    name="mcem", scenarios="groups",
+    config_type=EMConfig, hparams_type=EMHParams, options=_mcem_options(),
     build=_build_mcem, make=make_em, accepts=("H", "covariance"), steps=update_steps,
     nonnegative_rewards=_rewards_are_probabilities,
     doc="Monte Carlo EM: geometric horizons a(T), reward weights b(t) (Vlassis et al. 2009); "
         "accepts PoWER's H and covariance so one config holds both, and reads neither"))
 POWER = register_method(Method(
-    name="power", config_type=PoWERConfig, hparams_type=PoWERHParams, options=_power_options(),
+    name="power", scenarios="groups",
+    config_type=PoWERConfig, hparams_type=PoWERHParams, options=_power_options(),
     build=_build_power, make=make_em, accepts=MCEM_ONLY, steps=update_steps,
     nonnegative_rewards=_rewards_are_probabilities,
     doc="PoWER: H-step rollouts, reward-to-go weights (Kober & Peters 2008); accepts MCEM's "

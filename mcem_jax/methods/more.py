@@ -186,7 +186,7 @@ def _build(v: dict, ctx: BuildContext):
 
 
 MORE = register_method(Method(
-    name="more", config_type=MOREConfig, hparams_type=MOREHParams,
+    name="more", scenarios="candidates", config_type=MOREConfig, hparams_type=MOREHParams,
     options={"rollouts": Option("int", 50, "K candidates per iteration",
                                 check=positive_int("algo.rollouts", 2)),
              "H": Option("int", 100, "steps per rollout (default: the episode length)",

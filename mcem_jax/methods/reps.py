@@ -46,7 +46,8 @@ def _build(v: dict, ctx: BuildContext):
 
 
 REPS = register_method(Method(
-    name="reps", config_type=em.REPSConfig, hparams_type=em.PoWERHParams, options=_options(),
+    name="reps", scenarios="groups",
+    config_type=em.REPSConfig, hparams_type=em.PoWERHParams, options=_options(),
     build=_build, make=em.make_em, accepts=em.MCEM_ONLY, steps=em.update_steps,
     doc="episodic REPS: PoWER's rollouts weighted by exp(R / eta), eta from the KL bound "
         "(Peters et al. 2010); the covariance adapted from the same weights"))

@@ -144,7 +144,7 @@ def fly_plan(env, policy, plan: Plan, reducer: Reducer, env_params,
     ``eps``."""
     out, _ = rollouts(env, policy, plan.theta, jnp.zeros_like(plan.theta), plan.horizons,
                       plan.keys, env_params, reducer, T_max=int(plan.steps), eps=plan.eps,
-                      rollout_axis=rollout_axis)
+                      rollout_axis=rollout_axis, scenario=plan.scenario_keys)
     return out
 
 
@@ -264,7 +264,8 @@ def with_normalizer(env, policy, alg: Algorithm) -> Algorithm:
         if alg.ask_line is None:
             return told, metrics
         line = ask_line(state, told, key, hp)
-        value = lambda p, k: evaluate(env, policy, p, k, flown, n=line.rollouts, T=line.steps)
+        value = lambda p, k: evaluate(env, policy, p, k, flown, n=line.rollouts, T=line.steps,
+                                      scenario=line.scenario_keys)
         R, stats = jax.vmap(value)(line.points, line.keys)
         told, extra = tell_line(state, told, line, R, hp)
         out = line_metrics(metrics.as_dict(), extra, jnp.sum(stats.steps), state.theta,

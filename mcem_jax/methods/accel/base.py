@@ -27,6 +27,7 @@ class EStep(NamedTuple):
     pool_h: Any            # their horizons
     valid: Any = None      # (n,) a pool slot holds a rollout (None: all)
     pooled: Any = None     # reuse's record of the pool, for its refill
+    scenarios: Any = None  # (K,) the iteration's shared scenario keys (None: none)
     w: Any = None          # (n, K) the M-step's weights
     usable: Any = None     # (n,) finite rollouts of filled slots
     theta_em: Any = None   # the EM step's point

@@ -106,7 +106,7 @@ def transform(mode: str, evaluate: Callable, *, max_multiple: int, rollouts: int
     def after(e: EStep) -> EStep:
         if e.ls_key is None:
             return e
-        res = line_search(lambda th, k: evaluate(th, k, e.hp), e.state.theta,
+        res = line_search(lambda th, k: evaluate(th, k, e.hp, e.scenarios), e.state.theta,
                           e.theta_em - e.state.theta, e.ls_key, max_multiple=max_multiple,
                           mode=mode)
         used = res.evaluations * rollouts

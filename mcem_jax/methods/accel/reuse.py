@@ -75,8 +75,10 @@ def _recentre_weighting(wk, steps, delta, ch):
         num2=None if wk.num2 is None else wk.num2 + 2 * dg * wk.num + dg * dg * den)
 
 
-def pool(stats: RolloutStats, horizons, theta, buffer: Buffer, channel_of_param):
-    """This iteration's rollouts (run under ``theta``) followed by the buffer, re-centred.
+def pool(stats: RolloutStats, horizons, theta, buffer: Buffer, channel_of_param,
+         valid=None):
+    """This iteration's rollouts (run under ``theta``; ``valid``: those that take part, default
+    all) followed by the buffer, re-centred.
 
     Returns ``(centred, pooled)``: the ``m + N`` rollouts' statistics relative to
     ``theta`` (for the M-step) and the same pool as recorded (a
@@ -90,7 +92,7 @@ def pool(stats: RolloutStats, horizons, theta, buffer: Buffer, channel_of_param)
     pooled = Buffer(jax.tree.map(cat, stats, buffer.stats),
                     cat(jnp.broadcast_to(theta, (m,) + theta.shape), buffer.theta),
                     cat(horizons, buffer.horizon),
-                    cat(jnp.ones((m,), bool), buffer.valid))
+                    cat(jnp.ones((m,), bool) if valid is None else valid, buffer.valid))
     return centred, pooled
 
 
@@ -109,7 +111,7 @@ def transform(N: int, channel_of_param, rule: str) -> Transform:
 
     def before(e: EStep) -> EStep:
         centred, pooled = pool(e.stats, e.horizons, e.state.theta, e.state.buffer,
-                               channel_of_param)
+                               channel_of_param, e.valid)
         return e._replace(pool=centred, pool_h=pooled.horizon, valid=pooled.valid,
                           pooled=pooled)
 

@@ -121,7 +121,7 @@ def _build_ars(v: dict, ctx: BuildContext):
 
 
 ARS = register_method(Method(
-    name="ars", config_type=ARSConfig, hparams_type=ARSHParams,
+    name="ars", scenarios="candidates", config_type=ARSConfig, hparams_type=ARSHParams,
     options={"rollouts": Option("int", 16, "2 N: N antithetic pairs of rollouts per iteration",
                                 check=positive_int("algo.rollouts", 2)),
              "top": Option("int", 0, "b: the best directions the step uses (0: all, ARS V1)",

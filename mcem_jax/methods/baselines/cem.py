@@ -126,7 +126,7 @@ def _build_cem(v: dict, ctx: BuildContext):
 
 
 CEM = register_method(Method(
-    name="cem", config_type=CEMConfig, hparams_type=CEMHParams,
+    name="cem", scenarios="candidates", config_type=CEMConfig, hparams_type=CEMHParams,
     options={"rollouts": Option("int", 50, "K candidates per iteration",
                                 check=positive_int("algo.rollouts")),
              "H": Option("int", 100, "steps per rollout (default: the episode length)",

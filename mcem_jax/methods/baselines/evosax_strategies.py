@@ -204,7 +204,7 @@ def evosax_method(name: str) -> Method:
         strategy = {f: float(v[f]) if v.get(f) is not None else defaults[f] for f in defaults}
         return config, EvosaxHParams(sigma=sigma, env=ctx.env_params, strategy=strategy)
 
-    return Method(name=f"{PREFIX}:{name}", config_type=EvosaxConfig,
+    return Method(name=f"{PREFIX}:{name}", config_type=EvosaxConfig, scenarios="candidates",
                   hparams_type=EvosaxHParams, options=options, build=build, make=make_evosax,
                   steps=lambda c: c.rollouts * c.T_max,
                   doc=f"evosax's {name}, fitness = one H-step rollout per candidate")

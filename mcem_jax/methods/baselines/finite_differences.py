@@ -56,7 +56,8 @@ def make_fd(env: Env, policy: Policy, config: PGConfig = PGConfig(algo="fd")) ->
 
 
 FD = register_method(Method(
-    name="fd", config_type=PGConfig, hparams_type=PGHParams, options=pg_options(0.01),
+    name="fd", scenarios="candidates",
+    config_type=PGConfig, hparams_type=PGHParams, options=pg_options(0.01),
     build=lambda v, ctx: build_pg(v, ctx, "fd"), make=make_fd,
     steps=lambda c: (c.rollouts + 1) * c.T_max,
     doc="finite-difference gradients, K perturbations by least squares (thesis eqs 1.15-1.16)"))
