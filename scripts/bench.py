@@ -53,6 +53,9 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                only the rows whose label contains it, remeasured and stamped, the rest kept).
 ``weighting``  the KL-bounded weighting's cost: the update at m = 4096 with and without
                ``algo.kl_bound`` (PoWER's episode form, MCEM's step form, REPS), alternating.
+``scenarios``  shared scenarios' cost per environment step against a model per rollout:
+               PoWER and CMA-ES on the helicopter's winds, PoWER on the LQR, MCEM on the
+               synthetic problem, alternating.
 ``coldpath``   where the default run's cold first iteration goes (trace, lower, XLA compile),
                and the same programs compiled by XLA's classic emitters: compile time,
                iteration time, same numbers or not (the default run, m = 4096, RobBa, the
@@ -1262,6 +1265,52 @@ def bench_weighting(args, rec):
     rec["weighting"] = rows
 
 
+# (case, config, variant, the overrides of both, the shared scenarios' own): per environment
+# step, a run with scenarios against the same run with a model per rollout
+WINDS_TRAIN = f"env.randomize.models=\"{ROOT / 'configs' / 'winds' / 'helicopter_train.csv'}\""
+SCENARIO_CASES = [
+    ("helicopter, PoWER m = 100, T = 600, 10 shared winds of the training 10",
+     "helicopter.toml", "power", ["algo.line_search=\"off\"", "algo.elite=0", WINDS_TRAIN],
+     ["env.randomize.scenarios=10"]),
+    ("helicopter, PoWER as above, CVaR 30%", "helicopter.toml", "power",
+     ["algo.line_search=\"off\"", "algo.elite=0", WINDS_TRAIN],
+     ["env.randomize.scenarios=10", "algo.cvar=0.3"]),
+    ("helicopter, CMA-ES 50 candidates, T = 600, each on 4 shared winds",
+     "helicopter_generalized.toml", "cmaes_winds", [], ["env.randomize.scenarios=4"]),
+    ("LQR, PoWER m = 40, T = 50, 8 scenarios, CVaR 50%", "lqr_robust.toml",
+     "power_per_rollout", [], ["env.randomize.scenarios=8", "algo.cvar=0.5"]),
+    ("synthetic, MCEM m = 1024, T = 100, noise uniform, 16 scenarios", "synthetic.toml", None,
+     ["algo.rollouts=1024", "env.randomize.noise={ uniform = [0.0, 0.01] }"],
+     ["env.randomize.scenarios=16"]),
+]
+
+
+def bench_scenarios(args, rec):
+    """Shared scenarios against a model per rollout, per environment step: the compiled
+    update timed in alternating calls, each time divided by the environment steps its metrics
+    count (a black-box candidate flies ``K`` rollouts with them; the issue's target: at most
+    1.1x)."""
+    rows = []
+    for case, config, variant, common, shared in SCENARIO_CASES:
+        fns, steps = [], []
+        for extra in ([], shared):
+            runs = load_runs(ROOT / "configs" / config, common + extra)
+            fn = compiled_update(next(r for r in runs if variant in (None, r.name)))
+            steps.append(int(jax.device_get(fn[1](*fn[2])[1].env_steps)))
+            fns.append(fn)
+        times = alternate(fns, max(3, args.repeats))
+        per = [np.array(t) / n for t, n in zip(times, steps)]
+        ratio = float(np.median(per[1] / per[0]))
+        rows.append(dict(case=case, per_rollout_s=float(np.median(times[0])),
+                         scenarios_s=float(np.median(times[1])), per_rollout_steps=steps[0],
+                         scenarios_steps=steps[1], ratio=ratio,
+                         per_rollout_compile_s=fns[0][0], scenarios_compile_s=fns[1][0]))
+        print(f"scenarios {case}: {rows[-1]['per_rollout_s'] * 1e3:.1f} ms ({steps[0]} steps) "
+              f"-> {rows[-1]['scenarios_s'] * 1e3:.1f} ms ({steps[1]} steps), {ratio:.2f}x per "
+              "step", flush=True)
+    rec["scenarios"] = rows
+
+
 SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_steady,
             "synthetic": bench_synthetic, "sharded": bench_cores,
             "profile": bench_profile, "overhead": bench_overhead, "layout": bench_layout,
@@ -1270,7 +1319,7 @@ SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_st
             "devices": bench_devices, "early": bench_early, "compile": bench_compile,
             "coldpath": bench_coldpath, "randomize": bench_randomize,
             "scaling": bench_scaling, "gym_workers": bench_gym_workers,
-            "weighting": bench_weighting}
+            "weighting": bench_weighting, "scenarios": bench_scenarios}
 
 
 def cpu_name() -> str:
@@ -1359,6 +1408,9 @@ def target_rows(rec) -> list[tuple[str, str, bool]]:
         if q.get("solve_s") is not None:      # the whole weighting's rows: its own table
             rows.append((f"{q['case']}: at most 10% of PoWER's update, m = {q['m']}",
                          f"{q['ratio'] - 1:.1%}", q["ratio"] <= 1.1))
+    for q in rec.get("scenarios", []):
+        rows.append((f"{q['case']}: per environment step <= 1.1x a model per rollout",
+                     f"{q['ratio']:.2f}x", q["ratio"] <= 1.1))
     gw = rec.get("gym_workers")
     if gw:
         rows.append((f"gymnasium {gw['env']}, 2 worker processes: >= 1.6x one process's "
@@ -1676,6 +1728,20 @@ def tables(rec) -> str:
             out.append(f"| {r['case']} | {r['m']} | {r['plain_s'] * 1e3:.1f} ms | "
                        f"{r['weighted_s'] * 1e3:.1f} ms | {r['ratio']:.2f}x | "
                        f"{r['plain_compile_s']:.1f} / {r['weighted_compile_s']:.1f} s |")
+        out.append("")
+    if "scenarios" in rec:
+        out += ["### Shared scenarios (`env.randomize.scenarios`) against a model per rollout",
+                "", section_stamp(rec, "scenarios"),
+                "One compiled update each, timed in alternating calls; each time is divided by "
+                "the environment steps the update's metrics count (a CMA-ES candidate flies its "
+                "4 winds), and the ratio is the median of the pairs' ratios per step.", "",
+                "| case | a model per rollout | scenarios | ratio per step | compile, "
+                "without / with |", "|---|---|---|---|---|"]
+        for r in rec["scenarios"]:
+            out.append(f"| {r['case']} | {r['per_rollout_s'] * 1e3:.1f} ms "
+                       f"({r['per_rollout_steps']} steps) | {r['scenarios_s'] * 1e3:.1f} ms "
+                       f"({r['scenarios_steps']} steps) | {r['ratio']:.2f}x | "
+                       f"{r['per_rollout_compile_s']:.1f} / {r['scenarios_compile_s']:.1f} s |")
         out.append("")
     if "early" in rec:
         out += ["### No steps for finished episodes (an update against the same update run for "

@@ -160,6 +160,7 @@ def write_page(out: Path, runs, record: dict, test: dict) -> None:
             verdicts.append(f"- {method}: randomised {r['mean']:.0f} ({r['crashes']} crashed) "
                             f"against calm-air {c['mean']:.0f} ({c['crashes']} crashed) on the "
                             f"test winds: randomisation is {better}.")
+    verdicts += scenario_verdicts(variants)
     stamps = sorted({variants[n]["stamp"] for n in names})
     lines = [
         "# The generalized helicopter: held-out winds (generated)", "",
@@ -193,6 +194,42 @@ def write_page(out: Path, runs, record: dict, test: dict) -> None:
     curves([(variants[n]["label"], np.array(variants[n]["eval_curve"])) for n in names],
            out / "img" / "generalized.png")
     print(f"wrote {out / 'generalized_results.md'}")
+
+
+CALM = ("power_calm", "mcem_calm", "cmaes_calm")
+# per method, its wind-trained variants with shared scenarios (issue 46)
+SHARED = {"PoWER": ("power_scenarios", "power_cvar"), "MCEM": ("mcem_scenarios", "mcem_cvar"),
+          "CMA-ES": ("cmaes_scenarios", "cmaes_cvar")}
+
+
+def scenario_verdicts(variants: dict) -> list[str]:
+    """Issue 46's target, computed: each method's best wind-trained variant with shared
+    scenarios beats the best calm-trained controller on the mean over the test winds with 0
+    crashed flights, and its worst wind is above that controller's worst wind."""
+    calm = [n for n in CALM if n in variants]
+    if not calm:
+        return []
+    best = max(calm, key=lambda n: variants[n]["summary"]["mean"])
+    b = variants[best]["summary"]
+    out = [f"- **Target (each method trained on the winds with shared scenarios beats the best "
+           f"calm-trained controller, {variants[best]['label']}: {b['mean']:.0f} over the test "
+           f"winds, worst wind {b['worst_model']['mean']:.0f}, with 0 crashed flights)**:"]
+    for method, names in SHARED.items():
+        have = [n for n in names if n in variants]
+        if not have:
+            continue
+        n = max(have, key=lambda k: variants[k]["summary"]["mean"])
+        r = variants[n]["summary"]
+        ok = (r["mean"] > b["mean"] and r["crashes"] == 0
+              and r["worst_model"]["mean"] > b["worst_model"]["mean"])
+        out.append(f"  - {method}: {'met' if ok else 'not met'}. Its best, "
+                   f"{variants[n]['label']}: {r['mean']:.0f} ({r['mean'] - b['mean']:+.0f}), "
+                   f"worst wind {r['worst_model']['mean']:.0f} "
+                   f"({r['worst_model']['mean'] - b['worst_model']['mean']:+.0f}), "
+                   f"{r['crashes']} crashed; a model per rollout gave "
+                   + ", ".join(f"{variants[k]['summary']['mean']:.0f}"
+                               for k in (f"{n.split('_')[0]}_winds",) if k in variants) + ".")
+    return out
 
 
 def growth(thetas, theta0) -> float:

@@ -2,13 +2,13 @@
 per rollout, tested on perturbed analytic models, on the MJX robot and on perturbed MJX robots
 (issue 32).
 
-    python scripts/reproduce_robba_transfer.py [--seeds 10] [--out docs]
+    python scripts/reproduce_robba_transfer.py [--seeds 10] [--out docs] [--only VARIANT ...]
     python scripts/reproduce_robba_transfer.py --draw-models FOLDER   # the test models, again
 
-Four trainings over ``--seeds`` seeds from the detuned LQR start: ``configs/robba.toml`` (tuned)
+Six trainings over ``--seeds`` seeds from the detuned LQR start: ``configs/robba.toml`` (tuned)
 and ``configs/fig3_15.toml`` (the thesis's settings) on the nominal model, and the two variants
 of ``configs/robba_randomized.toml`` (the same settings, mechanics, motors and sensors drawn per
-rollout). Every seed's final controller then flies, with fixed keys
+rollout), and its two variants with 4 shared models per iteration and a CVaR of 50% over them. Every seed's final controller then flies, with fixed keys
 (:func:`mcem_jax.experiments.testset.fly_controllers`):
 
 * the nominal analytic model, 100 episodes;
@@ -106,6 +106,8 @@ def main():
     ap.add_argument("--out", default=str(ROOT / "docs"))
     ap.add_argument("--set", action="append", default=[], help="a config override (testing)")
     ap.add_argument("--draw-models", metavar="CSV", help="write the test models and stop")
+    ap.add_argument("--only", nargs="*", help="variants of robba_randomized.toml to (re)train; "
+                    "the other rows are kept from OUT/robba_transfer_results.json")
     args = ap.parse_args()
     if args.draw_models:
         draw_models(Path(args.draw_models))
@@ -115,21 +117,30 @@ def main():
     sets = [f"train.seeds={args.seeds}", *args.set]
     trained = [(load_runs(CONFIGS / "robba.toml", sets)[0], "robba.toml", "nominal"),
                (load_runs(CONFIGS / "fig3_15.toml", sets)[0], "fig3_15.toml", "nominal")]
-    trained += [(r, "robba_randomized.toml", "randomised")
-                for r in load_runs(CONFIGS / "robba_randomized.toml", sets)]
+    trained += [(r, "robba_randomized.toml", "shared models, CVaR" if "cvar" in r.name
+                 else "randomised") for r in load_runs(CONFIGS / "robba_randomized.toml", sets)]
     models = read_models(MODELS, trained[0][0].env, nominal(trained[0][0].hparams.env))
     stamp = (f"`python scripts/reproduce_robba_transfer.py --seeds {args.seeds}"
              f"{''.join(' --set ' + s for s in args.set)}` at commit `{git_commit()}` on "
              f"{time.strftime('%Y-%m-%d')} ({machine()})")
     record = {"stamp": stamp, "rows": []}
+    json_path = out / "robba_transfer_results.json"
+    if args.only is not None:           # keep the rows not retrained, with their own stamp
+        old = json.loads(json_path.read_text())
+        record["rows"] = [dict(r, stamp=r.get("stamp", old["stamp"])) for r in old["rows"]
+                          if r.get("variant") not in args.only]
+        trained = [t for t in trained if t[1] == "robba_randomized.toml"
+                   and t[0].name in args.only]
 
     def on_mjx(config, run):
         """``run`` (a variant of ``config``) on the MJX robot, its other settings kept."""
         return next(r for r in load_runs(CONFIGS / config, sets + on_env("robba_mjx"))
                     if r.name == run.name)
 
-    start = trained[0][0]
+    start = load_runs(CONFIGS / "robba.toml", sets)[0]
     for label, theta in (("start: LQR x 0.65", start.theta0), ("LQR", lqr_gains())):
+        if args.only is not None:
+            break
         got = tests(start, on_mjx("robba.toml", start), {0: np.asarray(theta, float)}, models)
         record["rows"].append(dict(label=label, trained_on="(not learned)", tests=got))
         print(f"{label:44s} {summary(got)}", flush=True)
@@ -143,10 +154,10 @@ def main():
                                                                                   run.label)
         record["rows"].append(dict(label=label, trained_on=kind, config=config,
                                    variant=run.name, tests=got, train_s=float(res["wall_s"]),
-                                   theta=res["theta"][:, -1].tolist(),
+                                   theta=res["theta"][:, -1].tolist(), stamp=stamp,
                                    train_s_total=time.perf_counter() - t0))
         print(f"{label:44s} {summary(got)} ({time.perf_counter() - t0:.0f} s)", flush=True)
-        (out / "robba_transfer_results.json").write_text(json.dumps(record))
+        json_path.write_text(json.dumps(record))
     write_page(out, record, models)
 
 
@@ -187,6 +198,25 @@ def write_page(out: Path, record: dict, models: dict) -> None:
             f"MJX {n['mjx_perturbed']['falls']}; mean return on the perturbed models "
             f"{r['perturbed']['mean']:.0f} randomised against {n['perturbed']['mean']:.0f} "
             "nominal.")
+    for name, rnd_key, shared_key in (
+            ("tuned", ("robba_randomized.toml", "tuned"), ("robba_randomized.toml", "tuned_cvar")),
+            ("fig 3.15", ("robba_randomized.toml", "fig3_15"),
+             ("robba_randomized.toml", "fig3_15_cvar"))):
+        if rnd_key not in by or shared_key not in by:
+            continue
+        r, c = by[rnd_key]["tests"], by[shared_key]["tests"]
+        frac = lambda t, k: t[k]["falls"] / t[k]["episodes"]
+        both = lambda k: (f"{c[k]['falls']}/{c[k]['episodes']} against "
+                          f"{r[k]['falls']}/{r[k]['episodes']}")
+        verdicts.append(
+            f"- **{name}, shared models and CVaR against a model per rollout**: MJX "
+            f"{both('mjx')} falls; perturbed analytic {both('perturbed')}; perturbed MJX "
+            f"{both('mjx_perturbed')}: "
+            + ("a smaller fraction of falls on the MJX robot." if frac(c, "mjx") < frac(r, "mjx")
+               else "not a smaller fraction of falls on the MJX robot."))
+    stamps = sorted({r["stamp"] for r in record["rows"] if r.get("stamp")} - {record["stamp"]})
+    if stamps:
+        record = dict(record, stamp="; ".join([record["stamp"], *stamps]))
     ranges = "; ".join(f"`{k}` [{min(v):.4g}, {max(v):.4g}]" for k, v in models.items())
     lines = [
         "# RobBa, analytic to MJX: perturbed and held-out models (generated)", "",

@@ -276,3 +276,35 @@ def test_a_test_set_reports_the_cvar_over_its_models():
     assert s["cvar25"] == pytest.approx(by_model[:2].mean())
     assert s["cvar10"] == pytest.approx(by_model[0]) == s["worst_model"]["mean"]
     assert s["cvar25"] > s["cvar10"]
+
+
+@pytest.mark.slow
+def test_on_the_robust_lqr_plant_scenarios_and_cvar_raise_the_held_out_worst_case():
+    """configs/lqr_robust.toml (docs/robust_lqr_results.md), 3 seeds: PoWER trained on 8
+    shared scenarios with a CVaR of 50% has a held-out worst case above both the nominal- and
+    the per-rollout-trained PoWER by more than their spread; CMA-ES trained on the nominal gain
+    blows up on a held-out gain (every seed), on 8 scenarios with a CVaR of 25% on none."""
+    from pathlib import Path
+
+    from mcem_jax.core.randomize import nominal, read_models
+    from mcem_jax.experiments.testset import fly_controllers
+    from mcem_jax.training.loop import train
+
+    root = Path(__file__).resolve().parents[1]
+    runs = {r.name: r for r in load_runs(root / "configs" / "lqr_robust.toml",
+                                         ["train.seeds=3"])}
+    gains = read_models(root / "configs" / "lqr_models" / "gains.toml", runs["power_nominal"].env,
+                        nominal(runs["power_nominal"].hparams.env))
+
+    def worst(name):
+        run = runs[name]
+        thetas = np.asarray(train(run, progress=False)["theta"])[:, -1]
+        t = fly_controllers(run, dict(enumerate(thetas)), gains, episodes=10, seed=2024)
+        return np.nan_to_num(t.score.mean(axis=2), nan=-np.inf).min(axis=1)    # per seed
+
+    robust = worst("power_cvar50")
+    for other in ("power_nominal", "power_per_rollout"):
+        w = worst(other)
+        assert robust.mean() - w.mean() > max(w.std(), robust.std(), 0.3), (other, robust, w)
+    stiff, held = worst("cmaes_nominal"), worst("cmaes_cvar25")
+    assert np.max(stiff) < 5 * np.min(held) < 0, (stiff, held)   # blown up against held

@@ -31,7 +31,7 @@ from mcem_jax.training.external import External
 # make_step, the keys and fetch are the compiled flyer's; imported here where callers find them
 from mcem_jax.training.program import (Compiled, fetch, iteration_keys,  # noqa: F401
                                        make_step, same_on_every_process, seed_keys)
-from mcem_jax.training.run import Run, TrainingError, static_key, static_settings
+from mcem_jax.training.run import Run, TrainingError, static_key, static_settings, update_steps
 
 
 # Iterations run on the device in chunks of up to MAX_ITERATIONS_PER_DISPATCH per host round
@@ -227,7 +227,8 @@ def _host_loop(runs, flyer, bar, beat, progress: bool, label: str, watch, checkp
         beat.note = ""
         _replay(watch, rows)
     first_s, k = 0.0, 1
-    most = run.method.steps(run.config) if run.method.steps is not None else None
+    steps = update_steps(run)
+    most = steps(run.config) if steps is not None else None
     while it < N and not budget.all_spent(run.env_steps, rows, P, run.seeds):
         k = budget.dispatch(run.env_steps, most, rows, P, run.seeds, min(k, N - it))
         held = budget.spent(run.env_steps, rows, P, run.seeds)

@@ -25,7 +25,7 @@ from mcem_jax.core.normalize import flown_params, stacked_norm
 from mcem_jax.core.randomize import nominal
 from mcem_jax.core.rollout import evaluate
 from mcem_jax.training import cache, resources
-from mcem_jax.training.run import Run
+from mcem_jax.training.run import Run, update_steps
 
 
 def iteration_keys(seed_key, iteration):
@@ -192,7 +192,7 @@ class Compiled:
         self.P, self.S = len(runs), run.seeds
         alg, step = make_step(run)
         devices = list(jax.devices() if devices is None else devices)
-        sizes = resources.Sizes(run.config, run.seeds, run.method.steps,
+        sizes = resources.Sizes(run.config, run.seeds, update_steps(run),
                                 " or the points per piece (--chunk)" if batched else "")
         self.members = _place(runs, devices, label, sizes)
         self.K = K
@@ -256,7 +256,8 @@ def _time_notice(run: Run, label: str, members: int, devices, progress: bool,
     """The run-time estimate of one iteration (:func:`resources.time_notice`), when it is
     long (with ``--quiet``, when the run takes an hour or more); ``""`` for a method that does
     not declare its steps per update."""
-    per_update = run.method.steps(run.config) if run.method.steps is not None else None
+    steps = update_steps(run)
+    per_update = steps(run.config) if steps is not None else None
     if per_update is None:
         return ""
     # CPU devices share the host's cores; other devices each bring their own

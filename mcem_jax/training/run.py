@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mcem_jax.core import scenarios
 from mcem_jax.core.base import Method, method_of
 from mcem_jax.core.environment import Env
 from mcem_jax.core.policies import Policy
@@ -262,6 +263,17 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
 
 STATIC_FIELDS = ("config", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
                  "on_nonfinite", "prng", "eval_randomized", "env_steps")
+
+
+def update_steps(run: Run):
+    """``steps(config)``, the most environment steps one update takes (``Method.steps``), with
+    a black-box candidate's ``K`` shared scenarios counted; ``None`` when the method declares
+    none."""
+    steps = run.method.steps
+    K = scenarios.count(run.hparams.env) if run.method.scenarios == "candidates" else 0
+    if steps is None or not K:
+        return steps
+    return lambda config: K * steps(config)
 
 
 def static_settings(run: Run) -> dict[str, Any]:
