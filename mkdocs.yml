@@ -38,6 +38,7 @@ nav:
       - Robust controllers: robustness.md
       - Generalized helicopter tables: generalized_results.md
       - RobBa transfer tables: robba_transfer_results.md
+      - Robust LQR tables: robust_lqr_results.md
       - brax inverted pendulum: brax_results.md
       - "A cost as the reward: LQR": lqr_results.md
       - gymnasium environments: gymnasium_results.md

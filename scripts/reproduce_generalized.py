@@ -64,7 +64,8 @@ def trained_on(run) -> str:
         return "calm air"
     if "models" in table:
         return f"{len(next(iter(table['models'].values())))} training winds"
-    return ", ".join(f"{k} {next(iter(v))} {next(iter(v.values()))}" for k, v in table.items())
+    return ", ".join(f"{k} {next(iter(v))} {next(iter(v.values()))}" for k, v in table.items()
+                     if isinstance(v, dict))
 
 
 def main():
@@ -199,7 +200,12 @@ def write_page(out: Path, runs, record: dict, test: dict) -> None:
 CALM = ("power_calm", "mcem_calm", "cmaes_calm")
 # per method, its wind-trained variants with shared scenarios (issue 46)
 SHARED = {"PoWER": ("power_scenarios", "power_cvar"), "MCEM": ("mcem_scenarios", "mcem_cvar"),
-          "CMA-ES": ("cmaes_scenarios", "cmaes_cvar")}
+          "CMA-ES": ("cmaes_scenarios", "cmaes_cvar", "cmaes_range_scenarios", "cmaes_range_cvar")}
+
+
+def method_of(name: str) -> str:
+    """A variant's method prefix: ``cmaes_range_cvar`` -> ``cmaes``."""
+    return name.split("_")[0]
 
 
 def scenario_verdicts(variants: dict) -> list[str]:
@@ -226,9 +232,11 @@ def scenario_verdicts(variants: dict) -> list[str]:
                    f"{variants[n]['label']}: {r['mean']:.0f} ({r['mean'] - b['mean']:+.0f}), "
                    f"worst wind {r['worst_model']['mean']:.0f} "
                    f"({r['worst_model']['mean'] - b['worst_model']['mean']:+.0f}), "
-                   f"{r['crashes']} crashed; a model per rollout gave "
+                   f"{r['crashes']} crashed; per seed "
+                   + ", ".join(f"{x:.0f}" for x in variants[n]["per_seed_mean"])
+                   + "; a model per rollout gave "
                    + ", ".join(f"{variants[k]['summary']['mean']:.0f}"
-                               for k in (f"{n.split('_')[0]}_winds",) if k in variants) + ".")
+                               for k in (f"{method_of(n)}_winds",) if k in variants) + ".")
     return out
 
 

@@ -60,7 +60,8 @@ def keys(key, env_params):
     SCENARIO_TAG), K)``, or with ``fixed`` ``split(fold_in(key(seed), SCENARIO_TAG), K)``, the
     same every iteration."""
     r = of(env_params)
-    base = jax.random.key(jnp.asarray(r.seed, jnp.uint32)) if r.fixed else key
+    base = (jax.random.key(jnp.asarray(r.seed, jnp.uint32), impl=jax.random.key_impl(key))
+            if r.fixed else key)                  # the run's generator (train.prng) either way
     return jax.random.split(jax.random.fold_in(base, SCENARIO_TAG), r.scenarios)
 
 
