@@ -302,8 +302,19 @@ def test_the_generalized_helicopter_script_runs_and_its_verdicts_are_its_numbers
                    check=True, cwd=root / "scripts", capture_output=True)
     record = json.loads((tmp_path / "generalized_results.json").read_text())
     page = (tmp_path / "generalized_results.md").read_text()
-    assert len(record["variants"]) == 7 and (tmp_path / "img" / "generalized_test.png").is_file()
+    assert len(record["variants"]) == 15 and (tmp_path / "img" / "generalized_test.png").is_file()
     calm, wind = record["variants"]["power_calm"], record["variants"]["power_winds"]
     met = wind["summary"]["crashes"] == 0 and wind["summary"]["mean"] > calm["summary"]["mean"]
     assert ("): met.**" if met else "): not met.**") in page
     assert f"{wind['summary']['mean']:.0f}" in page and len(wind["by_model"]) == 100
+    # issue 46's target per method: its best shared-winds variant against the best calm one
+    v = record["variants"]
+    best = max(("power_calm", "mcem_calm", "cmaes_calm"), key=lambda n: v[n]["summary"]["mean"])
+    for method, prefix in (("PoWER", "power_"), ("MCEM", "mcem_"), ("CMA-ES", "cmaes_")):
+        shared = max((n for n in v if n.startswith(prefix) and ("scenarios" in n or "cvar" in n)),
+                     key=lambda n: v[n]["summary"]["mean"])
+        r, b = v[shared]["summary"], v[best]["summary"]
+        met = (r["mean"] > b["mean"] and r["crashes"] == 0
+               and r["worst_model"]["mean"] > b["worst_model"]["mean"])
+        verdict = f"  - {method}: {'met' if met else 'not met'}. Its best, {v[shared]['label']}:"
+        assert verdict in page
