@@ -70,6 +70,12 @@ def groups(m: int, K: int):
     return jnp.arange(m, dtype=jnp.int32) % K
 
 
+def tail_size(eps, n):
+    """``ceil(eps n)``, at least 1: the scenarios a CVaR at level ``eps`` of ``n`` averages (a
+    product within ``1e-4`` above a whole number is that number: float rounding)."""
+    return jnp.maximum(jnp.ceil(eps * n - 1e-4), 1)
+
+
 def worst(values, eps, valid=None):
     """``(n,)`` mask of the ``ceil(eps n_valid)`` smallest ``values`` among ``valid`` (ties to
     the first; at least one): the tail a CVaR at level ``eps`` averages."""
@@ -78,8 +84,7 @@ def worst(values, eps, valid=None):
     v = jnp.where(valid, values, jnp.inf)
     order = jnp.argsort(v, stable=True)
     rank = jnp.zeros((n,), jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
-    k = jnp.maximum(jnp.ceil(eps * jnp.sum(valid) - 1e-4), 1)
-    return valid & (rank < k)
+    return valid & (rank < tail_size(eps, jnp.sum(valid)))
 
 
 def cvar(values, eps, axis: int = -1):
@@ -89,7 +94,7 @@ def cvar(values, eps, axis: int = -1):
     bad = jnp.isnan(v)
     v = jnp.where(bad, -jnp.inf, v)
     n = v.shape[-1]
-    k = jnp.maximum(jnp.ceil(eps * n - 1e-4), 1)
+    k = tail_size(eps, n)
     s = jnp.sort(v, axis=-1)
     take = jnp.arange(n) < k
     total = jnp.sum(jnp.where(take, s, 0.0), -1)

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from mcem_jax.core import randomize
+from mcem_jax.core import randomize, scenarios
 from mcem_jax.core.base import BuildContext, Method, NameError_, get_method, registered_methods
 from mcem_jax.core.environment import Env, ParamError
 from mcem_jax.experiments.registry import get_env, get_policy
@@ -416,7 +416,7 @@ def shared_scenarios(method: Method, values: dict, env_params):
     """``env_params`` with ``algo.cvar`` set on it (:mod:`mcem_jax.core.scenarios`), after
     checking that ``method`` can share ``env.randomize.scenarios`` and take the CVaR."""
     cvar = values.get("cvar")
-    K = env_params.scenarios if randomize.is_randomized(env_params) else 0
+    K = scenarios.count(env_params)
     if not K and cvar is None:
         return env_params
     what = "env.randomize.scenarios" if K else "algo.cvar"

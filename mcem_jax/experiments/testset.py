@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mcem_jax.core import scenarios
 from mcem_jax.core.normalize import Normalized
 from mcem_jax.core.randomize import nominal, read_models
 from mcem_jax.experiments.evaluation import flights
@@ -95,8 +96,7 @@ def tail(values, eps: float) -> float:
     """The CVaR at level ``eps`` of ``values`` (one per model): the mean of the worst
     ``ceil(eps K)`` of the ``K`` (at least one; EPOpt's objective, Rajeswaran et al. 2017)."""
     v = np.sort(np.asarray(values, np.float64))
-    k = max(1, int(np.ceil(eps * v.size - 1e-9)))
-    return float(v[:k].mean())
+    return float(v[:int(scenarios.tail_size(eps, v.size))].mean())
 
 
 _PROGRAMS: dict = {}
@@ -211,5 +211,6 @@ def summary_line(t: Tested) -> str:
     where = ", ".join(f"{k} {v:g}" for k, v in w.items() if k not in ("model", "mean"))
     return (f"{t.run.label:<28s} mean {s['mean']:10.4g} +- {s['sd_over_seeds']:.3g} over "
             f"{s['models']} models ({s['seeds']} seeds x {s['episodes_per_model']} episodes); "
-            f"CVaR 25% {s['cvar25']:.4g}, 10% {s['cvar10']:.4g}; worst model {w['model']} ({where}) {w['mean']:.4g}; "
+            f"CVaR 25% {s['cvar25']:.4g}, 10% {s['cvar10']:.4g}; "
+            f"worst model {w['model']} ({where}) {w['mean']:.4g}; "
             f"{s['crashes']}/{s['flights']} flights ended early")

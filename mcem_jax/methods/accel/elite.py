@@ -65,13 +65,18 @@ def elite_mask(s, k: int):
     return mask.T
 
 
+def finite_rows(stats):
+    """``(n,)``: the rollouts that flew finitely and whose statistics are all finite."""
+    return (stats.finite & jnp.all(jnp.isfinite(stats.num), -1)
+            & jnp.all(jnp.isfinite(stats.num2), -1) & jnp.all(jnp.isfinite(stats.den), -1))
+
+
 def mstep_weights(stats, horizons, *, elite: int, elite_rule: str, valid=None):
     """Per-rollout, per-channel weights ``w_i = 1{i elite} / (T_i + 1)`` ``(n, K)`` and usability.
 
-    A rollout is usable when ``valid`` (a filled slot) and all its statistics are finite.
+    A rollout is usable when ``valid`` (a filled slot) and :func:`finite_rows`.
     """
-    finite = (stats.finite & jnp.all(jnp.isfinite(stats.num), -1)
-              & jnp.all(jnp.isfinite(stats.num2), -1) & jnp.all(jnp.isfinite(stats.den), -1))
+    finite = finite_rows(stats)
     usable = finite if valid is None else finite & valid
     s = scores(stats.ret, horizons, usable, elite_rule)
     mask = elite_mask(s, elite) * usable[:, None]

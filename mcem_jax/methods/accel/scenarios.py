@@ -29,24 +29,16 @@ import jax.numpy as jnp
 
 from mcem_jax.core import scenarios
 from mcem_jax.methods.accel.base import EStep, Transform
-from mcem_jax.methods.accel.elite import scores
-
-
-def finite_rows(stats):
-    """The rollouts whose statistics are all finite (``(m,)``; elite's usable rule)."""
-    return (stats.finite & jnp.all(jnp.isfinite(stats.num), -1)
-            & jnp.all(jnp.isfinite(stats.num2), -1) & jnp.all(jnp.isfinite(stats.den), -1))
+from mcem_jax.methods.accel.elite import finite_rows, scores
 
 
 def group_means(values, group, K: int, usable):
-    """Per rollout, the mean of ``values`` ``(m, C)`` over the usable rollouts of its group
-    ``(m, C)``, and the groups' counts ``(K,)``."""
-    onehot = (group[:, None] == jnp.arange(K)[None]) & usable[:, None]      # (m, K)
-    w = onehot.astype(values.dtype)
-    n = jnp.sum(w, 0)                                                        # (K,)
-    v = jnp.where(usable[:, None], values, 0.0)
-    mean = (w.T @ v) / jnp.maximum(n, 1.0)[:, None]                          # (K, C)
-    return mean[group], n
+    """The mean of ``values`` ``(m, C)`` over each group's usable rollouts ``(K, C)``, and the
+    groups' counts of them ``(K,)``."""
+    w = ((group[:, None] == jnp.arange(K)[None]) & usable[:, None]).astype(values.dtype)
+    n = jnp.sum(w, 0)
+    total = w.T @ jnp.where(usable[:, None], values, 0.0)
+    return total / jnp.maximum(n, 1.0)[:, None], n
 
 
 def relative(stats, horizons, group, K: int, usable, form, rule: str, channel_of_param):
@@ -55,16 +47,15 @@ def relative(stats, horizons, group, K: int, usable, form, rule: str, channel_of
     n = (horizons + 1).astype(stats.ret.dtype)[:, None]                       # (m, 1)
     per_step = rule != "return"
     s = stats.ret / n if per_step else stats.ret                            # (m, C)
-    c, _ = group_means(s, group, K, usable)
+    c = group_means(s, group, K, usable)[0][group]                          # (m, C)
     if form is None:                                   # probabilities: a ratio to the group
         f = jnp.where(c > 0, 1.0 / jnp.where(c > 0, c, 1.0), 0.0)           # (m, C)
         return stats._replace(num=stats.num * f[:, ch], num2=stats.num2 * f[:, ch],
                               den=stats.den * f, ret=stats.ret * f)
-    shift = c * n if per_step else c
-    out = stats._replace(ret=stats.ret - shift)
+    out = stats._replace(ret=stats.ret - (c * n if per_step else c))
     wk = stats.weighting
     if wk is not None and wk.top is not None:          # the step form: every reward shifted
-        c_step, _ = group_means(stats.ret / n, group, K, usable)
+        c_step = c if per_step else group_means(stats.ret / n, group, K, usable)[0][group]
         out = out._replace(weighting=wk._replace(top=wk.top - c_step))
     return out
 
@@ -78,11 +69,9 @@ def kept(stats, horizons, group, K: int, usable, eps, rule: str):
                        else rule), -1)
     if not K:
         return scenarios.worst(s, eps, usable)
-    mean, _ = group_means(jnp.where(usable, s, 0.0)[:, None], group, K, usable)
+    mean = group_means(s[:, None], group, K, usable)[0][:, 0]               # (K,)
     broken = jnp.zeros((K,), bool).at[group].max(~usable)
-    by_group = jnp.where(broken, -jnp.inf,
-                         jnp.zeros((K,), s.dtype).at[group].set(mean[:, 0]))
-    tail = scenarios.worst(by_group, eps)
+    tail = scenarios.worst(jnp.where(broken, -jnp.inf, mean), eps)
     return usable & tail[group]
 
 
