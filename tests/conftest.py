@@ -75,6 +75,16 @@ SLOW_TIER = {
     "[episode]",
     "test_session.py::test_a_session_fed_the_rollouts_of_its_plans_learns_what_run_learns",
     "test_train.py::test_the_final_evaluation_is_the_loops_own_program",
+    # the weighting's and the equalities' heavier parametrisations (2026-12-22; one of each
+    # family stays fast: tests/README.md)
+    "test_weighting.py::test_rewards_scaled_or_shifted_train_the_same[power-lqr]",
+    "test_weighting.py::test_the_step_forms_iterates_do_not_see_the_rewards_scale[0.001-0.0]",
+    "test_weighting.py::test_the_step_forms_iterates_do_not_see_the_rewards_scale[1.0-1.0]",
+    "test_weighting.py::test_a_sweep_over_the_bound_is_one_program_per_form",
+    "test_ask_tell.py::test_tell_on_the_updates_own_rollouts_is_the_update[mcem kl step + "
+    "elite + reuse + adapt]",
+    "test_ask_tell.py::test_tell_on_the_updates_own_rollouts_is_the_update[reps full "
+    "covariance]",
     # long trainings (their short forms stay fast)
     "test_train.py::test_a_budgeted_run_interrupted_resumes_to_the_same_held_seeds",
     "test_train.py::test_a_budget_of_environment_steps_holds_each_seed_where_it_spends_it",
