@@ -69,22 +69,36 @@ def _not_in_jax(*_):
                       "JAX environment")
 
 
+def make_vector(spec: str, n: int):
+    """``n`` copies of ``spec`` in one of gymnasium's synchronous vector environments:
+    ``"ID"`` a gymnasium id, ``"external:module:ATTR"`` a factory of one ``gymnasium.Env``
+    (:mod:`mcem_jax.envs.external_adapter`). Importable without this package (a worker
+    process runs it with gymnasium only)."""
+    import gymnasium as gym
+
+    if spec.startswith("external:"):
+        import importlib
+
+        module, _, attr = spec[len("external:"):].rpartition(":")
+        factory = getattr(importlib.import_module(module), attr)
+        return gym.vector.SyncVectorEnv([factory] * n, autoreset_mode="NextStep")
+    return gym.make_vec(spec, num_envs=n, vectorization_mode="sync")
+
+
 def serve() -> None:
-    """A worker process (``python -c <this function's source> ENV_ID N``): ``N`` copies of
-    ``ENV_ID`` in a synchronous vector environment, reset and stepped on request. Requests and replies are
-    pickled over stdin and a private copy of stdout (what anything prints goes to stderr):
-    ``("reset", seed) -> obs``, ``("step", actions) -> (obs, r, terminated, truncated)``,
-    ``None`` or the end of stdin: stop."""
+    """A worker process (``python -c <make_vector's and this function's source> SPEC N``):
+    ``N`` copies of ``SPEC`` (:func:`make_vector`), reset and stepped on request. Requests
+    and replies are pickled over stdin and a private copy of stdout (what anything prints goes
+    to stderr): ``("reset", seed) -> obs``, ``("step", actions) -> (obs, r, terminated,
+    truncated)``, ``None`` or the end of stdin: stop."""
     import os
     import pickle
     import sys
 
-    import gymnasium as gym
-
-    env_id, n = sys.argv[1], int(sys.argv[2])
+    spec, n = sys.argv[1], int(sys.argv[2])
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
-    vec = gym.make_vec(env_id, num_envs=n, vectorization_mode="sync")
+    vec = make_vector(spec, n)
     try:
         while True:
             try:
@@ -111,22 +125,24 @@ class _Workers:
     the same time (this process would otherwise wait on the workers). Copy ``i`` is seeded
     ``seed + i``, as in one synchronous vector environment, so the numbers are one process's.
     Plain subprocesses, not ``multiprocessing``: nothing of the parent (its ``__main__``,
-    JAX's threads) is re-run or forked."""
+    JAX's threads) is re-run or forked (gymnasium's ``AsyncVectorEnv``, one process per copy
+    started by ``multiprocessing``, measured slower here: docs/design.md, "Flights")."""
 
-    def __init__(self, env_id: str, m: int, W: int):
+    def __init__(self, spec: str, m: int, W: int):
+        import os
         import subprocess
         import sys
-
-        import gymnasium as gym
 
         edges = np.linspace(0, m, min(W, m) + 1).round().astype(int)
         self.parts = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
         (a0, b0), rest = self.parts[0], self.parts[1:]
-        self.here = gym.make_vec(env_id, num_envs=b0 - a0, vectorization_mode="sync")
-        # a worker runs serve's own source: it imports gymnasium, not this package (JAX)
-        code = inspect.getsource(serve) + "\nserve()\n"
-        self.procs = [subprocess.Popen([sys.executable, "-c", code, env_id, str(b - a)],
-                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self.here = make_vector(spec, b0 - a0)
+        # a worker runs make_vector's and serve's own source: it imports gymnasium (and a
+        # user's module, found on this process's sys.path), not this package (JAX)
+        code = inspect.getsource(make_vector) + inspect.getsource(serve) + "\nserve()\n"
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        self.procs = [subprocess.Popen([sys.executable, "-c", code, spec, str(b - a)],
+                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
                       for a, b in rest]
 
     def _ask(self, requests):
@@ -169,25 +185,66 @@ class _Workers:
                 proc.kill()
 
 
+class _EnvPool:
+    """EnvPool's C++ pool of ``n`` copies of ``env_id`` on ``threads`` threads, with a vector
+    environment's ``reset`` and ``step``. EnvPool seeds copy ``i`` with ``seed + i`` when the
+    pool is made (as gymnasium's vector seeds its copies) and has no reseeding ``reset``, so
+    each ``reset(seed)`` makes the pool anew (about 0.1 s for 16 MuJoCo copies); the thread
+    count changes no number (each copy has its own generator)."""
+
+    def __init__(self, env_id: str, n: int, threads: int):
+        self.env_id, self.n, self.threads, self.pool = env_id, n, threads, None
+        self.ids = np.arange(n, dtype=np.int32)
+
+    def reset(self, seed: int):
+        import envpool
+
+        self.close()
+        self.pool = envpool.make(self.env_id, env_type="gymnasium", num_envs=self.n,
+                                 batch_size=self.n, num_threads=self.threads, seed=int(seed))
+        return self.pool.reset(self.ids)[0], {}
+
+    def step(self, actions):
+        obs, r, terminated, truncated, info = self.pool.step(actions, self.ids)
+        return obs, r, terminated, truncated, info
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+
+
 @dataclasses.dataclass
 class GymnasiumRollouts:
-    """Flies batches of rollouts of ``env_id`` in gymnasium vector environments."""
+    """Flies batches of rollouts of ``spec`` outside JAX: ``pool = "gymnasium"``, in
+    gymnasium's vector environments (``spec`` a gymnasium id or ``"external:module:ATTR"``,
+    :func:`make_vector`), over ``workers`` processes (:class:`_Workers`); ``pool =
+    "envpool"``, in EnvPool's C++ pool on ``workers`` threads (:class:`_EnvPool`)."""
 
-    env_id: str
+    spec: str
     kind: str                      # "threshold", "argmax" or "box"
     low: Any = None
     high: Any = None
+    pool: str = "gymnasium"        # or "envpool"
     _vectors: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def env_id(self) -> str:
+        return self.spec
+
+    def __getstate__(self):
+        """Pickled without its vector environments (a Ray actor makes its own)."""
+        return dict(self.__dict__, _vectors={})
 
     def _vector(self, n: int, workers: int = 1):
         key = (n, min(int(workers), n))
         if key not in self._vectors:
-            if key[1] > 1:
-                self._vectors[key] = _Workers(self.env_id, n, key[1])
+            if self.pool == "envpool":
+                self._vectors[key] = _EnvPool(self.spec, n, key[1])
+            elif key[1] > 1:
+                self._vectors[key] = _Workers(self.spec, n, key[1])
             else:
-                import gymnasium as gym
-                self._vectors[key] = gym.make_vec(self.env_id, num_envs=n,
-                                                  vectorization_mode="sync")
+                self._vectors[key] = make_vector(self.spec, n)
         return self._vectors[key]
 
     def close(self) -> None:
@@ -203,15 +260,31 @@ class GymnasiumRollouts:
             return np.argmax(u, axis=1)
         return np.clip(u, self.low, self.high).astype(np.float32)
 
-    def fly(self, act, params, horizons, T: int, seed: int, env_params):
+    def fly(self, act, params, horizons, T: int, seed: int, env_params, workers=None):
         """Rollout ``i`` for steps ``t <= horizons[i]`` (at most ``T``) with parameters
         ``params[i, t]`` (``params`` is ``(m, S, d)``, ``S`` is ``T`` or 1) and
         ``act(params_t (m, d), obs (m, n)) -> u (m, a)``: ``(rewards (m, T, 1), mask (m, T),
         raw returns (m,), observations (m, T, n))``, rewards transformed, ``obs[:, t]`` what
-        step ``t``'s actions were taken from."""
+        step ``t``'s actions were taken from. Copy ``i`` is seeded ``seed + i``; ``workers``
+        (default ``env.workers``) processes or threads step the copies."""
+        return self.finish(self.fly_rows(act, params, horizons, T, seed, env_params, workers),
+                           env_params)
+
+    @staticmethod
+    def finish(flown, env_params):
+        """A batch's :meth:`fly_rows`, with ``env.return_exp``'s episodic reward when it is
+        set (rows flown apart, e.g. on Ray actors, are finished together)."""
+        rewards, mask, raw, seen = flown
+        if float(env_params.return_exp) > 0:
+            rewards = episodic(rewards, mask, float(env_params.return_exp))
+        return rewards, mask, raw, seen
+
+    def fly_rows(self, act, params, horizons, T: int, seed: int, env_params, workers=None):
+        """:meth:`fly` before ``env.return_exp`` (the one transform that reads the whole
+        batch): rows ``a:b`` flown with seed ``seed + a`` are rows ``a:b`` of the batch's."""
         params = np.asarray(params)
         m = params.shape[0]
-        vec = self._vector(m, int(env_params.workers))
+        vec = self._vector(m, int(env_params.workers if workers is None else workers))
         obs, _ = vec.reset(seed=seed)
         rewards, mask = np.zeros((m, T, 1)), np.zeros((m, T), bool)
         seen = np.zeros((m, T) + obs.shape[1:], np.float32)
@@ -232,16 +305,22 @@ class GymnasiumRollouts:
             rewards[:, t, 0] = np.exp(r / scale) if scale > 0 else r
             mask[:, t] = live
             alive &= ~(np.asarray(terminated) | np.asarray(truncated))
-        if float(env_params.return_exp) > 0:
-            rewards = episodic(rewards, mask, float(env_params.return_exp))
         return rewards, mask, raw, seen
 
-    def flown(self, act, theta, n: int, T: int, seed: int, env_params) -> tuple[float, int]:
+    def flown_rows(self, act, theta, n: int, T: int, seed: int, env_params, workers=None):
+        """``(raw returns (n,), steps taken)`` of ``n`` rollouts of ``T`` steps of ``theta``
+        (no exploration), copy ``i`` seeded ``seed + i``."""
+        params = np.broadcast_to(np.asarray(theta), (n, 1, np.size(theta)))
+        _, mask, raw, _ = self.fly_rows(act, params, np.full(n, T - 1), T, seed, env_params,
+                                        workers)
+        return raw, int(mask.sum())
+
+    def flown(self, act, theta, n: int, T: int, seed: int, env_params,
+              workers=None) -> tuple[float, int]:
         """``(mean raw return, steps taken)`` of ``n`` rollouts of ``T`` steps of ``theta`` (no
         exploration)."""
-        params = np.broadcast_to(np.asarray(theta), (n, 1, np.size(theta)))
-        _, mask, raw, _ = self.fly(act, params, np.full(n, T - 1), T, seed, env_params)
-        return float(np.mean(raw)), int(mask.sum())
+        raw, steps = self.flown_rows(act, theta, n, T, seed, env_params, workers)
+        return float(np.mean(raw)), steps
 
     def evaluate(self, act, theta, n: int, T: int, seed: int, env_params) -> float:
         """The mean raw return of ``n`` rollouts of ``T`` steps of ``theta`` (no exploration)."""
@@ -273,12 +352,25 @@ def gymnasium_env(env_id: str) -> Env:
     except Exception as e:   # noqa: BLE001 - gymnasium's own errors for unknown or broken ids
         raise ParamError(f"env.name = 'gymnasium:{env_id}': gymnasium cannot make it "
                          f"({type(e).__name__}: {str(e).splitlines()[0][:160]})") from None
-    obs_space, act_space = probe.observation_space, probe.action_space
     spec = getattr(probe, "spec", None)
     length = getattr(spec, "max_episode_steps", None)
-    probe.close()
+    try:
+        # gymnasium's TimeLimit: CartPole-v1's 500 steps, Pendulum-v1's 200
+        return host_env(f"gymnasium:{env_id}", env_id, probe.observation_space,
+                        probe.action_space, length)
+    finally:
+        probe.close()
+
+
+def host_env(name: str, spec: str, obs_space, act_space, length=None,
+             pool: str = "gymnasium") -> Env:
+    """The :class:`Env` named ``name`` of a simulator flown outside JAX (:class:`GymnasiumRollouts`
+    of ``spec`` in ``pool``), sized by its spaces: a flat ``Box`` observation; a
+    ``Discrete`` or flat ``Box`` action."""
+    import gymnasium as gym
+
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise ParamError(f"env.name = 'gymnasium:{env_id}': a linear policy needs a flat Box "
+        raise ParamError(f"env.name = {name!r}: a linear policy needs a flat Box "
                          f"observation, got {obs_space}")
     if isinstance(act_space, gym.spaces.Discrete):
         n = int(act_space.n)
@@ -287,11 +379,9 @@ def gymnasium_env(env_id: str) -> Env:
     elif isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1:
         kind, size, low, high = "box", int(act_space.shape[0]), act_space.low, act_space.high
     else:
-        raise ParamError(f"env.name = 'gymnasium:{env_id}': unsupported action space "
-                         f"{act_space}")
-    return Env(name=f"gymnasium:{env_id}", reset=_not_in_jax, step=_not_in_jax,
+        raise ParamError(f"env.name = {name!r}: unsupported action space {act_space}")
+    return Env(name=name, reset=_not_in_jax, step=_not_in_jax,
                params_type=GymParams, obs_size=int(math.prod(obs_space.shape)),
                action_size=size, check_params=_check, nonnegative=False,
-               external=GymnasiumRollouts(env_id, kind, low, high),
-               # gymnasium's TimeLimit: CartPole-v1's 500 steps, Pendulum-v1's 200
+               external=GymnasiumRollouts(spec, kind, low, high, pool),
                episode_length=int(length) if length else None)

@@ -51,6 +51,7 @@ from mcem_jax.cli.sweep import cmd_sweep
 from mcem_jax.experiments.config import ConfigError
 from mcem_jax.experiments.store import StoreError
 from mcem_jax.training.files import OutputError, forget_created, keep_created
+from mcem_jax.training.flights import FlightsError
 from mcem_jax.training.loop import TrainingError
 from mcem_jax.training.resources import ResourceError
 from mcem_jax.training.signals import Interrupted
@@ -226,7 +227,8 @@ def main(argv=None) -> int:
         code = args.func(args)
         ok = True
         return code
-    except (ConfigError, TrainingError, OutputError, StoreError, ResourceError) as e:
+    except (ConfigError, TrainingError, FlightsError, OutputError, StoreError,
+            ResourceError) as e:
         print(f"mcem-jax: error: {e}", file=sys.stderr)
         return 2
     except Interrupted as e:

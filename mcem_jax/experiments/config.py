@@ -43,6 +43,8 @@ from mcem_jax.core.base import BuildContext, Method, NameError_, get_method, reg
 from mcem_jax.core.environment import Env, ParamError
 from mcem_jax.experiments.registry import get_env, get_policy
 from mcem_jax.training.driver import normalizing
+from mcem_jax.training.flights import Flights, FlightsError
+from mcem_jax.training.flights import check as check_flights
 from mcem_jax.training.run import LOGS, ON_NONFINITE, PRNGS, Run, check_policy, make_run
 
 
@@ -74,7 +76,10 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
 # keys whose default is the environment's own when it declares one (Env.episode_length)
 ENV_DEFAULTS = {"train.eval_steps": "episode_length"}
 TOP_LEVEL = {"title", "description", "env", "policy", "algo", "train", "variants", "landscape",
-             "sweep", "from_env"}
+             "sweep", "from_env", "flights"}
+# [flights] (mcem_jax/training/flights.py): where rollouts flown outside JAX are flown; they
+# change no number (not in the store's fingerprint). workers None: env.workers, else 1.
+FLIGHTS = {"backend": ("str", "local"), "workers": ("int", None), "address": ("str", None)}
 # ``from_env``: written into a resolved config.toml, the keys whose values the environment gave
 # (its episode length); read back, it is ignored
 # [sweep] (read by `mcem-jax sweep`): grid = {"algo.gamma" = [0.85, 0.95], ...}, the axes
@@ -229,7 +234,7 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     for key in raw:
         if key not in TOP_LEVEL - {"variants"} | {"label"}:
             raise _unknown(key, TOP_LEVEL - {"variants"}, "")
-    for section in ("env", "policy", "algo", "train"):
+    for section in ("env", "policy", "algo", "train", "flights"):
         if not isinstance(raw.get(section, {}), dict):
             raise ConfigError(f"[{section}] must be a table, got {raw[section]!r}")
     train = _table("train", raw.get("train", {}), SCHEMA["train"])
@@ -256,13 +261,14 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     algo_name, method, values, algo_from_env = resolve_algo(dict(raw.get("algo", {})), env)
     from_env += [f"algo.{k}" for k in algo_from_env]
     env_params = shared_scenarios(method, values, env_params)
+    flights = resolve_flights(raw, env, env_params)
     ctx = BuildContext(env=env, policy=policy, env_params=env_params, n_params=policy.n_params)
     try:
         config, hparams = method.build({k: v for k, v in values.items()
                                         if k not in SHARED_KEYS}, ctx)
         theta0 = policy_resolved["theta0"]
         run = make_run(env, policy, config, hparams, theta0=theta0, method=method,
-                       name=name, label=label, resolved={}, **train)
+                       name=name, label=label, resolved={}, flights=Flights(**flights), **train)
     except ConfigError:
         raise
     except ValueError as e:
@@ -271,8 +277,32 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     resolved = {"title": raw.get("title", ""), "env": env_resolved, "policy": policy_resolved,
                 # an option left at None (a default only the method computes) is omitted
                 "algo": {"name": algo_name, **{k: v for k, v in values.items() if v is not None}},
-                "train": train}
+                "train": train,
+                **({"flights": {k: v for k, v in flights.items() if v is not None}}
+                   if "flights" in raw else {})}
     return dataclasses.replace(run, resolved=resolved, from_env=tuple(from_env))
+
+
+def resolve_flights(raw: dict, env: Env, env_params) -> dict:
+    """``[flights]``'s keys, ``workers`` from ``env.workers`` (its older spelling) when not
+    given; the two given differently is an error."""
+    flights = _table("flights", raw.get("flights", {}), FLIGHTS)
+    given = raw.get("env", {}).get("workers")
+    if flights["workers"] is None:
+        flights["workers"] = int(given) if given is not None and \
+            flights["backend"] != "ray" else 1
+    elif given is not None and int(given) != flights["workers"]:
+        raise ConfigError(f"env.workers = {given} and flights.workers = {flights['workers']} "
+                          "are one setting (env.workers its older spelling): give "
+                          "flights.workers")
+    if given is not None and int(given) > 1 and flights["backend"] == "ray":
+        raise ConfigError("env.workers: with flights.backend = 'ray' the actors are "
+                          "flights.workers; leave env.workers out")
+    try:
+        check_flights(Flights(**flights))
+    except FlightsError as e:
+        raise ConfigError(str(e)) from None
+    return flights
 
 
 def _table(section: str, table: dict, fields: dict) -> dict:

@@ -2,8 +2,9 @@
 
 * ``env.name``: a registered environment (:func:`mcem_jax.envs.register_env`), ``"brax:NAME"``
   (any brax environment, with ``env.backend``), ``"gymnasium:ID"`` (any gymnasium id, flown
-  outside JAX: :mod:`mcem_jax.envs.gymnasium_adapter`) or ``"package.module:ATTR"`` (an
-  ``Env``, or a callable returning one);
+  outside JAX: :mod:`mcem_jax.envs.gymnasium_adapter`), ``"envpool:ID"`` (EnvPool's C++
+  ports), ``"external:package.module:ATTR"`` (a user's simulator outside JAX, a factory of a
+  ``gymnasium.Env``) or ``"package.module:ATTR"`` (an ``Env``, or a callable returning one);
 * ``policy.name``: ``"default"`` (the environment's own, ``Env.policy``), a policy family
   (:data:`POLICY_FAMILIES`: ``"linear"``, ``"sigmoid_linear"``, ``"mlp"``, ``"rbf"``) or
   ``"package.module:ATTR"``
@@ -30,7 +31,9 @@ from mcem_jax.training.resources import check_host
 # engine imports nothing from envs/ (mcem_jax.core.environment holds the protocol).
 BUILTIN_ENVS = "mcem_jax.envs"
 ENV_FAMILIES = {"brax": "mcem_jax.envs.brax_adapter:brax_env",
-                "gymnasium": "mcem_jax.envs.gymnasium_adapter:gymnasium_env"}
+                "gymnasium": "mcem_jax.envs.gymnasium_adapter:gymnasium_env",
+                "envpool": "mcem_jax.envs.envpool_adapter:envpool_env",
+                "external": "mcem_jax.envs.external_adapter:external_env"}
 
 
 def _family(prefix: str):
@@ -151,9 +154,10 @@ def get_env(name: str, backend: str | None = None) -> Env:
             return _family("brax")(name[5:], backend or "generalized")
         except ParamError as e:
             raise NameError_(str(e)) from None
-    if name.startswith("gymnasium:"):
+    family = name.partition(":")[0]
+    if family in ("gymnasium", "envpool", "external"):
         try:
-            return _family("gymnasium")(name[len("gymnasium:"):])
+            return _family(family)(name[len(family) + 1:])
         except ParamError as e:
             raise NameError_(str(e)) from None
     if ":" in name:
@@ -168,7 +172,8 @@ def get_env(name: str, backend: str | None = None) -> Env:
             raise NameError_(f"env.name = {name!r} gives a {type(obj).__name__}, not a "
                              "mcem_jax.envs.Env (or a callable returning one)")
         return obj
-    raise NameError_(f"env.name must be one of {sorted(known)}, 'brax:NAME', 'gymnasium:ID' or "
+    raise NameError_(f"env.name must be one of {sorted(known)}, 'brax:NAME', 'gymnasium:ID', "
+                     "'envpool:ID', 'external:package.module:FACTORY' or "
                      f"an import path "
                      f"'package.module:ENV', got {name!r}")
 

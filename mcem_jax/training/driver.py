@@ -104,30 +104,50 @@ def host_seed(key) -> int:
 
 class ExternalFlyer:
     """The flyer of an environment that runs outside JAX (``Env.external``, e.g. a gymnasium
-    vector environment): each plan flown with the seed of its first rollout's key, each line
-    search point with its own key's."""
+    vector environment), here: each plan flown with the seed of its first rollout's key, each
+    line search point with its own key's; ``workers`` processes (or threads) step the copies
+    (``None``: ``env.workers``). :class:`mcem_jax.training.flights.RayFlyer` flies the same
+    numbers on a Ray cluster."""
 
-    def __init__(self, env, policy):
-        self.ext = env.external
-        self.act = jax.jit(jax.vmap(policy.apply))
+    def __init__(self, env, policy, workers: int | None = None):
+        self.ext, self.workers = env.external, workers
+        self._act = self.acting(policy)
 
-    def _act(self, norm):
-        """The policy, on observations normalised by ``norm`` (``(shift, scale)``) if given."""
-        if norm is None:
-            return self.act
-        seen = numpy_normalizer(*norm)
-        return lambda params, obs: self.act(params, seen(obs).astype(np.float32))
+    @staticmethod
+    def acting(policy):
+        """``act(norm) -> f(params (m, d), obs (m, n)) -> u (m, a)``: the policy on every
+        row at once, on observations normalised by ``norm`` (``(shift, scale)``) if given."""
+        act = jax.jit(jax.vmap(policy.apply))
+
+        def with_norm(norm):
+            if norm is None:
+                return act
+            seen = numpy_normalizer(*norm)
+            return lambda params, obs: act(params, seen(obs).astype(np.float32))
+
+        return with_norm
+
+    def close(self) -> None:
+        """Stop what flies the rollouts (worker processes, actors)."""
+        close = getattr(self.ext, "close", None)
+        if callable(close):
+            close()
 
     def evaluate(self, theta, n: int, T: int, key, hparams, norm=None):
         """``(mean return, steps)`` of ``n`` rollouts of ``T`` steps of ``theta``."""
-        return self.ext.flown(self._act(norm), theta, n, T, host_seed(key), hparams.env)
+        return self.ext.flown(self._act(norm), theta, n, T, host_seed(key), hparams.env,
+                              self.workers)
+
+    @staticmethod
+    def results(plan: Plan, rewards, mask, obs) -> Results:
+        return Results(jnp.asarray(rewards, plan.theta.dtype), jnp.asarray(mask),
+                       obs=jnp.asarray(obs, plan.theta.dtype))
 
     def fly(self, plan: Plan, hparams) -> Results:
         rewards, mask, _, obs = self.ext.fly(self._act(plan.norm), plan.parameters(),
                                              plan.horizons, int(plan.steps),
-                                             host_seed(plan.keys[0]), hparams.env)
-        return Results(jnp.asarray(rewards, plan.theta.dtype), jnp.asarray(mask),
-                       obs=jnp.asarray(obs, plan.theta.dtype))
+                                             host_seed(plan.keys[0]), hparams.env, self.workers)
+        return self.results(plan, rewards, mask, obs)
 
     def returns(self, line: LinePlan, hparams):
         got = [self.evaluate(p, int(line.rollouts), int(line.steps), k, hparams, line.norm)

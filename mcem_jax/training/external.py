@@ -11,7 +11,8 @@ import numpy as np
 
 from mcem_jax.core.normalize import norm_of, stacked_norm
 from mcem_jax.training import budget
-from mcem_jax.training.driver import ExternalFlyer, iterate, jitted
+from mcem_jax.training import flights
+from mcem_jax.training.driver import iterate, jitted
 from mcem_jax.training.program import fetch, iteration_keys, seed_keys
 from mcem_jax.training.run import Run, TrainingError
 
@@ -32,13 +33,17 @@ class External:
                                 f"which needs a method with ask/tell; '{run.method.name}' "
                                 "has none")
         self.runs, self.alg = runs, jitted(alg)
-        self.flyer = ExternalFlyer(run.env, run.policy)
+        self.flyer = flights.flyer(run.env, run.policy, run.flights)
         self.members = []
         for r in runs:
             keys = seed_keys(r)
             hp = jax.tree.map(jnp.asarray, r.hparams)
             self.members.append([(keys[s], hp, self.alg.init(
                 jnp.asarray(r.theta0, jnp.result_type(float)))) for s in range(r.seeds)])
+
+    def close(self) -> None:
+        """Stop the worker processes or Ray actors that flew the rollouts."""
+        self.flyer.close()
 
     def host_state(self):
         """Every member's state stacked on one axis, as the compiled loop checkpoints it."""

@@ -186,16 +186,20 @@ def _train(runs: list[Run], progress: bool, batched: bool, devices=None, watch=N
                  Compiled(runs, max(1, min(run.iterations, MAX_ITERATIONS_PER_DISPATCH)), label,
                           devices, beat, progress, batched))
         setup_s = time.perf_counter() - t0
-        rows, first_s = _host_loop(runs, flyer, bar, beat, progress, label, watch, checkpoint)
-        bar.close()
-        beat.phase("evaluating the final parameters")
-        # a held member is not evaluated again (mcem_jax.training.budget.held_return)
-        held = [[budget.held_return(rows, p, s, run.env_steps) for s in range(S)]
-                for p in range(P)]
-        last = flyer.final_returns(len(rows), [[h is None for h in mine] for mine in held])
-        last = [np.array([x if h is None else h for x, h in zip(mine, hs)], np.asarray(mine).dtype)
-                for mine, hs in zip(last, held)]
-        thetas, norms = flyer.final()
+        try:
+            rows, first_s = _host_loop(runs, flyer, bar, beat, progress, label, watch,
+                                       checkpoint)
+            bar.close()
+            beat.phase("evaluating the final parameters")
+            # a held member is not evaluated again (mcem_jax.training.budget.held_return)
+            held = [[budget.held_return(rows, p, s, run.env_steps) for s in range(S)]
+                    for p in range(P)]
+            last = flyer.final_returns(len(rows), [[h is None for h in mine] for mine in held])
+            last = [np.array([x if h is None else h for x, h in zip(mine, hs)],
+                             np.asarray(mine).dtype) for mine, hs in zip(last, held)]
+            thetas, norms = flyer.final()
+        finally:
+            getattr(flyer, "close", lambda: None)()
     wall_s = time.perf_counter() - t0
     return [_result(r, [row[p] for row in rows], last[p], thetas[p], wall_s, setup_s + first_s,
                     norms[p]) for p, r in enumerate(runs)]

@@ -28,6 +28,7 @@ from mcem_jax.core.environment import Env
 from mcem_jax.core.policies import Policy
 from mcem_jax.core.randomize import is_randomized, kinds, nominal
 from mcem_jax.core.randomize import table as randomize_table
+from mcem_jax.training.flights import Flights, FlightsError, check as check_flights
 
 ON_NONFINITE = ("error", "drop")
 PRNGS = ("threefry", "hash")
@@ -64,6 +65,8 @@ class Run:
     from_env: tuple[str, ...] = ()   # config keys whose values the environment gave
     eval_randomized: bool = False    # evaluate on models drawn per rollout, not the nominal
     env_steps: int = 0               # a seed holds once it used this many steps (0: never)
+    # where rollouts flown outside JAX are flown (mcem_jax.training.flights; no number moves)
+    flights: Flights = Flights()
 
 
 class TrainingError(RuntimeError):
@@ -78,9 +81,12 @@ def resolved_table(run: Run) -> dict:
 
 def identity(resolved: dict) -> dict:
     """The part of a resolved config that decides a run's numbers: all but the
-    :data:`PRESENTATION` keys of ``[train]`` (what stores and sessions fingerprint)."""
-    train = {k: v for k, v in resolved.get("train", {}).items() if k not in PRESENTATION}
-    return {**resolved, "train": train} if "train" in resolved else dict(resolved)
+    :data:`PRESENTATION` keys of ``[train]`` and the ``[flights]`` table (where rollouts
+    are flown changes no number), what stores and sessions fingerprint."""
+    out = {k: v for k, v in resolved.items() if k != "flights"}
+    if "train" in resolved:
+        out["train"] = {k: v for k, v in resolved["train"].items() if k not in PRESENTATION}
+    return out
 
 
 def check_policy(env: Env, policy: Policy) -> None:
@@ -203,7 +209,7 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
              eval_steps: int | None = None, on_nonfinite: str = "error", prng: str = "hash",
              log: str = "none", progress_every: float = 30.0, checkpoint_every: float = 60.0,
              eval_randomized: bool = False, env_steps: int = 0,
-             resolved: dict | None = None) -> Run:
+             flights: Flights = Flights(), resolved: dict | None = None) -> Run:
     """A validated :class:`Run` from objects (``ValueError`` naming what is wrong).
 
     ``theta0`` defaults to the policy's default start (else zeros); ``eval_steps`` to the
@@ -239,6 +245,11 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
                          "[env.randomize]")
     if log not in LOGS:
         raise ValueError(f"train.log must be one of {list(LOGS)}, got {log!r}")
+    flights = check_flights(Flights(*flights))
+    if env.external is None and flights != Flights():
+        raise FlightsError(f"[flights] applies to environments flown outside JAX; "
+                           f"'{env.name}' runs in JAX (its rollouts are spread over devices: "
+                           "docs/guide.md, \"Several devices\")")
     if resolved is None:
         hp = {k: v for k, v in hparams._asdict().items() if k != "env"}
         drawn = {"randomize": randomize_table(hparams.env)} if is_randomized(hparams.env) else {}
@@ -258,7 +269,7 @@ def make_run(env: Env, policy: Policy, config, hparams, *, theta0=None,
                eval_steps=int(eval_steps), on_nonfinite=on_nonfinite, resolved=resolved,
                prng=prng, log=log, progress_every=float(progress_every),
                checkpoint_every=float(checkpoint_every), eval_randomized=bool(eval_randomized),
-               env_steps=int(env_steps))
+               env_steps=int(env_steps), flights=flights)
 
 
 STATIC_FIELDS = ("config", "iterations", "seeds", "seed", "eval_rollouts", "eval_steps",
