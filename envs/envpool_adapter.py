@@ -11,6 +11,8 @@ numbers are from gymnasium's: docs/guide.md, "Flights".
 
 from __future__ import annotations
 
+import warnings
+
 from mcem_jax.envs.base import Env, ParamError
 from mcem_jax.envs.gymnasium_adapter import host_env
 
@@ -25,7 +27,9 @@ def envpool_env(task_id: str) -> Env:
     if task_id not in envpool.list_all_envs():
         raise ParamError(f"env.name = 'envpool:{task_id}': EnvPool has no such task (e.g. "
                          "HalfCheetah-v5, Hopper-v5, Swimmer-v5, CartPole-v1)")
-    spec = envpool.make_spec(task_id, num_envs=1)
+    with warnings.catch_warnings():          # EnvPool's float64 bounds, cast by gymnasium
+        warnings.filterwarnings("ignore", "Box .* precision lowered", UserWarning)
+        spec = envpool.make_spec(task_id, num_envs=1)
     length = getattr(spec.config, "max_episode_steps", None)
     return host_env(f"envpool:{task_id}", task_id, spec.observation_space,
                     spec.action_space, length, pool="envpool")

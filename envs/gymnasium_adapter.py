@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import warnings
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -200,8 +201,11 @@ class _EnvPool:
         import envpool
 
         self.close()
-        self.pool = envpool.make(self.env_id, env_type="gymnasium", num_envs=self.n,
-                                 batch_size=self.n, num_threads=self.threads, seed=int(seed))
+        with warnings.catch_warnings():      # EnvPool's float64 bounds, cast by gymnasium
+            warnings.filterwarnings("ignore", "Box .* precision lowered", UserWarning)
+            self.pool = envpool.make(self.env_id, env_type="gymnasium", num_envs=self.n,
+                                     batch_size=self.n, num_threads=self.threads,
+                                     seed=int(seed))
         return self.pool.reset(self.ids)[0], {}
 
     def step(self, actions):
@@ -296,13 +300,14 @@ class GymnasiumRollouts:
             live = alive & (t <= horizons)
             if not live.any():
                 break
-            seen[:, t] = obs
+            # only counted steps are written: rows flown apart then match the batch's
+            seen[:, t] = np.where(live[:, None], obs, 0.0)
             u = np.asarray(act(params[:, min(t, params.shape[1] - 1)], obs.astype(np.float32)))
             obs, r, terminated, truncated, _ = vec.step(self._actions(u))
             r = np.asarray(r, np.float64)
             raw += np.where(live, r, 0.0)
             r = r + shift
-            rewards[:, t, 0] = np.exp(r / scale) if scale > 0 else r
+            rewards[:, t, 0] = np.where(live, np.exp(r / scale) if scale > 0 else r, 0.0)
             mask[:, t] = live
             alive &= ~(np.asarray(terminated) | np.asarray(truncated))
         return rewards, mask, raw, seen

@@ -20,7 +20,6 @@ process's either way (tested). docs/design.md, "Flights"; docs/guide.md, "Flight
 
 from __future__ import annotations
 
-import math
 import os
 import socket
 import sys
@@ -107,8 +106,9 @@ def connect(flights: Flights):
             # of this process runs in them
             warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
             try:
-                if flights.address is None:
-                    ray.init(num_cpus=max(flights.workers, os.cpu_count() or 1), **quiet)
+                if flights.address is None:            # a new cluster, even beside another
+                    ray.init(address="local", num_cpus=max(flights.workers, os.cpu_count() or 1),
+                             **quiet)
                 else:
                     ray.init(address=flights.address, **quiet)
             except (ConnectionError, RuntimeError) as e:
@@ -214,11 +214,12 @@ class RayFlyer(ExternalFlyer):
         return [float(np.mean(r)) for r, _ in got], sum(s for _, s in got)
 
 
-def estimate(rate_per_actor: float, plan_steps: int, overhead_s: float, cores: int) -> float:
-    """Steps per second of ``cores`` actors on a plan of ``plan_steps`` steps, each actor
-    stepping ``rate_per_actor`` steps/s and each plan paying ``overhead_s`` (one round trip):
-    ``plan_steps / (plan_steps / (cores * rate) + overhead)``. An estimate, not a measure:
-    it assumes the plan's rows split evenly (``cores`` at most its rollouts) and an overhead
-    that does not grow with the actors."""
-    share = plan_steps / (min(cores, max(1, plan_steps)) * rate_per_actor)
-    return plan_steps / (share + overhead_s) if math.isfinite(share) else float("nan")
+def estimate(rate_per_actor: float, rollouts: int, steps: int, overhead_s: float,
+             cores: int) -> float:
+    """Steps per second of a plan of ``rollouts`` rollouts of ``steps`` steps on ``cores``
+    actors (one a core), each stepping ``rate_per_actor`` steps/s, the plan paying
+    ``overhead_s`` (its round trips): ``R T / (R T / (min(cores, R) rate) + overhead)``. An
+    estimate, not a measure: it assumes the rows split evenly, at most one actor a rollout, and
+    an overhead that does not grow with the actors."""
+    work = rollouts * steps
+    return work / (work / (min(cores, rollouts) * rate_per_actor) + overhead_s)
