@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import functools
 import json
 import math
@@ -799,6 +800,112 @@ def bench_gym_workers(args, rec):
           f"{ratio:.2f}x", flush=True)
 
 
+FLIGHT_TASKS = ("Swimmer-v5", "HalfCheetah-v5", "Hopper-v5")
+FLIGHT_BACKENDS = ("sync", "async", "pool", "envpool1", "envpool2", "ray2")
+
+
+def _async_vector(env_id: str, m: int):
+    """gymnasium's ``AsyncVectorEnv``: one process a copy, started by ``forkserver`` (not
+    ``fork``: JAX's threads), observations in shared memory."""
+    import gymnasium as gym
+
+    return gym.vector.AsyncVectorEnv([lambda: gym.make(env_id)] * m, context="forkserver",
+                                     shared_memory=True)
+
+
+def bench_flights(args, rec):
+    """A plan's rollouts flown outside JAX (``mcem_jax/training/flights.py``), the engine's
+    flyer with a linear policy called on every copy at once, on Swimmer, HalfCheetah and
+    Hopper: gymnasium's sync vector in one process, gymnasium's ``AsyncVectorEnv``, the
+    engine's two worker processes (``flights.workers = 2``), EnvPool's port on 1 and 2
+    threads (``envpool:ID``), and 2 local Ray actors (``flights.backend = "ray"``), in
+    alternating rounds: environment steps per second (steps taken, episodes that end early
+    counted to their end). Ray's per-plan overhead is a 1-step plan's time; from it and one
+    actor's rate, the steps/s of 16 and 64 actors is estimated."""
+    from mcem_jax.envs.gymnasium_adapter import GymParams
+    from mcem_jax.experiments.registry import get_env, get_policy
+    from mcem_jax.training.driver import ExternalFlyer
+    from mcem_jax.training.flights import Flights, RayFlyer, estimate
+
+    m, T = 16, (1000 if not args.quick else 100)
+    rounds = 3
+    rows = []
+    for task in FLIGHT_TASKS:
+        env = get_env(f"gymnasium:{task}")
+        pool = get_env(f"envpool:{task}")
+        policy = get_policy(env, "linear")
+        rng = np.random.default_rng(0)
+        params = 0.1 * rng.normal(size=(m, 1, policy.n_params)).astype(np.float32)
+        horizons = np.full(m, T - 1)
+        act = ExternalFlyer.acting(policy)(None)
+        hp = GymParams()
+        ray_flyer = RayFlyer(env, policy, Flights("ray", 2))
+        async_ext = dataclasses.replace(env.external, _vectors={})
+        async_ext._vectors[(m, 1)] = _async_vector(task, m)
+
+        returns = {}
+
+        def fly(backend, steps=T):
+            got = _fly(backend, steps)
+            if steps == T:
+                returns[backend] = got[2]
+            return int(got[1].sum())
+
+        def _fly(backend, steps):
+            if backend == "ray2":
+                got = ray_flyer._rows(params, horizons, steps, 0, hp, None)
+            elif backend == "async":
+                got = async_ext.fly_rows(act, params, horizons, steps, 0, hp, 1)
+            elif backend.startswith("envpool"):
+                got = pool.external.fly_rows(act, params, horizons, steps, 0, hp,
+                                             int(backend[-1]))
+            else:
+                got = env.external.fly_rows(act, params, horizons, steps, 0, hp,
+                                            2 if backend == "pool" else 1)
+            return got
+
+        rates = {b: [] for b in FLIGHT_BACKENDS}
+        try:
+            for b in FLIGHT_BACKENDS:                  # start processes, actors; warm up
+                fly(b, 10)
+            for _ in range(rounds):
+                for b in FLIGHT_BACKENDS:
+                    t = time.perf_counter()
+                    n = fly(b)
+                    rates[b].append(n / (time.perf_counter() - t))
+            one_step = {b: [] for b in ("sync", "ray2")}
+            for _ in range(7):
+                for b in one_step:
+                    t = time.perf_counter()
+                    fly(b, 1)
+                    one_step[b].append(time.perf_counter() - t)
+        finally:
+            ray_flyer.close()
+            for ext in (env.external, pool.external, async_ext):
+                ext.close()
+        med = {b: float(np.median(v)) for b, v in rates.items()}
+        ratio = {b: float(np.median(np.array(rates[b]) / np.array(rates["sync"])))
+                 for b in FLIGHT_BACKENDS}
+        overhead = float(np.median(one_step["ray2"]) - np.median(one_step["sync"]))
+        est = {str(c): estimate(med["sync"], c, T, max(overhead, 0.0), c) for c in (16, 64)}
+        gym_R, pool_R = returns["sync"], returns["envpool1"]
+        same = all(np.array_equal(returns[b], gym_R) for b in ("async", "pool", "ray2"))
+        rows.append(dict(task=task, m=m, T=T, rates=rates, median=med, ratio=ratio,
+                         ray_overhead_s=overhead, estimate=est, gym_same=bool(same),
+                         pool_same=bool(np.array_equal(returns["envpool2"], pool_R)),
+                         gym_return=[float(np.mean(gym_R)), float(np.std(gym_R))],
+                         envpool_return=[float(np.mean(pool_R)), float(np.std(pool_R))],
+                         # the difference of the means in standard errors
+                         z=float((np.mean(pool_R) - np.mean(gym_R)) / max(np.sqrt(
+                             (np.var(pool_R, ddof=1) + np.var(gym_R, ddof=1)) / m), 1e-12))))
+        print(f"flights {task}: " + ", ".join(f"{b} {med[b]:.0f}/s ({ratio[b]:.2f}x)"
+                                              for b in FLIGHT_BACKENDS)
+              + f"; Ray's overhead a plan {overhead * 1e3:.1f} ms", flush=True)
+    import ray
+    ray.shutdown()
+    rec["flights"] = dict(rows=rows, rounds=rounds)
+
+
 SCALING_HIDDEN = [2, 25, 250, 2500]      # an mlp of 4 h + 1 parameters on the synthetic problem
 
 
@@ -1319,7 +1426,8 @@ SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_st
             "devices": bench_devices, "early": bench_early, "compile": bench_compile,
             "coldpath": bench_coldpath, "randomize": bench_randomize,
             "scaling": bench_scaling, "gym_workers": bench_gym_workers,
-            "weighting": bench_weighting, "scenarios": bench_scenarios}
+            "weighting": bench_weighting, "scenarios": bench_scenarios,
+            "flights": bench_flights}
 
 
 def cpu_name() -> str:
@@ -1415,6 +1523,16 @@ def target_rows(rec) -> list[tuple[str, str, bool]]:
     if gw:
         rows.append((f"gymnasium {gw['env']}, 2 worker processes: >= 1.6x one process's "
                      "environment steps per second", f"{gw['ratio']:.2f}x", gw["ratio"] >= 1.6))
+    for q in (rec.get("flights") or {}).get("rows", []):
+        best = max(("async", "pool", "envpool2"), key=lambda b: q["ratio"][b])
+        rows.append((f"{q['task']}: the fastest flights on this machine ({best}) >= 2x "
+                     "gymnasium's one-process sync vector", f"{q['ratio'][best]:.2f}x",
+                     q["ratio"][best] >= 2.0))
+        same = max(("async", "pool"), key=lambda b: q["ratio"][b])
+        rows.append((f"{q['task']}: ... with gymnasium's own simulator ({same}) >= 2x",
+                     f"{q['ratio'][same]:.2f}x", q["ratio"][same] >= 2.0))
+        rows.append((f"{q['task']}: Ray, 2 local actors >= 1.6x one process",
+                     f"{q['ratio']['ray2']:.2f}x", q["ratio"]["ray2"] >= 1.6))
     sc = rec.get("scaling")
     if sc:
         rows_ = sc["rows"]
@@ -1660,6 +1778,52 @@ def tables(rec) -> str:
                 "| one process | 2 workers | ratio (median of the rounds') |", "|---|---|---|",
                 f"| {np.median(gw['serial']):.0f} steps/s | {np.median(gw['workers2']):.0f} "
                 f"steps/s | {gw['ratio']:.2f}x |", ""]
+    if "flights" in rec:
+        fl = rec["flights"]
+        names = {"sync": "gymnasium sync, 1 process", "async": "gymnasium AsyncVectorEnv "
+                 "(a process a copy)", "pool": "`flights.workers = 2` (gymnasium)",
+                 "envpool1": "`envpool:`, 1 thread", "envpool2": "`envpool:`, 2 threads",
+                 "ray2": "Ray, 2 local actors (gymnasium)"}
+        out += ["### Flights outside JAX (`[flights]`, `envpool:`)", "",
+                section_stamp(rec, "flights"),
+                f"{fl['rows'][0]['m']} rollouts of up to {fl['rows'][0]['T']} steps of a linear "
+                "policy (parameters 0.1 N(0, 1)), flown by the engine's flyer (the policy "
+                "called on every copy at once), each backend in turn, "
+                f"{fl['rounds']} rounds: environment steps per second (median) and the ratio "
+                "to gymnasium's sync vector (median of the rounds' ratios). Every gymnasium "
+                "backend flies the same numbers (tests/test_flights.py); EnvPool's tasks are "
+                "its own C++ ports, another simulator.", "",
+                "| backend | " + " | ".join(q["task"] for q in fl["rows"]) + " |",
+                "|---|" + "---|" * len(fl["rows"])]
+        for b, label in names.items():
+            out.append(f"| {label} | " + " | ".join(
+                f"{q['median'][b]:.0f} ({q['ratio'][b]:.2f}x)" for q in fl["rows"]) + " |")
+        out += ["", "How far EnvPool's ports are from gymnasium's simulators: the returns of "
+                "the same controllers (the rows above, each from its own seeded start; EnvPool "
+                "draws its starts with its own generator, so a row's two returns differ by "
+                "the start too), and the difference of the means in standard errors (z; "
+                "|z| < 2: no difference this sample can see). Every gymnasium backend's "
+                "returns equal the sync vector's, EnvPool's 2 threads its 1 thread's, as "
+                "marked.", "",
+                "| task | gymnasium (mean +- sd) | EnvPool (mean +- sd) | z | gymnasium "
+                "backends equal | EnvPool threads equal |", "|---|---|---|---|---|---|"]
+        for q in fl["rows"]:
+            g, e = q["gym_return"], q["envpool_return"]
+            out.append(f"| {q['task']} | {g[0]:.1f} +- {g[1]:.1f} | {e[0]:.1f} +- {e[1]:.1f} | "
+                       f"{q['z']:+.2f} | {'yes' if q['gym_same'] else '**no**'} | "
+                       f"{'yes' if q['pool_same'] else '**no**'} |")
+        out += ["", "Ray's overhead a plan (a 1-step plan on 2 actors less one on one process), "
+                "and from it an **estimate**, not a measurement: steps/s of a plan of one "
+                "1000-step rollout an actor on 16 and 64 actors of one process's rate "
+                "(`mcem_jax.training.flights.estimate`; it assumes the overhead does not grow "
+                "with the actors).", "",
+                "| task | overhead a plan | estimate, 16 actors | estimate, 64 actors |",
+                "|---|---|---|---|"]
+        for q in fl["rows"]:
+            out.append(f"| {q['task']} | {q['ray_overhead_s'] * 1e3:.1f} ms | "
+                       f"{q['estimate']['16']:.0f} steps/s | {q['estimate']['64']:.0f} "
+                       "steps/s |")
+        out.append("")
     if "scaling" in rec:
         sc = rec["scaling"]
         ds = sorted({r["d"] for r in sc["rows"]})

@@ -41,3 +41,7 @@ class Cart(gym.Env):
 
 def crashing():
     return Cart(crash=True)
+
+
+# registered at import, so "gymnasium:sims:Cart-v0" finds it in any process that imports sims
+gym.register(id="Cart-v0", entry_point="sims:Cart", max_episode_steps=100)

@@ -103,6 +103,14 @@ def test_a_users_simulator_flies_by_import_path_on_one_or_two_processes(tmp_path
     assert np.any(one["theta"][:, -1] != one["theta"][:, 0])
 
 
+def test_a_registered_simulator_flies_the_external_ones_numbers(tmp_path):
+    """docs/own_problem.md's other way: the class registered with gymnasium at import
+    (``gymnasium:sims:Cart-v0``), here on two worker processes that import ``sims``
+    themselves."""
+    raw = CART.replace("external:sims:Cart", "gymnasium:sims:Cart-v0")
+    assert_same(trained(CART, (), tmp_path), trained(raw, ["flights.workers=2"], tmp_path))
+
+
 def test_envpools_threads_change_no_number(tmp_path):
     raw = CART.replace("external:sims:Cart", "envpool:CartPole-v1")
     assert_same(trained(raw, (), tmp_path), trained(raw, ["flights.workers=2"], tmp_path))
