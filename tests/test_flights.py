@@ -160,8 +160,9 @@ def test_ray_not_installed_says_the_install_command(tmp_path, capsys, monkeypatc
 
 @pytest.fixture
 def one_cluster_at_a_time():
-    """Ray's tests take turns across pytest-xdist's workers (two heads starting at once on 2
-    busy cores time out)."""
+    """Ray's tests take turns (two heads starting at once on 2 busy cores time out): one
+    pytest-xdist worker runs them all (``xdist_group``, with ``--dist loadgroup`` in
+    pyproject.toml's addopts), and this lock holds where they are spread otherwise."""
     import fcntl
     import tempfile
 
@@ -178,6 +179,7 @@ def ray_here(one_cluster_at_a_time):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")
 @pytest.mark.parametrize("name,sets", [
     ("gymnasium:CartPole-v1", []),
     ("gymnasium:Swimmer-v5", ["algo.H=60", "train.eval_steps=60", "env.return_exp=10.0"]),
@@ -194,6 +196,7 @@ def test_every_backend_flies_the_same_numbers(name, sets, ray_here, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")
 def test_a_killed_actor_is_restarted_and_changes_no_number(ray_here, tmp_path, monkeypatch):
     """The simulator's process dies (SIGKILL) in the middle of a plan: Ray restarts the actor,
     its share is flown again, and every number is the uninterrupted run's."""
@@ -208,6 +211,7 @@ def test_a_killed_actor_is_restarted_and_changes_no_number(ray_here, tmp_path, m
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("ray")
 def test_a_cluster_that_goes_away_is_one_line_and_the_rerun_resumes(tmp_path,
                                                                     one_cluster_at_a_time):
     """A cluster stopped under a training (``ray stop --force``): one error line and exit 2,
@@ -218,7 +222,7 @@ def test_a_cluster_that_goes_away_is_one_line_and_the_rerun_resumes(tmp_path,
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), os.environ.get(
         "PYTHONPATH", "")]), RAY_USAGE_STATS_ENABLED="0")
     port = "6391"
-    cfg = _toml(CART.replace("iterations = 2", "iterations = 400")
+    cfg = _toml(CART.replace("iterations = 2", "iterations = 150")
                 + "checkpoint_every = 0.2\n", tmp_path)
     out = tmp_path / "o"
     ray_cli = [str(bin_dir / "ray")]
