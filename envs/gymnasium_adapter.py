@@ -87,8 +87,8 @@ def make_vector(spec: str, n: int):
 
 
 def serve() -> None:
-    """A worker process (``python -c <make_vector's and this function's source> SPEC N``):
-    ``N`` copies of ``SPEC`` (:func:`make_vector`), reset and stepped on request. Requests
+    """A worker process (``python -c <make_vector's and this function's source> NAME N``):
+    ``N`` copies of ``NAME`` (:func:`make_vector`), reset and stepped on request. Requests
     and replies are pickled over stdin and a private copy of stdout (what anything prints goes
     to stderr): ``("reset", seed) -> obs``, ``("step", actions) -> (obs, r, terminated,
     truncated)``, ``None`` or the end of stdin: stop."""
