@@ -5,7 +5,7 @@
 
 Each task runs every variant of ``configs/locomotion.toml`` (linear policies from zero, and
 one MLP row; every method with ARS V2's observation normalisation) for the same iterations of
-16 rollouts of up to 1000 steps, on ``env.workers = 2`` processes. Per task it sets the
+16 rollouts of up to 1000 steps, on ``flights.workers = 2`` processes. Per task it sets the
 environment's name, ARS's reward shift for Hopper (``env.reward_shift = -1``: the survival
 bonus taken out while learning, as the ARS code does) and the scale of EM's
 exponentiated reward (per task, ``TASKS``); every return reported is the raw one. It writes, per task and
@@ -168,7 +168,7 @@ def page(report: dict) -> str:
           f"rollouts at about a third of an episode, {MCEM_ITERATIONS}x as many, for about the "
           "same environment steps) or, where a task's budget says so, as many as use its "
           "environment steps, through gymnasium on 2 worker processes "
-          "(`env.workers = 2`), each with ARS V2's observation normalisation "
+          "(`flights.workers = 2`), each with ARS V2's observation normalisation "
           "(`algo.normalize_obs`). The return is the deterministic policy's over 2 "
           "evaluation episodes, raw (PoWER and MCEM learn from an exponentiated reward, "
           "named per task in its overrides: `env.return_exp`, the episode's return "

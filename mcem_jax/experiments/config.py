@@ -289,15 +289,11 @@ def resolve_flights(raw: dict, env: Env, env_params) -> dict:
     flights = _table("flights", raw.get("flights", {}), FLIGHTS)
     given = raw.get("env", {}).get("workers")
     if flights["workers"] is None:
-        flights["workers"] = int(given) if given is not None and \
-            flights["backend"] != "ray" else 1
+        flights["workers"] = int(given) if given is not None else 1
     elif given is not None and int(given) != flights["workers"]:
         raise ConfigError(f"env.workers = {given} and flights.workers = {flights['workers']} "
                           "are one setting (env.workers its older spelling): give "
                           "flights.workers")
-    if given is not None and int(given) > 1 and flights["backend"] == "ray":
-        raise ConfigError("env.workers: with flights.backend = 'ray' the actors are "
-                          "flights.workers; leave env.workers out")
     try:
         check_flights(Flights(**flights))
     except FlightsError as e:
