@@ -906,6 +906,47 @@ def bench_flights(args, rec):
     rec["flights"] = dict(rows=rows, rounds=rounds)
 
 
+FLIGHT_TRAINING = (("local, 1 process", ["flights.workers=1"]),
+                   ("local, flights.workers = 2", ["flights.workers=2"]),
+                   ("Ray, 2 local actors", ["flights.backend=\"ray\"", "flights.workers=2"]))
+
+
+def bench_flights_training(args, rec):
+    """configs/locomotion.toml's PoWER on HalfCheetah-v5 (16 rollouts of 1000 steps, 1 seed),
+    trained as ``mcem-jax run`` trains it on each flights backend: environment steps per
+    second of the whole training in steady state, ``(steps_6 - steps_2) / (wall_6 - wall_2)``
+    (6 and 2 iterations, so compiling and the final evaluation cancel), the exploring and
+    evaluation steps counted."""
+    from mcem_jax import train
+    from mcem_jax.experiments.config import load_runs
+
+    import tomllib
+
+    task = "HalfCheetah-v5"
+    raw = tomllib.loads((ROOT / "configs" / "locomotion.toml").read_text())
+    power = raw.pop("variants")["power"]
+    raw["algo"].update(power["algo"])
+    # HalfCheetah's transform for PoWER, as scripts/compare_locomotion.py sets it
+    raw["env"].update(name=f"gymnasium:{task}", reward_exp=1.0)
+    raw["train"].update(seeds=1)
+    rows = []
+    for label, sets in FLIGHT_TRAINING:
+        got = {}
+        for iters in (2, 2, 6):                      # the first: warm-up (compile, start)
+            run = load_runs(raw, sets + [f"train.iterations={iters}"])[0]
+            t = time.perf_counter()
+            res = train(run, progress=False)
+            wall = time.perf_counter() - t
+            evals = (iters + 1) * run.eval_rollouts * run.eval_steps
+            got[iters] = (float(res["env_steps"][0, -1]) + evals, wall)
+        rate = (got[6][0] - got[2][0]) / (got[6][1] - got[2][1])
+        rows.append(dict(backend=label, steps_per_s=rate))
+        print(f"flights training {task} {label}: {rate:.0f} steps/s", flush=True)
+    import ray
+    ray.shutdown()
+    rec["flights_training"] = dict(task=task, rows=rows)
+
+
 SCALING_HIDDEN = [2, 25, 250, 2500]      # an mlp of 4 h + 1 parameters on the synthetic problem
 
 
@@ -1427,7 +1468,7 @@ SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_st
             "coldpath": bench_coldpath, "randomize": bench_randomize,
             "scaling": bench_scaling, "gym_workers": bench_gym_workers,
             "weighting": bench_weighting, "scenarios": bench_scenarios,
-            "flights": bench_flights}
+            "flights": bench_flights, "flights_training": bench_flights_training}
 
 
 def cpu_name() -> str:
@@ -1823,6 +1864,20 @@ def tables(rec) -> str:
             out.append(f"| {q['task']} | {q['ray_overhead_s'] * 1e3:.1f} ms | "
                        f"{q['estimate']['16']:.0f} steps/s | {q['estimate']['64']:.0f} "
                        "steps/s |")
+        out.append("")
+    if "flights_training" in rec:
+        ft = rec["flights_training"]
+        one = ft["rows"][0]["steps_per_s"]
+        out += [f"### Training on {ft['task']} on each flights backend", "",
+                section_stamp(rec, "flights_training"),
+                "configs/locomotion.toml's PoWER (16 rollouts of 1000 steps, 1 seed), trained "
+                "as `mcem-jax run` trains it: environment steps per second of the whole "
+                "training in steady state (6 iterations against 2; exploring and evaluation "
+                "steps), so the method's own compute and the evaluations are in it.", "",
+                "| flights | steps/s | against one process |", "|---|---|---|"]
+        for r in ft["rows"]:
+            out.append(f"| {r['backend']} | {r['steps_per_s']:.0f} | "
+                       f"{r['steps_per_s'] / one:.2f}x |")
         out.append("")
     if "scaling" in rec:
         sc = rec["scaling"]
