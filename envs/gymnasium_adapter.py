@@ -190,7 +190,7 @@ class _EnvPool:
     """EnvPool's C++ pool of ``n`` copies of ``env_id`` on ``threads`` threads, with a vector
     environment's ``reset`` and ``step``. EnvPool seeds copy ``i`` with ``seed + i`` when the
     pool is made (as gymnasium's vector seeds its copies) and has no reseeding ``reset``, so
-    each ``reset(seed)`` makes the pool anew (about 0.1 s for 16 MuJoCo copies); the thread
+    each ``reset(seed)`` makes the pool anew (its cost is in bench.py's flights); the thread
     count changes no number (each copy has its own generator)."""
 
     def __init__(self, env_id: str, n: int, threads: int):
