@@ -189,9 +189,10 @@ class _Workers:
 class _EnvPool:
     """EnvPool's C++ pool of ``n`` copies of ``env_id`` on ``threads`` threads, with a vector
     environment's ``reset`` and ``step``. EnvPool seeds copy ``i`` with ``seed + i`` when the
-    pool is made (as gymnasium's vector seeds its copies) and has no reseeding ``reset``, so
-    each ``reset(seed)`` makes the pool anew (its cost is in bench.py's flights); the thread
-    count changes no number (each copy has its own generator)."""
+    pool is made (as gymnasium's vector seeds its copies); its own ``reset(seed=...)`` did not
+    repeat (docs/design.md, "Flights"), so each ``reset(seed)`` here makes the pool anew (its
+    cost is in bench.py's flights). The thread count changes no number (each copy has its own
+    generator)."""
 
     def __init__(self, env_id: str, n: int, threads: int):
         self.env_id, self.n, self.threads, self.pool = env_id, n, threads, None
