@@ -21,21 +21,11 @@ from mcem_jax.envs.base import Env, ParamError
 from mcem_jax.envs.gymnasium_adapter import host_env
 
 
-def external_env(path: str) -> Env:
-    """The :class:`Env` of the factory at ``path`` (``"module:ATTR"``), sized by one probe
+def external_env(path: str, factory) -> Env:
+    """The :class:`Env` of ``factory``, found at ``path`` (``"module:ATTR"``; the registry
+    imports it, with the one-line errors of every import path), sized by one probe
     instance."""
-    import importlib
-
-    module, _, attr = path.rpartition(":")
     name = f"external:{path}"
-    if not module or not attr:
-        raise ParamError(f"env.name = {name!r}: give 'external:package.module:FACTORY'")
-    try:
-        factory = getattr(importlib.import_module(module), attr)
-    except ImportError as e:
-        raise ParamError(f"env.name = {name!r}: cannot import {module!r} ({e})") from None
-    except AttributeError:
-        raise ParamError(f"env.name = {name!r}: module {module!r} has no {attr!r}") from None
     try:
         probe = factory()
     except Exception as e:      # noqa: BLE001 - the user's constructor failed

@@ -78,10 +78,12 @@ def make_vector(spec: str, n: int):
     import gymnasium as gym
 
     if spec.startswith("external:"):
+        import functools
         import importlib
 
-        module, _, attr = spec[len("external:"):].rpartition(":")
-        factory = getattr(importlib.import_module(module), attr)
+        # as the registry reads an import path: dots after the colon walk attributes
+        module, _, attr = spec[len("external:"):].partition(":")
+        factory = functools.reduce(getattr, attr.split("."), importlib.import_module(module))
         return gym.vector.SyncVectorEnv([factory] * n, autoreset_mode="NextStep")
     return gym.make_vec(spec, num_envs=n, vectorization_mode="sync")
 
@@ -210,8 +212,7 @@ class _EnvPool:
         return self.pool.reset(self.ids)[0], {}
 
     def step(self, actions):
-        obs, r, terminated, truncated, info = self.pool.step(actions, self.ids)
-        return obs, r, terminated, truncated, info
+        return self.pool.step(actions, self.ids)
 
     def close(self):
         if self.pool is not None:

@@ -138,8 +138,9 @@ def _line(capsys, args, tmp_path) -> str:
      "flights.address = '127.0.0.1:1': no Ray cluster answers there"),
     (["env.workers=2", "flights.workers=3"], "env.workers = 2 and flights.workers = 3"),
     (["flights.color=1"], "unknown key 'flights.color'"),
-    (["env.name=\"external:sims:Nope\""], "module 'sims' has no 'Nope'"),
-    (["env.name=\"external:no_such_module_here:make\""], "cannot import 'no_such_module_here'"),
+    (["env.name=\"external:sims:Nope\""], "module 'sims' has no attribute 'Nope'"),
+    (["env.name=\"external:no_such_module_here:make\""],
+     "cannot import module 'no_such_module_here'"),
     (["env.name=\"external:sims:np\""], "calling it failed"),
     (["env.name=\"synthetic\"", "flights.workers=2"], "[flights] applies to environments "
                                                        "flown outside JAX"),

@@ -43,8 +43,7 @@ from mcem_jax.core.base import BuildContext, Method, NameError_, get_method, reg
 from mcem_jax.core.environment import Env, ParamError
 from mcem_jax.experiments.registry import get_env, get_policy
 from mcem_jax.training.driver import normalizing
-from mcem_jax.training.flights import Flights, FlightsError
-from mcem_jax.training.flights import check as check_flights
+from mcem_jax.training.flights import Flights
 from mcem_jax.training.run import LOGS, ON_NONFINITE, PRNGS, Run, check_policy, make_run
 
 
@@ -261,7 +260,7 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     algo_name, method, values, algo_from_env = resolve_algo(dict(raw.get("algo", {})), env)
     from_env += [f"algo.{k}" for k in algo_from_env]
     env_params = shared_scenarios(method, values, env_params)
-    flights = resolve_flights(raw, env, env_params)
+    flights = resolve_flights(raw)
     ctx = BuildContext(env=env, policy=policy, env_params=env_params, n_params=policy.n_params)
     try:
         config, hparams = method.build({k: v for k, v in values.items()
@@ -283,9 +282,9 @@ def resolve(raw: dict, name: str = "main", label: str | None = None) -> Run:
     return dataclasses.replace(run, resolved=resolved, from_env=tuple(from_env))
 
 
-def resolve_flights(raw: dict, env: Env, env_params) -> dict:
+def resolve_flights(raw: dict) -> dict:
     """``[flights]``'s keys, ``workers`` from ``env.workers`` (its older spelling) when not
-    given; the two given differently is an error."""
+    given; the two given differently is an error (``make_run`` checks the values)."""
     flights = _table("flights", raw.get("flights", {}), FLIGHTS)
     given = raw.get("env", {}).get("workers")
     if flights["workers"] is None:
@@ -294,10 +293,6 @@ def resolve_flights(raw: dict, env: Env, env_params) -> dict:
         raise ConfigError(f"env.workers = {given} and flights.workers = {flights['workers']} "
                           "are one setting (env.workers its older spelling): give "
                           "flights.workers")
-    try:
-        check_flights(Flights(**flights))
-    except FlightsError as e:
-        raise ConfigError(str(e)) from None
     return flights
 
 

@@ -154,10 +154,12 @@ def get_env(name: str, backend: str | None = None) -> Env:
             return _family("brax")(name[5:], backend or "generalized")
         except ParamError as e:
             raise NameError_(str(e)) from None
-    family = name.partition(":")[0]
+    family, _, rest = name.partition(":")
     if family in ("gymnasium", "envpool", "external"):
+        # external: the user's factory, imported here as every import path is
+        args = (rest, import_object(rest, "env.name")) if family == "external" else (rest,)
         try:
-            return _family(family)(name[len(family) + 1:])
+            return _family(family)(*args)
         except ParamError as e:
             raise NameError_(str(e)) from None
     if ":" in name:

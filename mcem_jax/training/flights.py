@@ -125,8 +125,6 @@ class _Actor:
     """A Ray actor: one environment (``Env.external``) and the policy, flying shares."""
 
     def __init__(self, ext, policy):
-        from mcem_jax.training.driver import ExternalFlyer
-
         self.ext = ext
         self.act = ExternalFlyer.acting(policy)
 
@@ -154,8 +152,7 @@ class RayFlyer(ExternalFlyer):
 
     def __init__(self, env, policy, flights: Flights):
         super().__init__(env, policy)
-        self.flights = check(flights)
-        ray = self.ray = connect(flights)
+        ray = self.ray = connect(check(flights))
         # a user's module (external:module:ATTR) is found on the actors as it is here
         here = [p for p in sys.path if p and os.path.isdir(p)
                 and not p.startswith((sys.prefix, sys.base_prefix))]
@@ -183,25 +180,30 @@ class RayFlyer(ExternalFlyer):
     def _host(x):
         return None if x is None else jax.tree.map(np.asarray, jax.device_get(x))
 
+    def _on_shares(self, n: int, call) -> list:
+        """``call(actor, a, b)`` for rows ``a:b`` of ``n`` in contiguous shares, one an actor:
+        their results, in row order."""
+        return self._get([call(actor, a, b) for actor, (a, b)
+                          in zip(self.actors, shares(n, len(self.actors)))])
+
     def _rows(self, params, horizons, T: int, seed: int, env_params, norm):
         params, horizons = np.asarray(params), np.asarray(horizons)
         env_params, norm = self._host(env_params), self._host(norm)
-        parts = shares(params.shape[0], len(self.actors))
-        got = self._get([a.rows.remote(params[i:j], horizons[i:j], T, seed + i, env_params,
-                                       norm) for a, (i, j) in zip(self.actors, parts)])
+        got = self._on_shares(params.shape[0], lambda actor, a, b: actor.rows.remote(
+            params[a:b], horizons[a:b], T, seed + a, env_params, norm))
         return tuple(np.concatenate([g[k] for g in got]) for k in range(4))
 
     def evaluate(self, theta, n: int, T: int, key, hparams, norm=None):
         env_params, norm, theta = self._host(hparams.env), self._host(norm), np.asarray(theta)
         seed = host_seed(key)
-        got = self._get([a.flown_rows.remote(theta, j - i, T, seed + i, env_params, norm)
-                         for a, (i, j) in zip(self.actors, shares(n, len(self.actors)))])
+        got = self._on_shares(n, lambda actor, a, b: actor.flown_rows.remote(
+            theta, b - a, T, seed + a, env_params, norm))
         return float(np.mean(np.concatenate([r for r, _ in got]))), sum(s for _, s in got)
 
     def fly(self, plan: Plan, hparams) -> Results:
         flown = self._rows(plan.parameters(), plan.horizons, int(plan.steps),
                            host_seed(plan.keys[0]), hparams.env, plan.norm)
-        rewards, mask, _, obs = self.ext.finish(flown, self._host(hparams.env))
+        rewards, mask, _, obs = self.ext.finish(flown, hparams.env)
         return self.results(plan, rewards, mask, obs)
 
     def returns(self, line: LinePlan, hparams):
