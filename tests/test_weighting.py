@@ -7,13 +7,16 @@ pulls in torch and pygame, Pyrado is not on PyPI), so the reference is REPS's du
 Neumann & Peters 2013, eq 2.66) minimised by scipy, as MushroomRL's ``REPS._update`` does.
 """
 
+import dataclasses
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from mcem_jax import Results
+from mcem_jax import Results, train_batch
 from mcem_jax.core import temperature
 from mcem_jax.core.environment import scale_rewards
 from mcem_jax.core.horizons import geometric_weights
@@ -219,19 +222,43 @@ def test_the_full_covariance_is_pi2_cma_on_a_fixed_batch():
 LQR = get_env("lqr")
 
 
-def final(env, cfg, hp, factor=1.0, shift=0.0, iterations=None):
+class Scaled(NamedTuple):
+    """The parameters of :func:`traced_scale`'s environment: the inner ones and the reward's
+    factor and shift, traced (so every scale trains in one compiled program)."""
+    inner: object
+    factor: object = 1.0
+    shift: object = 0.0
+
+
+def traced_scale(env):
+    """``env`` with each reward ``r`` replaced by ``factor * r + shift``, the numbers read
+    from its parameters (:class:`Scaled`): ``scale_rewards`` with the scale traced."""
+    def step(state, action, key, params):
+        state, obs, reward, done = env.step(state, action, key, params.inner)
+        return state, obs, reward * params.factor + params.shift, done
+    return dataclasses.replace(env, name=f"{env.name}*traced", params_type=Scaled,
+                               reset=lambda key, params: env.reset(key, params.inner),
+                               step=step, step_noise=None, noise=None,
+                               check_params=lambda params: None)
+
+
+def finals(env, cfg, hp, scales):
     """The mean over the seeds (2 on the LQR, 16 on the synthetic problem, where MCEM's seeds
     part chaotically from float rounding after a few iterations: see the next test) of the
-    final deterministic return, rescaled back."""
-    env2 = env if factor == 1.0 and shift == 0.0 else scale_rewards(env, factor, shift)
-    hp = hp._replace(env=env2.make_params())
+    final deterministic return, rescaled back, for each ``(factor, shift)`` of ``scales``, all
+    trained as one program (:func:`mcem_jax.train_batch`); and the first scale's start (the
+    return of ``theta_0``)."""
+    env2 = traced_scale(env)
     steps = getattr(cfg, "H", None) or cfg.T_max
     lqr = env is LQR
-    run = make_run(env2, get_policy(env2, "linear" if lqr else "default"), cfg, hp,
-                   iterations=(25 if lqr else 40) if iterations is None else iterations,
-                   seeds=2 if lqr else 16, eval_steps=steps)
-    last = np.asarray(train(run, progress=False)["eval_return"])[:, -1]      # (seeds,)
-    return float(np.mean((last - shift * steps) / factor))
+    policy = get_policy(env2, "linear" if lqr else "default")
+    runs = [make_run(env2, policy, cfg,
+                     hp._replace(env=Scaled(env.make_params(), jnp.float32(f), jnp.float32(s))),
+                     iterations=25 if lqr else 40, seeds=2 if lqr else 16, eval_steps=steps)
+            for f, s in scales]
+    got = train_batch(runs, progress=False)
+    y = [(np.asarray(r["eval_return"]) - s * steps) / f for r, (f, s) in zip(got, scales)]
+    return [float(np.mean(v[:, -1])) for v in y], float(np.mean(y[0][:, 0]))
 
 
 def configs(problem):
@@ -266,11 +293,10 @@ def test_rewards_scaled_or_shifted_train_the_same(method, problem):
     docs/lqr_results.md reports the numbers each time it is rerun."""
     cfg, hp = configs(problem)[method]
     env = LQR if problem == "lqr" else SYN
-    base = final(env, cfg, hp)
-    for factor, shift in ((1e-3, 0.0), (1e3, 0.0), (1.0, 100.0 if problem == "lqr" else 1.0)):
-        got = final(env, cfg, hp, factor, shift)
+    scales = [(1.0, 0.0), (1e-3, 0.0), (1e3, 0.0), (1.0, 100.0 if problem == "lqr" else 1.0)]
+    (base, *others), start = finals(env, cfg, hp, scales)
+    for (factor, shift), got in zip(scales[1:], others):
         assert abs(got - base) <= 0.02 * abs(base), (factor, shift, got, base)
-    start = final(env, cfg, hp, iterations=0)
     assert base > start + 0.1 * abs(start)           # and it learned
 
 
