@@ -1,11 +1,13 @@
 """PoWER, MCEM, CMA-ES and ARS on gymnasium's MuJoCo locomotion tasks, at one budget.
 
     python scripts/compare_locomotion.py [--tasks Swimmer-v5,Hopper-v5,HalfCheetah-v5]
-        [--seeds 5] [--iterations N] [--out docs] [--page-only]
+        [--seeds 5] [--iterations N] [--backend local|ray] [--out docs] [--page-only]
 
 Each task runs every variant of ``configs/locomotion.toml`` (linear policies from zero, and
-one MLP row; every method with ARS V2's observation normalisation) for the same iterations of
-16 rollouts of up to 1000 steps, on ``flights.workers = 2`` processes. Per task it sets the
+one MLP row; every method with ARS V2's observation normalisation) at one budget (``TASKS``):
+the same iterations of 16 rollouts of up to 1000 steps, or, where the task names ``steps``,
+until each seed has used that many environment steps; on ``flights.workers = 2`` worker
+processes, or two Ray actors (``--backend ray``, ``flights.backend``). Per task it sets the
 environment's name, ARS's reward shift for Hopper (``env.reward_shift = -1``: the survival
 bonus taken out while learning, as the ARS code does) and the scale of EM's
 exponentiated reward (per task, ``TASKS``); every return reported is the raw one. It writes, per task and
@@ -45,36 +47,49 @@ TASKS = {
                             "tried (Swimmer's rollouts' returns differ by tens), chosen after the "
                             "per-step transform of the earlier rows had left both EM methods "
                             "flat; every other setting is the earlier rows'."),
-    # Hopper's early-ending episodes leave every method far under 12 iterations' full episodes:
-    # each variant trains until every seed has used them (``train.env_steps``), at most ``cap``
-    # iterations
+    # ``steps``: a budget of environment steps per seed; each variant trains until every seed
+    # has used them (``train.env_steps``: Hopper's early-ending episodes, MCEM's geometric
+    # horizons), at most ``cap`` iterations
     "Hopper-v5": dict(threshold=3120.0, em=dict(reward_exp=1.0, return_exp=0.0),
-                      reward_shift=-1.0, iterations=12, cap=400),
+                      reward_shift=-1.0, steps=1_000_000, cap=4000),
     "HalfCheetah-v5": dict(threshold=3430.0, em=dict(reward_exp=1.0, return_exp=0.0),
-                           reward_shift=0.0, iterations=12),
+                           reward_shift=0.0, steps=1_000_000, cap=4000),
 }
 EM = ("power", "mcem")
 ROLLOUTS, EPISODE = 16, 1000   # every variant's rollouts an iteration, and an episode's steps
 
 
 def budget_steps(iterations: int) -> int:
-    """A task's budget of environment steps: its iterations of full episodes."""
+    """A budget of iterations as environment steps: its iterations of full episodes."""
     return iterations * ROLLOUTS * EPISODE
+
+
+def task_budget(task: str, iterations: int | None) -> tuple[int | None, int]:
+    """``(iterations, steps)``: the budget a task trains to. ``--iterations`` (or a task
+    without ``steps``) trains for iterations, ``(N, N full episodes' steps)``; a task with
+    ``steps`` trains to them, ``(None, steps)``."""
+    t = TASKS[task]
+    if iterations or "steps" not in t:
+        n = iterations or t["iterations"]
+        return n, budget_steps(n)
+    return None, t["steps"]
 # MCEM's rollouts stop at geometric horizons (delta = 0.999 over T_max = 1000: about a third of
 # the steps of a full episode), so it runs this many times the iterations for the same steps
 MCEM_ITERATIONS = 3
 
 
-def task_runs(task: str, seeds: int, iterations: int):
-    """The config's variants on ``task``, and the settings changed (as ``--set`` would write
-    them; a variant's own are set in its table)."""
+def task_runs(task: str, seeds: int, iterations: int | None, backend: str = "local"):
+    """The config's variants on ``task`` for ``iterations`` (``None``: to the task's
+    ``steps``, see :func:`task_budget`), flown on ``backend``, and the settings changed (as
+    ``--set`` would write them; a variant's own are set in its table)."""
     t = TASKS[task]
     raw = tomllib.loads(CONFIG.read_text(encoding="utf-8"))
-    cap = t.get("cap")
+    cap = None if iterations else t.get("cap")
     sets = [f'env.name="gymnasium:{task}"', f"env.reward_shift={t['reward_shift']}",
             f"train.seeds={seeds}"] + (
         [f"train.iterations={iterations}"] if cap is None else
-        [f"train.iterations={cap}", f"train.env_steps={budget_steps(iterations)}"])
+        [f"train.iterations={cap}", f"train.env_steps={t['steps']}"]) + (
+        [] if backend == "local" else [f'flights.backend="{backend}"'])
     for v in EM:
         raw["variants"][v].setdefault("env", {}).update(t["em"])
     shown = sets + [f"variants.{v}.env.{k}={x}" for v in EM for k, x in t["em"].items() if x]
@@ -141,14 +156,15 @@ def verdict(rows: list[dict]) -> str | None:
 
 
 def earlier_line(earlier: list[dict], sets: list[str]) -> str:
-    """The rows a ``--rerun`` replaced: each with its commit and its overrides that are not
-    among today's ``sets`` (the task's and its own)."""
+    """The rows a ``--rerun`` or a new budget replaced: each with its commit, its overrides
+    that are not among today's ``sets`` (the task's and its own), and its environment steps
+    per second."""
     def own(r):
         return " ".join(x for x in r["sets"] if x not in sets and (
             not x.startswith("variants.") or f"variants.{r['variant']}." in x))
     return "Measured before with other settings: " + "; ".join(
         f"{r['label']} at commit {r['commit']} (`{own(r)}`): {r['final_mean']:.1f} +- "
-        f"{r['final_sd']:.1f}" for r in earlier) + "."
+        f"{r['final_sd']:.1f}, {r['steps_per_s']:.0f} env steps / s" for r in earlier) + "."
 
 
 def trend(r: dict) -> str:
@@ -167,8 +183,9 @@ def page(report: dict) -> str:
           "iterations per task (the budget below; MCEM, whose geometric horizons stop its "
           f"rollouts at about a third of an episode, {MCEM_ITERATIONS}x as many, for about the "
           "same environment steps) or, where a task's budget says so, as many as use its "
-          "environment steps, through gymnasium on 2 worker processes "
-          "(`flights.workers = 2`), each with ARS V2's observation normalisation "
+          "environment steps, through gymnasium on 2 workers (`flights.workers = 2`: worker "
+          "processes, or Ray actors where a task's overrides name `flights.backend`), each "
+          "with ARS V2's observation normalisation "
           "(`algo.normalize_obs`). The return is the deterministic policy's over 2 "
           "evaluation episodes, raw (PoWER and MCEM learn from an exponentiated reward, "
           "named per task in its overrides: `env.return_exp`, the episode's return "
@@ -181,11 +198,13 @@ def page(report: dict) -> str:
     for task, got in report["tasks"].items():
         rows = got["rows"]
         t = TASKS.get(task, {})
-        to_budget, steps = trained_to_budget(got), budget_steps(got["iterations"])
-        budget = (f"Budget: {steps} environment steps, {got['iterations']} "
-                  f"iterations of {ROLLOUTS} full episodes; every variant trains each "
+        to_budget = trained_to_budget(got)
+        steps = got.get("budget_steps") or budget_steps(got["iterations"])
+        budget = (f"Budget: {steps} environment steps" + (
+                  f", {got['iterations']} iterations of {ROLLOUTS} full episodes"
+                  if got.get("iterations") else "") + "; every variant trains each "
                   f"seed until it has used them, then holds it (`train.env_steps`), at most "
-                  f"{t.get('cap')} iterations"
+                  f"{got.get('cap', t.get('cap'))} iterations"
                   if to_budget else
                   f"Budget: {got['iterations']} iterations x {ROLLOUTS} rollouts = "
                   f"{got['iterations'] * ROLLOUTS} episodes (at most {steps} "
@@ -222,6 +241,20 @@ def page(report: dict) -> str:
     return "\n".join(md)
 
 
+def task_record(got: dict | None, commit: str | None, task: str, seeds: int,
+                iterations: int | None, steps: int, sets: list[str]) -> dict:
+    """A task's record to train into: ``got`` (the report's, made by ``commit``) when its
+    seeds and budget are today's; at a new budget, its rows move to its earlier rows (each
+    with its commit and settings) and its results go; at other seeds, a new record."""
+    if got and (got.get("budget_steps") or budget_steps(got["iterations"])) != steps:
+        got = dict(got, rows=[], results={}, earlier=got.get("earlier", []) + [
+            dict(r, commit=r.get("commit") or commit, sets=got["sets"]) for r in got["rows"]])
+    if not got or got["seeds"] != seeds:
+        got = dict(seeds=seeds, sets=sets, rows=[], results={})
+    return dict(got, iterations=iterations, budget_steps=steps,
+                cap=None if iterations else TASKS[task].get("cap"))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", default=",".join(TASKS))
@@ -232,6 +265,8 @@ def main() -> None:
     ap.add_argument("--rerun", default=None,
                     help="comma-separated variants to measure again: their rows move to the "
                          "task's earlier rows, shown with the commit and settings they had")
+    ap.add_argument("--backend", default="local", choices=("local", "ray"),
+                    help="the flights backend (flights.backend; ray: pip install -e '.[ray]')")
     ap.add_argument("--out", default=str(ROOT / "docs"))
     ap.add_argument("--page-only", action="store_true",
                     help="rewrite the page from OUT/locomotion_results.json")
@@ -261,13 +296,11 @@ def main() -> None:
         report["note"] = args.note
     if not args.page_only:
         for task in tasks:
-            iterations = args.iterations or TASKS[task]["iterations"]
-            runs, sets = task_runs(task, args.seeds, iterations)
+            iterations, steps = task_budget(task, args.iterations)
+            runs, sets = task_runs(task, args.seeds, iterations, args.backend)
             keep = None if args.variants is None else set(args.variants.split(","))
-            got = report["tasks"].get(task)
-            if not got or (got["iterations"], got["seeds"]) != (iterations, args.seeds):
-                got = dict(iterations=iterations, seeds=args.seeds, sets=sets, rows=[],
-                           results={})
+            got = task_record(report["tasks"].get(task), report.get("commit"), task,
+                              args.seeds, iterations, steps, sets)
             for v in (args.rerun or "").split(","):
                 old = [r for r in got["rows"] if r["variant"] == v]
                 if old:
@@ -290,7 +323,7 @@ def main() -> None:
                 print(f"{task} {run.label}: {got['rows'][-1]['final_mean']:.1f} +- "
                       f"{got['rows'][-1]['final_sd']:.1f} in {res['wall_s']:.0f} s", flush=True)
     for got in report["tasks"].values():       # every row read at the step budget too
-        got["budget_steps"] = budget_steps(got["iterations"])
+        got.setdefault("budget_steps", budget_steps(got["iterations"]))
         got["to_budget"] = trained_to_budget(got)
         for r in got["rows"]:
             if r["variant"] in got["results"]:

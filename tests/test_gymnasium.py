@@ -200,6 +200,39 @@ def test_a_short_locomotion_run_of_every_variant(tmp_path):
     assert all(r["label"] in md for r in rows) and "Target" in md
 
 
+def test_the_locomotion_budget_in_steps_keeps_the_old_budgets_rows_as_earlier():
+    """scripts/compare_locomotion.py: HalfCheetah and Hopper train to 1,000,000 environment
+    steps per seed (``train.env_steps``, every variant), on Ray with ``--backend ray``; rows
+    measured at another budget move to the earlier rows with their commit, settings and steps
+    per second, and rows at today's budget stay."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    import compare_locomotion as loco
+
+    assert loco.task_budget("HalfCheetah-v5", None) == (None, 1_000_000)
+    assert loco.task_budget("HalfCheetah-v5", 12) == (12, 192_000)
+    assert loco.task_budget("Swimmer-v5", None) == (25, 400_000)
+    runs, sets = loco.task_runs("Hopper-v5", 2, None, "ray")
+    assert "train.env_steps=1000000" in sets and 'flights.backend="ray"' in sets
+    assert {(r.env_steps, r.iterations, r.seeds, r.flights.backend, r.flights.workers)
+            for r in runs} == {(1_000_000, loco.TASKS["Hopper-v5"]["cap"], 2, "ray", 2)}
+    row = dict(variant="power", label="PoWER", final_mean=423.5, final_sd=607.2,
+               steps_per_s=5658.0)
+    old = dict(iterations=12, seeds=5, sets=["train.iterations=12"], rows=[row],
+               results={"power": {}})
+    got = loco.task_record(old, "9b52034", "HalfCheetah-v5", 5, None, 1_000_000, sets)
+    assert got["rows"] == [] and got["results"] == {} and got["budget_steps"] == 1_000_000
+    assert got["earlier"] == [dict(row, commit="9b52034", sets=["train.iterations=12"])]
+    line = loco.earlier_line(got["earlier"], sets)
+    assert "PoWER at commit 9b52034 (`train.iterations=12`): 423.5 +- 607.2, 5658 env steps" \
+        in line
+    kept = loco.task_record(dict(got, rows=[row]), "x", "HalfCheetah-v5", 5, None, 1_000_000,
+                            sets)
+    assert kept["rows"] == [row] and kept["earlier"] == got["earlier"]
+    assert loco.task_record(kept, "x", "HalfCheetah-v5", 3, None, 1_000_000, sets)["rows"] == []
+
+
 def test_an_episodes_return_is_one_reward_at_its_last_step():
     """``env.return_exp = s``: ``exp((R_i - max_j R_j) / s)`` at rollout i's last counted step,
     ``R_i`` summed over its counted steps; zero elsewhere, and for a rollout with none."""
