@@ -89,10 +89,17 @@ def test_a_rerun_that_resumes_says_so(tmp_path, monkeypatch, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_MCEM.replace("iterations = 2", "iterations = 4"))
     out = tmp_path / "o"
-    with monkeypatch.context() as m:                  # stopped after the first iteration
-        m.setattr(loop.signals, "requested", lambda: signal.SIGINT)
-        with pytest.raises(KeyboardInterrupt):
-            main(["run", str(cfg), "--out", str(out), "--quiet"])
+    # the caller's handler is Python's own (2026-12-22: once, in the slow tier, the SIGINT
+    # raised again did not raise here; whatever an earlier test on the worker left, this test
+    # is about the default handler)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with monkeypatch.context() as m:              # stopped after the first iteration
+            m.setattr(loop.signals, "requested", lambda: signal.SIGINT)
+            with pytest.raises(KeyboardInterrupt):
+                main(["run", str(cfg), "--out", str(out), "--quiet"])
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert signals.requested() is None
     capsys.readouterr()
     assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
