@@ -26,6 +26,7 @@ import numpy as np
 from provenance import git_commit, machine
 
 from mcem_jax.experiments.config import load_runs
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.files import write_text
 from mcem_jax.training.loop import train
 
@@ -79,6 +80,7 @@ def brax_ars(args, normalize: bool, budgets) -> tuple[np.ndarray, float]:
 
 
 def main() -> None:
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--budget", type=int, default=48000, help="environment steps")

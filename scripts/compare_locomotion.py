@@ -30,6 +30,7 @@ from provenance import git_commit, machine
 
 from mcem_jax.experiments.config import apply_overrides, load_runs
 from mcem_jax.experiments.plots import learning_curves
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.files import write_text
 from mcem_jax.training.loop import train
 
@@ -256,6 +257,7 @@ def task_record(got: dict | None, commit: str | None, task: str, seeds: int,
 
 
 def main() -> None:
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", default=",".join(TASKS))
     ap.add_argument("--seeds", type=int, default=5)

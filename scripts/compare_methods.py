@@ -43,6 +43,7 @@ from optimum import load as load_optimum
 from provenance import git_commit, machine
 
 from mcem_jax.experiments.config import load_runs
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.files import atomic, write_text
 from mcem_jax.training.loop import train_batch, train_grouped
 
@@ -200,6 +201,7 @@ def summarise(entries) -> dict:
 
 
 def main() -> None:
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--iterations", type=int, default=100)

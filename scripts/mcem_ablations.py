@@ -45,6 +45,7 @@ from optimum import load as load_optimum
 from provenance import git_commit, machine
 
 from mcem_jax.experiments.config import load_runs
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.files import atomic, write_text
 from mcem_jax.training.loop import train_grouped
 
@@ -256,6 +257,7 @@ def primitive_optimum() -> float:
 
 
 def main() -> None:
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a small profile (a few minutes)")
     ap.add_argument("--seeds", type=int, default=None, help="seeds of each result (10; quick 4)")

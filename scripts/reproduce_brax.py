@@ -20,6 +20,7 @@ from provenance import git_commit, machine
 
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.plots import learning_curves
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.files import write_text
 from mcem_jax.training.loop import train
 
@@ -28,6 +29,7 @@ CONFIG = ROOT / "configs" / "brax_inverted_pendulum.toml"
 
 
 def main() -> None:
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--out", default=str(ROOT / "docs"))

@@ -33,6 +33,7 @@ from mcem_jax.core.randomize import nominal, read_models
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.plots import test_set
 from mcem_jax.experiments.testset import fly_controllers
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,6 +70,7 @@ def trained_on(run) -> str:
 
 
 def main():
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--out", default=str(ROOT / "docs"))

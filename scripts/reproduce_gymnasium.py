@@ -25,6 +25,7 @@ from provenance import git_commit, machine
 
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.plots import learning_curves
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.files import atomic
 from mcem_jax.training.loop import train
 
@@ -96,6 +97,7 @@ def jax_iteration_s(T: int) -> float:
 
 
 def main() -> None:
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--iterations", type=int, default=20)

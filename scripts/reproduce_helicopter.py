@@ -31,6 +31,7 @@ from provenance import git_commit, machine
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.evaluation import flight_record, flights
 from mcem_jax.experiments.plots import flight, learning_curves
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.loop import train_grouped
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,6 +51,7 @@ def trajectory(run, theta, seed=12345):
 
 
 def main():
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--flights", type=int, default=100)

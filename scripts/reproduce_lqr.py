@@ -35,6 +35,7 @@ from mcem_jax.envs import lqr_gain
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.plots import learning_curves
 from mcem_jax.experiments.registry import get_policy
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.files import write_text
 from mcem_jax.training.loop import train
 from mcem_jax.training.run import make_run
@@ -106,6 +107,7 @@ def scale_table(seeds: int) -> list[dict]:
 
 
 def main() -> None:
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--out", default=str(ROOT / "docs"))

@@ -29,6 +29,7 @@ from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.evaluation import flights
 from mcem_jax.experiments.plots import _save, learning_curves, plt
 from mcem_jax.experiments.registry import get_env, get_policy
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,6 +50,7 @@ def check(theta, params, seed: int = 1000) -> dict:
 
 
 def main() -> None:
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--out", default=str(ROOT / "docs"))

@@ -39,6 +39,7 @@ from mcem_jax.envs.robba import lqr_gains
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.plots import test_set
 from mcem_jax.experiments.testset import fly_controllers, on_env
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,6 +102,7 @@ def tests(run, mjx_run, thetas, models) -> dict:
 
 
 def main():
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--out", default=str(ROOT / "docs"))

@@ -37,6 +37,7 @@ from provenance import git_commit, machine  # noqa: E402
 from mcem_jax.core.randomize import nominal, read_models  # noqa: E402
 from mcem_jax.experiments.config import load_runs  # noqa: E402
 from mcem_jax.experiments.testset import fly_controllers, tail  # noqa: E402
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.files import write_text  # noqa: E402
 from mcem_jax.training.loop import train  # noqa: E402
 
@@ -129,6 +130,7 @@ def plot(rows: dict, gains, path: Path) -> None:
 
 
 def main() -> None:
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--grid", type=int, default=57)

@@ -27,6 +27,7 @@ from provenance import git_commit, machine
 
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.plots import learning_curves
+from mcem_jax.training.cache import enable_caches
 from mcem_jax.training.files import write_text
 from mcem_jax.training.loop import train
 
@@ -125,6 +126,7 @@ def sparse_section(stem, seeds, out, record, optimum):
 
 
 def main():
+    enable_caches()      # as every mcem-jax command: a rerun loads its programs
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--out", default=str(ROOT / "docs"))

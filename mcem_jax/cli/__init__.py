@@ -210,7 +210,7 @@ def main(argv=None) -> int:
         sys.stdout = _QuietPipe(sys.stdout)
     ok, again = False, None
     try:
-        from mcem_jax.training.cache import enable_compilation_cache, enable_program_cache
+        from mcem_jax.training.cache import enable_caches
         from mcem_jax.training.distributed import initialize
 
         if getattr(args, "coordinator", None) is not None:
@@ -222,8 +222,7 @@ def main(argv=None) -> int:
                 raise ConfigError(f"--process-id must be in 0..{args.num_processes - 1}, "
                                   f"got {args.process_id}")
             initialize(args.coordinator, args.num_processes, args.process_id)
-        if enable_compilation_cache() is not None:
-            enable_program_cache()
+        enable_caches()
         code = args.func(args)
         ok = True
         return code

@@ -95,6 +95,16 @@ def enable_program_cache(path: str | Path | None = None) -> Path | None:
     return folder
 
 
+def enable_caches() -> Path | None:
+    """Both caches, as every command turns them on: the compilation cache in
+    :func:`cache_dir`, the program cache in its ``programs`` folder. Returns the folder, or
+    ``None`` when ``MCEM_JAX_CACHE_DIR=off``."""
+    folder = enable_compilation_cache()
+    if folder is not None:
+        enable_program_cache()
+    return folder
+
+
 def disable_program_cache() -> None:
     global _programs
     _programs = None
