@@ -95,8 +95,10 @@ def task_runs(task: str, seeds: int, iterations: int | None, backend: str = "loc
         raw["variants"][v].setdefault("env", {}).update(t["em"])
     shown = sets + [f"variants.{v}.env.{k}={x}" for v in EM for k, x in t["em"].items() if x]
     if cap is None:                  # trained to the budget, MCEM needs no more iterations
-        raw["variants"]["mcem"].setdefault("train", {})["iterations"] = MCEM_ITERATIONS * iterations
-        shown.append(f"variants.mcem.train.iterations={MCEM_ITERATIONS * iterations}")
+        for v, table in raw["variants"].items():
+            if table["algo"]["name"] == "mcem":
+                table.setdefault("train", {})["iterations"] = MCEM_ITERATIONS * iterations
+                shown.append(f"variants.{v}.train.iterations={MCEM_ITERATIONS * iterations}")
     return load_runs(apply_overrides(raw, sets)), shown
 
 
@@ -191,7 +193,8 @@ def page(report: dict) -> str:
           "evaluation episodes, raw (PoWER and MCEM learn from an exponentiated reward, "
           "named per task in its overrides: `env.return_exp`, the episode's return "
           "`exp((R - max R) / s)` over the batch, or `env.reward_exp`, each step's "
-          "`exp(r / s)`). "
+          "`exp(r / s)`; the `kl_bound` rows, REPS and MORE learn from the raw reward, "
+          "their temperature found from each batch). "
           "Episodes to the threshold: the median over the seeds that reached the ARS paper's "
           "threshold (Mania, Guy & Recht 2018, Table 1, on the -v1 tasks), of the rollouts "
           "used to reach it. Wall times are of a shared 2-core machine and move with its "

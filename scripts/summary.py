@@ -174,12 +174,16 @@ def locomotion_rows(docs: Path) -> list[str]:
             best = (max(others, key=lambda r: r.get("budget_mean", r["final_mean"]))
                     if others else None)
             cell = lambda v: pm(by[v]) if v in by else "not run"
+            # the reward's scale found from the batch (issue 45), where those rows are run
+            scale_free = "; ".join(f"{name} {pm(by[v])}" for v, name in (
+                ("mcem_kl", "MCEM"), ("power_kl", "PoWER"), ("reps", "REPS"), ("more", "MORE"))
+                if v in by) or "not rerun"
             # a task trained to its budget of steps (train.env_steps) is read in steps only
             budget = (f"{got['budget_steps']} steps" if got.get("to_budget") else
                       f"{got['iterations'] * 16} episodes or {got['budget_steps']} steps")
             rows.append(f"| MuJoCo {task} ([locomotion](docs/locomotion_results.md)), "
                         f"{budget} | "
-                        f"{cell('mcem')} | {cell('power')} | not rerun | "
+                        f"{cell('mcem')} | {cell('power')} | {scale_free} | "
                         + (f"{best['label']}: {pm(best)} |" if best else "not run |"))
     if (docs / "brax_ars_results.json").is_file():
         got = _load(docs, "brax_ars_results.json")

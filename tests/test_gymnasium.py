@@ -192,7 +192,8 @@ def test_a_short_locomotion_run_of_every_variant(tmp_path):
         assert res["obs_shift"].shape == (1, 8) and np.any(res["obs_shift"] != 0), run.name
         assert np.all(res["obs_scale"] > 0)
         rows.append(loco.summarise("Swimmer-v5", run, res))
-    assert {r["variant"] for r in rows} == {"ars", "power", "mcem", "cmaes", "ars_mlp"}
+    assert {r["variant"] for r in rows} == {"ars", "power", "mcem", "cmaes", "ars_mlp", "power_kl",
+                                           "mcem_kl", "reps", "more"}
     assert next(r for r in rows if r["variant"] == "ars_mlp")["params"] > 100
     md = loco.page({"command": "test", "commit": "x", "machine": "y", "date": "z",
                     "tasks": {"Swimmer-v5": dict(iterations=2, seeds=1, sets=[], rows=rows,
