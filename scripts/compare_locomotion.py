@@ -328,7 +328,8 @@ def main() -> None:
                 print(f"{task} {run.label}: {got['rows'][-1]['final_mean']:.1f} +- "
                       f"{got['rows'][-1]['final_sd']:.1f} in {res['wall_s']:.0f} s", flush=True)
     for got in report["tasks"].values():       # every row read at the step budget too
-        got.setdefault("budget_steps", budget_steps(got["iterations"]))
+        if not got.get("budget_steps"):        # a record of an older script: its iterations
+            got["budget_steps"] = budget_steps(got["iterations"])
         got["to_budget"] = trained_to_budget(got)
         for r in got["rows"]:
             if r["variant"] in got["results"]:
