@@ -65,6 +65,12 @@ def budget_steps(iterations: int) -> int:
     return iterations * ROLLOUTS * EPISODE
 
 
+def record_steps(got: dict) -> int:
+    """A task record's budget of environment steps (a record of an older script has only its
+    iterations)."""
+    return got.get("budget_steps") or budget_steps(got["iterations"])
+
+
 def task_budget(task: str, iterations: int | None) -> tuple[int | None, int]:
     """``(iterations, steps)``: the budget a task trains to. ``--iterations`` (or a task
     without ``steps``) trains for iterations, ``(N, N full episodes' steps)``; a task with
@@ -203,7 +209,7 @@ def page(report: dict) -> str:
         rows = got["rows"]
         t = TASKS.get(task, {})
         to_budget = trained_to_budget(got)
-        steps = got.get("budget_steps") or budget_steps(got["iterations"])
+        steps = record_steps(got)
         budget = (f"Budget: {steps} environment steps" + (
                   f", {got['iterations']} iterations of {ROLLOUTS} full episodes"
                   if got.get("iterations") else "") + "; every variant trains each "
@@ -250,7 +256,7 @@ def task_record(got: dict | None, commit: str | None, task: str, seeds: int,
     """A task's record to train into: ``got`` (the report's, made by ``commit``) when its
     seeds and budget are today's; at a new budget, its rows move to its earlier rows (each
     with its commit and settings) and its results go; at other seeds, a new record."""
-    if got and (got.get("budget_steps") or budget_steps(got["iterations"])) != steps:
+    if got and record_steps(got) != steps:
         got = dict(got, rows=[], results={}, earlier=got.get("earlier", []) + [
             dict(r, commit=r.get("commit") or commit, sets=got["sets"]) for r in got["rows"]])
     if not got or got["seeds"] != seeds:
@@ -328,8 +334,7 @@ def main() -> None:
                 print(f"{task} {run.label}: {got['rows'][-1]['final_mean']:.1f} +- "
                       f"{got['rows'][-1]['final_sd']:.1f} in {res['wall_s']:.0f} s", flush=True)
     for got in report["tasks"].values():       # every row read at the step budget too
-        if not got.get("budget_steps"):        # a record of an older script: its iterations
-            got["budget_steps"] = budget_steps(got["iterations"])
+        got["budget_steps"] = record_steps(got)
         got["to_budget"] = trained_to_budget(got)
         for r in got["rows"]:
             if r["variant"] in got["results"]:
