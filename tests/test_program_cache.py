@@ -177,16 +177,17 @@ def test_off_means_no_program_cache(monkeypatch, tmp_path):
 
 def test_enable_caches_turns_on_both_or_neither(monkeypatch, tmp_path):
     """What every command and reproduction script calls: the compilation cache in the cache
-    folder and the program cache in its ``programs``; with the cache off, neither."""
+    folder and the program cache in its ``programs``; with the cache off, neither, even where
+    an earlier call in the process had turned the program cache on."""
     before = jax.config.jax_compilation_cache_dir
-    monkeypatch.setenv("MCEM_JAX_CACHE_DIR", "off")
-    assert cache.enable_caches() is None
-    assert cache.program_path({"program": "train"}) is None
     monkeypatch.setenv("MCEM_JAX_CACHE_DIR", str(tmp_path / "c"))
     try:
         assert cache.enable_caches() == tmp_path / "c"
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
         assert cache.program_path({"program": "train"}).parent == tmp_path / "c" / "programs"
+        monkeypatch.setenv("MCEM_JAX_CACHE_DIR", "off")
+        assert cache.enable_caches() is None
+        assert cache.program_path({"program": "train"}) is None
     finally:
         cache.disable_program_cache()
         jax.config.update("jax_compilation_cache_dir", before)

@@ -100,8 +100,7 @@ def enable_caches() -> Path | None:
     :func:`cache_dir`, the program cache in its ``programs`` folder. Returns the folder, or
     ``None`` when ``MCEM_JAX_CACHE_DIR=off``."""
     folder = enable_compilation_cache()
-    if folder is not None:
-        enable_program_cache()
+    enable_program_cache()  # off, it also turns off a program cache enabled before
     return folder
 
 
