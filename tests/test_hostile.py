@@ -52,8 +52,13 @@ def test_ctrl_c_in_a_command_that_keeps_nothing_reaches_the_caller(tmp_path, mon
     monkeypatch.setattr(cli_run, "load_runs", interrupted)
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(TINY_MCEM)
-    with pytest.raises(KeyboardInterrupt):
-        main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
+    # the caller's handler is Python's default here, whatever an earlier test left installed
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            main(["run", str(cfg), "--out", str(tmp_path / "o"), "--quiet"])
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert "stopped by SIGINT" in capsys.readouterr().err
 
 
