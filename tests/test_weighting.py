@@ -8,6 +8,7 @@ Neumann & Peters 2013, eq 2.66) minimised by scipy, as MushroomRL's ``REPS._upda
 """
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -18,7 +19,6 @@ from scipy.optimize import minimize_scalar
 
 from mcem_jax import Results, train_batch
 from mcem_jax.core import temperature
-from mcem_jax.core.environment import scale_rewards
 from mcem_jax.core.horizons import geometric_weights
 from mcem_jax.core.statistics import stats_from_steps
 from mcem_jax.experiments.registry import get_env, get_policy
@@ -300,25 +300,38 @@ def test_rewards_scaled_or_shifted_train_the_same(method, problem):
     assert base > start + 0.1 * abs(start)           # and it learned
 
 
+@functools.cache
+def _step_form():
+    """MCEM's step form on the synthetic problem with the reward's scale traced
+    (:func:`traced_scale`): one compiled update for every scale."""
+    env = traced_scale(SYN)
+    cfg, hp = configs("synthetic")["mcem"]
+    alg = make_em(env, get_policy(env), cfg)
+    return alg, jax.jit(alg.update), hp
+
+
+@functools.cache
+def step_form_iterates(factor: float, shift: float):
+    """``(theta, temperature, anchor)`` after each of six updates of MCEM's step form on the
+    synthetic problem whose rewards are ``factor * r + shift``."""
+    alg, update, hp = _step_form()
+    h = hp._replace(env=Scaled(SYN.make_params(), jnp.float32(factor), jnp.float32(shift)))
+    state, got = alg.init(jnp.zeros(2)), []
+    for i in range(6):
+        state, m = update(state, jax.random.fold_in(jax.random.key(0), i), h)
+        got.append((np.asarray(state.theta), float(m.extra["kl_temperature"]),
+                    float(state.anchor[0])))
+    return got
+
+
 @pytest.mark.parametrize("factor,shift", [(1e-3, 0.0), (1e3, 0.0), (1.0, 1.0)])
 def test_the_step_forms_iterates_do_not_see_the_rewards_scale(factor, shift):
     """MCEM's step form: six updates on the synthetic problem with the rewards scaled or
     shifted give the same theta, temperature (rescaled) and anchor to float rounding (a shift
     by 1 costs float32 the rewards' last bits: 6e-8 of each, so a looser tolerance)."""
     tol = 1e-4 if shift == 0 else 2e-3
-    cfg, hp = configs("synthetic")["mcem"]
-
-    def iterates(env):
-        alg = make_em(env, get_policy(env), cfg)
-        h = hp._replace(env=env.make_params())
-        state, update, got = alg.init(jnp.zeros(2)), jax.jit(alg.update), []
-        for i in range(6):
-            state, m = update(state, jax.random.fold_in(jax.random.key(0), i), h)
-            got.append((np.asarray(state.theta), float(m.extra["kl_temperature"]),
-                        float(state.anchor[0])))
-        return got
-    for (a, eta, anchor), (b, eta2, anchor2) in zip(
-            iterates(SYN), iterates(scale_rewards(SYN, factor, shift))):
+    for (a, eta, anchor), (b, eta2, anchor2) in zip(step_form_iterates(1.0, 0.0),
+                                                    step_form_iterates(factor, shift)):
         np.testing.assert_allclose(b, a, rtol=tol, atol=tol / 10)
         np.testing.assert_allclose(eta2 / factor, eta, rtol=10 * tol)
         np.testing.assert_allclose(anchor2 / factor, anchor, rtol=10 * tol)
