@@ -61,6 +61,11 @@ them), so their ratios are measured under the same load. Sections (``--only``):
                iteration time, same numbers or not (the default run, m = 4096, RobBa, the
                helicopter).
 
+``gym_workers``, ``flights``, ``flights_training``
+               rollouts flown outside JAX on each flights backend (gymnasium's sync and async
+               vectors, worker processes, EnvPool, Ray), and a training on each.
+``flight_costs`` a HalfCheetah step flown outside JAX split into the policy's call and the
+               simulator's step, for a linear policy, ARS's MLP and a bang-bang gait.
 Writes ``OUT.json`` (every measurement) and ``OUT.md`` (the tables, with machine, versions, date
 and command); docs/benchmarks.md quotes them.
 """
@@ -906,6 +911,69 @@ def bench_flights(args, rec):
     rec["flights"] = dict(rows=rows, rounds=rounds)
 
 
+def bench_flight_costs(args, rec):
+    """Where a step flown outside JAX goes, on HalfCheetah-v5 in gymnasium's sync vector (16
+    rollouts of 1000 steps, one process): the engine's flyer with a linear policy and with
+    ARS's MLP (16 tanh), each at parameters 0.1 N(0, 1); the same actions replayed with no
+    policy call (the simulator alone, for what each policy did); and a bang-bang gait
+    (``sign(sin(0.3 t + j))`` on joint ``j``), replayed the same way. Alternating rounds:
+    steps per second (median). The policy's share of a step is ``1/flown - 1/replayed``; what
+    the simulator costs per step is read across the replays."""
+    from mcem_jax.envs.gymnasium_adapter import GymParams
+    from mcem_jax.experiments.registry import get_env, get_policy
+    from mcem_jax.training.driver import ExternalFlyer
+
+    m, T, rounds = 16, (1000 if not args.quick else 100), 3
+    env = get_env("gymnasium:HalfCheetah-v5")
+    ext, hp, horizons = env.external, GymParams(), np.full(m, T - 1)
+    rng = np.random.default_rng(0)
+    policies = {"linear": get_policy(env, "linear"),
+                "mlp": get_policy(env, "mlp", hidden=[16], squash="tanh")}
+    params = {k: 0.1 * rng.normal(size=(m, 1, p.n_params)).astype(np.float32)
+              for k, p in policies.items()}
+    acts = {k: ExternalFlyer.acting(p)(None) for k, p in policies.items()}
+    n_act = np.asarray(ext.low).shape[0]
+    t_idx = np.arange(T)[None, :, None]
+    replays = {"gait": np.sign(np.sin(0.3 * t_idx + np.arange(n_act)[None, None, :]))
+               .repeat(m, axis=0).astype(np.float32)}
+
+    def flown(k):
+        seen = []
+
+        def act(p, obs):
+            u = np.asarray(acts[k](p, obs))
+            seen.append(u)
+            return u
+        _, mask, _, _ = ext.fly_rows(act, params[k], horizons, T, 0, hp, 1)
+        replays[k] = np.stack(seen, axis=1)            # (m, T, a): what was sent each step
+        return int(mask.sum())
+
+    def replayed(k):
+        _, mask, _, _ = ext.fly_rows(lambda p, obs: p, replays[k], horizons, T, 0, hp, 1)
+        return int(mask.sum())
+
+    cases = {"linear": lambda: flown("linear"), "mlp": lambda: flown("mlp"),
+             "linear_replay": lambda: replayed("linear"), "mlp_replay": lambda: replayed("mlp"),
+             "gait_replay": lambda: replayed("gait")}
+    rates = {c: [] for c in cases}
+    try:
+        for f in cases.values():                       # warm up (and record the actions)
+            f()
+        for _ in range(rounds):
+            for c, f in cases.items():
+                t = time.perf_counter()
+                n = f()
+                rates[c].append(n / (time.perf_counter() - t))
+    finally:
+        ext.close()
+    med = {c: float(np.median(v)) for c, v in rates.items()}
+    us = lambda r: 1e6 / r
+    rec["flight_costs"] = dict(
+        task="HalfCheetah-v5", m=m, T=T, rounds=rounds, rates=rates, median=med,
+        policy_us={k: us(med[k]) - us(med[f"{k}_replay"]) for k in policies})
+    print("flight costs: " + ", ".join(f"{c} {med[c]:.0f}/s" for c in cases), flush=True)
+
+
 FLIGHT_TRAINING = (("local, 1 process", ["flights.workers=1"]),
                    ("local, flights.workers = 2", ["flights.workers=2"]),
                    ("Ray, 2 local actors", ["flights.backend=\"ray\"", "flights.workers=2"]))
@@ -1468,7 +1536,8 @@ SECTIONS = {"targets": bench_targets, "evosax": bench_evosax, "steady": bench_st
             "coldpath": bench_coldpath, "randomize": bench_randomize,
             "scaling": bench_scaling, "gym_workers": bench_gym_workers,
             "weighting": bench_weighting, "scenarios": bench_scenarios,
-            "flights": bench_flights, "flights_training": bench_flights_training}
+            "flights": bench_flights, "flights_training": bench_flights_training,
+            "flight_costs": bench_flight_costs}
 
 
 def cpu_name() -> str:
@@ -1865,6 +1934,25 @@ def tables(rec) -> str:
                        f"{q['estimate']['16']:.0f} steps/s | {q['estimate']['64']:.0f} "
                        "steps/s |")
         out.append("")
+    if "flight_costs" in rec:
+        fc = rec["flight_costs"]
+        med, us = fc["median"], lambda r: 1e6 / r
+        out += [f"### Where a step flown outside JAX goes ({fc['task']})", "",
+                section_stamp(rec, "flight_costs"),
+                f"{fc['m']} rollouts of {fc['T']} steps in gymnasium's sync vector, one process "
+                "(`bench_flight_costs`): each policy flown by the engine's flyer at parameters "
+                "0.1 N(0, 1), then the actions it sent replayed with no policy call (the "
+                "simulator alone), and a bang-bang gait replayed the same way; "
+                f"{fc['rounds']} alternating rounds, medians.", "",
+                "| flown | steps/s | microseconds a step | the policy's share a step |",
+                "|---|---|---|---|"]
+        for k, label in (("linear", "linear policy"), ("mlp", "MLP (16 tanh)")):
+            out.append(f"| {label}, flyer | {med[k]:.0f} | {us(med[k]):.0f} | "
+                       f"{fc['policy_us'][k]:.0f} us |")
+            out.append(f"| {label}'s actions, replayed | {med[k + '_replay']:.0f} | "
+                       f"{us(med[k + '_replay']):.0f} | - |")
+        out += [f"| bang-bang gait, replayed | {med['gait_replay']:.0f} | "
+                f"{us(med['gait_replay']):.0f} | - |", ""]
     if "flights_training" in rec:
         ft = rec["flights_training"]
         one = ft["rows"][0]["steps_per_s"]
