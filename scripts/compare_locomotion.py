@@ -176,6 +176,24 @@ def earlier_line(earlier: list[dict], sets: list[str]) -> str:
         f"{r['final_sd']:.1f}, {r['steps_per_s']:.0f} env steps / s" for r in earlier) + "."
 
 
+def speed_line(rows: list[dict], earlier: list[dict]) -> str | None:
+    """Each row's wall time per environment step against the last earlier row of its variant
+    (that row's steps/s over this one's: under 1 is faster now), or ``None`` if no row has
+    one."""
+    last = {r["variant"]: r for r in earlier}
+    pairs = [(r, last[r["variant"]]) for r in rows if r["variant"] in last]
+    if not pairs:
+        return None
+    ratio = {r["variant"]: b["steps_per_s"] / r["steps_per_s"] for r, b in pairs}
+    slower = [r["label"] for r, _ in pairs if ratio[r["variant"]] > 1]
+    return ("Wall time per environment step against each variant's row measured before "
+            "(its steps/s over this row's; under 1x is faster now): " + "; ".join(
+                f"{r['label']} {ratio[r['variant']]:.2f}x ({r['steps_per_s']:.0f} against "
+                f"{b['steps_per_s']:.0f} steps/s)" for r, b in pairs) + ". "
+            + (f"Slower per step now: {', '.join(slower)}." if slower else
+               "Every one is at most the time per step measured before."))
+
+
 def trend(r: dict) -> str:
     s = r["slope_per_1e5_steps"]
     spread = max(r["final_sd"], 1.0)
@@ -245,7 +263,8 @@ def page(report: dict) -> str:
         v = verdict(rows) if task == "Swimmer-v5" else None
         earlier = got.get("earlier", [])
         md += [""] + ([v, ""] if v else []) + ([t["note"], ""] if t.get("note") else []) + (
-            [earlier_line(earlier, got["sets"]), ""] if earlier else []) + [
+            [earlier_line(earlier, got["sets"]), ""] if earlier else []) + (
+            [speed_line(rows, earlier), ""] if speed_line(rows, earlier) else []) + [
             "How the curves end: " + "; ".join(trend(r) for r in rows) + ".", "",
             f"![{task}](img/locomotion_{task}.png)", ""]
     return "\n".join(md)

@@ -232,6 +232,18 @@ def test_the_locomotion_budget_in_steps_keeps_the_old_budgets_rows_as_earlier():
                             sets)
     assert kept["rows"] == [row] and kept["earlier"] == got["earlier"]
     assert loco.task_record(kept, "x", "HalfCheetah-v5", 3, None, 1_000_000, sets)["rows"] == []
+    # the wall time per step against each variant's last row measured before, and which are
+    # slower
+    now = [dict(row, steps_per_s=7605.0), dict(row, variant="ars", label="ARS",
+                                              steps_per_s=6000.0)]
+    before = [dict(row, steps_per_s=1.0), row, dict(row, variant="ars", label="ARS",
+                                                    steps_per_s=8000.0)]
+    speed = loco.speed_line(now, before)
+    assert "PoWER 0.74x (7605 against 5658 steps/s)" in speed and "ARS 1.33x" in speed
+    assert speed.endswith("Slower per step now: ARS.")
+    assert loco.speed_line(now[:1], before[:2]).endswith("at most the time per step measured "
+                                                         "before.")
+    assert loco.speed_line(now, []) is None
 
 
 def test_an_episodes_return_is_one_reward_at_its_last_step():
