@@ -164,6 +164,51 @@ def verdict(rows: list[dict]) -> str | None:
             f"{asd:.1f} (reaching it: at least ARS's mean less one sd).")
 
 
+def _at(r: dict) -> tuple[float, float]:
+    """A row's return at the step budget (mean, sd over seeds), or its final one."""
+    return r.get("budget_mean", r["final_mean"]), r.get("budget_sd", r["final_sd"])
+
+
+# the reward's scale found from the batch (issue 45): each tuned row and its default-kl_bound
+# row, and the families the "beyond the peers" check compares
+KL_ROWS = {"power": "power_kl", "mcem": "mcem_kl"}
+EM_DEFAULTS = ("power_kl", "mcem_kl", "reps", "more")
+BLACK_BOX = ("ars", "cmaes", "ars_mlp")
+
+
+def scale_free_lines(rows: list[dict]) -> list[str]:
+    """Issue 45's two checks, at the step budget, where the rows are there: each
+    default-``kl_bound`` row against its tuned row (at least its mean less its sd: no hand
+    tuning), and the best of PoWER's and MCEM's default-``kl_bound`` rows, REPS and MORE
+    against the best black-box row (above it, or within its sd)."""
+    by = {r["variant"]: r for r in rows}
+    out = []
+    pairs = [(by[t], by[k]) for t, k in KL_ROWS.items() if t in by and k in by]
+    if pairs:
+        parts = []
+        for tuned, kl in pairs:
+            (km, _), (tm, ts) = _at(kl), _at(tuned)
+            parts.append(f"{kl['label']} {km:.1f} against {tuned['label']} {tm:.1f} +- "
+                         f"{ts:.1f}: {'reached' if km >= tm - ts else f'short by {tm - ts - km:.1f}'}")
+        out.append("No hand tuning (a default-`kl_bound` row, learning from the raw reward, "
+                   "at least its tuned row's mean less one sd, at the step budget): "
+                   + "; ".join(parts) + ".")
+    em = [by[v] for v in EM_DEFAULTS if v in by]
+    bb = [by[v] for v in BLACK_BOX if v in by]
+    if em and bb:
+        e, b = max(em, key=lambda r: _at(r)[0]), max(bb, key=lambda r: _at(r)[0])
+        (em_, _), (bm, bs) = _at(e), _at(b)
+        word = ("above it" if em_ >= bm else "within one sd of it" if em_ >= bm - bs else
+                f"below it by {bm - bs - em_:.1f} more than its sd")
+        out.append(f"Beyond the peers (the best EM-family row at documented defaults against "
+                   f"the best black-box row, at the step budget): {e['label']} {em_:.1f} "
+                   f"against {b['label']} {bm:.1f} +- {bs:.1f}: {word}"
+                   + ("" if len(em) == len(EM_DEFAULTS) else
+                      f" ({len(em)} of the {len(EM_DEFAULTS)} rows run; not run: "
+                      + ", ".join(v for v in EM_DEFAULTS if v not in by) + ")") + ".")
+    return out
+
+
 def earlier_line(earlier: list[dict], sets: list[str]) -> str:
     """The rows a ``--rerun`` or a new budget replaced: each with its commit, its overrides
     that are not among today's ``sets`` (the task's and its own), and its environment steps
@@ -265,6 +310,7 @@ def page(report: dict) -> str:
         md += [""] + ([v, ""] if v else []) + ([t["note"], ""] if t.get("note") else []) + (
             [earlier_line(earlier, got["sets"]), ""] if earlier else []) + (
             [speed_line(rows, earlier), ""] if speed_line(rows, earlier) else []) + [
+            x for line in scale_free_lines(rows) for x in (line, "")] + [
             "How the curves end: " + "; ".join(trend(r) for r in rows) + ".", "",
             f"![{task}](img/locomotion_{task}.png)", ""]
     return "\n".join(md)

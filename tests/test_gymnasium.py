@@ -244,6 +244,20 @@ def test_the_locomotion_budget_in_steps_keeps_the_old_budgets_rows_as_earlier():
     assert loco.speed_line(now[:1], before[:2]).endswith("at most the time per step measured "
                                                          "before.")
     assert loco.speed_line(now, []) is None
+    # issue 45's checks at the step budget: a default-kl_bound row against its tuned row, the
+    # best EM-family row at defaults against the best black-box row
+    r = lambda v, m, sd: dict(variant=v, label=v, final_mean=0.0, final_sd=0.0, budget_mean=m,
+                              budget_sd=sd)
+    rows = [r("power", 100.0, 10.0), r("power_kl", 91.0, 1.0), r("mcem", 50.0, 5.0),
+            r("mcem_kl", 40.0, 1.0), r("ars", 120.0, 20.0), r("reps", 101.0, 1.0)]
+    tuning, peers = loco.scale_free_lines(rows)
+    assert "power_kl 91.0 against power 100.0 +- 10.0: reached" in tuning
+    assert "mcem_kl 40.0 against mcem 50.0 +- 5.0: short by 5.0" in tuning
+    assert "reps 101.0 against ars 120.0 +- 20.0: within one sd of it" in peers
+    assert "not run: more" in peers
+    assert "below it by 21.0" in loco.scale_free_lines([r("ars", 120.0, 20.0),
+                                                         r("reps", 79.0, 1.0)])[0]
+    assert loco.scale_free_lines(rows[:1]) == []
 
 
 def test_an_episodes_return_is_one_reward_at_its_last_step():
