@@ -149,24 +149,23 @@ def at_budget(res: dict, budget: float) -> tuple[float, float, int]:
     return float(got.mean()), float(got.std()), int(np.sum(steps[:, -1] < budget))
 
 
+def _at(r: dict) -> tuple[float, float]:
+    """A row's return at the step budget (mean, sd over seeds), or its final one."""
+    return r.get("budget_mean", r["final_mean"]), r.get("budget_sd", r["final_sd"])
+
+
 def verdict(rows: list[dict]) -> str | None:
     """Swimmer's target: the best of PoWER and MCEM reaches ARS's final return (its mean at
     least ARS's mean less one sd over seeds)."""
     by = {r["variant"]: r for r in rows}
     if "ars" not in by or not any(v in by for v in EM):
         return None
-    at = lambda r: (r.get("budget_mean", r["final_mean"]), r.get("budget_sd", r["final_sd"]))
-    best = max((by[v] for v in EM if v in by), key=lambda r: at(r)[0])
-    (bm, bs), (am, asd) = at(best), at(by["ars"])
+    best = max((by[v] for v in EM if v in by), key=lambda r: _at(r)[0])
+    (bm, bs), (am, asd) = _at(best), _at(by["ars"])
     met = bm >= am - asd
     return (f"**Target {'met' if met else 'not met'}**: at the step budget, the best of PoWER "
             f"and MCEM ({best['label']}) is at {bm:.1f} +- {bs:.1f}, ARS V2-t at {am:.1f} +- "
             f"{asd:.1f} (reaching it: at least ARS's mean less one sd).")
-
-
-def _at(r: dict) -> tuple[float, float]:
-    """A row's return at the step budget (mean, sd over seeds), or its final one."""
-    return r.get("budget_mean", r["final_mean"]), r.get("budget_sd", r["final_sd"])
 
 
 # the reward's scale found from the batch (issue 45): each tuned row and its default-kl_bound
@@ -307,9 +306,10 @@ def page(report: dict) -> str:
                       f"{r['wall_s']:.0f} | {r['steps_per_s']:.0f} |")
         v = verdict(rows) if task == "Swimmer-v5" else None
         earlier = got.get("earlier", [])
+        speed = speed_line(rows, earlier)
         md += [""] + ([v, ""] if v else []) + ([t["note"], ""] if t.get("note") else []) + (
             [earlier_line(earlier, got["sets"]), ""] if earlier else []) + (
-            [speed_line(rows, earlier), ""] if speed_line(rows, earlier) else []) + [
+            [speed, ""] if speed else []) + [
             x for line in scale_free_lines(rows) for x in (line, "")] + [
             "How the curves end: " + "; ".join(trend(r) for r in rows) + ".", "",
             f"![{task}](img/locomotion_{task}.png)", ""]
