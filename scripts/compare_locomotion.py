@@ -215,16 +215,19 @@ def earlier_line(earlier: list[dict], sets: list[str]) -> str:
     def own(r):
         return " ".join(x for x in r["sets"] if x not in sets and (
             not x.startswith("variants.") or f"variants.{r['variant']}." in x))
-    return "Measured before with other settings: " + "; ".join(
-        f"{r['label']} at commit {r['commit']} (`{own(r)}`): {r['final_mean']:.1f} +- "
-        f"{r['final_sd']:.1f}, {r['steps_per_s']:.0f} env steps / s" for r in earlier) + "."
+    return "Measured before: " + "; ".join(
+        f"{r['label']} at commit {r['commit']} ("
+        + (f"`{own(r)}`" if own(r) else "today's settings, a row measured again")
+        + f"): {r['final_mean']:.1f} +- {r['final_sd']:.1f}, {r['steps_per_s']:.0f} env "
+          "steps / s" for r in earlier) + "."
 
 
-def speed_line(rows: list[dict], earlier: list[dict]) -> str | None:
+def speed_line(rows: list[dict], earlier: list[dict], sets: list[str]) -> str | None:
     """Each row's wall time per environment step against the last earlier row of its variant
-    (that row's steps/s over this one's: under 1 is faster now), or ``None`` if no row has
-    one."""
-    last = {r["variant"]: r for r in earlier}
+    trained with other settings than today's ``sets`` (the budget it replaced; a row measured
+    again at today's settings is not what a row is compared with): that row's steps/s over
+    this one's, under 1 faster now. ``None`` if no row has one."""
+    last = {r["variant"]: r for r in earlier if r.get("sets") != sets}
     pairs = [(r, last[r["variant"]]) for r in rows if r["variant"] in last]
     if not pairs:
         return None
@@ -306,7 +309,7 @@ def page(report: dict) -> str:
                       f"{r['wall_s']:.0f} | {r['steps_per_s']:.0f} |")
         v = verdict(rows) if task == "Swimmer-v5" else None
         earlier = got.get("earlier", [])
-        speed = speed_line(rows, earlier)
+        speed = speed_line(rows, earlier, got["sets"])
         md += [""] + ([v, ""] if v else []) + ([t["note"], ""] if t.get("note") else []) + (
             [earlier_line(earlier, got["sets"]), ""] if earlier else []) + (
             [speed, ""] if speed else []) + [

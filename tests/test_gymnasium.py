@@ -238,12 +238,17 @@ def test_the_locomotion_budget_in_steps_keeps_the_old_budgets_rows_as_earlier():
                                               steps_per_s=6000.0)]
     before = [dict(row, steps_per_s=1.0), row, dict(row, variant="ars", label="ARS",
                                                     steps_per_s=8000.0)]
-    speed = loco.speed_line(now, before)
+    speed = loco.speed_line(now, before, sets)
     assert "PoWER 0.74x (7605 against 5658 steps/s)" in speed and "ARS 1.33x" in speed
     assert speed.endswith("Slower per step now: ARS.")
-    assert loco.speed_line(now[:1], before[:2]).endswith("at most the time per step measured "
-                                                         "before.")
-    assert loco.speed_line(now, []) is None
+    assert loco.speed_line(now[:1], before[:2], sets).endswith("at most the time per step "
+                                                               "measured before.")
+    assert loco.speed_line(now, [], sets) is None
+    # a row measured again at today's settings (a --rerun's old row) is listed, not compared
+    again = [*before, dict(row, steps_per_s=9000.0, commit="5b4cc2f", sets=sets)]
+    assert loco.speed_line(now, again, sets) == speed
+    assert ("PoWER at commit 5b4cc2f (today's settings, a row measured again): 423.5 +- "
+            "607.2, 9000 env steps / s") in loco.earlier_line(again[-1:], sets)
     # issue 45's checks at the step budget: a default-kl_bound row against its tuned row, the
     # best EM-family row at defaults against the best black-box row
     r = lambda v, m, sd: dict(variant=v, label=v, final_mean=0.0, final_sd=0.0, budget_mean=m,
