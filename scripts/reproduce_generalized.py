@@ -2,6 +2,7 @@
 rollout, each flown on 100 held-out winds (issue 32; the RL-Competition's generalized domain).
 
     python scripts/reproduce_generalized.py [--seeds 5] [--out docs] [--only VARIANT ...]
+                                            [--variants VARIANT ...]
     python scripts/reproduce_generalized.py --draw-winds OUT_FOLDER   # the wind files, again
 
 Every variant of ``configs/helicopter_generalized.toml`` (PoWER, MCEM and CMA-ES in calm air
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -75,6 +77,8 @@ def main():
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--out", default=str(ROOT / "docs"))
     ap.add_argument("--only", nargs="*", help="variants to (re)train (default: all)")
+    ap.add_argument("--variants", nargs="+", metavar="VARIANT",
+                    help="the config's variants to train and show (default: every one)")
     ap.add_argument("--set", action="append", default=[], help="a config override (testing)")
     ap.add_argument("--draw-winds", metavar="FOLDER", help="write the wind files and stop")
     ap.add_argument("--page-only", action="store_true",
@@ -86,6 +90,13 @@ def main():
     out = Path(args.out)
     (out / "img").mkdir(parents=True, exist_ok=True)
     runs = load_runs(CONFIG, [f"train.seeds={args.seeds}", *args.set])
+    if args.variants:
+        unknown = sorted(set(args.variants) - {r.name for r in runs})
+        if unknown:
+            print(f"--variants: unknown {unknown}; the config's: {[r.name for r in runs]}",
+                  file=sys.stderr)
+            sys.exit(2)
+        runs = [r for r in runs if r.name in args.variants]
     test = read_models(WINDS / "helicopter_test.csv", runs[0].env, nominal(runs[0].hparams.env))
     if args.page_only:
         write_page(out, runs, json.loads((out / "generalized_results.json").read_text()), test)

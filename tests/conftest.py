@@ -2,15 +2,22 @@
 tests that run in the slow tier only (:data:`SLOW_TIER`, besides those marked in their files).
 
 The folder is made once per ``pytest`` command and shared by its ``-n`` workers (they inherit
-the environment), so a program one worker compiled is a cache hit for the other.
+the environment), so a program one worker compiled is a cache hit for the other. It is removed
+when the command ends.
 """
 
+import atexit
 import os
+import shutil
 import tempfile
 
 import pytest
 
-os.environ.setdefault("MCEM_JAX_CACHE_DIR", tempfile.mkdtemp(prefix="mcem-jax-test-cache-"))
+if "MCEM_JAX_CACHE_DIR" not in os.environ:      # not in the -n workers: they inherit it
+    os.environ["MCEM_JAX_CACHE_DIR"] = tempfile.mkdtemp(prefix="mcem-jax-test-cache-")
+    # hundreds of MB of programs a run, gone with the command that made them
+    atexit.register(shutil.rmtree, os.environ["MCEM_JAX_CACHE_DIR"], ignore_errors=True)
+
 
 # Tests that keep their check in the slow tier (python -m pytest -m slow) so that the fast one
 # takes minutes: a node id, or its prefix before "[" for every parametrisation. Each family

@@ -20,6 +20,11 @@ def open_loop(model, tilt0, voltages):
     return jax.lax.scan(body, physics_init(model, tilt0), voltages)[1]
 
 
+# the robot at traced parameters from a tilt of 0.05 rad: one program for every parameter set
+# (an MJX compile is tens of seconds)
+traced_open_loop = jax.jit(lambda p, v: open_loop(model_of(p), 0.05, v))
+
+
 @pytest.mark.slow
 def test_open_loop_trajectories_agree_with_the_analytic_model():
     """From a tilt of 0.05 rad: 0.2 s at 0 V (it falls), then 0.2 s at +3 V (the wheels catch
@@ -27,7 +32,7 @@ def test_open_loop_trajectories_agree_with_the_analytic_model():
     MJX wheel slips a little on its soft contact, which the analytic model does not."""
     tilt0 = 0.05
     voltages = jnp.array([0.0] * 10 + [3.0] * 10, jnp.float32)
-    mjx_run = jax.jit(lambda v: open_loop(model_of(RobBaParams()), tilt0, v))
+    mjx_run = lambda v: traced_open_loop(RobBaParams(), v)
 
     @jax.jit
     def analytic_run(v):
@@ -66,13 +71,14 @@ def test_traced_parameters_equal_the_mjcf_rebuilt_at_the_same_numbers():
     p = RobBaParams(body_mass=2.1, wheel_mass=0.12, L=0.115, R=0.063, J_rotor=3e-3, K_t=0.42,
                     K_b=0.8, R_m=2.5, f_m=0.015, g=9.7)
     voltages = jnp.array([0.0] * 10 + [3.0] * 10, jnp.float32)
-    traced = jax.jit(lambda p, v: open_loop(model_of(p), 0.05, v))(p, voltages)
+    traced = traced_open_loop(p, voltages)
     rebuilt = mjx.put_model(mujoco.MjModel.from_xml_string(mjcf(p)))
     built = jax.jit(lambda v: open_loop(rebuilt, 0.05, v))(voltages)
     a, b = np.asarray(traced), np.asarray(built)
     assert np.abs(a[:, 1] - b[:, 1]).max() < 1e-3, np.abs(a[:, 1] - b[:, 1]).max()
     assert np.abs(p.R * (a[:, 0] - b[:, 0])).max() < 5e-4
-    nominal = np.asarray(jax.jit(lambda v: open_loop(model_of(RobBaParams()), 0.05, v))(voltages))
+    nominal = np.asarray(traced_open_loop(RobBaParams(), voltages))
+    assert traced_open_loop._cache_size() == 1          # the parameters are traced
     assert np.abs(nominal[:, 1] - a[:, 1]).max() > 10 * np.abs(a[:, 1] - b[:, 1]).max()
 
 

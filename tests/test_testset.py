@@ -296,13 +296,23 @@ def test_the_generalized_helicopter_script_runs_and_its_verdicts_are_its_numbers
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    subprocess.run([sys.executable, str(root / "scripts" / "reproduce_generalized.py"),
-                    "--seeds", "1", "--out", str(tmp_path), "--set", "train.iterations=1",
-                    "--set", "train.eval_rollouts=1", "--set", "train.eval_steps=50"],
+    script = [sys.executable, str(root / "scripts" / "reproduce_generalized.py")]
+    # the variants every verdict reads: the calm ones, PoWER's per-rollout winds, a shared one
+    # per method (7 of the config's 15)
+    chosen = ["power_calm", "mcem_calm", "cmaes_calm", "power_winds", "power_scenarios",
+              "mcem_cvar", "cmaes_scenarios"]
+    subprocess.run([*script, "--seeds", "1", "--out", str(tmp_path), "--set",
+                    "train.iterations=1", "--set", "train.eval_rollouts=1", "--set",
+                    "train.eval_steps=50", "--variants", *chosen],
                    check=True, cwd=root / "scripts", capture_output=True)
     record = json.loads((tmp_path / "generalized_results.json").read_text())
     page = (tmp_path / "generalized_results.md").read_text()
-    assert len(record["variants"]) == 15 and (tmp_path / "img" / "generalized_test.png").is_file()
+    assert set(record["variants"]) == set(chosen)
+    assert (tmp_path / "img" / "generalized_test.png").is_file()
+    bad = subprocess.run([*script, "--out", str(tmp_path), "--variants", "power_calm", "nope"],
+                         cwd=root / "scripts", capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "--variants: unknown ['nope']" in bad.stderr
     calm, wind = record["variants"]["power_calm"], record["variants"]["power_winds"]
     met = wind["summary"]["crashes"] == 0 and wind["summary"]["mean"] > calm["summary"]["mean"]
     assert ("): met.**" if met else "): not met.**") in page
