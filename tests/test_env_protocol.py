@@ -20,9 +20,11 @@ ENVS = [pytest.param(name, marks=pytest.mark.slow) if name in SLOW else name
 T = 6
 
 
-def episode(env, key, params, theta, explore=0.3):
-    """``T`` steps of the default policy at ``theta`` (plus exploration), recorded."""
+def episode(env, key, params, theta, explore=0.3, split=False):
+    """``T`` steps of the default policy at ``theta`` (plus exploration), recorded; ``split``:
+    each step as ``step_noise(noise(key))``."""
     policy = get_policy(env)
+    step = (lambda s, a, k, p: env.step_noise(s, a, env.noise(k, p), p)) if split else env.step
     k0, k1 = jax.random.split(key)
     state, obs = env.reset(k0, params)
 
@@ -31,7 +33,7 @@ def episode(env, key, params, theta, explore=0.3):
         ka, ks = jax.random.split(k)
         eps = explore * jax.random.normal(ka, theta.shape)
         action = policy.apply(theta + eps, obs)
-        state, obs2, reward, done = env.step(state, action, ks, params)
+        state, obs2, reward, done = step(state, action, ks, params)
         return (state, obs2), (obs2, jnp.reshape(reward, (-1,)), done, action)
 
     _, out = jax.lax.scan(body, (state, obs), jax.random.split(k1, T))
@@ -66,18 +68,14 @@ def test_the_protocol_holds_for_every_registered_environment(name):
     one = run(keys[1])
     np.testing.assert_allclose(batched[1][1][1], one[1][1], rtol=1e-5, atol=1e-6)
 
-    # a split step is the composition of its draw and its transition
+    # a split step is the composition of its draw and its transition: the episode flown by
+    # split steps is the episode (one program more, not two: an MJX compile is a minute)
     if env.noise is not None:
-        state, o = env.reset(jax.random.key(3), params)
-        a = policy.apply(theta, o)
-        k = jax.random.key(4)
-        direct = jax.jit(env.step)(state, a, k, params)
-        split = jax.jit(lambda s, a, k: env.step_noise(s, a, env.noise(k, params), params))(
-            state, a, k)
+        split = jax.jit(lambda k: episode(env, k, params, theta, split=True))(jax.random.key(1))
         # the same arithmetic compiled as two programs: equal to float32 rounding (MJX's
         # solver, fused differently, differs in the last digit)
         jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6),
-                     direct, split)
+                     (obs0, obs, reward, done, action), (split[0], *split[1]))
 
 
 def test_the_test_environment_is_among_them():
