@@ -105,7 +105,8 @@ def main():
     json_path = out / "generalized_results.json"
     record = json.loads(json_path.read_text()) if json_path.is_file() else {}
     stamp = (f"`python scripts/reproduce_generalized.py --seeds {args.seeds}"
-             f"{' ' + ' '.join('--set ' + s for s in args.set) if args.set else ''}` at commit "
+             f"{' ' + ' '.join('--set ' + s for s in args.set) if args.set else ''}"
+             f"{' --variants ' + ' '.join(args.variants) if args.variants else ''}` at commit "
              f"`{git_commit()}` on {time.strftime('%Y-%m-%d')} ({machine()})")
     base = fly_controllers(runs[0], {0: runs[0].theta0}, test, episodes=1, steps=STEPS, seed=SEED)
     record["baseline"] = dict(base.summary(), per_model=base.per_model())

@@ -307,7 +307,7 @@ def test_the_generalized_helicopter_script_runs_and_its_verdicts_are_its_numbers
                    check=True, cwd=root / "scripts", capture_output=True)
     record = json.loads((tmp_path / "generalized_results.json").read_text())
     page = (tmp_path / "generalized_results.md").read_text()
-    assert set(record["variants"]) == set(chosen)
+    assert set(record["variants"]) == set(chosen) and "--variants " + " ".join(chosen) in page
     assert (tmp_path / "img" / "generalized_test.png").is_file()
     bad = subprocess.run([*script, "--out", str(tmp_path), "--variants", "power_calm", "nope"],
                          cwd=root / "scripts", capture_output=True, text=True)
