@@ -87,16 +87,16 @@ def main():
     if args.draw_winds:
         draw_winds(Path(args.draw_winds))
         return
-    out = Path(args.out)
-    (out / "img").mkdir(parents=True, exist_ok=True)
     runs = load_runs(CONFIG, [f"train.seeds={args.seeds}", *args.set])
     if args.variants:
         unknown = sorted(set(args.variants) - {r.name for r in runs})
-        if unknown:
+        if unknown:          # before anything is written
             print(f"--variants: unknown {unknown}; the config's: {[r.name for r in runs]}",
                   file=sys.stderr)
             sys.exit(2)
         runs = [r for r in runs if r.name in args.variants]
+    out = Path(args.out)
+    (out / "img").mkdir(parents=True, exist_ok=True)
     test = read_models(WINDS / "helicopter_test.csv", runs[0].env, nominal(runs[0].hparams.env))
     if args.page_only:
         write_page(out, runs, json.loads((out / "generalized_results.json").read_text()), test)

@@ -309,10 +309,10 @@ def test_the_generalized_helicopter_script_runs_and_its_verdicts_are_its_numbers
     page = (tmp_path / "generalized_results.md").read_text()
     assert set(record["variants"]) == set(chosen) and "--variants " + " ".join(chosen) in page
     assert (tmp_path / "img" / "generalized_test.png").is_file()
-    bad = subprocess.run([*script, "--out", str(tmp_path), "--variants", "power_calm", "nope"],
-                         cwd=root / "scripts", capture_output=True, text=True)
+    bad = subprocess.run([*script, "--out", str(tmp_path / "bad"), "--variants", "power_calm",
+                          "nope"], cwd=root / "scripts", capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
-    assert "--variants: unknown ['nope']" in bad.stderr
+    assert "--variants: unknown ['nope']" in bad.stderr and not (tmp_path / "bad").exists()
     calm, wind = record["variants"]["power_calm"], record["variants"]["power_winds"]
     met = wind["summary"]["crashes"] == 0 and wind["summary"]["mean"] > calm["summary"]["mean"]
     assert ("): met.**" if met else "): not met.**") in page
