@@ -372,21 +372,27 @@ def test_covariance_combinations_that_cannot_work_are_refused():
 # ---------------------------------------------------------------------------------------------
 # MORE (Abdolmaleki et al. 2015) against its equations in parameter space
 
-def numpy_more(theta, R_ret, b, Q, eps, kappa, h0):
+def numpy_more(theta, R_ret, b, Q, eps, kappa, h0, diag=False):
     """The paper's step in parameter space: the quadratic surrogate by least squares on the
-    standardised returns (A negative definite, the linear part refitted), then the dual of eq 7
-    minimised over (eta, omega) >= 0 by scipy, and eqs 4-6."""
+    standardised returns (A negative definite, the linear part refitted; ``diag``: A diagonal),
+    then the dual of eq 7 minimised over (eta, omega) >= 0 by scipy, and eqs 4-6."""
     from scipy.optimize import minimize
     n, d = theta.shape
     y = (R_ret - R_ret.mean()) / R_ret.std()
     i, j = np.triu_indices(d)
-    phi = np.concatenate([np.ones((n, 1)), theta, theta[:, i] * theta[:, j]], 1)
-    beta = np.linalg.lstsq(phi, y, rcond=None)[0]
-    A = np.zeros((d, d))
-    A[i, j] = beta[1 + d:]
-    A = 0.5 * (A + A.T)
-    lam, V = np.linalg.eigh(A)
-    A = (V * np.minimum(lam, -1e-6)) @ V.T
+    if diag:
+        beta = np.linalg.lstsq(np.concatenate([np.ones((n, 1)), theta, theta ** 2], 1), y,
+                               rcond=None)[0]
+        assert np.all(beta[1 + d:] < -1e-3)        # no clipping: it would not be the same here
+        A = np.diag(beta[1 + d:])
+    else:
+        phi = np.concatenate([np.ones((n, 1)), theta, theta[:, i] * theta[:, j]], 1)
+        beta = np.linalg.lstsq(phi, y, rcond=None)[0]
+        A = np.zeros((d, d))
+        A[i, j] = beta[1 + d:]
+        A = 0.5 * (A + A.T)
+        lam, V = np.linalg.eigh(A)
+        A = (V * np.minimum(lam, -1e-6)) @ V.T
     lin = np.linalg.lstsq(np.concatenate([np.ones((n, 1)), theta], 1),
                           y - np.einsum("ni,ij,nj->n", theta, A, theta), rcond=None)[0]
     r = lin[1:]
@@ -431,6 +437,57 @@ def test_more_is_its_papers_step_on_a_fixed_batch(kappa, h0):
     np.testing.assert_allclose(L @ L.T, sigma, rtol=1e-2, atol=1e-4)
     np.testing.assert_allclose(float(metrics.extra["kl"]), 0.4, rtol=1e-3)
     assert (float(metrics.extra["entropy_omega"]) > 0) == (kappa == 1.0)   # kappa 1: H >= H_old
+
+
+def test_more_diagonal_surrogate_on_a_pool_is_its_papers_step_on_both_batches():
+    """``surrogate = "diag"`` with ``pool = 2``: the first step fits its own batch, the second
+    this batch and the last (the pool), each the paper's step with A diagonal (L stays
+    diagonal, so parameter space and the whitened coordinates fit the same quadratic)."""
+    from mcem_jax.methods.more import MOREConfig, MOREHParams, make_more
+    K, H = 12, 5
+    alg = make_more(SYN, SYN_POLICY, MOREConfig(rollouts=K, T_max=H, surrogate="diag", pool=2))
+    hp = MOREHParams(sigma=jnp.array([0.8, 0.3]), env=SYN.make_params(), kl_bound=0.3,
+                     entropy_kappa=0.99, entropy_floor=-75.0)
+    state = alg.init(jnp.array([0.5, -1.0]))
+    rng = np.random.default_rng(7)
+    b, Q = np.array([0.5, -1.0]), np.diag(np.array([0.8, 0.3]) ** 2)
+    thetas, rets = [], []
+    for it in range(2):
+        plan = alg.ask(state, jax.random.key(20 + it), hp)
+        theta = np.asarray(plan.theta + plan.eps[:, 0], np.float64)
+        R_ret = -50.0 * ((theta[:, 0] - 1.0) ** 2 + 2 * (theta[:, 1] + 0.5) ** 2) + rng.normal(
+            size=K)
+        thetas.append(theta)
+        rets.append(R_ret)
+        state, metrics = alg.tell(state, plan, Results(jnp.asarray(
+            np.repeat(R_ret[:, None] / H, H, 1), jnp.float32)), hp)
+        mu, sigma = numpy_more(np.concatenate(thetas), np.concatenate(rets), b, Q, 0.3, 0.99,
+                               -75.0, diag=True)
+        np.testing.assert_allclose(np.asarray(state.theta), mu, rtol=5e-3, atol=5e-4)
+        L = np.asarray(state.chol, np.float64)
+        np.testing.assert_allclose(L @ L.T, sigma, rtol=1e-2, atol=1e-5)
+        assert np.count_nonzero(L - np.diag(np.diagonal(L))) == 0
+        assert int(metrics.extra["usable_rollouts"]) == K
+        b, Q = mu, sigma
+    np.testing.assert_array_equal(np.asarray(state.pool.good), np.ones(K, bool))
+    np.testing.assert_allclose(np.asarray(state.pool.theta), thetas[1], rtol=1e-6)
+
+
+def test_more_surrogate_defaults_follow_the_policys_size():
+    """``"auto"``: the full quadratic where a batch outnumbers its coefficients (the synthetic
+    problem, RobBa: today's), else the diagonal one on enough iterations for 1.5 samples a
+    coefficient (Swimmer's and HalfCheetah's linear policies)."""
+    from mcem_jax.methods.more import MOREConfig, coefficients, resolve
+    assert resolve(MOREConfig(rollouts=50), 2) == ("full", 1)
+    assert resolve(MOREConfig(rollouts=20), 4) == ("full", 1)
+    assert resolve(MOREConfig(rollouts=16), 16) == ("diag", 4)          # 49 of 33 coefficients
+    assert resolve(MOREConfig(rollouts=16), 102) == ("diag", 20)
+    assert resolve(MOREConfig(rollouts=16, pool=3), 102) == ("diag", 3)
+    assert resolve(MOREConfig(rollouts=16, pool=10), 5) == ("full", 10)  # 160 of 21
+    assert resolve(MOREConfig(rollouts=16, surrogate="full"), 16) == ("full", 1)
+    for d in range(1, 40):
+        form, pool = resolve(MOREConfig(rollouts=16), d)
+        assert 16 * pool >= coefficients(d, form)
 
 
 def test_a_sweep_over_the_bound_is_one_program_per_form(monkeypatch):
