@@ -175,14 +175,15 @@ EM_DEFAULTS = ("power_kl", "mcem_kl", "reps", "more")
 BLACK_BOX = ("ars", "cmaes", "ars_mlp")
 
 
-def scale_free_lines(rows: list[dict]) -> list[str]:
-    """Issue 45's two checks, at the step budget, where the rows are there: each
-    default-``kl_bound`` row against its tuned row (at least its mean less its sd: no hand
-    tuning), and the best of PoWER's and MCEM's default-``kl_bound`` rows, REPS and MORE
-    against the best black-box row (above it, or within its sd)."""
+def scale_free_lines(rows: list[dict], kl_rows: dict = KL_ROWS, black_box=BLACK_BOX,
+                     where: str = "at the step budget") -> list[str]:
+    """Issue 45's two checks, ``where`` the rows are read, where the rows are there: each
+    default-``kl_bound`` row against its tuned row (``kl_rows``: tuned -> default; at least its
+    mean less its sd: no hand tuning), and the best of PoWER's and MCEM's default-``kl_bound``
+    rows, REPS and MORE against the best ``black_box`` row (above it, or within its sd)."""
     by = {r["variant"]: r for r in rows}
     out = []
-    pairs = [(by[t], by[k]) for t, k in KL_ROWS.items() if t in by and k in by]
+    pairs = [(by[t], by[k]) for t, k in kl_rows.items() if t in by and k in by]
     if pairs:
         parts = []
         for tuned, kl in pairs:
@@ -190,17 +191,17 @@ def scale_free_lines(rows: list[dict]) -> list[str]:
             parts.append(f"{kl['label']} {km:.1f} against {tuned['label']} {tm:.1f} +- "
                          f"{ts:.1f}: {'reached' if km >= tm - ts else f'short by {tm - ts - km:.1f}'}")
         out.append("No hand tuning (a default-`kl_bound` row, learning from the raw reward, "
-                   "at least its tuned row's mean less one sd, at the step budget): "
+                   f"at least its tuned row's mean less one sd, {where}): "
                    + "; ".join(parts) + ".")
     em = [by[v] for v in EM_DEFAULTS if v in by]
-    bb = [by[v] for v in BLACK_BOX if v in by]
+    bb = [by[v] for v in black_box if v in by]
     if em and bb:
         e, b = max(em, key=lambda r: _at(r)[0]), max(bb, key=lambda r: _at(r)[0])
         (em_, _), (bm, bs) = _at(e), _at(b)
         word = ("above it" if em_ >= bm else "within one sd of it" if em_ >= bm - bs else
                 f"below it by {bm - bs - em_:.1f} more than its sd")
         out.append(f"Beyond the peers (the best EM-family row at documented defaults against "
-                   f"the best black-box row, at the step budget): {e['label']} {em_:.1f} "
+                   f"the best black-box row, {where}): {e['label']} {em_:.1f} "
                    f"against {b['label']} {bm:.1f} +- {bs:.1f}: {word}"
                    + ("" if len(em) == len(EM_DEFAULTS) else
                       f" ({len(em)} of the {len(EM_DEFAULTS)} rows run; not run: "

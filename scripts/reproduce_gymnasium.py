@@ -7,7 +7,9 @@ alive, 1000 steps at most) and Pendulum-v1 (a cost: learned from ``exp(r / 2)`` 
 ``env.reward_exp = 2``, reported as the raw return), each with a linear policy from zero
 gains, 10 rollouts per iteration. PoWER and MCEM draw their exploration once per rollout;
 MCEM runs with long reward horizons (``gamma`` 0.99, ``delta`` 0.999) and with the thesis's
-(0.95, 0.99); CEM (3 elites of 10 candidates) beside them. Beside them, the wall time of one iteration of the same size on a JAX environment (the
+(0.95, 0.99); CEM (3 elites of 10 candidates) beside them; and PoWER and MCEM at their
+documented ``kl_bound``, REPS and MORE, each learning from the raw reward (Pendulum's
+transform off), with the two checks of issue 45 under each table. Beside them, the wall time of one iteration of the same size on a JAX environment (the
 synthetic problem's MCEM update, 10 rollouts of 500 steps, one seed), measured in this run.
 Writes ``OUT/gymnasium_results.{md,json}`` and ``OUT/img/gymnasium.png``.
 """
@@ -21,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from compare_locomotion import scale_free_lines
 from provenance import git_commit, machine
 
 from mcem_jax.experiments.config import load_runs
@@ -66,7 +69,38 @@ label = "CEM, 3 elites"
 algo.name = "cem"
 algo.H = {T}
 algo.elite = 3
+# the reward's scale found from the batch (issue 45): every transform off, documented defaults
+[variants.power_kl]
+label = "PoWER, kl_bound 1"
+env.reward_exp = 0.0
+algo.name = "power"
+algo.H = {T}
+algo.exploration = "episode"
+algo.kl_bound = 1.0
+[variants.mcem_kl]
+label = "MCEM, kl_bound 2"
+env.reward_exp = 0.0
+algo.name = "mcem"
+algo.T_max = {T}
+algo.exploration = "episode"
+algo.gamma = 0.99
+algo.delta = 0.999
+algo.kl_bound = 2.0
+[variants.reps]
+label = "REPS"
+env.reward_exp = 0.0
+algo.name = "reps"
+algo.H = {T}
+[variants.more]
+label = "MORE"
+env.reward_exp = 0.0
+algo.name = "more"
+algo.H = {T}
 """
+# issue 45's checks (compare_locomotion.scale_free_lines): each tuned row and its
+# default-kl_bound row, and the black-box rows the EM family is compared with
+KL_ROWS = {"power": "power_kl", "mcem_long": "mcem_kl"}
+BLACK_BOX = ("cem",)
 ENVS = {"CartPole-v1": dict(T=500, extra="", best=500.0),
         "InvertedPendulum-v5": dict(T=1000, extra="", best=1000.0),
         "Pendulum-v1": dict(T=200, extra="reward_exp = 2.0", best=None)}
@@ -126,7 +160,8 @@ def main() -> None:
             res = train(run, progress=False)
             y = res["eval_return"]
             per_it = (res["wall_s"] - res["first_iteration_s"]) / max(run.iterations - 1, 1)
-            rows[run.label] = dict(start=float(y[:, 0].mean()), final_mean=float(y[:, -1].mean()),
+            rows[run.label] = dict(variant=run.name, label=run.label,
+                                   start=float(y[:, 0].mean()), final_mean=float(y[:, -1].mean()),
                                    final_sd=float(y[:, -1].std()),
                                    best_seed=float(y[:, -1].max()), iteration_s=per_it / run.seeds,
                                    reached_best=(int(np.sum(y[:, -1] >= spec["best"]))
@@ -172,6 +207,10 @@ def write_page(report: dict, out: Path, seeds: int) -> None:
         worse = [lab for lab in block["rows"] if lab not in better]
         quote = lambda labs: "; ".join(f"'{lab}'" for lab in labs) or "none"
         lines += ["", f"Improved: {quote(better)}. Not improved: {quote(worse)}."]
+        rows = [dict(r, variant=r.get("variant"), label=label)
+                for label, r in block["rows"].items()]
+        lines += [x for line in scale_free_lines(rows, KL_ROWS, BLACK_BOX, "final return")
+                  for x in ("", line)]
         lines += ["", f"JAX environment, same size: {block['jax_iteration_s'] * 1e3:.2f} ms per "
                   "iteration and seed (compiled, median of 7 calls).", ""]
     with atomic(out / "gymnasium_results.md") as f:

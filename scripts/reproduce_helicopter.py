@@ -26,16 +26,20 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from compare_locomotion import scale_free_lines
 from provenance import git_commit, machine
 
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.evaluation import flight_record, flights
 from mcem_jax.experiments.plots import flight, learning_curves
 from mcem_jax.training.cache import enable_caches
+from mcem_jax.training.files import write_text
 from mcem_jax.training.loop import train_grouped
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = ["fig3_11", "fig3_12", "helicopter", "helicopter_wind"]
+CONFIGS = ["fig3_11", "fig3_12", "helicopter", "helicopter_wind", "helicopter_kl"]
+# issue 45's checks on the tuned set-up: helicopter_kl's rows against helicopter's tuned ones
+KL_ROWS = {"power": "power_kl", "mcem": "mcem_kl"}
 
 
 def fly(run, theta, n, seed=12345):
@@ -48,6 +52,29 @@ def fly(run, theta, n, seed=12345):
 def trajectory(run, theta, seed=12345):
     return flight_record(run.env, run.policy, theta, jax.random.key(seed),
                          jax.tree.map(jnp.asarray, run.hparams.env), T=6000)
+
+
+def scale_free(record: dict, docs: Path) -> list[str]:
+    """Issue 45's two lines for the tuned set-up (``compare_locomotion.scale_free_lines``):
+    ``helicopter_kl``'s rows (the raw cost) against ``helicopter``'s tuned ones, and the best
+    of them against CEM tuned on 9 points (``ablations_results.json``), where both are there."""
+    def row(key, variant):
+        means = [f["mean"] for f in record[key]["learned"]]
+        return dict(variant=variant, label=key, final_mean=float(np.mean(means)),
+                    final_sd=float(np.std(means)))
+    rows = [row(k, k.split("/")[1]) for k in (f"helicopter/{t}" for t in KL_ROWS)
+            if k in record]
+    rows += [row(k, k.split("/")[1]) for k in record if k.startswith("helicopter_kl/")]
+    abl = docs / "ablations_results.json"
+    cem = (json.loads(abl.read_text())["problems"].get("helicopter", {}).get("tuning", {})
+           .get("CEM") if abl.is_file() else None)
+    if cem:
+        rows.append(dict(variant="cem", label="CEM, tuned on 9 points (ablations)",
+                         final_mean=cem["tuned"]["final_mean"], final_sd=cem["tuned"]["final_sd"]))
+    if not any(r["label"].startswith("helicopter_kl/") for r in rows):
+        return []
+    return [x for line in scale_free_lines(rows, KL_ROWS, ("cem",), "mean score per flight")
+            for x in (line, "")]
 
 
 def main():
@@ -122,9 +149,10 @@ def main():
         sections["flight"] = ["One flight before and after learning: "
                               f"`img/helicopter_flight.png`, made by {stamp}.", ""]
     order = [k for k in CONFIGS + ["flight"] if k in sections]
-    lines = head + [line for k in order for line in sections[k]]
-    (out / "helicopter_results.md").write_text("\n".join(lines))
-    json_path.write_text(json.dumps({"sections": sections, "runs": record}))
+    lines = head + [line for k in order for line in sections[k]
+                    + (scale_free(record, out) if k == "helicopter_kl" else [])]
+    write_text(out / "helicopter_results.md", "\n".join(lines))
+    write_text(json_path, json.dumps({"sections": sections, "runs": record}))
     print(f"wrote {out / 'helicopter_results.md'}")
 
 

@@ -98,16 +98,24 @@ def block(docs: Path = ROOT / "docs") -> str:
     heli_cem = (f"CEM, tuned on 9 points ({abl['seeds']} seeds, [ablations](docs/ablations.md)): "
                 f"{tuned['tuned']['final_mean']:.0f} +- {tuned['tuned']['final_sd']:.0f}"
                 if tuned else "not run")
+    # the raw cost at the documented defaults (configs/helicopter_kl.toml), where it is run
+    heli_kl = "; ".join(f"{name} {score(k):.0f} +- {sd(k):.0f}" for name, k in (
+        ("MCEM", "helicopter_kl/mcem_kl"), ("PoWER", "helicopter_kl/power_kl"),
+        ("REPS", "helicopter_kl/reps"), ("MORE", "helicopter_kl/more"))
+        if k in heli) or "not rerun"
     lines.append(f"| helicopter, score per 6000-step flight (baseline {base:.0f}), tuned set-up | "
                  f"{score('helicopter/mcem'):.0f} +- {sd('helicopter/mcem'):.0f} | "
-                 f"{score('helicopter/power'):.0f} +- {sd('helicopter/power'):.0f} | not rerun | "
+                 f"{score('helicopter/power'):.0f} +- {sd('helicopter/power'):.0f} | {heli_kl} | "
                  f"{heli_cem} |")
     gym = _load(docs, "gymnasium_results.json")["envs"]["CartPole-v1"]
     pw = gym["rows"]["PoWER"]
     mc = next(r for k, r in gym["rows"].items() if k.startswith("MCEM, gamma 0.99"))
     cem = next((r for k, r in gym["rows"].items() if k.startswith("CEM")), None)
+    gym_kl = "; ".join(f"{name} {pm(gym['rows'][k])}" for name, k in (
+        ("MCEM", "MCEM, kl_bound 2"), ("PoWER", "PoWER, kl_bound 1"), ("REPS", "REPS"),
+        ("MORE", "MORE")) if k in gym["rows"]) or "not rerun"
     lines.append(f"| gymnasium CartPole-v1 (at most 500), flown outside JAX | {pm(mc)} "
-                 f"(long horizons) | {pm(pw)} | not rerun | "
+                 f"(long horizons) | {pm(pw)} | {gym_kl} | "
                  f"{'CEM: ' + pm(cem) if cem else 'not run'} |")
     lines += held_out_rows(docs)
     lines += locomotion_rows(docs)

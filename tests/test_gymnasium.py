@@ -201,7 +201,7 @@ def test_a_short_locomotion_run_of_every_variant(tmp_path):
     assert all(r["label"] in md for r in rows) and "Target" in md
 
 
-def test_the_locomotion_budget_in_steps_keeps_the_old_budgets_rows_as_earlier():
+def test_the_locomotion_budget_in_steps_keeps_the_old_budgets_rows_as_earlier(tmp_path):
     """scripts/compare_locomotion.py: HalfCheetah and Hopper train to 1,000,000 environment
     steps per seed (``train.env_steps``, every variant), on Ray with ``--backend ray``; rows
     measured at another budget move to the earlier rows with their commit, settings and steps
@@ -263,6 +263,27 @@ def test_the_locomotion_budget_in_steps_keeps_the_old_budgets_rows_as_earlier():
     assert "below it by 21.0" in loco.scale_free_lines([r("ars", 120.0, 20.0),
                                                          r("reps", 79.0, 1.0)])[0]
     assert loco.scale_free_lines(rows[:1]) == []
+    # the gymnasium page's own pairs (MCEM's tuned row is mcem_long) and black box (CEM)
+    import reproduce_gymnasium as gym
+    rows = [r("mcem_long", 100.0, 10.0), r("mcem_kl", 95.0, 1.0), r("cem", 120.0, 20.0),
+            r("more", 130.0, 1.0), r("ars", 200.0, 1.0)]
+    tuning, peers = loco.scale_free_lines(rows, gym.KL_ROWS, gym.BLACK_BOX, "final return")
+    assert "mcem_kl 95.0 against mcem_long 100.0 +- 10.0: reached" in tuning
+    assert "final return): more 130.0 against cem 120.0 +- 20.0: above it" in peers
+    # the helicopter's: helicopter_kl's rows against helicopter's tuned ones, and CEM's
+    heli = __import__("reproduce_helicopter")
+    flown = lambda *means: dict(learned=[dict(mean=m) for m in means])
+    record = {"helicopter/power": flown(-150.0, -160.0), "helicopter/mcem": flown(-300.0, -280.0),
+              "helicopter_kl/power_kl": flown(-170.0, -180.0), "helicopter_kl/reps": flown(-140.0),
+              "helicopter_wind/north3": flown(-1.0)}
+    tmp = tmp_path
+    (tmp / "ablations_results.json").write_text(json.dumps({"problems": {"helicopter": {
+        "tuning": {"CEM": {"tuned": {"final_mean": -349.0, "final_sd": 33.0}}}}}}))
+    tuning, _, peers, _ = heli.scale_free(record, tmp)
+    assert "helicopter_kl/power_kl -175.0 against helicopter/power -155.0 +- 5.0: short by 15.0" \
+        in tuning and "mcem" not in tuning
+    assert "helicopter_kl/reps -140.0 against CEM, tuned on 9 points (ablations) -349.0" in peers
+    assert heli.scale_free({k: v for k, v in record.items() if "_kl" not in k}, tmp) == []
 
 
 def test_an_episodes_return_is_one_reward_at_its_last_step():
