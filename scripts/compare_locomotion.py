@@ -320,6 +320,12 @@ def page(report: dict) -> str:
     return "\n".join(md)
 
 
+def join_notes(old: str | None, new: str) -> str:
+    """The report's note with ``new`` added (a note of the same text is not repeated): each
+    run's conditions stay beside the rows measured under them."""
+    return new if not old else old if new in old.split("; ") else f"{old}; {new}"
+
+
 def task_record(got: dict | None, commit: str | None, task: str, seeds: int,
                 iterations: int | None, steps: int, sets: list[str]) -> dict:
     """A task's record to train into: ``got`` (the report's, made by ``commit``) when its
@@ -350,7 +356,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "docs"))
     ap.add_argument("--page-only", action="store_true",
                     help="rewrite the page from OUT/locomotion_results.json")
-    ap.add_argument("--note", help="a line about the run's conditions, kept in the report "
+    ap.add_argument("--note", help="a line about the run's conditions, added to the report's "
                                    "and shown on the page (e.g. what else ran beside it)")
     args = ap.parse_args()
     out = Path(args.out)
@@ -372,8 +378,8 @@ def main() -> None:
     else:
         report.update(commit=started, machine=machine(), date=time.strftime("%Y-%m-%d"),
                       command=command)
-    if args.note:
-        report["note"] = args.note
+    if args.note:                    # added to the conditions of the runs recorded before
+        report["note"] = join_notes(report.get("note"), args.note)
     if not args.page_only:
         for task in tasks:
             iterations, steps = task_budget(task, args.iterations)

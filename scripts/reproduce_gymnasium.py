@@ -138,16 +138,23 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "docs")
     ap.add_argument("--page-only", action="store_true",
                     help="rewrite OUT/gymnasium_results.md from OUT/gymnasium_results.json")
+    ap.add_argument("--note", help="a line about the run's conditions (what else ran beside "
+                                   "it), kept in the report and shown on the page")
     args = ap.parse_args()
     if args.page_only:
         report = json.loads((args.out / "gymnasium_results.json").read_text())
+        if args.note:
+            report["note"] = args.note
+            with atomic(args.out / "gymnasium_results.json") as f:
+                json.dump(report, f, indent=1)
         write_page(report, args.out, int(report["command"].split("--seeds ")[1].split()[0]))
         return
     (args.out / "img").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     report = dict(commit=git_commit(), machine=machine(), date=time.strftime("%Y-%m-%d"),
                   command=f"python scripts/reproduce_gymnasium.py --seeds {args.seeds} "
-                          f"--iterations {args.iterations}", envs={})
+                          f"--iterations {args.iterations}", envs={},
+                  **({"note": args.note} if args.note else {}))
     panels = []
     for env_id, spec in ENVS.items():
         with tempfile.TemporaryDirectory() as tmp:         # the config, never left in OUT
@@ -188,10 +195,13 @@ def write_page(report: dict, out: Path, seeds: int) -> None:
              f"{report['date']}, {report['wall_s']:.0f} s. A linear policy from zero gains, "
              "exploration once per rollout (std 0.5 per gain), 10 rollouts per iteration, "
              f"{seeds} seeds; the return is the mean raw return of 5 deterministic "
-             "episodes. Pendulum learns from exp(r / 2). 'JAX' is one iteration of the same "
+             "episodes. Pendulum's PoWER, MCEM and CEM rows learn from exp(r / 2); the "
+             "`kl_bound` rows, REPS and MORE from the raw reward, every transform off. 'JAX' "
+             "is one iteration of the same "
              "size (10 rollouts, 5 evaluation episodes, the same steps) of MCEM on the "
              "synthetic problem, measured in the same run. 'Improved' means a final mean "
-             "above the start by more than two standard errors over the seeds.", ""]
+             "above the start by more than two standard errors over the seeds."
+             + (f" Conditions: {report['note']}." if report.get("note") else ""), ""]
     for env_id, block in report["envs"].items():
         img = f"img/gymnasium_{env_id.split('-')[0].lower()}.png"
         lines += [f"## {env_id}", "", f"![{env_id}]({img})", "",

@@ -107,7 +107,8 @@ def block(docs: Path = ROOT / "docs") -> str:
                  f"{score('helicopter/mcem'):.0f} +- {sd('helicopter/mcem'):.0f} | "
                  f"{score('helicopter/power'):.0f} +- {sd('helicopter/power'):.0f} | {heli_kl} | "
                  f"{heli_cem} |")
-    gym = _load(docs, "gymnasium_results.json")["envs"]["CartPole-v1"]
+    gym_report = _load(docs, "gymnasium_results.json")
+    gym, gym_note = gym_report["envs"]["CartPole-v1"], gym_report.get("note")
     pw = gym["rows"]["PoWER"]
     mc = next(r for k, r in gym["rows"].items() if k.startswith("MCEM, gamma 0.99"))
     cem = next((r for k, r in gym["rows"].items() if k.startswith("CEM")), None)
@@ -131,7 +132,9 @@ def block(docs: Path = ROOT / "docs") -> str:
               f"{ratio('old', 'c_s'):.1f}x the C reference). A CartPole iteration "
               f"flown in gymnasium takes {pw['iteration_s'] * 1e3:.0f} ms per seed (PoWER), "
               f"{pw['iteration_s'] / gym['jax_iteration_s']:.0f}x a JAX environment's iteration "
-              "of the same size.", END]
+              "of the same size" + (" (measured beside other work: [conditions]"
+                                    "(docs/gymnasium_results.md))" if gym_note else "") + ".",
+              END]
     return "\n".join(lines)
 
 

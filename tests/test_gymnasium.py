@@ -263,6 +263,9 @@ def test_the_locomotion_budget_in_steps_keeps_the_old_budgets_rows_as_earlier(tm
     assert "below it by 21.0" in loco.scale_free_lines([r("ars", 120.0, 20.0),
                                                          r("reps", 79.0, 1.0)])[0]
     assert loco.scale_free_lines(rows[:1]) == []
+    # a --note adds to the conditions already recorded, once
+    assert loco.join_notes(None, "b") == "b" and loco.join_notes("a", "b") == "a; b"
+    assert loco.join_notes("a; b", "b") == "a; b"
     # the gymnasium page's own pairs (MCEM's tuned row is mcem_long) and black box (CEM)
     import reproduce_gymnasium as gym
     rows = [r("mcem_long", 100.0, 10.0), r("mcem_kl", 95.0, 1.0), r("cem", 120.0, 20.0),
