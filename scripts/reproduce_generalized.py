@@ -32,7 +32,7 @@ import numpy as np
 from provenance import git_commit, machine
 
 from mcem_jax.core.randomize import nominal, read_models
-from mcem_jax.experiments.config import load_runs
+from mcem_jax.experiments.config import ConfigError, load_runs
 from mcem_jax.experiments.plots import test_set
 from mcem_jax.experiments.testset import fly_controllers
 from mcem_jax.training.cache import enable_caches
@@ -87,7 +87,11 @@ def main():
     if args.draw_winds:
         draw_winds(Path(args.draw_winds))
         return
-    runs = load_runs(CONFIG, [f"train.seeds={args.seeds}", *args.set])
+    try:
+        runs = load_runs(CONFIG, [f"train.seeds={args.seeds}", *args.set])
+    except ConfigError as e:          # a bad --set: one line, before anything is written
+        print(f"--set: {e}", file=sys.stderr)
+        sys.exit(2)
     if args.variants:
         unknown = sorted(set(args.variants) - {r.name for r in runs})
         if unknown:          # before anything is written

@@ -313,6 +313,11 @@ def test_the_generalized_helicopter_script_runs_and_its_verdicts_are_its_numbers
                           "nope"], cwd=root / "scripts", capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
     assert "--variants: unknown ['nope']" in bad.stderr and not (tmp_path / "bad").exists()
+    bad = subprocess.run([*script, "--out", str(tmp_path / "bad"), "--set",
+                          'algo.variance="adapt"'], cwd=root / "scripts", capture_output=True,
+                         text=True)           # a key CMA-ES's variants do not take
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "algo.variance" in bad.stderr and not (tmp_path / "bad").exists()
     calm, wind = record["variants"]["power_calm"], record["variants"]["power_winds"]
     met = wind["summary"]["crashes"] == 0 and wind["summary"]["mean"] > calm["summary"]["mean"]
     assert ("): met.**" if met else "): not met.**") in page
