@@ -58,21 +58,22 @@ def scale_free(record: dict, docs: Path) -> list[str]:
     """Issue 45's two lines for the tuned set-up (``compare_locomotion.scale_free_lines``):
     ``helicopter_kl``'s rows (the raw cost) against ``helicopter``'s tuned ones, and the best
     of them against CEM tuned on 9 points (``ablations_results.json``), where both are there."""
-    def row(key, variant):
+    kl = [k for k in record if k.startswith("helicopter_kl/")]
+    if not kl:
+        return []
+
+    def row(key):
         means = [f["mean"] for f in record[key]["learned"]]
-        return dict(variant=variant, label=key, final_mean=float(np.mean(means)),
+        return dict(variant=key.split("/")[1], label=key, final_mean=float(np.mean(means)),
                     final_sd=float(np.std(means)))
-    rows = [row(k, k.split("/")[1]) for k in (f"helicopter/{t}" for t in KL_ROWS)
-            if k in record]
-    rows += [row(k, k.split("/")[1]) for k in record if k.startswith("helicopter_kl/")]
+    rows = [row(k) for k in (f"helicopter/{t}" for t in KL_ROWS) if k in record]
+    rows += [row(k) for k in kl]
     abl = docs / "ablations_results.json"
     cem = (json.loads(abl.read_text())["problems"].get("helicopter", {}).get("tuning", {})
            .get("CEM") if abl.is_file() else None)
     if cem:
         rows.append(dict(variant="cem", label="CEM, tuned on 9 points (ablations)",
                          final_mean=cem["tuned"]["final_mean"], final_sd=cem["tuned"]["final_sd"]))
-    if not any(r["label"].startswith("helicopter_kl/") for r in rows):
-        return []
     return [x for line in scale_free_lines(rows, KL_ROWS, ("cem",), "mean score per flight")
             for x in (line, "")]
 

@@ -112,11 +112,8 @@ def block(docs: Path = ROOT / "docs") -> str:
     pw = gym["rows"]["PoWER"]
     mc = next(r for k, r in gym["rows"].items() if k.startswith("MCEM, gamma 0.99"))
     cem = next((r for k, r in gym["rows"].items() if k.startswith("CEM")), None)
-    gym_kl = "; ".join(f"{name} {pm(gym['rows'][k])}" for name, k in (
-        ("MCEM", "MCEM, kl_bound 2"), ("PoWER", "PoWER, kl_bound 1"), ("REPS", "REPS"),
-        ("MORE", "MORE")) if k in gym["rows"]) or "not rerun"
     lines.append(f"| gymnasium CartPole-v1 (at most 500), flown outside JAX | {pm(mc)} "
-                 f"(long horizons) | {pm(pw)} | {gym_kl} | "
+                 f"(long horizons) | {pm(pw)} | {kl_cell(gym['rows'], sd=True)} | "
                  f"{'CEM: ' + pm(cem) if cem else 'not run'} |")
     lines += held_out_rows(docs)
     lines += locomotion_rows(docs)

@@ -279,14 +279,14 @@ def test_the_locomotion_budget_in_steps_keeps_the_old_budgets_rows_as_earlier(tm
     record = {"helicopter/power": flown(-150.0, -160.0), "helicopter/mcem": flown(-300.0, -280.0),
               "helicopter_kl/power_kl": flown(-170.0, -180.0), "helicopter_kl/reps": flown(-140.0),
               "helicopter_wind/north3": flown(-1.0)}
-    tmp = tmp_path
-    (tmp / "ablations_results.json").write_text(json.dumps({"problems": {"helicopter": {
+    (tmp_path / "ablations_results.json").write_text(json.dumps({"problems": {"helicopter": {
         "tuning": {"CEM": {"tuned": {"final_mean": -349.0, "final_sd": 33.0}}}}}}))
-    tuning, _, peers, _ = heli.scale_free(record, tmp)
+    tuning, _, peers, _ = heli.scale_free(record, tmp_path)
     assert "helicopter_kl/power_kl -175.0 against helicopter/power -155.0 +- 5.0: short by 15.0" \
         in tuning and "mcem" not in tuning
     assert "helicopter_kl/reps -140.0 against CEM, tuned on 9 points (ablations) -349.0" in peers
-    assert heli.scale_free({k: v for k, v in record.items() if "_kl" not in k}, tmp) == []
+    assert heli.scale_free({k: v for k, v in record.items() if "_kl" not in k},
+                           tmp_path) == []
 
 
 def test_an_episodes_return_is_one_reward_at_its_last_step():
