@@ -1,5 +1,6 @@
-"""Test-wide settings: the compilation cache goes to a temporary folder, not ~/.cache; the
-tests that run in the slow tier only (:data:`SLOW_TIER`, besides those marked in their files).
+"""Test-wide settings: the compilation cache, on in every process, goes to a temporary folder,
+not ~/.cache; the tests that run in the slow tier only (:data:`SLOW_TIER`, besides those
+marked in their files).
 
 The folder is made once per ``pytest`` command and shared by its ``-n`` workers (they inherit
 the environment), so a program one worker compiled is a cache hit for the other. It is removed
@@ -17,6 +18,12 @@ if "MCEM_JAX_CACHE_DIR" not in os.environ:      # not in the -n workers: they in
     os.environ["MCEM_JAX_CACHE_DIR"] = tempfile.mkdtemp(prefix="mcem-jax-test-cache-")
     # hundreds of MB of programs a run, gone with the command that made them
     atexit.register(shutil.rmtree, os.environ["MCEM_JAX_CACHE_DIR"], ignore_errors=True)
+
+# ... and on from the start in every process, as every command turns it on: a test that builds
+# a program another test (or worker) compiled loads it instead of compiling it again
+from mcem_jax.training.cache import enable_compilation_cache  # noqa: E402
+
+enable_compilation_cache()
 
 
 # Tests that keep their check in the slow tier (python -m pytest -m slow) so that the fast one
@@ -119,3 +126,4 @@ from helpers import QUAD_ENV  # noqa: E402
 from mcem_jax.envs import register_env  # noqa: E402
 
 register_env(QUAD_ENV)
+

@@ -211,3 +211,23 @@ def full_disk(monkeypatch, *names: str) -> set:
         return real(src, dst)
     monkeypatch.setattr(files.os, "replace", full)
     return victims
+
+
+_flyers: dict = {}
+
+
+def flown(env, policy, theta, sigma, horizons, keys, env_params, reducer=None, **kw):
+    """``mcem_jax.core.rollout.rollouts`` compiled once per environment, policy, reducer and
+    static setting (run eagerly, each of its loops compiles alone: several times the time).
+    Array arguments (``scenario``, ``eps``) are traced, the rest static."""
+    import jax
+
+    from mcem_jax.core.rollout import rollouts
+
+    traced = {k: v for k, v in kw.items() if isinstance(v, (jax.Array, np.ndarray))}
+    static = tuple(sorted((k, v) for k, v in kw.items() if k not in traced))
+    key = (env, policy, reducer, static, tuple(sorted(traced)))
+    if key not in _flyers:
+        _flyers[key] = jax.jit(lambda th, sg, h, ks, p, tr: rollouts(
+            env, policy, th, sg, h, ks, p, reducer, **dict(static), **tr))
+    return _flyers[key](theta, sigma, horizons, keys, env_params, traced)

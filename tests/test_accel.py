@@ -5,11 +5,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import QUAD_ENV, QuadParams, direct_update, em_stats, reward_to_go
+from helpers import QUAD_ENV, QuadParams, direct_update, em_stats, flown, reward_to_go
 
 from mcem_jax.core.horizons import geometric_weights, sample_horizons
 from mcem_jax.core.policies import linear
-from mcem_jax.core.rollout import evaluate, rollouts
+from mcem_jax.core.rollout import evaluate
 from mcem_jax.experiments.registry import get_env, get_policy
 from mcem_jax.methods.accel import reuse, variance
 from mcem_jax.methods.accel.line_search import line_search
@@ -154,10 +154,10 @@ def _recorded(theta, key, m=6, T=30, noise=0.01, gamma=0.9, delta=0.99):
     """Rollouts of the synthetic problem with their trajectories (float64)."""
     b0, rho = geometric_weights(gamma, delta)
     horizons = sample_horizons(jax.random.fold_in(key, 1), m, delta, T, "renormalise")
-    stats, traj = rollouts(SYN, SYN_POLICY, theta, jnp.ones(2), horizons, jax.random.split(key, m),
-                           SYN.make_params(noise=noise),
-                           em_stats(SYN, SYN_POLICY, b0, rho, jnp.result_type(theta), True),
-                           T_max=T, trajectory=True)
+    stats, traj = flown(SYN, SYN_POLICY, theta, jnp.ones(2), horizons, jax.random.split(key, m),
+                        SYN.make_params(noise=noise),
+                        em_stats(SYN, SYN_POLICY, b0, rho, jnp.result_type(theta), True),
+                        T_max=T, trajectory=True)
     b = np.asarray(b0 * rho ** np.arange(T))
     return stats, traj, horizons, b
 
@@ -224,9 +224,9 @@ def test_buffer_keeps_the_best_rollouts_of_all_iterations():
     for i in range(4):
         key = jax.random.key(10 + i)
         _, k_r = jax.random.split(key)
-        stats, _ = rollouts(SYN, SYN_POLICY, state.theta, jnp.ones(2), jnp.full((m,), H - 1),
-                            jax.random.split(k_r, m), hp.env,
-                            T_max=H, rng_block=cfg.resolved().rng_block)
+        stats, _ = flown(SYN, SYN_POLICY, state.theta, jnp.ones(2), jnp.full((m,), H - 1),
+                         jax.random.split(k_r, m), hp.env,
+                         T_max=H, rng_block=cfg.resolved().rng_block)
         seen += [(float(r), np.asarray(state.theta)) for r in np.asarray(stats.ret[:, 0])]
         state, _ = jax.jit(alg.update)(state, key, hp)
         best = sorted(seen, key=lambda x: -x[0])[:N]

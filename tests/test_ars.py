@@ -35,7 +35,7 @@ def test_pairs_are_antithetic_and_share_their_key():
     run = load_runs({"env": {"name": "synthetic"},
                      "algo": {"name": "ars", "rollouts": 8, "H": 20, "sigma": 0.2}})[0]
     alg = run.method.make(run.env, run.policy, run.config)
-    plan = alg.ask(alg.init(jnp.zeros(2)), jax.random.key(0), run.hparams)
+    plan = jax.jit(alg.ask)(alg.init(jnp.zeros(2)), jax.random.key(0), run.hparams)
     eps = np.asarray(plan.eps[:, 0])
     np.testing.assert_array_equal(eps[:4], -eps[4:])
     data = np.asarray(jax.random.key_data(plan.keys))

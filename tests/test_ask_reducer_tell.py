@@ -10,10 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import flown
 
 from mcem_jax.cli import main
 from mcem_jax.core.base import Results
-from mcem_jax.core.rollout import rollouts
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.session import open_session
 
@@ -49,11 +49,11 @@ def project(tmp_path, monkeypatch):
     return folder
 
 
-def flown(run, plan, hp):
+def fly(run, plan, hp):
     """A plan's rollouts flown in JAX step by step and recorded, as a robot would report them."""
-    _, traj = rollouts(run.env, run.policy, plan.theta, jnp.zeros_like(plan.theta),
-                       plan.horizons, plan.keys, hp.env, T_max=int(plan.steps), eps=plan.eps,
-                       trajectory=True)
+    _, traj = flown(run.env, run.policy, plan.theta, jnp.zeros_like(plan.theta),
+                    plan.horizons, plan.keys, hp.env, T_max=int(plan.steps), eps=plan.eps,
+                    trajectory=True)
     return traj
 
 
@@ -64,8 +64,8 @@ def test_tell_on_the_recorded_rollouts_of_ask_equals_the_derived_update(project)
     state = alg.init(jnp.asarray(run.theta0, jnp.float32))
     for i in range(3):
         key = jax.random.key(i)
-        plan = alg.ask(state, key, hp)
-        traj = flown(run, plan, hp)
+        plan = jax.jit(alg.ask)(state, key, hp)
+        traj = fly(run, plan, hp)
         told, m_told = jax.jit(alg.tell)(state, plan, Results(traj.reward, traj.mask), hp)
         new, m_new = jax.jit(alg.update)(state, key, hp)
         # one reducer over the same steps; the two programs round apart at most
@@ -89,7 +89,7 @@ def test_run_sweep_and_a_session_learn_the_same_parameters(project, capsys):
     session = open_session(project / "session", cfg)
     for _ in range(3):
         plan = session.ask()
-        traj = flown(session.run, plan, session.hp)
+        traj = fly(session.run, plan, session.hp)
         r = np.asarray(traj.reward)[..., 0]
         session.tell(dict(iteration=int(plan.iteration),
                           rewards=[r[i, :h + 1].tolist()

@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import flown
 
 from mcem_jax import Results
-from mcem_jax.core.rollout import rollouts
 from mcem_jax.experiments.registry import get_env, get_policy
 from mcem_jax.methods.em import EMConfig, EMHParams, make_em
 
@@ -22,10 +22,10 @@ def fly(alg, cfg, state, plan, hp):
     """The plan's rollouts in JAX, step by step, as an outside program would report them."""
     c = cfg.resolved()
     given = {"eps": plan.eps} if c.covariance == "full" else {}   # drawn from L, not sigma
-    _, traj = rollouts(SYN, SYN_POLICY, state.theta, hp.sigma * state.sigma_scale,
-                       plan.horizons, plan.keys, hp.env,
-                       T_max=c.T_max, per_episode=c.exploration == "episode",
-                       rng_block=c.rng_block, trajectory=True, **given)
+    _, traj = flown(SYN, SYN_POLICY, state.theta, hp.sigma * state.sigma_scale,
+                    plan.horizons, plan.keys, hp.env,
+                    T_max=c.T_max, per_episode=c.exploration == "episode",
+                    rng_block=c.rng_block, trajectory=True, **given)
     return traj
 
 
@@ -84,22 +84,22 @@ def test_failed_rollouts_are_left_out_and_early_ends_are_masks():
     cfg = EMConfig(algo="power", rollouts=8, T_max=20)
     alg = make_em(SYN, SYN_POLICY, cfg)
     state = alg.init(jnp.array([-4.0, 2.0]))
-    plan = alg.ask(state, jax.random.key(1), HP)
+    plan = jax.jit(alg.ask)(state, jax.random.key(1), HP)
     rewards = jax.random.uniform(jax.random.key(2), (8, 20, 1))
     failed = jnp.zeros(8, bool).at[3].set(True)
     nan_rewards = rewards.at[3].set(jnp.nan)                  # a failed rollout's garbage
-    a, ma = alg.tell(state, plan, Results(nan_rewards, failed=failed), HP)
+    a, ma = jax.jit(alg.tell)(state, plan, Results(nan_rewards, failed=failed), HP)
     keep = np.arange(8) != 3                                  # the same without rollout 3
     plan7 = plan._replace(horizons=plan.horizons[keep], eps=plan.eps[keep], keys=plan.keys[keep])
     alg7 = make_em(SYN, SYN_POLICY, cfg._replace(rollouts=7))
-    b, _ = alg7.tell(state, plan7, Results(rewards[keep]), HP)
+    b, _ = jax.jit(alg7.tell)(state, plan7, Results(rewards[keep]), HP)
     np.testing.assert_allclose(np.asarray(a.theta), np.asarray(b.theta), rtol=1e-6)
     assert int(ma.nonfinite_rollouts) == 1
     # a rollout that ended at step 9 says so with its mask: later rewards do not count
     mask = jnp.arange(20)[None, :] < jnp.full((8, 1), 10)
-    c, mc = alg.tell(state, plan, Results(rewards, mask=mask), HP)
-    d, _ = alg.tell(state, plan, Results(jnp.where(mask[..., None], rewards, 99.0), mask=mask),
-                    HP)
+    c, mc = jax.jit(alg.tell)(state, plan, Results(rewards, mask=mask), HP)
+    d, _ = jax.jit(alg.tell)(state, plan,
+                             Results(jnp.where(mask[..., None], rewards, 99.0), mask=mask), HP)
     np.testing.assert_allclose(np.asarray(c.theta), np.asarray(d.theta), rtol=1e-6)
     assert int(mc.env_steps) == 80
 
@@ -193,9 +193,9 @@ def _make(name, **algo):
 def _fly_exploring(plan, hp, per_episode):
     """A gradient method's plan flown as its update flies it (exploration from the keys)."""
     sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, jnp.float32), plan.theta.shape)
-    _, traj = rollouts(SYN, SYN_POLICY, plan.theta, sigma, plan.horizons, plan.keys, hp.env,
-                       T_max=int(plan.steps), per_episode=per_episode,
-                       trajectory=True)
+    _, traj = flown(SYN, SYN_POLICY, plan.theta, sigma, plan.horizons, plan.keys, hp.env,
+                    T_max=int(plan.steps), per_episode=per_episode,
+                    trajectory=True)
     np.testing.assert_array_equal(np.asarray(traj.eps),
                                   np.broadcast_to(np.asarray(plan.eps), traj.eps.shape))
     return Results(traj.reward, traj.mask)
@@ -270,15 +270,16 @@ def test_a_black_box_tell_leaves_out_failed_candidates():
     """CEM told that its best candidate failed refits to the others."""
     alg, hp, _ = _make("cem", rollouts=10, H=20, sigma=1.0, elite=3)
     state = alg.init(jnp.array([-4.0, 2.0]))
-    plan = alg.ask(state, jax.random.key(4), hp)
+    plan = jax.jit(alg.ask)(state, jax.random.key(4), hp)
     rewards = jnp.broadcast_to(jnp.arange(10.0)[:, None, None], (10, 20, 1))
-    got, metrics = alg.tell(state, plan, Results(rewards), hp)
+    got, metrics = jax.jit(alg.tell)(state, plan, Results(rewards), hp)
     cands = np.asarray(plan.parameters()[:, 0])
     np.testing.assert_allclose(np.asarray(got.theta), cands[7:].mean(0), rtol=1e-5)
     failed = jnp.zeros(10, bool).at[9].set(True)
-    got, metrics = alg.tell(state, plan, Results(rewards.at[9].set(jnp.nan), failed=failed), hp)
+    got, metrics = jax.jit(alg.tell)(state, plan,
+                                     Results(rewards.at[9].set(jnp.nan), failed=failed), hp)
     np.testing.assert_allclose(np.asarray(got.theta), cands[6:9].mean(0), rtol=1e-5)
     assert int(metrics.nonfinite_rollouts) == 1
     # negative rewards are fine for CEM: only the ranking matters
-    got, _ = alg.tell(state, plan, Results(rewards - 100.0), hp)
+    got, _ = jax.jit(alg.tell)(state, plan, Results(rewards - 100.0), hp)
     np.testing.assert_allclose(np.asarray(got.theta), cands[7:].mean(0), rtol=1e-5)

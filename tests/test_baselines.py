@@ -9,10 +9,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import flown
 
 from mcem_jax.core.base import Results
 from mcem_jax.core.policies import linear
-from mcem_jax.core.rollout import rollouts
 from mcem_jax.core.statistics import returns_from_steps
 from mcem_jax.envs.base import Env
 from mcem_jax.experiments.config import ConfigError, load_runs
@@ -26,9 +26,9 @@ def explore(env, policy, theta, sigma, key, env_params, m, H, per_episode):
     """``m`` exploring rollouts of ``H`` steps, as the gradient methods' update flies them:
     ``(stats, trajectory, live, rewards, good)``."""
     horizons = jnp.full((m,), H - 1, jnp.int32)
-    stats, traj = rollouts(env, policy, theta, sigma, horizons, jax.random.split(key, m),
-                           env_params, T_max=H, per_episode=per_episode,
-                           trajectory=True)
+    stats, traj = flown(env, policy, theta, sigma, horizons, jax.random.split(key, m),
+                        env_params, T_max=H, per_episode=per_episode,
+                        trajectory=True)
     got = returns_from_steps(Results(traj.reward, traj.mask, ~stats.finite), horizons)
     return stats, traj, got.live.astype(theta.dtype), got.rewards, got.good
 

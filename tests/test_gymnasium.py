@@ -320,11 +320,11 @@ def test_power_on_an_episodic_reward_is_reward_weighted_regression():
     alg = run.method.make(run.env, run.policy, run.config)
     hp = jax.tree.map(jnp.asarray, run.hparams)
     state = alg.init(jnp.asarray([0.2, -0.1], jnp.float32))
-    plan = alg.ask(state, jax.random.key(3), hp)
+    plan = jax.jit(alg.ask)(state, jax.random.key(3), hp)
     raw = np.random.default_rng(0).normal(size=(6, 5, 1)) * 3
     mask = np.ones((6, 5), bool)
     rewards = episodic(raw, mask, 4.0)
-    new, _ = alg.tell(state, plan, Results(jnp.asarray(rewards, jnp.float32),
+    new, _ = jax.jit(alg.tell)(state, plan, Results(jnp.asarray(rewards, jnp.float32),
                                            jnp.asarray(mask)), hp)
     w = np.exp((raw.sum((1, 2)) - raw.sum((1, 2)).max()) / 4.0)
     eps = np.asarray(plan.eps)[:, 0]

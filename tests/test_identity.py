@@ -4,10 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import direct_update, power_update
+from helpers import direct_update, flown, power_update
 
 from mcem_jax.core.horizons import geometric_weights
-from mcem_jax.core.rollout import rollouts
 from mcem_jax.core.statistics import accumulate, init_stats
 from mcem_jax.experiments.registry import get_env, get_policy
 from mcem_jax.methods.em import EMConfig, EMHParams, m_step, make_em
@@ -93,9 +92,10 @@ def test_mcem_with_fixed_horizon_and_constant_b_is_power_real_rollouts(explorati
         new, _ = jax.jit(alg.update)(alg.init(theta), key, hp)
         # the same rollouts, recorded step by step, and PoWER's update computed directly
         _, k_r = jax.random.split(key)
-        _, traj = rollouts(env, policy, theta, hp.sigma, jnp.full((m,), H - 1), jax.random.split(k_r, m),
-                           hp.env, T_max=H, per_episode=exploration == "episode",
-                           rng_block=cfg.resolved().rng_block, trajectory=True)
+        _, traj = flown(env, policy, theta, hp.sigma, jnp.full((m,), H - 1),
+                        jax.random.split(k_r, m), hp.env, T_max=H,
+                        per_episode=exploration == "episode", rng_block=cfg.resolved().rng_block,
+                        trajectory=True)
         want = power_update(theta, traj.eps, traj.reward[..., 0])
         assert np.all(np.asarray(traj.mask))
         np.testing.assert_allclose(np.asarray(new.theta), want, rtol=1e-10)

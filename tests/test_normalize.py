@@ -9,14 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import assert_one_line_refusal, trained_after_an_interrupt
+from helpers import assert_one_line_refusal, flown, trained_after_an_interrupt
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mcem_jax.cli import main
 from mcem_jax.core.base import Results
 from mcem_jax.core.normalize import MIN_STD, Moments, Normalized, NormState, ObsNorm
-from mcem_jax.core.rollout import rollouts
 from mcem_jax.experiments.config import ConfigError, load_runs
 
 THETA0 = [-4.0, 2.0]
@@ -73,11 +72,11 @@ def test_the_policy_flies_on_normalised_observations_and_records_the_raw_ones():
     keys = jax.random.split(jax.random.key(0), 4)
     horizons = jnp.full((4,), 14, jnp.int32)
     shift, scale = jnp.array([0.5, -0.2]), jnp.array([2.0, 0.25])
-    _, plain = rollouts(run.env, run.policy, theta, jnp.zeros(2), horizons, keys,
-                        run.hparams.env, T_max=15, explore=False, trajectory=True)
-    _, normed = rollouts(run.env, run.policy, theta, jnp.zeros(2), horizons, keys,
-                         Normalized(run.hparams.env, shift, scale), T_max=15, explore=False,
-                         trajectory=True)
+    _, plain = flown(run.env, run.policy, theta, jnp.zeros(2), horizons, keys,
+                     run.hparams.env, T_max=15, explore=False, trajectory=True)
+    _, normed = flown(run.env, run.policy, theta, jnp.zeros(2), horizons, keys,
+                      Normalized(run.hparams.env, shift, scale), T_max=15, explore=False,
+                      trajectory=True)
     np.testing.assert_array_equal(np.asarray(plain.obs[:, 0]), np.asarray(normed.obs[:, 0]))
     want = jax.vmap(jax.vmap(run.policy.apply, (None, 0)), (None, 0))(
         theta, (normed.obs - shift) * scale)
@@ -86,9 +85,9 @@ def test_the_policy_flies_on_normalised_observations_and_records_the_raw_ones():
 
 
 def _flown(run, plan, state):
-    _, traj = rollouts(run.env, run.policy, plan.theta, jnp.zeros_like(plan.theta),
-                       plan.horizons, plan.keys, Normalized(run.hparams.env, *plan.norm),
-                       T_max=int(plan.steps), eps=plan.eps, trajectory=True)
+    _, traj = flown(run.env, run.policy, plan.theta, jnp.zeros_like(plan.theta),
+                    plan.horizons, plan.keys, Normalized(run.hparams.env, *plan.norm),
+                    T_max=int(plan.steps), eps=plan.eps, trajectory=True)
     return traj
 
 
@@ -132,7 +131,7 @@ def test_tell_on_the_observations_is_the_update_and_learns_the_statistics(algo):
     np.testing.assert_allclose(np.asarray(state.obs.mean), every.mean(0), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(np.asarray(state.obs.std()), every.std(0, ddof=1), rtol=1e-3)
     with pytest.raises(ValueError, match="Results.obs"):
-        alg.tell(state, plan, Results(traj.reward, traj.mask), hp)
+        jax.jit(alg.tell)(state, plan, Results(traj.reward, traj.mask), hp)
 
 
 def test_a_line_search_flies_under_the_normaliser_and_counts_its_rollouts():

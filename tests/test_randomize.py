@@ -9,13 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import flown
 
 from mcem_jax.cli import main
 from mcem_jax.core.base import Results
 from mcem_jax.core.environment import Env, ParamError
 from mcem_jax.core.policies import linear
 from mcem_jax.core.randomize import Randomized, model_key, models, nominal, parse
-from mcem_jax.core.rollout import rollouts
 from mcem_jax.experiments.config import ConfigError, load_runs
 from mcem_jax.training.loop import train, train_grouped
 
@@ -62,8 +62,8 @@ def test_each_rollout_draws_its_own_model_from_its_key():
     params = parse({"gain": {"uniform": [0.0, 2.0]}}, GAIN, GAIN.default_params())
     keys = jax.random.split(jax.random.key(0), 64)
     pol = linear(1)
-    run = jax.jit(lambda k: rollouts(GAIN, pol, jnp.zeros(1), jnp.zeros(1),
-                                     jnp.full((64,), 9, jnp.int32), k, params, T_max=10)[0])
+    run = jax.jit(lambda k: flown(GAIN, pol, jnp.zeros(1), jnp.zeros(1),
+                                  jnp.full((64,), 9, jnp.int32), k, params, T_max=10)[0])
     got = np.asarray(run(keys).ret[:, 0])
     drawn = np.asarray(models(keys, params).gain)
     np.testing.assert_allclose(got, 10 * np.exp(-drawn), rtol=1e-5)    # the rollout's own model
@@ -104,8 +104,8 @@ def test_the_plan_carries_the_models_and_tell_on_the_updates_rollouts_is_the_upd
         assert x1.shape == (12,) and len(set(x1.tolist())) > 1
         assert np.all(np.min(np.abs(x1[:, None] - np.array([0.8, 1.0, 1.2])), 1) < 1e-6)
         sigma = hp.sigma * state.sigma_scale
-        _, traj = rollouts(run.env, run.policy, state.theta, sigma, plan.horizons, plan.keys,
-                           hp.env, T_max=cfg.T_max, rng_block=cfg.rng_block, trajectory=True)
+        _, traj = flown(run.env, run.policy, state.theta, sigma, plan.horizons, plan.keys,
+                        hp.env, T_max=cfg.T_max, rng_block=cfg.rng_block, trajectory=True)
         np.testing.assert_allclose(np.asarray(traj.obs[:, 0, 0]), x1, atol=0.2)
         told, _ = jax.jit(alg.tell)(state, plan, Results(traj.reward, traj.mask), hp)
         new, _ = jax.jit(alg.update)(state, key, hp)

@@ -10,10 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import flown
 
 from mcem_jax import Results
 from mcem_jax.core import scenarios
-from mcem_jax.core.rollout import rollouts
 from mcem_jax.experiments.config import ConfigError, load_runs
 from mcem_jax.methods.em import as_em_config
 
@@ -41,9 +41,9 @@ def fly(run, plan, hp, state=None):
         explore = dict(sigma=hp.sigma * state.sigma_scale, rng_block=cfg.rng_block,
                        per_episode=cfg.exploration == "episode")
     sigma = explore.pop("sigma")
-    _, traj = rollouts(run.env, run.policy, plan.theta, sigma, plan.horizons, plan.keys,
-                       hp.env, T_max=int(plan.steps), trajectory=True,
-                       scenario=plan.scenario_keys, **explore)
+    _, traj = flown(run.env, run.policy, plan.theta, sigma, plan.horizons, plan.keys,
+                    hp.env, T_max=int(plan.steps), trajectory=True,
+                    scenario=plan.scenario_keys, **explore)
     return Results(traj.reward, traj.mask)
 
 
@@ -57,22 +57,22 @@ def test_rollouts_on_one_scenario_differ_only_by_their_exploration(block):
     s = jax.random.split(jax.random.key(2), 2)
     shared = jnp.stack([s[0]] * 3 + [s[1]] * 3)
     h = jnp.full((6,), T - 1, jnp.int32)
-    flat = lambda explore, **kw: rollouts(env, policy, theta, sigma, h, own, params, T_max=T,
-                                          explore=explore, rng_block=block, **kw)[0].ret[:, 0]
+    flat = lambda explore, **kw: flown(env, policy, theta, sigma, h, own, params, T_max=T,
+                                       explore=explore, rng_block=block, **kw)[0].ret[:, 0]
     quiet = np.asarray(flat(False, scenario=shared))
     assert np.all(quiet[:3] == quiet[0]) and np.all(quiet[3:] == quiet[3])
     assert quiet[0] != quiet[3]                      # two models, two noises
     # a rollout on scenario s without exploration is the rollout whose own key is s
-    alone = rollouts(env, policy, theta, sigma, h, shared, params, T_max=T, explore=False,
-                     rng_block=block)[0].ret[:, 0]
+    alone = flown(env, policy, theta, sigma, h, shared, params, T_max=T, explore=False,
+                  rng_block=block)[0].ret[:, 0]
     np.testing.assert_array_equal(quiet, np.asarray(alone))
     explored = np.asarray(flat(True, scenario=shared))
     assert len(set(explored[:3].tolist())) == 3      # its own exploration each
     # the exploration is the rollout's own key's, with or without a scenario
-    mine = rollouts(env, policy, theta, sigma, h, own, params.nominal, T_max=T,
-                    rng_block=block, trajectory=True)[1].eps
-    theirs = rollouts(env, policy, theta, sigma, h, own, params, T_max=T, rng_block=block,
-                      trajectory=True, scenario=shared)[1].eps
+    mine = flown(env, policy, theta, sigma, h, own, params.nominal, T_max=T,
+                 rng_block=block, trajectory=True)[1].eps
+    theirs = flown(env, policy, theta, sigma, h, own, params, T_max=T, rng_block=block,
+                   trajectory=True, scenario=shared)[1].eps
     np.testing.assert_array_equal(np.asarray(mine), np.asarray(theirs))
 
 

@@ -9,9 +9,9 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import flown
 
 from mcem_jax.cli import main
-from mcem_jax.core.rollout import rollouts
 from mcem_jax.experiments.config import load_runs
 from mcem_jax.experiments.session import open_session
 from mcem_jax.training.loop import train
@@ -41,10 +41,10 @@ eval_steps = 30
 def results_of(run, session, plan):
     """The plan's rollouts flown in JAX from its keys, reported as a robot would (ragged)."""
     sigma = session.hp.sigma * session.state.sigma_scale
-    _, traj = rollouts(run.env, run.policy, plan.theta, jnp.broadcast_to(sigma, plan.theta.shape),
-                       plan.horizons, plan.keys, session.hp.env,
-                       T_max=int(plan.steps), rng_block=run.config.resolved().rng_block,
-                       trajectory=True)
+    _, traj = flown(run.env, run.policy, plan.theta, jnp.broadcast_to(sigma, plan.theta.shape),
+                    plan.horizons, plan.keys, session.hp.env,
+                    T_max=int(plan.steps), rng_block=run.config.resolved().rng_block,
+                    trajectory=True)
     r = np.asarray(traj.reward)[..., 0]
     return dict(iteration=int(plan.iteration),
                 rewards=[r[i, :h + 1].tolist() for i, h in enumerate(np.asarray(plan.horizons))])

@@ -65,7 +65,7 @@ def test_negative_rewards_are_a_clear_error():
 @pytest.mark.slow
 def test_negative_rewards_leave_theta_unchanged_in_the_bare_update():
     alg = make_em(COUNT_ENV, linear(2), EMConfig(rollouts=8, T_max=10))
-    state, metrics = alg.update(alg.init(jnp.ones(2)), jax.random.key(0),
+    state, metrics = jax.jit(alg.update)(alg.init(jnp.ones(2)), jax.random.key(0),
                                 EMHParams(0.9, 0.99, jnp.ones(2), CountParams(offset=-5.0)))
     assert bool(metrics["negative_reward"])
     np.testing.assert_array_equal(np.asarray(state.theta), np.ones(2))

@@ -28,6 +28,9 @@ from mcem_jax.training.run import make_run
 from mcem_jax.training.loop import train
 
 
+_solve = jax.jit(temperature.solve)      # compiled once (eagerly, each loop compiles alone)
+
+
 def dual_eta(s, eps):
     """REPS's temperature: argmin g(eta) = eta eps + eta log mean exp((s - max s) / eta) + max s,
     minimised in log eta (scipy, bounded)."""
@@ -52,7 +55,7 @@ def reps_weights(s, eta):
 def test_the_temperature_minimises_reps_dual(scale):
     s = scale * np.random.default_rng(0).normal(size=40)
     for eps in (0.1, 0.5, 1.0, 2.0):
-        p, eta, kl = temperature.solve(jnp.asarray(s, jnp.float32), jnp.ones(40), eps)
+        p, eta, kl = _solve(jnp.asarray(s, jnp.float32), jnp.ones(40), eps)
         want = dual_eta(s, eps)
         np.testing.assert_allclose(float(eta), want, rtol=2e-3)
         np.testing.assert_allclose(np.asarray(p), reps_weights(s, want), rtol=5e-3, atol=1e-6)
@@ -65,23 +68,23 @@ def test_the_temperature_minimises_reps_dual(scale):
 def test_the_weights_do_not_see_the_scores_scale_or_offset():
     s = jnp.asarray(np.random.default_rng(1).normal(size=30), jnp.float32)
     q = jnp.asarray(np.random.default_rng(2).uniform(0.5, 2.0, 30), jnp.float32)
-    p = temperature.solve(s, q, 0.8)[0]
+    p = _solve(s, q, 0.8)[0]
     for a, c in ((1e-3, 0.0), (1e3, 0.0), (1.0, 1e3), (7.0, -50.0)):
-        np.testing.assert_allclose(np.asarray(temperature.solve(a * s + c, q, 0.8)[0]),
+        np.testing.assert_allclose(np.asarray(_solve(a * s + c, q, 0.8)[0]),
                                    np.asarray(p), rtol=2e-3, atol=1e-6)
 
 
 def test_the_temperature_at_its_limits():
     q = jnp.array([1.0, 1.0, 0.0, 1.0])
     s = jnp.array([3.0, 3.0, 100.0, 3.0])        # the excluded sample's score is not seen
-    p, eta, kl = temperature.solve(s, q, 0.5)
+    p, eta, kl = _solve(s, q, 0.5)
     np.testing.assert_allclose(np.asarray(p), [1 / 3, 1 / 3, 0, 1 / 3], rtol=1e-6)
     assert np.isinf(float(eta)) and float(kl) == 0.0
     # a bound past log(n) lets all the weight go to the best sample
-    p = temperature.solve(jnp.array([0.0, 1.0, 2.0]), jnp.ones(3), 5.0)[0]
+    p = _solve(jnp.array([0.0, 1.0, 2.0]), jnp.ones(3), 5.0)[0]
     np.testing.assert_allclose(np.asarray(p), [0, 0, 1], atol=1e-6)
     # a NaN score is excluded, not spread
-    p = temperature.solve(jnp.array([0.0, jnp.nan, 2.0]), jnp.ones(3), 0.3)[0]
+    p = _solve(jnp.array([0.0, jnp.nan, 2.0]), jnp.ones(3), 0.3)[0]
     assert float(p[1]) == 0.0 and np.isclose(float(jnp.sum(p)), 1.0)
 
 
@@ -105,6 +108,12 @@ def batch(seed, m=6, T=9, d=2, per_episode=False):
     eps = rng.normal(size=(m, 1 if per_episode else T, d))
     horizons = rng.integers(2, T, size=m)
     return rewards, eps, horizons
+
+
+# the functions under test, compiled once each (run eagerly, each of their loops and ops
+# compiles alone: three times the time)
+_stats = jax.jit(stats_from_steps, static_argnums=(5, 6), static_argnames="weighting")
+_step = jax.jit(weighting.step, static_argnums=2)
 
 
 def numpy_step_form(rewards, eps, horizons, b, w, bound, anchor):
@@ -141,13 +150,13 @@ def test_the_step_form_is_its_definition(seed):
     b0, rho = geometric_weights(gamma, delta)
     b = b0 * rho ** np.arange(rewards.shape[1])
     anchor = jnp.array([2.5], jnp.float32)
-    stats = stats_from_steps(jnp.asarray(eps, jnp.float32), jnp.asarray(horizons),
-                             Results(jnp.asarray(rewards, jnp.float32)), jnp.float32(b0),
-                             jnp.float32(rho), (0, 0), 1, weighting="step", anchor=anchor)
+    stats = _stats(jnp.asarray(eps, jnp.float32), jnp.asarray(horizons),
+                   Results(jnp.asarray(rewards, jnp.float32)), jnp.float32(b0),
+                   jnp.float32(rho), (0, 0), 1, weighting="step", anchor=anchor)
     w = 1.0 / (horizons + 1.0)
     bound = 0.6
-    num, den, _, extra = weighting.step(stats, jnp.asarray(w, jnp.float32)[:, None], (0, 0),
-                                        jnp.float32(bound), anchor)
+    num, den, _, extra = _step(stats, jnp.asarray(w, jnp.float32)[:, None], (0, 0),
+                               jnp.float32(bound), anchor)
     got = np.sum(w[:, None] * np.asarray(num), 0) / np.sum(w * np.asarray(den)[:, 0])
     np.testing.assert_allclose(got, numpy_step_form(rewards, eps, horizons, b, w, bound, 2.5),
                                rtol=2e-4, atol=1e-5)
@@ -159,12 +168,12 @@ def test_the_step_form_is_its_definition(seed):
                                np.sqrt(np.cov(rewards.ravel(), aweights=q.ravel(), ddof=0)),
                                rtol=1e-4)
     # a shift of every reward changes nothing (the running maximum takes it out)
-    shifted = stats_from_steps(jnp.asarray(eps, jnp.float32), jnp.asarray(horizons),
-                               Results(jnp.asarray(rewards + 500.0, jnp.float32)),
-                               jnp.float32(b0), jnp.float32(rho), (0, 0), 1, weighting="step",
-                               anchor=anchor)
-    num2, den2, _, _ = weighting.step(shifted, jnp.asarray(w, jnp.float32)[:, None], (0, 0),
-                                      jnp.float32(bound), anchor)
+    shifted = _stats(jnp.asarray(eps, jnp.float32), jnp.asarray(horizons),
+                     Results(jnp.asarray(rewards + 500.0, jnp.float32)),
+                     jnp.float32(b0), jnp.float32(rho), (0, 0), 1, weighting="step",
+                     anchor=anchor)
+    num2, den2, _, _ = _step(shifted, jnp.asarray(w, jnp.float32)[:, None], (0, 0),
+                             jnp.float32(bound), anchor)
     np.testing.assert_allclose(np.sum(w[:, None] * np.asarray(num2), 0)
                                / np.sum(w * np.asarray(den2)[:, 0]), got, rtol=2e-3, atol=1e-4)
 
@@ -183,8 +192,9 @@ def test_the_episode_form_is_reps_on_a_fixed_batch():
         alg = make_em(SYN, SYN_POLICY, cfg)
         hp = PoWERHParams(sigma=jnp.array([1.0, 0.5]), env=SYN.make_params(), kl_bound=bound)
         state = alg.init(jnp.array([-1.0, 2.0]))
-        plan = alg.ask(state, jax.random.key(0), hp)
-        new, metrics = alg.tell(state, plan, Results(jnp.asarray(rewards, jnp.float32)), hp)
+        plan = jax.jit(alg.ask)(state, jax.random.key(0), hp)
+        new, metrics = jax.jit(alg.tell)(state, plan, Results(jnp.asarray(rewards, jnp.float32)),
+                                         hp)
         R = rewards.sum(1)
         eta = dual_eta(R, bound)
         want = np.asarray(state.theta) + reps_weights(R, eta) @ np.asarray(plan.eps)[:, 0]
@@ -203,15 +213,15 @@ def test_the_full_covariance_is_pi2_cma_on_a_fixed_batch():
     hp = PoWERHParams(sigma=jnp.asarray(sigma), env=SYN.make_params(), kl_bound=bound,
                       sigma_band=jnp.array([0.01, 100.0]))
     state = alg.init(jnp.zeros(2))
-    plan = alg.ask(state, jax.random.key(1), hp)
-    new, _ = alg.tell(state, plan, Results(jnp.asarray(rewards, jnp.float32)), hp)
+    plan = jax.jit(alg.ask)(state, jax.random.key(1), hp)
+    new, _ = jax.jit(alg.tell)(state, plan, Results(jnp.asarray(rewards, jnp.float32)), hp)
     R = rewards.sum(1)
     p = reps_weights(R, dual_eta(R, bound))
     e = np.asarray(plan.eps)[:, 0]
     c = np.einsum("n,ni,nj->ij", p, e, e)
     L = np.asarray(new.chol)
     np.testing.assert_allclose(np.outer(sigma, sigma) * (L @ L.T), c, rtol=2e-3, atol=1e-5)
-    later = alg.ask(new, jax.random.key(2), hp).eps[:, 0]
+    later = jax.jit(alg.ask)(new, jax.random.key(2), hp).eps[:, 0]
     z = np.linalg.solve(sigma[:, None] * L, np.asarray(later).T)    # whitened: unit normals
     assert abs(np.mean(z)) < 0.6 and 0.4 < np.std(z) < 1.6
 
@@ -423,13 +433,14 @@ def test_more_is_its_papers_step_on_a_fixed_batch(kappa, h0):
     hp = MOREHParams(sigma=jnp.array([0.8, 0.3]), env=SYN.make_params(), kl_bound=0.4,
                      entropy_kappa=kappa, entropy_floor=h0)
     state = alg.init(jnp.array([0.5, -1.0]))
-    plan = alg.ask(state, jax.random.key(5), hp)
+    plan = jax.jit(alg.ask)(state, jax.random.key(5), hp)
     theta = np.asarray(plan.theta + plan.eps[:, 0], np.float64)
     # a concave return with noise, as rollouts of a cost would give, any sign, any scale
     rng = np.random.default_rng(6)
     R_ret = -300.0 * ((theta[:, 0] - 1.0) ** 2 + 3 * (theta[:, 1] + 0.5) ** 2) + rng.normal(size=K)
     rewards = np.repeat(R_ret[:, None] / H, H, 1)
-    new, metrics = alg.tell(state, plan, Results(jnp.asarray(rewards, jnp.float32)), hp)
+    new, metrics = jax.jit(alg.tell)(state, plan, Results(jnp.asarray(rewards, jnp.float32)),
+                                     hp)
     Q = np.diag(np.array([0.8, 0.3]) ** 2)
     mu, sigma = numpy_more(theta, R_ret, np.array([0.5, -1.0]), Q, 0.4, kappa, h0)
     np.testing.assert_allclose(np.asarray(new.theta), mu, rtol=5e-3, atol=5e-4)
@@ -453,13 +464,13 @@ def test_more_diagonal_surrogate_on_a_pool_is_its_papers_step_on_both_batches():
     b, Q = np.array([0.5, -1.0]), np.diag(np.array([0.8, 0.3]) ** 2)
     thetas, rets = [], []
     for it in range(2):
-        plan = alg.ask(state, jax.random.key(20 + it), hp)
+        plan = jax.jit(alg.ask)(state, jax.random.key(20 + it), hp)
         theta = np.asarray(plan.theta + plan.eps[:, 0], np.float64)
         R_ret = -50.0 * ((theta[:, 0] - 1.0) ** 2 + 2 * (theta[:, 1] + 0.5) ** 2) + rng.normal(
             size=K)
         thetas.append(theta)
         rets.append(R_ret)
-        state, metrics = alg.tell(state, plan, Results(jnp.asarray(
+        state, metrics = jax.jit(alg.tell)(state, plan, Results(jnp.asarray(
             np.repeat(R_ret[:, None] / H, H, 1), jnp.float32)), hp)
         mu, sigma = numpy_more(np.concatenate(thetas), np.concatenate(rets), b, Q, 0.3, 0.99,
                                -75.0, diag=True)
