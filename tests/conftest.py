@@ -99,6 +99,16 @@ SLOW_TIER = {
     "elite + reuse + adapt]",
     "test_ask_tell.py::test_tell_on_the_updates_own_rollouts_is_the_update[reps full "
     "covariance]",
+    # more parametrisations of one check (2026-12-25; the first of each stays fast)
+    "test_chunk.py::test_chunks_give_one_batchs_numbers[5-last-kw1]",
+    "test_chunk.py::test_chunks_give_one_batchs_numbers[7-first-kw2]",
+    "test_baselines.py::test_one_trace_across_learning_rates[config1]",
+    "test_baselines.py::test_one_trace_across_learning_rates[config2]",
+    "test_policies.py::test_every_method_learns_the_synthetic_problem_through_them"
+    "[policy0-power]",
+    "test_policies.py::test_every_method_learns_the_synthetic_problem_through_them"
+    "[policy1-mcem]",
+    "test_update_properties.py::test_zero_exploration_leaves_theta_unchanged[power]",
     # long trainings (their short forms stay fast)
     "test_train.py::test_a_budgeted_run_interrupted_resumes_to_the_same_held_seeds",
     "test_train.py::test_a_budget_of_environment_steps_holds_each_seed_where_it_spends_it",

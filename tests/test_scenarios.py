@@ -148,10 +148,6 @@ def test_a_candidate_flies_every_scenario_and_is_judged_by_their_mean_or_cvar(al
     assert float(want_m.explore_return) == pytest.approx(expect.mean(), rel=1e-5)
 
 
-def _told(run, plan, results, hp):
-    alg = run.method.make(run.env, run.policy, run.config)
-    state = alg.init(jnp.array([-1.0, -1.0]))
-    return np.asarray(jax.jit(alg.tell)(state, plan, results, hp)[0].theta)
 
 
 @pytest.mark.parametrize("algo,change", [
@@ -177,8 +173,9 @@ def test_a_return_is_judged_within_its_model(algo, change):
         factor = jnp.asarray([1.0, 3.0, 0.5, 7.0])[group][:, None, None]
         bonus = jnp.asarray([0.0, 0.4, -0.3, 0.9])[group][:, None, None]
         other = r * factor if change == "scale" else r + bonus * res.mask[..., None]
-        a = _told(run, plan, Results(r, res.mask), hp)
-        b = _told(run, plan, Results(other, res.mask), hp)
+        tell = jax.jit(alg.tell)
+        a, b = (np.asarray(tell(state, plan, Results(x, res.mask), hp)[0].theta)
+                for x in (r, other))
         if invariant:
             np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-5)
         else:

@@ -18,6 +18,10 @@ from mcem_jax.experiments.evaluation import flights
 from mcem_jax.experiments.export import read_run
 from mcem_jax.experiments.testset import fly_controllers, fly_run
 
+# one worker runs this file's tests (--dist loadgroup), so the module's trained run
+# (:func:`learned`) is trained once, not once per pytest-xdist worker
+pytestmark = pytest.mark.xdist_group("testset")
+
 TARGET = '''"""A 1-D target: act a = theta, earn exp(-(a - target + noise N(0,1))^2) a
 step; fall when |a - target| > limit."""
 from typing import NamedTuple
