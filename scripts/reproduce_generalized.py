@@ -217,8 +217,10 @@ def write_page(out: Path, runs, record: dict, test: dict) -> None:
 
 CALM = ("power_calm", "mcem_calm", "cmaes_calm")
 # per method, its wind-trained variants with shared scenarios (issue 46)
-SHARED = {"PoWER": ("power_scenarios", "power_cvar"), "MCEM": ("mcem_scenarios", "mcem_cvar"),
-          "CMA-ES": ("cmaes_scenarios", "cmaes_cvar", "cmaes_range_scenarios", "cmaes_range_cvar")}
+SHARED = {"PoWER": ("power_scenarios", "power_cvar", "power_scenarios_long"),
+          "MCEM": ("mcem_scenarios", "mcem_cvar", "mcem_scenarios_long"),
+          "CMA-ES": ("cmaes_scenarios", "cmaes_cvar", "cmaes_range_scenarios", "cmaes_range_cvar",
+                     "cmaes_fixed")}
 
 
 def method_of(name: str) -> str:
@@ -255,6 +257,11 @@ def scenario_verdicts(variants: dict) -> list[str]:
                    + "; a model per rollout gave "
                    + ", ".join(f"{variants[k]['summary']['mean']:.0f}"
                                for k in (f"{method_of(n)}_winds",) if k in variants) + ".")
+        if len(have) > 1:
+            out.append("    Tried: " + "; ".join(
+                f"{variants[k]['label']} {variants[k]['summary']['mean']:.0f} "
+                f"({variants[k]['summary']['mean'] - b['mean']:+.0f}, "
+                f"{variants[k]['summary']['crashes']} crashed)" for k in have) + ".")
     return out
 
 

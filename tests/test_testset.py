@@ -302,7 +302,7 @@ def test_the_generalized_helicopter_script_runs_and_its_verdicts_are_its_numbers
     root = Path(__file__).resolve().parents[1]
     script = [sys.executable, str(root / "scripts" / "reproduce_generalized.py")]
     # the variants every verdict reads: the calm ones, PoWER's per-rollout winds, a shared one
-    # per method (7 of the config's 15)
+    # per method (7 of the config's 18)
     chosen = ["power_calm", "mcem_calm", "cmaes_calm", "power_winds", "power_scenarios",
               "mcem_cvar", "cmaes_scenarios"]
     subprocess.run([*script, "--seeds", "1", "--out", str(tmp_path), "--set",
@@ -337,3 +337,31 @@ def test_the_generalized_helicopter_script_runs_and_its_verdicts_are_its_numbers
                and r["worst_model"]["mean"] > b["worst_model"]["mean"])
         verdict = f"  - {method}: {'met' if met else 'not met'}. Its best, {v[shared]['label']}:"
         assert verdict in page
+
+
+def test_the_shared_winds_verdict_lists_every_try_with_its_gap(monkeypatch):
+    """reproduce_generalized's verdict on issue 46's target: per method its best shared-winds
+    variant against the best calm one, and every shared-winds variant tried with its gap."""
+    import sys
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "scripts"))
+    sys.modules.pop("reproduce_generalized", None)
+    import reproduce_generalized as g
+
+    def variant(label, mean, worst, crashes=0):
+        return dict(label=label, per_seed_mean=[mean], summary=dict(
+            mean=mean, crashes=crashes, worst_model=dict(mean=worst)))
+    v = {"cmaes_calm": variant("calm", -800.0, -1700.0),
+         "power_calm": variant("p calm", -9000.0, -20000.0),
+         "power_winds": variant("p winds", -7000.0, -21000.0),
+         "power_scenarios": variant("p shared", -3000.0, -8000.0),
+         "power_scenarios_long": variant("p long", -700.0, -1500.0),
+         "cmaes_scenarios": variant("c shared", -500.0, -1000.0, crashes=3)}
+    lines = g.scenario_verdicts(v)
+    assert "calm: -800 over the test winds, worst wind -1700" in lines[0]
+    assert lines[1].startswith("  - PoWER: met. Its best, p long: -700 (+100)")
+    assert lines[2] == ("    Tried: p shared -3000 (-2200, 0 crashed); p long -700 (+100, "
+                        "0 crashed).")
+    assert lines[3].startswith("  - CMA-ES: not met. Its best, c shared: -500 (+300)")
+    assert len(lines) == 4                     # one CMA-ES try: no list; MCEM: none tried
