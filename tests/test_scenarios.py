@@ -226,7 +226,7 @@ def test_fixed_scenarios_are_the_same_every_iteration_and_follow_their_seed():
     ({}, {"name": "power", "cvar": "half"}, "algo.cvar"),
     ({"fixed": True}, {"name": "power"}, "env.randomize.fixed"),
     ({"scenarios": 2, "seed": 4}, {"name": "power"}, "env.randomize.seed"),
-    ({"scenarios": 2}, {"name": "reinforce"}, "env.randomize.scenarios"),
+    ({"scenarios": 9}, {"name": "reinforce"}, "env.randomize.scenarios"),  # > 16 // 2
     ({}, {"name": "cem", "cvar": 0.5}, "algo.cvar"),
 ])
 def test_bad_scenarios_and_cvar_are_one_line_naming_the_key(env_extra, algo, field):
@@ -305,3 +305,88 @@ def test_on_the_robust_lqr_plant_scenarios_and_cvar_raise_the_held_out_worst_cas
         assert robust.mean() - w.mean() > max(w.std(), robust.std(), 0.3), (other, robust, w)
     stiff, held = worst("cmaes_nominal"), worst("cmaes_cvar25")
     assert np.max(stiff) < 5 * np.min(held) < 0, (stiff, held)   # blown up against held
+
+
+def test_a_method_that_does_not_share_scenarios_refuses_them_in_one_line(monkeypatch):
+    """A user's method registered without ``scenarios`` (tests/user_problem/random_search.py)."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).parent / "user_problem"))
+    with pytest.raises(ConfigError) as e:
+        lqr_run({"name": "random_search:METHOD"}, {"scenarios": 2})
+    assert "env.randomize.scenarios" in str(e.value) and "\n" not in str(e.value)
+    assert "reinforce" in str(e.value)               # the methods that do, named
+
+
+PG_CASES = {
+    "reinforce": {"name": "reinforce", "lr": 0.01},
+    "gpomdp + cvar": {"name": "gpomdp", "lr": 0.01, "cvar": 0.5},
+    "enac": {"name": "enac", "lr": 0.3},
+}
+
+
+@pytest.mark.parametrize("name", list(PG_CASES))
+def test_a_gradient_methods_groups_tell_is_the_update_and_judge_within_the_model(name):
+    """REINFORCE, G(PO)MDP (with a CVaR) and eNAC on 4 shared scenarios: ``tell`` on the plan's
+    rollouts is the update, and a bonus per group on every step (an easier model) changes
+    nothing, while without scenarios the same bonus moves the step."""
+    algo = {"H": T, "sigma": 0.5, **PG_CASES[name]}
+    for randomize, invariant in (({"scenarios": 4}, True), ({}, False)):
+        run = lqr_run(algo, randomize)
+        alg = run.method.make(run.env, run.policy, run.config)
+        hp, state = run.hparams, alg.init(jnp.array([-1.0, -1.0]))
+        key = jax.random.key(3)
+        plan = jax.jit(alg.ask)(state, key, hp)
+        sigma = jnp.broadcast_to(jnp.asarray(hp.sigma, jnp.float32), state.theta.shape)
+        _, traj = flown(run.env, run.policy, plan.theta, sigma, plan.horizons, plan.keys,
+                        hp.env, T_max=T, trajectory=True,
+                        **({} if plan.scenario_keys is None else
+                           {"scenario": plan.scenario_keys}))
+        tell = jax.jit(alg.tell)
+        got, metrics = tell(state, plan, Results(traj.reward, traj.mask), hp)
+        if invariant:
+            np.testing.assert_array_equal(np.asarray(plan.scenario), np.arange(M) % 4)
+            want, _ = jax.jit(alg.update)(state, key, hp)
+            np.testing.assert_allclose(np.asarray(got.theta), np.asarray(want.theta),
+                                       rtol=1e-5, atol=1e-6)
+            if "cvar" in algo:                       # the worst 2 of 4 groups of 4
+                assert int(metrics.extra["cvar_rollouts"]) == M // 2
+        assert np.linalg.norm(np.asarray(got.theta) - np.asarray(state.theta)) > 0
+        if "cvar" in algo:      # an easier model is not a worst one: the CVaR is meant to see it
+            continue
+        bonus = jnp.asarray([0.0, 40.0, -25.0, 90.0])[np.arange(M) % 4][:, None, None]
+        other, _ = tell(state, plan, Results(traj.reward + bonus * traj.mask[..., None],
+                                             traj.mask), hp)
+        moved = np.asarray(other.theta) - np.asarray(state.theta)
+        step = np.asarray(got.theta) - np.asarray(state.theta)
+        if invariant:
+            np.testing.assert_allclose(moved, step, rtol=2e-3, atol=1e-5)
+        else:
+            assert not np.allclose(moved, step, rtol=1e-2)
+
+
+def test_reinforces_returns_within_a_group_are_relative_to_the_others_mean():
+    """The estimate by its definition, in NumPy: ``R_i`` less the mean of the other rollouts of
+    its group (leave-one-out), then REINFORCE's optimal baseline; a failed rollout left out."""
+    from mcem_jax.methods.baselines.gradients import estimate
+
+    rng = np.random.default_rng(4)
+    m, H, d, K = 8, 5, 3, 2
+    eps = rng.normal(size=(m, H, d))
+    rewards = rng.normal(size=(m, H)) + 6.0 * (np.arange(m) % K)[:, None]   # group 1 easier
+    good = np.ones(m, bool)
+    good[5] = False
+    sigma = np.array([0.5, 1.0, 2.0])
+    group = np.arange(m) % K
+    got, _ = jax.jit(estimate, static_argnums=(0, 6, 8))(
+        "reinforce", jnp.asarray(eps, jnp.float32), jnp.ones((m, H)),
+        jnp.asarray(rewards, jnp.float32), jnp.asarray(good), jnp.asarray(sigma, jnp.float32),
+        False, jnp.asarray(group), K)
+    psi = (eps / sigma ** 2).sum(1)
+    R = rewards.sum(1)
+    rel = np.array([R[i] - np.mean([R[j] for j in range(m) if group[j] == group[i]
+                                    and j != i and good[j]]) for i in range(m)])
+    w = good / good.sum()
+    b = (w[:, None] * psi ** 2 * rel[:, None]).sum(0) / (w[:, None] * psi ** 2).sum(0)
+    want = (w[:, None] * psi * (rel[:, None] - b)).sum(0)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5)

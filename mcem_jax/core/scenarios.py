@@ -8,6 +8,8 @@ A *scenario* is one model of the environment with its random numbers: its drawn 
 - an EM method's ``m`` rollouts are ``K`` groups, rollout ``i`` flying scenario ``i mod K``
   with its own exploration (common random numbers: within a group, two rollouts differ only
   by their exploration, as PEGASUS compares policies, Ng & Jordan 2000);
+- a gradient method's rollouts are ``K`` groups too, each return less the mean of the others
+  of its group (a baseline per group);
 - a black-box candidate flies all ``K``, its fitness their mean or their CVaR.
 
 ``fixed = true`` keeps one set of ``K`` for the whole run, drawn from ``seed`` (PEGASUS's

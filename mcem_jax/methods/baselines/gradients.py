@@ -18,6 +18,14 @@ undiscounted return of rollout ``i`` over ``H`` steps and ``< >`` the mean over 
   ``[w; J] = (X^T X)^-1 X^T Y``; ``w`` is the natural gradient ``F^-1 grad J``
   (``F = Cov(psi)``, the Fisher information of the exploration).
 
+With shared scenarios (``env.randomize.scenarios = K``; docs/design.md, "Shared scenarios") the
+``m`` rollouts are ``K`` groups, rollout ``i`` on scenario ``i mod K``, and each return is judged
+within its model: REINFORCE's ``R_i`` and G(PO)MDP's ``r_it`` less the mean of the other
+rollouts of the group (leave-one-out, so the estimate stays unbiased: it does not depend on
+rollout ``i``'s exploration), eNAC's regression with an intercept per group instead of one.
+``algo.cvar = eps`` keeps the groups of the worst ``ceil(eps K)`` scenarios (by their mean
+return), or without scenarios the worst ``ceil(eps m)`` rollouts (EPOpt's sorting rule).
+
 The step is an optax rule (:mod:`~mcem_jax.methods.baselines.optim`) with a traced learning rate.
 Unlike EM, nothing here needs non-negative rewards. With several reward channels, ``r_t`` is
 their sum.
@@ -31,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mcem_jax.core import scenarios
 from mcem_jax.core.base import (Algorithm, BuildContext, Method, Metrics, Option, Plan, Results,
                                 check_range, param_vector, positive_int, register_method, validated)
 from mcem_jax.core.environment import Env
@@ -90,10 +99,34 @@ def check_pg_config(cfg: PGConfig) -> None:
         raise ValueError(f"algo.optimizer must be one of {OPTIMIZERS}, got {cfg.optimizer!r}")
 
 
-def estimate(method: str, eps, live, rewards, good, sigma, per_episode: bool):
+def others_mean(x, w, group, K: int):
+    """Per element, the ``w``-weighted mean of ``x`` over the other rollouts of its group
+    (leave-one-out; ``x`` and ``w`` ``(m, ...)``, ``group`` ``(m,)`` in ``[0, K)``); ``x``
+    itself where the group has no other usable rollout, so its relative value is 0."""
+    one_hot = (group[:, None] == jnp.arange(K)[None]).astype(x.dtype)           # (m, K)
+    total = jnp.tensordot(one_hot, jnp.tensordot(one_hot.T, w * x, 1), 1) - w * x
+    count = jnp.tensordot(one_hot, jnp.tensordot(one_hot.T, w, 1), 1) - w
+    return jnp.where(count > 0, total / jnp.maximum(count, 1e-30), x)
+
+
+def kept(R, good, group, K: int, eps):
+    """``algo.cvar``'s rollouts: with ``K`` scenarios the groups of the worst ``ceil(eps K)``
+    by their mean return (a group with a rollout that is not usable the worst of all), else
+    the worst ``ceil(eps m)`` usable rollouts."""
+    if not K:
+        return scenarios.worst(R, eps, good)
+    one_hot = (group[:, None] == jnp.arange(K)[None]).astype(R.dtype)
+    mean = (one_hot.T @ jnp.where(good, R, 0.0)) / jnp.maximum(one_hot.T @ good, 1.0)
+    broken = (one_hot.T @ (~good).astype(R.dtype)) > 0
+    return scenarios.worst(jnp.where(broken, -jnp.inf, mean), eps)[group]
+
+
+def estimate(method: str, eps, live, rewards, good, sigma, per_episode: bool, group=None,
+             K: int = 0):
     """The ascent direction of ``method`` from one batch (see the module docstring).
 
-    ``eps`` ``(m, H, d)``, ``live``/``rewards`` ``(m, H)``, ``good`` ``(m,)``.
+    ``eps`` ``(m, H, d)``, ``live``/``rewards`` ``(m, H)``, ``good`` ``(m,)``; ``group``
+    ``(m,)`` each rollout's scenario of ``K`` (``None``: no shared scenarios).
     Returns ``(direction, info)``."""
     w = good.astype(eps.dtype)
     n = jnp.maximum(jnp.sum(w), 1.0)
@@ -101,6 +134,11 @@ def estimate(method: str, eps, live, rewards, good, sigma, per_episode: bool):
     g = eps / sigma ** 2 * live[..., None]                             # (m, H, d) step scores
     psi = g[:, 0] if per_episode else jnp.sum(g, 1)                    # (m, d)
     R = jnp.sum(rewards, 1)                                            # (m,)
+    if group is not None and method == "reinforce":  # each return judged within its model
+        R = R - others_mean(R, w, group, K)
+    if group is not None and method == "gpomdp":     # ... each step's reward, among the live
+        lw = live * w[:, None]
+        rewards = jnp.where(live > 0, rewards - others_mean(rewards, lw, group, K), 0.0)
     if method == "reinforce":
         b = mean(psi ** 2 * R[:, None]) / jnp.maximum(mean(psi ** 2), 1e-30)
         return mean(psi * (R[:, None] - b)), dict(baseline=jnp.mean(b))
@@ -109,10 +147,13 @@ def estimate(method: str, eps, live, rewards, good, sigma, per_episode: bool):
         G = G * live[..., None]
         b = mean(G ** 2 * rewards[..., None]) / jnp.maximum(mean(G ** 2), 1e-30)   # (H, d)
         return mean(jnp.sum(G * (rewards[..., None] - b), 1)), dict(baseline=jnp.mean(b))
-    if method == "enac":
-        X = jnp.concatenate([psi, jnp.ones_like(R)[:, None]], 1) * w[:, None]
+    if method == "enac":                             # an intercept per group, or one
+        ones = (jnp.ones_like(R)[:, None] if group is None else
+                (group[:, None] == jnp.arange(K)[None]).astype(R.dtype))
+        X = jnp.concatenate([psi, ones], 1) * w[:, None]
         sol, *_ = jnp.linalg.lstsq(X, R * w)
-        return sol[:-1], dict(baseline=sol[-1])
+        d = psi.shape[1]
+        return sol[:d], dict(baseline=jnp.mean(sol[d:]))
     raise ValueError(f"unknown gradient method {method!r}; known: {METHODS}")
 
 
@@ -127,29 +168,48 @@ def make_pg(env: Env, policy: Policy, config: PGConfig = PGConfig()) -> Algorith
     sigma_of = lambda state, hp: jnp.broadcast_to(jnp.asarray(hp.sigma, state.theta.dtype),
                                                   state.theta.shape)
 
+    def worlds(key, hp):
+        """Rollout ``i``'s shared scenario key, ``i mod K`` of the iteration's ``K`` (``None``
+        without ``env.randomize.scenarios``)."""
+        if not scenarios.count(hp.env):
+            return None
+        return scenarios.cycled(scenarios.keys(key, hp.env), m)
+
     def ask(state: PGState, key, hp: PGHParams) -> Plan:
         """The ``m`` exploring rollouts of ``H`` steps the update flies (:class:`Plan`)."""
         keys = jax.random.split(key, m)
         eps = exploration(keys, sigma_of(state, hp), T_max=H, per_episode=per_episode)
+        shared, K = worlds(key, hp), scenarios.count(hp.env)
         return Plan(iteration=state.iteration, theta=state.theta,
                     horizons=jnp.full((m,), H - 1, jnp.int32), eps=eps, keys=keys, steps=H,
-                    key=key, models=models(keys, hp.env))
+                    key=key, models=models(keys if shared is None else shared, hp.env),
+                    scenario=None if shared is None else scenarios.groups(m, K),
+                    scenario_keys=shared)
 
     def tell(state: PGState, plan: Plan, results: Results, hp: PGHParams):
         """The gradient step from the rewards the plan's rollouts earned."""
         got = returns_from_steps(results, plan.horizons)
         eps = jnp.broadcast_to(plan.eps, (m, H, plan.eps.shape[-1]))
+        K = scenarios.count(hp.env)
+        group = scenarios.groups(m, K) if K else None
+        good, extra = got.good, {}
+        if scenarios.has_cvar(hp.env):             # EPOpt: the worst scenarios only
+            good = good & kept(got.ret, got.good, group, K,
+                               scenarios.cvar_level(hp.env, got.ret.dtype))
+            extra = dict(cvar_rollouts=jnp.sum(good))
         direction, info = estimate(config.algo, eps, got.live.astype(eps.dtype), got.rewards,
-                                   got.good, sigma_of(state, hp), per_episode)
-        return finish(opt, state, direction, hp, got.ret, got.good, info, m, jnp.sum(got.steps))
+                                   good, sigma_of(state, hp), per_episode, group, K)
+        return finish(opt, state, direction, hp, got.ret, got.good, dict(info, **extra), m,
+                      jnp.sum(got.steps))
 
     def update(state: PGState, key, hp: PGHParams):
         """``tell(ask(...))`` on the plan's rollouts flown here (with their trajectories:
         O(m H d) memory)."""
         plan = ask(state, key, hp)
+        shared = {} if plan.scenario_keys is None else {"scenario": plan.scenario_keys}
         stats, traj = rollouts(env, policy, state.theta, sigma_of(state, hp), plan.horizons,
                                plan.keys, hp.env, T_max=H, per_episode=per_episode,
-                               trajectory=True)
+                               trajectory=True, **shared)
         return tell(state, plan, Results(traj.reward, traj.mask, ~stats.finite), hp)
 
     return Algorithm(init, update, config, ask=ask, tell=tell)
@@ -222,6 +282,7 @@ _DOC = {"reinforce": "REINFORCE with the optimal baseline (thesis eq 1.19)",
         "enac": "episodic Natural Actor-Critic (thesis eqs 1.21-1.23)"}
 for _name in METHODS:
     register_method(Method(
-        name=_name, config_type=PGConfig, hparams_type=PGHParams, options=pg_options(_LR[_name]),
+        name=_name, scenarios="groups", config_type=PGConfig, hparams_type=PGHParams,
+        options=pg_options(_LR[_name]),
         build=lambda v, ctx, n=_name: build_pg(v, ctx, n), make=make_pg, doc=_DOC[_name],
         steps=lambda c: c.rollouts * c.T_max))
