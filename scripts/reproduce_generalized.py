@@ -217,10 +217,11 @@ def write_page(out: Path, runs, record: dict, test: dict) -> None:
 
 CALM = ("power_calm", "mcem_calm", "cmaes_calm")
 # per method, its wind-trained variants with shared scenarios (issue 46)
-SHARED = {"PoWER": ("power_scenarios", "power_cvar", "power_scenarios_long"),
+SHARED = {"PoWER": ("power_scenarios", "power_cvar", "power_scenarios_long",
+                    "power_fixed_range"),
           "MCEM": ("mcem_scenarios", "mcem_cvar", "mcem_scenarios_long"),
           "CMA-ES": ("cmaes_scenarios", "cmaes_cvar", "cmaes_range_scenarios", "cmaes_range_cvar",
-                     "cmaes_fixed")}
+                     "cmaes_fixed", "cmaes_fixed_cvar", "cmaes_fixed_range")}
 
 
 def method_of(name: str) -> str:

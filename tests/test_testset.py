@@ -302,7 +302,7 @@ def test_the_generalized_helicopter_script_runs_and_its_verdicts_are_its_numbers
     root = Path(__file__).resolve().parents[1]
     script = [sys.executable, str(root / "scripts" / "reproduce_generalized.py")]
     # the variants every verdict reads: the calm ones, PoWER's per-rollout winds, a shared one
-    # per method (7 of the config's 18)
+    # per method (7 of the config's 21)
     chosen = ["power_calm", "mcem_calm", "cmaes_calm", "power_winds", "power_scenarios",
               "mcem_cvar", "cmaes_scenarios"]
     subprocess.run([*script, "--seeds", "1", "--out", str(tmp_path), "--set",
