@@ -136,4 +136,3 @@ from helpers import QUAD_ENV  # noqa: E402
 from mcem_jax.envs import register_env  # noqa: E402
 
 register_env(QUAD_ENV)
-

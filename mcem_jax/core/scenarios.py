@@ -89,6 +89,27 @@ def worst(values, eps, valid=None):
     return valid & (rank < tail_size(eps, jnp.sum(valid)))
 
 
+def group_means(values, group, K: int, usable):
+    """The mean of ``values`` ``(m, C)`` over each group's usable rollouts ``(K, C)``, and the
+    groups' counts of them ``(K,)``."""
+    w = ((group[:, None] == jnp.arange(K)[None]) & usable[:, None]).astype(values.dtype)
+    n = jnp.sum(w, 0)
+    total = w.T @ jnp.where(usable[:, None], values, 0.0)
+    return total / jnp.maximum(n, 1.0)[:, None], n
+
+
+def worst_groups(s, group, K: int, usable, eps):
+    """The rollouts a CVaR at level ``eps`` keeps ``(m,)``, from their scores ``s`` ``(m,)``:
+    those of the worst ``ceil(eps K)`` groups by their mean score over usable rollouts, a
+    group with a rollout that is not usable (a model the exploration breaks) the worst of all;
+    ``K = 0``: the worst ``ceil(eps m)`` usable rollouts (EPOpt's sorting rule)."""
+    if not K:
+        return worst(s, eps, usable)
+    mean = group_means(s[:, None], group, K, usable)[0][:, 0]               # (K,)
+    broken = jnp.zeros((K,), bool).at[group].max(~usable)
+    return usable & worst(jnp.where(broken, -jnp.inf, mean), eps)[group]
+
+
 def cvar(values, eps, axis: int = -1):
     """The CVaR at level ``eps`` of ``values`` along ``axis``: the mean of the worst
     ``ceil(eps n)`` (``eps = 1``: the mean). A NaN counts as worst."""

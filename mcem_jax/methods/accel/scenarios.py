@@ -32,22 +32,13 @@ from mcem_jax.methods.accel.base import EStep, Transform
 from mcem_jax.methods.accel.elite import finite_rows, scores
 
 
-def group_means(values, group, K: int, usable):
-    """The mean of ``values`` ``(m, C)`` over each group's usable rollouts ``(K, C)``, and the
-    groups' counts of them ``(K,)``."""
-    w = ((group[:, None] == jnp.arange(K)[None]) & usable[:, None]).astype(values.dtype)
-    n = jnp.sum(w, 0)
-    total = w.T @ jnp.where(usable[:, None], values, 0.0)
-    return total / jnp.maximum(n, 1.0)[:, None], n
-
-
 def relative(stats, horizons, group, K: int, usable, form, rule: str, channel_of_param):
     """``stats`` judged within their groups (the module docstring)."""
     ch = jnp.asarray(channel_of_param)
     n = (horizons + 1).astype(stats.ret.dtype)[:, None]                       # (m, 1)
     per_step = rule != "return"
     s = stats.ret / n if per_step else stats.ret                            # (m, C)
-    c = group_means(s, group, K, usable)[0][group]                          # (m, C)
+    c = scenarios.group_means(s, group, K, usable)[0][group]                # (m, C)
     if form is None:                                   # probabilities: a ratio to the group
         f = jnp.where(c > 0, 1.0 / jnp.where(c > 0, c, 1.0), 0.0)           # (m, C)
         return stats._replace(num=stats.num * f[:, ch], num2=stats.num2 * f[:, ch],
@@ -55,24 +46,18 @@ def relative(stats, horizons, group, K: int, usable, form, rule: str, channel_of
     out = stats._replace(ret=stats.ret - (c * n if per_step else c))
     wk = stats.weighting
     if wk is not None and wk.top is not None:          # the step form: every reward shifted
-        c_step = c if per_step else group_means(stats.ret / n, group, K, usable)[0][group]
+        c_step = c if per_step else scenarios.group_means(stats.ret / n, group, K,
+                                                          usable)[0][group]
         out = out._replace(weighting=wk._replace(top=wk.top - c_step))
     return out
 
 
 def kept(stats, horizons, group, K: int, usable, eps, rule: str):
-    """The rollouts the CVaR at level ``eps`` keeps ``(m,)``: those of the worst ``ceil(eps K)``
-    groups by their mean score summed over channels, a group with a rollout that is not
-    finite (a model the exploration breaks) the worst of all (``K = 0``: the worst
-    ``ceil(eps m)`` usable rollouts)."""
+    """The rollouts the CVaR at level ``eps`` keeps ``(m,)``:
+    :func:`mcem_jax.core.scenarios.worst_groups` of their scores summed over channels."""
     s = jnp.sum(scores(stats.ret, horizons, usable, "per_step" if rule == "detrended"
                        else rule), -1)
-    if not K:
-        return scenarios.worst(s, eps, usable)
-    mean = group_means(s[:, None], group, K, usable)[0][:, 0]               # (K,)
-    broken = jnp.zeros((K,), bool).at[group].max(~usable)
-    tail = scenarios.worst(jnp.where(broken, -jnp.inf, mean), eps)
-    return usable & tail[group]
+    return scenarios.worst_groups(s, group, K, usable, eps)
 
 
 def transform(form, rule: str, channel_of_param) -> Transform:

@@ -99,26 +99,19 @@ def check_pg_config(cfg: PGConfig) -> None:
         raise ValueError(f"algo.optimizer must be one of {OPTIMIZERS}, got {cfg.optimizer!r}")
 
 
+def indicator(group, K: int, dtype):
+    """``(m, K)``: 1 where rollout ``i`` flies scenario ``k``."""
+    return (group[:, None] == jnp.arange(K)[None]).astype(dtype)
+
+
 def others_mean(x, w, group, K: int):
     """Per element, the ``w``-weighted mean of ``x`` over the other rollouts of its group
     (leave-one-out; ``x`` and ``w`` ``(m, ...)``, ``group`` ``(m,)`` in ``[0, K)``); ``x``
     itself where the group has no other usable rollout, so its relative value is 0."""
-    one_hot = (group[:, None] == jnp.arange(K)[None]).astype(x.dtype)           # (m, K)
+    one_hot = indicator(group, K, x.dtype)                                     # (m, K)
     total = jnp.tensordot(one_hot, jnp.tensordot(one_hot.T, w * x, 1), 1) - w * x
     count = jnp.tensordot(one_hot, jnp.tensordot(one_hot.T, w, 1), 1) - w
     return jnp.where(count > 0, total / jnp.maximum(count, 1e-30), x)
-
-
-def kept(R, good, group, K: int, eps):
-    """``algo.cvar``'s rollouts: with ``K`` scenarios the groups of the worst ``ceil(eps K)``
-    by their mean return (a group with a rollout that is not usable the worst of all), else
-    the worst ``ceil(eps m)`` usable rollouts."""
-    if not K:
-        return scenarios.worst(R, eps, good)
-    one_hot = (group[:, None] == jnp.arange(K)[None]).astype(R.dtype)
-    mean = (one_hot.T @ jnp.where(good, R, 0.0)) / jnp.maximum(one_hot.T @ good, 1.0)
-    broken = (one_hot.T @ (~good).astype(R.dtype)) > 0
-    return scenarios.worst(jnp.where(broken, -jnp.inf, mean), eps)[group]
 
 
 def estimate(method: str, eps, live, rewards, good, sigma, per_episode: bool, group=None,
@@ -148,8 +141,7 @@ def estimate(method: str, eps, live, rewards, good, sigma, per_episode: bool, gr
         b = mean(G ** 2 * rewards[..., None]) / jnp.maximum(mean(G ** 2), 1e-30)   # (H, d)
         return mean(jnp.sum(G * (rewards[..., None] - b), 1)), dict(baseline=jnp.mean(b))
     if method == "enac":                             # an intercept per group, or one
-        ones = (jnp.ones_like(R)[:, None] if group is None else
-                (group[:, None] == jnp.arange(K)[None]).astype(R.dtype))
+        ones = jnp.ones_like(R)[:, None] if group is None else indicator(group, K, R.dtype)
         X = jnp.concatenate([psi, ones], 1) * w[:, None]
         sol, *_ = jnp.linalg.lstsq(X, R * w)
         d = psi.shape[1]
@@ -194,8 +186,8 @@ def make_pg(env: Env, policy: Policy, config: PGConfig = PGConfig()) -> Algorith
         group = scenarios.groups(m, K) if K else None
         good, extra = got.good, {}
         if scenarios.has_cvar(hp.env):             # EPOpt: the worst scenarios only
-            good = good & kept(got.ret, got.good, group, K,
-                               scenarios.cvar_level(hp.env, got.ret.dtype))
+            good = scenarios.worst_groups(got.ret, group, K, got.good,
+                                          scenarios.cvar_level(hp.env, got.ret.dtype))
             extra = dict(cvar_rollouts=jnp.sum(good))
         direction, info = estimate(config.algo, eps, got.live.astype(eps.dtype), got.rewards,
                                    good, sigma_of(state, hp), per_episode, group, K)
