@@ -36,6 +36,7 @@ from mcem_jax.experiments.config import ConfigError, load_runs
 from mcem_jax.experiments.plots import test_set
 from mcem_jax.experiments.testset import fly_controllers
 from mcem_jax.training.cache import enable_caches
+from mcem_jax.training.files import write_text
 from mcem_jax.training.loop import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +59,7 @@ def draw_winds(folder: Path, seed: int = 2009) -> None:
                  ".uniform(-5, 5,",
                  "# (n, 2)), the 10 training winds first, then the 100 test winds. Kept as "
                  "drawn.", "wind_north,wind_east"] + [f"{a:.4f},{b:.4f}" for a, b in w]
-        (folder / f"helicopter_{name}.csv").write_text("\n".join(lines) + "\n")
+        write_text(folder / f"helicopter_{name}.csv", "\n".join(lines) + "\n")
 
 
 def trained_on(run) -> str:
@@ -134,7 +135,7 @@ def main():
             first_iteration_s=float(res["first_iteration_s"]),
             rollouts=res["rollouts"][:, -1].tolist(), env_steps=res["env_steps"][:, -1].tolist(),
             eval_curve=res["eval_return"].tolist(), stamp=stamp)
-        json_path.write_text(json.dumps(record))
+        write_text(json_path, json.dumps(record))
         s = tested.summary()
         print(f"{run.label:28s} calm {calm_means.mean():9.0f}  test winds {s['mean']:9.0f} +- "
               f"{s['sd_over_seeds']:6.0f}  crashes {s['crashes']}/{s['flights']}  "
@@ -205,7 +206,7 @@ def write_page(out: Path, runs, record: dict, test: dict) -> None:
         "Mean score per test wind, a panel per variant (red x: a flight crashed there): "
         "![test winds](img/generalized_test.png)", "",
         "Learning curves (calm-air evaluation): ![curves](img/generalized.png)", ""]
-    (out / "generalized_results.md").write_text("\n".join(lines))
+    write_text(out / "generalized_results.md", "\n".join(lines))
     test_set([(variants[n]["label"], test, np.array([[m] for m in variants[n]["by_model"]]).T,
                np.array([m["crashes"] > 0 for m in variants[n]["per_model"]])) for n in names],
              out / "img" / "generalized_test.png",
