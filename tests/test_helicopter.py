@@ -1,5 +1,6 @@
 """The helicopter reproduces the original simulator's recorded trajectories (tests/data/golden)."""
 
+import functools
 import gzip
 import json
 from pathlib import Path
@@ -33,15 +34,29 @@ def load(name):
                 terminal=np.array([s["terminal"] for s in steps]))
 
 
-def one_step_all(g, dtype):
-    """Every recorded step fed its recorded state, action and gusts, as one vmapped call."""
+ROWS = 500     # every file's steps padded to the longest: one program per precision
+
+
+@functools.partial(jax.jit, static_argnames="dtype")
+def _one_step_each(state, t, action, gusts, wind, dtype):
     def f(state, t, action, gusts):
         s = HeliState.from_vector(state.astype(dtype), steps=t)
         ns, obs, r, done = step_with_gusts(s, action.astype(dtype), gusts.astype(dtype),
-                                           HelicopterParams(*g["wind"]))
+                                           HelicopterParams(wind[0], wind[1]))
         return ns.vector(), obs, r[0], done
-    return jax.jit(jax.vmap(f))(jnp.asarray(g["state"]), jnp.asarray(g["t"]),
-                                jnp.asarray(g["action"]), jnp.asarray(g["gusts"]))
+    return jax.vmap(f)(state, t, action, gusts)
+
+
+def one_step_all(g, dtype):
+    """Every recorded step fed its recorded state, action and gusts, as one vmapped call (the
+    rows padded with the last one to :data:`ROWS`, the wind traced, so every file runs the
+    same program)."""
+    n = len(g["t"])
+    assert n <= ROWS, f"a golden file of {n} steps: raise ROWS"
+    pad = lambda a: jnp.asarray(np.concatenate([a, np.repeat(a[-1:], ROWS - n, axis=0)]))
+    out = _one_step_each(pad(g["state"]), pad(g["t"]), pad(g["action"]), pad(g["gusts"]),
+                         jnp.asarray(g["wind"], dtype), dtype=dtype)
+    return jax.tree.map(lambda a: a[:n], out)
 
 
 def assert_close(got, want, rtol, atol, what):
