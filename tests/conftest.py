@@ -5,12 +5,18 @@ marked in their files).
 The folder is made once per ``pytest`` command and shared by its ``-n`` workers (they inherit
 the environment), so a program one worker compiled is a cache hit for the other. It is removed
 when the command ends.
+
+``--compile-report=DIR`` writes, per test, its seconds and what JAX spent compiling in it
+(``scripts/test_compiles.py DIR`` sums them by file): where a tier's time goes.
 """
 
 import atexit
+import json
 import os
 import shutil
 import tempfile
+import time
+from pathlib import Path
 
 import pytest
 
@@ -120,6 +126,51 @@ SLOW_TIER = {
     "test_hostile.py::test_a_rerun_that_resumes_says_so",
     "test_hostile.py::test_export_and_test_write_a_new_folder_inside_the_run_as_the_readme_says",
 }
+
+
+def pytest_addoption(parser):
+    parser.addoption("--compile-report", metavar="DIR", default=None,
+                     help="(written --compile-report=DIR) each test's seconds, compile seconds "
+                          "and cache misses (JAX's monitoring events) to DIR/<worker>.jsonl; "
+                          "scripts/test_compiles.py DIR sums them")
+
+
+def pytest_configure(config):
+    folder = config.getoption("--compile-report")
+    if folder:
+        config.pluginmanager.register(_CompileReport(Path(folder)), "compile-report")
+
+
+class _CompileReport:
+    """Per test: its seconds, and the seconds and counts of every duration event JAX reports
+    while it runs (tracing, lowering, XLA's backend compile, compilation-cache hits/misses)."""
+
+    def __init__(self, folder: Path):
+        import jax
+
+        folder.mkdir(parents=True, exist_ok=True)
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        self.path, self.test, self.events = folder / f"{worker}.jsonl", None, {}
+        jax.monitoring.register_event_duration_secs_listener(self._duration)
+        jax.monitoring.register_event_listener(self._event)
+
+    def _duration(self, event, secs, **_):
+        if self.test is not None:
+            self.events[event] = self.events.get(event, 0.0) + secs
+            self._event(event)
+
+    def _event(self, event, **_):
+        if self.test is not None:
+            self.events[event + "#n"] = self.events.get(event + "#n", 0) + 1
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(self, item, nextitem):
+        self.test, self.events, t0 = item.nodeid, {}, time.perf_counter()
+        yield
+        row = {"test": item.nodeid, "seconds": time.perf_counter() - t0, **self.events}
+        self.test = None
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
 
 
 def pytest_collection_modifyitems(config, items):

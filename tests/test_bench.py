@@ -27,3 +27,32 @@ def test_the_cold_path_probe_times_the_training_loops_program(tmp_path):
     assert row["fusion_compile_s"] > 0.3
     assert row["identical"] is True
     assert "configs/synthetic.toml (the default run)" in out.with_suffix(".md").read_text()
+
+
+def test_the_compile_report_counts_a_tests_compiles_and_the_script_sums_them(tmp_path,
+                                                                            monkeypatch):
+    """``pytest --compile-report=DIR`` (tests/conftest.py) writes a row per test with the XLA
+    compile it caused; scripts/test_compiles.py sums the rows by file."""
+    import jax
+    import jax.numpy as jnp
+    from conftest import _CompileReport
+
+    monkeypatch.syspath_prepend(str(ROOT / "scripts"))
+    import test_compiles
+
+    report = _CompileReport(tmp_path)
+    for nodeid, n in (("tests/test_a.py::test_one[x/y]", 3), ("tests/test_b.py::test_two", 0)):
+        item = type("Item", (), {"nodeid": nodeid})()
+        run = report.pytest_runtest_protocol(item, None)
+        next(run)
+        for i in range(n):     # a new program each (a shape of its own)
+            jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.ones(17 + i)).block_until_ready()
+        next(run, None)
+    rows = test_compiles.rows_of(tmp_path)
+    assert [r["test"] for r in rows] == ["tests/test_a.py::test_one[x/y]",
+                                         "tests/test_b.py::test_two"]
+    assert rows[0][test_compiles.COMPILE + "#n"] >= 3 and rows[0][test_compiles.COMPILE] > 0
+    assert test_compiles.COMPILE not in rows[1]          # a test that compiled nothing
+    table = test_compiles.summary(rows, top=1)
+    assert "| test_a.py | 1 |" in table and "| test_b.py | 1 | " in table
+    assert "| test_a.py::test_one[x/y] |" in table and "test_two |" not in table
