@@ -115,6 +115,15 @@ SLOW_TIER = {
     "test_policies.py::test_every_method_learns_the_synthetic_problem_through_them"
     "[policy1-mcem]",
     "test_update_properties.py::test_zero_exploration_leaves_theta_unchanged[power]",
+    # equalities whose sibling stays fast (2026-12-25, second session: tests/README.md)
+    "test_scenarios.py::test_a_gradient_methods_groups_tell_is_the_update_and_judge_within_the_"
+    "model[gpomdp + cvar]",
+    "test_scenarios.py::test_a_gradient_methods_groups_tell_is_the_update_and_judge_within_the_"
+    "model[enac]",
+    "test_ask_tell.py::test_every_method_tell_on_its_updates_rollouts_is_its_update[cem]",
+    "test_ask_tell.py::test_every_method_tell_on_its_updates_rollouts_is_its_update[ars]",
+    "test_baselines.py::test_likelihood_ratio_gradients_are_unbiased[gpomdp-False]",
+    "test_baselines.py::test_likelihood_ratio_gradients_are_unbiased[reinforce-True]",
     # long trainings (their short forms stay fast)
     "test_train.py::test_a_budgeted_run_interrupted_resumes_to_the_same_held_seeds",
     "test_train.py::test_a_budget_of_environment_steps_holds_each_seed_where_it_spends_it",

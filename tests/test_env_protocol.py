@@ -13,8 +13,10 @@ from mcem_jax.experiments.registry import get_policy
 from mcem_jax.training.run import check_policy
 
 # an MJX compile takes minutes on a CPU (its own tests cover it); the others run in the slow
-# tier to keep the fast one short (the helicopter's variants share its dynamics)
-SLOW = {"robba_mjx", "robba", "helicopter_channels", "helicopter_expcost"}
+# tier to keep the fast one short (the helicopter's variants share its dynamics; the
+# helicopter's and the movement primitive's steps are checked fast in their own files)
+SLOW = {"robba_mjx", "robba", "helicopter", "helicopter_channels", "helicopter_expcost",
+        "movement_primitive"}
 ENVS = [pytest.param(name, marks=pytest.mark.slow) if name in SLOW else name
         for name in sorted(registered_envs())]
 T = 6

@@ -266,7 +266,8 @@ def test_a_runs_variants_share_one_compiled_test(learned):
     from mcem_jax.experiments.testset import _PROGRAMS, _program
 
     _PROGRAMS.clear()
-    tested = fly_run(learned / "out", {"target": np.array([0.0, 0.3, 0.6])}, episodes=2, steps=4)
+    # the shape of the plain test above: one program for both when this worker ran it
+    tested = fly_run(learned / "out", {"target": np.array([0.0, 0.3])}, episodes=2, steps=4)
     assert len(tested) == 2 and tested[0].run.policy is not tested[1].run.policy
     program = _program(tested[1].run.env, tested[1].run.policy, 2, 4)
     assert len(_PROGRAMS) == 1 and program._cache_size() == 1        # traced once
