@@ -117,9 +117,10 @@ SLOW_TIER = {
     "test_update_properties.py::test_zero_exploration_leaves_theta_unchanged[power]",
     # equalities whose sibling stays fast (2026-12-25, second session: tests/README.md)
     "test_scenarios.py::test_a_gradient_methods_groups_tell_is_the_update_and_judge_within_the_"
-    "model[gpomdp + cvar]",
-    "test_scenarios.py::test_a_gradient_methods_groups_tell_is_the_update_and_judge_within_the_"
-    "model[enac]",
+    "model",
+    "test_scenarios.py::test_rollouts_on_one_scenario_differ_only_by_their_exploration",
+    "test_readme.py::test_readme_example_runs[docs/api.md]",
+    "test_chunk.py::test_a_plans_exploration_is_chunked_with_its_rollouts",
     "test_ask_tell.py::test_every_method_tell_on_its_updates_rollouts_is_its_update[cem]",
     "test_ask_tell.py::test_every_method_tell_on_its_updates_rollouts_is_its_update[ars]",
     "test_baselines.py::test_likelihood_ratio_gradients_are_unbiased[gpomdp-False]",
@@ -183,10 +184,20 @@ class _CompileReport:
 
 
 def pytest_collection_modifyitems(config, items):
+    matched = set()
     for item in items:
-        node = item.nodeid.split("/")[-1]
-        if node in SLOW_TIER or node.split("[")[0] in SLOW_TIER:
-            item.add_marker(pytest.mark.slow)
+        path, _, name = item.nodeid.partition("::")      # a parameter may hold a "/"
+        node = path.rsplit("/", 1)[-1] + "::" + name
+        for entry in (node, node.split("[")[0]):
+            if entry in SLOW_TIER:
+                item.add_marker(pytest.mark.slow)
+                matched.add(entry)
+    # the whole suite collected (the README's commands, CI): an entry that names no test
+    # would leave its test in the fast tier unseen
+    if config.args_source == pytest.Config.ArgsSource.TESTPATHS and not config.option.keyword:
+        stale = sorted(SLOW_TIER - matched)
+        if stale:
+            raise pytest.UsageError(f"tests/conftest.py: SLOW_TIER names no test: {stale}")
 
 
 # An environment defined only in the tests, registered like a built-in one: the protocol tests
