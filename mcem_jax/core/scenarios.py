@@ -92,7 +92,7 @@ def worst(values, eps, valid=None):
 def group_means(values, group, K: int, usable):
     """The mean of ``values`` ``(m, C)`` over each group's usable rollouts ``(K, C)``, and the
     groups' counts of them ``(K,)``."""
-    w = ((group[:, None] == jnp.arange(K)[None]) & usable[:, None]).astype(values.dtype)
+    w = jax.nn.one_hot(group, K, dtype=values.dtype) * usable[:, None]
     n = jnp.sum(w, 0)
     total = w.T @ jnp.where(usable[:, None], values, 0.0)
     return total / jnp.maximum(n, 1.0)[:, None], n

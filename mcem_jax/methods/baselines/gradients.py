@@ -99,16 +99,11 @@ def check_pg_config(cfg: PGConfig) -> None:
         raise ValueError(f"algo.optimizer must be one of {OPTIMIZERS}, got {cfg.optimizer!r}")
 
 
-def indicator(group, K: int, dtype):
-    """``(m, K)``: 1 where rollout ``i`` flies scenario ``k``."""
-    return (group[:, None] == jnp.arange(K)[None]).astype(dtype)
-
-
 def others_mean(x, w, group, K: int):
     """Per element, the ``w``-weighted mean of ``x`` over the other rollouts of its group
     (leave-one-out; ``x`` and ``w`` ``(m, ...)``, ``group`` ``(m,)`` in ``[0, K)``); ``x``
     itself where the group has no other usable rollout, so its relative value is 0."""
-    one_hot = indicator(group, K, x.dtype)                                     # (m, K)
+    one_hot = jax.nn.one_hot(group, K, dtype=x.dtype)                          # (m, K)
     total = jnp.tensordot(one_hot, jnp.tensordot(one_hot.T, w * x, 1), 1) - w * x
     count = jnp.tensordot(one_hot, jnp.tensordot(one_hot.T, w, 1), 1) - w
     return jnp.where(count > 0, total / jnp.maximum(count, 1e-30), x)
@@ -141,7 +136,8 @@ def estimate(method: str, eps, live, rewards, good, sigma, per_episode: bool, gr
         b = mean(G ** 2 * rewards[..., None]) / jnp.maximum(mean(G ** 2), 1e-30)   # (H, d)
         return mean(jnp.sum(G * (rewards[..., None] - b), 1)), dict(baseline=jnp.mean(b))
     if method == "enac":                             # an intercept per group, or one
-        ones = jnp.ones_like(R)[:, None] if group is None else indicator(group, K, R.dtype)
+        ones = (jnp.ones_like(R)[:, None] if group is None
+                else jax.nn.one_hot(group, K, dtype=R.dtype))
         X = jnp.concatenate([psi, ones], 1) * w[:, None]
         sol, *_ = jnp.linalg.lstsq(X, R * w)
         d = psi.shape[1]
