@@ -56,3 +56,38 @@ def test_the_compile_report_counts_a_tests_compiles_and_the_script_sums_them(tmp
     table = test_compiles.summary(rows, top=1)
     assert "| test_a.py | 1 |" in table and "| test_b.py | 1 | " in table
     assert "| test_a.py::test_one[x/y] |" in table and "test_two |" not in table
+
+
+def test_slow_tier_entries_mark_their_tests_and_one_that_names_none_stops_the_suite(
+        monkeypatch):
+    """tests/conftest.py's SLOW_TIER: an entry marks its test (a parameter may hold a "/"),
+    a bare name every parametrisation; run over the whole suite, an entry that names no
+    collected test is a usage error naming it, and a selection (-k, paths) is not checked."""
+    from types import SimpleNamespace
+
+    import conftest
+
+    class Item:
+        def __init__(self, nodeid):
+            self.nodeid, self.marks = nodeid, []
+
+        def add_marker(self, mark):
+            self.marks.append(mark.name)
+
+    monkeypatch.setattr(conftest, "SLOW_TIER", {"test_a.py::test_x[docs/p.md]",
+                                                "test_a.py::test_y"})
+    whole = SimpleNamespace(args_source=pytest.Config.ArgsSource.TESTPATHS,
+                            option=SimpleNamespace(keyword=""))
+    items = [Item("tests/test_a.py::test_x[docs/p.md]"), Item("tests/test_a.py::test_x[q]"),
+             Item("tests/test_a.py::test_y[1]"), Item("tests/test_a.py::test_y[2]")]
+    conftest.pytest_collection_modifyitems(whole, items)
+    assert [i.marks for i in items] == [["slow"], [], ["slow"], ["slow"]]
+    with pytest.raises(pytest.UsageError,
+                       match=r"SLOW_TIER names no test: \['test_a.py::test_y'\]"):
+        conftest.pytest_collection_modifyitems(whole, items[:2])
+    picked = SimpleNamespace(args_source=pytest.Config.ArgsSource.ARGS,
+                             option=SimpleNamespace(keyword=""))
+    conftest.pytest_collection_modifyitems(picked, items[:2])          # a selection: no error
+    keyword = SimpleNamespace(args_source=pytest.Config.ArgsSource.TESTPATHS,
+                              option=SimpleNamespace(keyword="test_x"))
+    conftest.pytest_collection_modifyitems(keyword, items[:2])
