@@ -148,7 +148,11 @@ def pytest_addoption(parser):
 def pytest_configure(config):
     folder = config.getoption("--compile-report")
     if folder:
-        config.pluginmanager.register(_CompileReport(Path(folder)), "compile-report")
+        try:
+            report = _CompileReport(Path(folder))
+        except OSError as e:
+            raise pytest.UsageError(f"--compile-report={folder}: cannot write there ({e})")
+        config.pluginmanager.register(report, "compile-report")
 
 
 class _CompileReport:

@@ -56,6 +56,13 @@ def test_the_compile_report_counts_a_tests_compiles_and_the_script_sums_them(tmp
     table = test_compiles.summary(rows, top=1)
     assert "| test_a.py | 1 |" in table and "| test_b.py | 1 | " in table
     assert "| test_a.py::test_one[x/y] |" in table and "test_two |" not in table
+    # a folder that cannot be made: one line naming the option, before any test runs
+    import conftest
+
+    (tmp_path / "a_file").write_text("")
+    config = type("Config", (), {"getoption": lambda self, name: str(tmp_path / "a_file" / "r")})()
+    with pytest.raises(pytest.UsageError, match=r"^--compile-report=.*a_file/r: cannot write"):
+        conftest.pytest_configure(config)
 
 
 def test_slow_tier_entries_mark_their_tests_and_one_that_names_none_stops_the_suite(
